@@ -1,0 +1,166 @@
+"""`Frame` and `GBuffer`: the data contract of DESIGN §3.
+
+Arrays are numpy, row-major ``(H, W, C)``, row 0 at the top, x right, y down; pixel centres at
+``(x + 0.5, y + 0.5)``. Construction validates shapes and dtypes (``ValueError`` naming the field)
+and sanitizes non-finite values: they never reach the denoiser's history. What was replaced is
+counted in ``frame.stats``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+MISS_DEPTH = 1e9
+"""Depth at or above this (or ``inf``) marks a pixel whose primary ray missed (sky)."""
+
+_FLOAT3 = ("albedo", "normal", "position", "emission")
+
+
+def _check(name: str, arr, shape: tuple[int, ...], dtype) -> None:
+    if not isinstance(arr, np.ndarray):
+        raise ValueError(f"{name}: expected a numpy array of shape {shape} and dtype {np.dtype(dtype).name}, "
+                         f"got {type(arr).__name__}")
+    if arr.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
+    if arr.dtype != np.dtype(dtype):
+        raise ValueError(f"{name}: expected dtype {np.dtype(dtype).name}, got {arr.dtype.name}")
+
+
+def _sanitize(arr: np.ndarray, bad: np.ndarray, value: float) -> tuple[np.ndarray, int]:
+    n = int(np.count_nonzero(bad))
+    if n == 0:
+        return arr, 0
+    out = arr.copy()
+    out[bad] = value
+    return out, n
+
+
+@dataclass(frozen=True)
+class GBuffer:
+    """Noise-free first-hit data for one frame (DESIGN §3).
+
+    normal: (H,W,3) float32, world-space unit shading normal; (0,0,0) where the ray missed.
+    depth: (H,W) float32, linear view-space depth > 0; ``inf`` (or >= 1e9) where the ray missed.
+    albedo: (H,W,3) float32 in [0,1] or None (then no demodulation).
+    position: (H,W,3) float32 world position or None.
+    object_id: (H,W) uint32, 0 = miss, or None (then the id test is skipped).
+    motion: (H,W,2) float32 pixels, **previous minus current**: the surface at pixel centre p was at
+        ``p + motion`` in the previous frame. None means zero motion.
+    emission: (H,W,3) float32 first-hit emitted radiance or None.
+    """
+
+    normal: np.ndarray
+    depth: np.ndarray
+    albedo: np.ndarray | None = None
+    position: np.ndarray | None = None
+    object_id: np.ndarray | None = None
+    motion: np.ndarray | None = None
+    emission: np.ndarray | None = None
+    stats: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self):
+        self.validate()
+        stats = dict(self.stats)
+        d = self.depth
+        # A non-finite, negative or zero depth cannot be a surface: treat it as a miss (inf).
+        bad = ~(d > 0) | np.isnan(d)
+        d, n = _sanitize(d, bad & ~np.isposinf(d), np.inf)
+        if n:
+            stats["depth"] = n
+        object.__setattr__(self, "depth", d)
+        for name in ("normal", "albedo", "position", "motion", "emission"):
+            a = getattr(self, name)
+            if a is None:
+                continue
+            bad = ~np.isfinite(a)
+            if name in ("albedo", "emission"):
+                bad |= a < 0
+            a, n = _sanitize(a, bad, 0.0)
+            if name == "albedo" and a.max(initial=0.0) > 1.0:
+                a = np.minimum(a, np.float32(1.0))
+            if n:
+                stats[name] = n
+            object.__setattr__(self, name, a)
+        object.__setattr__(self, "stats", stats)
+
+    @property
+    def height(self) -> int:
+        return int(self.depth.shape[0]) if isinstance(self.depth, np.ndarray) and self.depth.ndim == 2 else -1
+
+    @property
+    def width(self) -> int:
+        return int(self.depth.shape[1]) if isinstance(self.depth, np.ndarray) and self.depth.ndim == 2 else -1
+
+    def validate(self, height: int | None = None, width: int | None = None) -> None:
+        """Raise ValueError naming the first field whose shape or dtype is wrong."""
+        if not isinstance(self.depth, np.ndarray) or self.depth.ndim != 2:
+            got = getattr(self.depth, "shape", type(self.depth).__name__)
+            raise ValueError(f"depth: expected a 2-D (H,W) float32 array, got {got}")
+        h, w = self.depth.shape
+        if height is not None and (h, w) != (height, width):
+            raise ValueError(f"depth: expected resolution {width}x{height} (W x H), got {w}x{h}")
+        if h < 1 or w < 1:
+            raise ValueError(f"depth: empty image {w}x{h}")
+        _check("depth", self.depth, (h, w), np.float32)
+        _check("normal", self.normal, (h, w, 3), np.float32)
+        for name in ("albedo", "position", "emission"):
+            a = getattr(self, name)
+            if a is not None:
+                _check(name, a, (h, w, 3), np.float32)
+        if self.motion is not None:
+            _check("motion", self.motion, (h, w, 2), np.float32)
+        if self.object_id is not None:
+            _check("object_id", self.object_id, (h, w), np.uint32)
+
+    def miss_mask(self) -> np.ndarray:
+        """True where the primary ray missed (depth >= 1e9 or inf)."""
+        return ~(self.depth < MISS_DEPTH)
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One noisy frame: ``color`` (H,W,3) float32 linear HDR radiance, its `GBuffer`, its index.
+
+    ``stats`` counts the values replaced on construction, per field (``{"color": 3, ...}``): NaN,
+    inf and negative colour become 0.
+    """
+
+    color: np.ndarray
+    gbuffer: GBuffer
+    index: int = 0
+    stats: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self):
+        self.validate()
+        stats = dict(self.gbuffer.stats)
+        stats.update(self.stats)
+        c = self.color
+        c, n = _sanitize(c, ~np.isfinite(c) | (c < 0), 0.0)
+        if n:
+            stats["color"] = n
+        object.__setattr__(self, "color", c)
+        object.__setattr__(self, "stats", stats)
+
+    @property
+    def height(self) -> int:
+        return self.gbuffer.height
+
+    @property
+    def width(self) -> int:
+        return self.gbuffer.width
+
+    def validate(self, height: int | None = None, width: int | None = None) -> None:
+        """Raise ValueError naming the field that is wrong (shape, dtype, resolution)."""
+        if not isinstance(self.gbuffer, GBuffer):
+            raise ValueError(f"gbuffer: expected a GBuffer, got {type(self.gbuffer).__name__}")
+        self.gbuffer.validate(height, width)
+        _check("color", self.color, (self.gbuffer.height, self.gbuffer.width, 3), np.float32)
+        if not isinstance(self.index, (int, np.integer)):
+            raise ValueError(f"index: expected an int, got {type(self.index).__name__}")
+
+    @property
+    def sanitized(self) -> int:
+        """How many values were replaced on construction, all fields together."""
+        return int(sum(self.stats.values()))

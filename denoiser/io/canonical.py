@@ -1,0 +1,124 @@
+"""The canonical EXR layout (DESIGN §3): one part, scanline, ZIP by default.
+
+``R G B`` noisy colour · ``albedo.R/G/B`` · ``N.X/Y/Z`` · ``Z`` depth · ``P.X/Y/Z`` ·
+``motion.X/Y`` (pixels, previous − current) · ``id`` (UINT) · ``emission.R/G/B``.
+Misses are written as depth ``inf``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+
+from denoiser.frame import Frame, GBuffer
+
+COMPRESSIONS = {
+    "none": OpenEXR.NO_COMPRESSION,
+    "zip": OpenEXR.ZIP_COMPRESSION,
+    "zips": OpenEXR.ZIPS_COMPRESSION,
+    "piz": OpenEXR.PIZ_COMPRESSION,
+    "rle": OpenEXR.RLE_COMPRESSION,
+    "dwaa": OpenEXR.DWAA_COMPRESSION,
+}
+
+# field -> channel names, in the canonical layout
+CANONICAL = {
+    "color": ("R", "G", "B"),
+    "albedo": ("albedo.R", "albedo.G", "albedo.B"),
+    "normal": ("N.X", "N.Y", "N.Z"),
+    "depth": ("Z",),
+    "position": ("P.X", "P.Y", "P.Z"),
+    "motion": ("motion.X", "motion.Y"),
+    "object_id": ("id",),
+    "emission": ("emission.R", "emission.G", "emission.B"),
+}
+
+
+class FrameFormatError(ValueError):
+    """A file that is not a readable frame: names the file and what was wrong."""
+
+
+def _write(path: str | os.PathLike, channels: dict[str, np.ndarray], compression: str) -> None:
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"compression: {compression!r} is not one of {', '.join(COMPRESSIONS)}")
+    header = {"compression": COMPRESSIONS[compression], "type": OpenEXR.scanlineimage}
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part")
+    with OpenEXR.File(header, {k: np.ascontiguousarray(v) for k, v in channels.items()}) as f:
+        f.write(str(tmp))
+    os.replace(tmp, path)  # a reader never sees a half-written file
+
+
+def write_canonical(path, frame: Frame, half: bool = False, compression: str = "zip") -> None:
+    """Write `frame` in the canonical layout (float32 unless `half`; depth and motion stay float)."""
+    g = frame.gbuffer
+    fdt = np.float16 if half else np.float32
+    ch: dict[str, np.ndarray] = {}
+    for name, arr in (("color", frame.color), ("albedo", g.albedo), ("normal", g.normal),
+                      ("position", g.position), ("emission", g.emission)):
+        if arr is not None:
+            for i, c in enumerate(CANONICAL[name]):
+                ch[c] = arr[..., i].astype(fdt)
+    ch["Z"] = g.depth.astype(np.float32)
+    if g.motion is not None:
+        ch["motion.X"] = g.motion[..., 0].astype(np.float32)
+        ch["motion.Y"] = g.motion[..., 1].astype(np.float32)
+    if g.object_id is not None:
+        ch["id"] = g.object_id.astype(np.uint32)
+    _write(path, ch, compression)
+
+
+def write_image(path, rgb: np.ndarray, aovs: dict[str, np.ndarray] | None = None, half: bool = True,
+                compression: str = "zip") -> None:
+    """Write a denoised image: ``R G B`` plus single-channel AOVs as ``<name>.Y`` (e.g. variance.Y)."""
+    fdt = np.float16 if half else np.float32
+    ch = {c: rgb[..., i].astype(fdt) for i, c in enumerate("RGB")}
+    for name, a in (aovs or {}).items():
+        ch[f"{name}.Y"] = np.asarray(a, dtype=np.float32).astype(fdt)
+    _write(path, ch, compression)
+
+
+def read_channels(path) -> dict[str, np.ndarray]:
+    """Every channel of a one-part EXR as 2-D arrays; FrameFormatError naming the file if unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise FrameFormatError(f"{path}: no such file")
+    try:
+        with OpenEXR.File(str(path), separate_channels=True) as f:
+            return {k: np.array(c.pixels) for k, c in f.channels().items()}
+    except Exception as exc:  # OpenEXR raises RuntimeError/IOError with varying texts
+        raise FrameFormatError(f"{path}: not a readable EXR file ({exc})") from exc
+
+
+def frame_from_channels(ch: dict[str, np.ndarray], index: int = 0, source: str = "") -> Frame:
+    """Build a Frame from canonical channel names; FrameFormatError lists what is there if incomplete."""
+
+    def get(name, required):
+        names = CANONICAL[name]
+        have = [c for c in names if c in ch]
+        if not have:
+            if required:
+                raise FrameFormatError(f"{source}: missing channels {', '.join(names)} ({name}); the file has: "
+                                       f"{', '.join(sorted(ch))}")
+            return None
+        if len(have) != len(names):
+            raise FrameFormatError(f"{source}: {name} needs {', '.join(names)}, only {', '.join(have)} present")
+        if name == "object_id":
+            return ch[names[0]].astype(np.uint32)
+        arrs = [ch[c].astype(np.float32) for c in names]
+        return arrs[0] if len(arrs) == 1 else np.stack(arrs, axis=-1)
+
+    color = get("color", True)
+    g = GBuffer(normal=get("normal", True), depth=get("depth", True), albedo=get("albedo", False),
+                position=get("position", False), object_id=get("object_id", False),
+                motion=get("motion", False), emission=get("emission", False))
+    return Frame(color, g, index=index)
+
+
+def read_canonical(path, index: int = 0) -> Frame:
+    """Read a canonical-layout EXR written by :func:`write_canonical` (or any tool using its names)."""
+    return frame_from_channels(read_channels(path), index=index, source=str(path))

@@ -1,0 +1,132 @@
+"""`DenoiserSettings`: every constant the kernels use, with its default and its range.
+
+Each field is documented as ``[lo; hi]`` (NRD style). The kernels receive these as arguments or
+``-D`` build options; no tuning constant lives in a kernel.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields
+
+LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
+"""Rec. 709 luminance of linear RGB, used for moments, outlier removal and edge-stopping."""
+
+
+def _f(default, lo, hi, doc):
+    return field(default=default, metadata={"range": (lo, hi), "doc": doc})
+
+
+@dataclass(frozen=True)
+class DenoiserSettings:
+    # --- modes -----------------------------------------------------------------------------------
+    temporal: bool = field(default=True, metadata={"doc": "Reuse history (back projection + accumulation). "
+                                                          "False = spatial only (a per-frame à-trous)."})
+    spatial: bool = field(default=True, metadata={"doc": "Run the à-trous wavelet filter. False = temporal "
+                                                         "accumulation only."})
+    demodulate: bool = field(default=True, metadata={"doc": "Divide out albedo before filtering and multiply it "
+                                                            "back after (needs an albedo buffer)."})
+    outlier_removal: bool = field(default=True, metadata={"doc": "Clamp fireflies before they enter history."})
+    clamp_history: bool = field(default=False, metadata={"doc": "Clamp reprojected colour history to the current "
+                                                                "frame's YCoCg neighbourhood (mu +- k sigma)."})
+
+    # --- temporal accumulation -------------------------------------------------------------------
+    alpha: float = _f(0.2, 0.01, 1.0, "Colour blend factor: new = lerp(history, current, max(alpha, 1/(n+1))).")
+    alpha_moments: float = _f(0.2, 0.01, 1.0, "Blend factor of the luminance moments.")
+    history_cap: int = _f(32, 1, 255, "Largest history length n (frames).")
+
+    # --- back projection -------------------------------------------------------------------------
+    reproj_depth_tolerance: float = _f(4.0, 0.0, 1000.0, "A history tap passes the depth test when "
+                                       "|z_prev - z| <= t * (|dz/dx| + |dz/dy|) + r * z: this is t.")
+    reproj_depth_relative: float = _f(0.03, 0.0, 1.0, "The r of the depth test: tolerated relative depth change "
+                                      "between frames (camera or object motion along the view axis).")
+    reproj_normal_cos: float = _f(0.9, -1.0, 1.0, "A history tap passes the normal test when dot(n, n_prev) >= this.")
+    reproj_min_weight: float = _f(0.01, 0.0, 1.0, "Bilinear weight sum of the passing taps below which the 2x2 "
+                                  "footprint counts as failed (then the 3x3 fallback is tried).")
+
+    # --- outlier removal and history clamping ---------------------------------------------------
+    outlier_radius: int = _f(1, 1, 3, "Window radius of outlier removal: 1 = 3x3, 3 = 7x7 (centre excluded).")
+    outlier_k: float = _f(3.0, 0.0, 100.0, "Luminance is clamped to mu +- k sigma of the window.")
+    clamp_radius: int = _f(1, 1, 3, "Window radius of history clamping (1 = 3x3).")
+    clamp_k: float = _f(1.5, 0.0, 100.0, "History is clamped to mu +- k sigma of the current window (YCoCg).")
+
+    # --- variance -------------------------------------------------------------------------------
+    variance_min_history: int = _f(4, 1, 255, "Below this history length the variance is estimated spatially "
+                                   "(bilateral) instead of from the temporal moments, and boosted by "
+                                   "variance_min_history / n.")
+    variance_radius: int = _f(3, 1, 5, "Radius of the spatial variance estimate (3 = 7x7).")
+
+    # --- à-trous edge-stopping ------------------------------------------------------------------
+    atrous_iterations: int = _f(5, 0, 8, "À-trous iterations (steps 1, 2, 4, ...).")
+    feedback_tap: int = _f(0, -1, 7, "Output of this iteration becomes the next frame's colour history; "
+                           "-1 = the unfiltered accumulated colour.")
+    sigma_depth: float = _f(1.0, 0.0, 1000.0, "sigma_z of w_z = |dz| / (sigma_z |grad z . dp| + eps_depth).")
+    sigma_normal: float = _f(128.0, 0.0, 1024.0, "Exponent of w_n = max(0, n . n')^sigma_n.")
+    sigma_luminance: float = _f(4.0, 0.01, 1000.0, "sigma_l of w_l = |dl| / (sigma_l sqrt(g3x3(Var)) + eps_luminance).")
+    eps_depth: float = _f(1e-3, 1e-9, 10.0, "Guard of the depth weight's denominator (depth units).")
+    eps_luminance: float = _f(1e-10, 1e-12, 1.0, "Guard of the luminance weight's denominator.")
+
+    # --- (de)modulation -------------------------------------------------------------------------
+    albedo_epsilon: float = _f(1e-3, 1e-6, 0.5, "Albedo floor for demodulation: illum = (c - e) / max(albedo, this).")
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("bool", bool):
+                if not isinstance(v, bool):
+                    raise ValueError(f"{f.name}: expected a bool, got {v!r}")
+                continue
+            lo, hi = f.metadata["range"]
+            want_int = f.type in ("int", int)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or (want_int and not float(v).is_integer()):
+                raise ValueError(f"{f.name}: expected {'an int' if want_int else 'a number'} in [{lo}; {hi}], got {v!r}")
+            if not (lo <= v <= hi):
+                raise ValueError(f"{f.name}: {v!r} is outside its range [{lo}; {hi}]")
+            object.__setattr__(self, f.name, int(v) if want_int else float(v))
+        if self.spatial and self.atrous_iterations > 0 and self.feedback_tap >= self.atrous_iterations:
+            raise ValueError(f"feedback_tap: {self.feedback_tap} must be < atrous_iterations "
+                             f"({self.atrous_iterations}), or -1")
+        if not self.temporal and not self.spatial:
+            raise ValueError("temporal, spatial: at least one of the two must be on")
+
+    # --- convenience ----------------------------------------------------------------------------
+    def replace(self, **changes) -> DenoiserSettings:
+        """A copy with `changes` applied (validated)."""
+        unknown = set(changes) - {f.name for f in fields(self)}
+        if unknown:
+            raise ValueError(f"{', '.join(sorted(unknown))}: no such DenoiserSettings field")
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def temporal_only(cls, **kw) -> DenoiserSettings:
+        """Baseline: temporal accumulation without the à-trous filter."""
+        return cls(spatial=False, **kw)
+
+    @classmethod
+    def spatial_only(cls, **kw) -> DenoiserSettings:
+        """Baseline: the à-trous filter on each frame alone (no history)."""
+        return cls(temporal=False, **kw)
+
+    @property
+    def effective_iterations(self) -> int:
+        return self.atrous_iterations if self.spatial else 0
+
+    @property
+    def effective_feedback_tap(self) -> int:
+        """Iteration whose output feeds the history (-1: the unfiltered accumulated colour)."""
+        return self.feedback_tap if self.effective_iterations > 0 else -1
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DenoiserSettings:
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"{', '.join(sorted(unknown))}: no such DenoiserSettings field")
+        return cls(**d)
+
+    @classmethod
+    def describe_fields(cls) -> list[tuple[str, object, object, str]]:
+        """(name, default, range or None, doc) for each field: for CLIs, docs and the server schema."""
+        return [(f.name, f.default, f.metadata.get("range"), f.metadata.get("doc", "")) for f in fields(cls)]

@@ -1,0 +1,1 @@
+"""The `svgf` command line (see `svgf --help`)."""

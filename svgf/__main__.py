@@ -1,0 +1,3 @@
+from svgf.cli import main
+
+main()
