@@ -1,4 +1,5 @@
-"""Image and frame I/O: canonical EXR (DESIGN §3) read and write, PNG previews."""
+"""Image and frame I/O: canonical EXR (DESIGN §3) read and write, Blender Cycles multilayer and
+per-AOV file sets (auto-detected, :mod:`denoiser.io.layout`), PNG previews."""
 
 from denoiser.io.canonical import (
     COMPRESSIONS,
@@ -7,7 +8,11 @@ from denoiser.io.canonical import (
     write_canonical,
     write_image,
 )
+from denoiser.io.exr import read_exr
+from denoiser.io.layout import Plan, parse_mapping, plan_frame
 from denoiser.io.preview import tonemap, write_png
+from denoiser.io.reader import read_aov_frame, read_color, read_frame
 
 __all__ = ["COMPRESSIONS", "FrameFormatError", "read_canonical", "write_canonical", "write_image",
-           "tonemap", "write_png"]
+           "tonemap", "write_png", "read_exr", "read_frame", "read_color", "read_aov_frame", "Plan",
+           "parse_mapping", "plan_frame"]

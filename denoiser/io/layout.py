@@ -1,0 +1,346 @@
+"""Which EXR channels feed which `Frame` field: the canonical layout, Blender Cycles, or a user mapping.
+
+A :class:`Plan` names, per field, the channels to read (each with a sign, so ``-Vector.Y`` is
+possible). :func:`plan_frame` detects the layout from the channel names alone:
+
+* **canonical** (DESIGN §3): ``R G B``, ``N.X/Y/Z``, ``Z``, ``albedo.R/G/B``, ``motion.X/Y``, ``id``...
+* **blender** (Cycles multilayer, 3.x to 5.x names): ``<ViewLayer>.<Pass>.<chan>``, split on the
+  **last** dot twice, so layer names may hold dots. ``Noisy Image`` (Blender's denoiser on) or
+  ``Combined`` -> color; ``Denoising Albedo`` -> albedo (clamped to 1 by `GBuffer`); world ``Normal``
+  -> normal; ``Depth`` / ``Denoising Depth`` -> depth (1e10 = miss); ``Position``; ``IndexOB`` /
+  ``Object Index`` -> object_id (all 0: no pass indices were set, so no id); ``Vector.X/Y`` ->
+  motion as ``(X, -Y)``: Cycles stores raster(prev) - raster(cur) with raster y up, ours is y down;
+  ``Emit`` / ``Emission`` -> emission.
+
+A mapping (``{"normal": "N.X,N.Y,N.Z", "motion": "Vector.X,-Vector.Y", "object_id": "none",
+"layer": "RenderLayer"}``, the CLI's ``--map``) overrides single fields; names are tried as given,
+then under the chosen layer. Mapped channels are taken in our convention (prefix ``-`` to negate).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from denoiser.frame import Frame, GBuffer
+from denoiser.io.canonical import CANONICAL, FrameFormatError
+
+log = logging.getLogger("svgf.io")
+
+FIELDS = ("color", "albedo", "normal", "depth", "position", "object_id", "motion", "emission")
+NCHANNELS = {"color": 3, "albedo": 3, "normal": 3, "depth": 1, "position": 3, "object_id": 1,
+             "motion": 2, "emission": 3}
+REQUIRED = ("color", "normal", "depth")
+
+BLENDER_MISS_DEPTH = 1e10
+"""Cycles writes this depth where the camera ray missed (any depth >= 1e9 reads as a miss)."""
+
+# field -> Blender pass names, best first (3.x names and the 4.x/5.x renames), and channel letters.
+BLENDER_PASSES = {
+    "color": (("Noisy Image", "Combined", "Image"), ("RGB",)),
+    "albedo": (("Denoising Albedo",), ("RGB",)),
+    "normal": (("Normal",), ("XYZ", "RGB")),
+    "depth": (("Depth", "Denoising Depth", "Z"), ("Z", "V", "X", "R", "Y")),
+    "position": (("Position",), ("XYZ", "RGB")),
+    "object_id": (("IndexOB", "Object Index"), ("X", "V", "R", "Y")),
+    "motion": (("Vector",), ("XY",)),
+    "emission": (("Emit", "Emission"), ("RGB",)),
+}
+BLENDER_SIGNS = {"motion": (1.0, -1.0)}  # raster y up (Cycles) -> y down (ours)
+
+# channel letters of a lone AOV file (one field per file) when its names are neither canonical nor Blender
+GENERIC_LETTERS = {3: ("RGB", "XYZ"), 2: ("XY", "RG", "UV"), 1: ("Z", "Y", "R", "V", "X", "A")}
+
+
+@dataclass(frozen=True)
+class ChannelRef:
+    name: str
+    sign: float = 1.0
+
+    def __str__(self) -> str:
+        return ("-" if self.sign < 0 else "") + self.name
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Channels per field (absent fields are not read) and where the plan came from."""
+
+    layout: str  # "canonical", "blender", "aov" (one field per file) or any of these + "+map"
+    fields: dict[str, tuple[ChannelRef, ...]]
+    layer: str | None = None
+
+    def describe(self) -> str:
+        head = self.layout + (f" (layer {self.layer!r})" if self.layer else "")
+        parts = []
+        for name in FIELDS:
+            refs = self.fields.get(name)
+            if refs:
+                parts.append(f"{name} <- {','.join(str(r) for r in refs)}")
+        return f"{head}: " + "; ".join(parts)
+
+
+def split_channel(name: str) -> tuple[str, str, str]:
+    """``"My.Layer.Denoising Albedo.R"`` -> ``("My.Layer", "Denoising Albedo", "R")``: last dot, twice."""
+    if "." not in name:
+        return "", "", name
+    rest, chan = name.rsplit(".", 1)
+    if "." not in rest:
+        return "", rest, chan
+    layer, pas = rest.rsplit(".", 1)
+    return layer, pas, chan
+
+
+def _listing(names: Iterable[str]) -> str:
+    return ", ".join(sorted(names))
+
+
+def parse_mapping(spec: str | Mapping | Iterable[str] | None) -> dict[str, tuple[str, ...] | None]:
+    """``"normal=N.X,N.Y,N.Z"`` (or several such strings, or a dict) -> ``{"normal": ("N.X", "N.Y", "N.Z")}``.
+
+    ``field=none`` drops a field; the key ``layer`` picks a Blender view layer. ValueError if malformed.
+    """
+    if spec is None:
+        return {}
+    items: list[tuple[str, object]]
+    if isinstance(spec, Mapping):
+        items = list(spec.items())
+    else:
+        if isinstance(spec, str):
+            spec = [spec]
+        items = []
+        for s in spec:
+            for piece in _split_assignments(s):
+                if "=" not in piece:
+                    raise ValueError(f"--map: expected FIELD=CHANNEL[,CHANNEL...], got {piece!r}")
+                k, v = piece.split("=", 1)
+                items.append((k.strip(), v))
+    out: dict[str, tuple[str, ...] | None] = {}
+    for k, v in items:
+        if k not in FIELDS and k != "layer":
+            raise ValueError(f"--map: {k!r} is not a field (fields: {', '.join(FIELDS)}, or layer)")
+        if v is None or (isinstance(v, str) and v.strip().lower() in ("none", "")):
+            if k in REQUIRED:
+                raise ValueError(f"--map: {k} is required and cannot be dropped")
+            out[k] = None
+            continue
+        chans = tuple(c.strip() for c in (v.split(",") if isinstance(v, str) else v))
+        if k == "layer":
+            out[k] = (",".join(chans),)
+            continue
+        if len(chans) != NCHANNELS[k]:
+            raise ValueError(f"--map: {k} needs {NCHANNELS[k]} channel(s), got {len(chans)}: "
+                             f"{','.join(chans)}")
+        out[k] = chans
+    return out
+
+
+def _split_assignments(s: str) -> list[str]:
+    """``"normal=N.X,N.Y,N.Z;depth=Z"`` -> two assignments (``;`` separates; so does a new ``field=``)."""
+    pieces: list[str] = []
+    for chunk in s.split(";"):
+        chunk = chunk.strip()
+        if not chunk:
+            continue
+        # "normal=N.X,N.Y,N.Z,depth=Z": a comma followed by "<field>=" starts a new assignment
+        cur: list[str] = []
+        for tok in chunk.split(","):
+            if "=" in tok and cur and tok.split("=", 1)[0].strip() in (*FIELDS, "layer"):
+                pieces.append(",".join(cur))
+                cur = []
+            cur.append(tok)
+        pieces.append(",".join(cur))
+    return pieces
+
+
+# --- detection --------------------------------------------------------------------------------------
+def _canonical_fields(names: set[str]) -> dict[str, tuple[ChannelRef, ...]]:
+    out = {}
+    for f, chans in CANONICAL.items():
+        if all(c in names for c in chans):
+            out[f] = tuple(ChannelRef(c) for c in chans)
+    return out
+
+
+def _blender_index(names: Iterable[str]) -> dict[str, dict[str, dict[str, str]]]:
+    """layer -> pass -> channel letter -> full channel name."""
+    idx: dict[str, dict[str, dict[str, str]]] = {}
+    for n in names:
+        layer, pas, chan = split_channel(n)
+        if pas:
+            idx.setdefault(layer, {}).setdefault(pas, {})[chan] = n
+    return idx
+
+
+def _blender_field(passes: dict[str, dict[str, str]], f: str) -> tuple[ChannelRef, ...] | None:
+    pass_names, letter_sets = BLENDER_PASSES[f]
+    signs = BLENDER_SIGNS.get(f, (1.0,) * NCHANNELS[f])
+    for p in pass_names:
+        chans = passes.get(p)
+        if not chans:
+            continue
+        if NCHANNELS[f] == 1 and len(chans) == 1:
+            return (ChannelRef(next(iter(chans.values()))),)
+        for letters in letter_sets:
+            if all(c in chans for c in letters):
+                return tuple(ChannelRef(chans[c], s) for c, s in zip(letters, signs, strict=True))
+    return None
+
+
+def _blender_fields(names: Iterable[str], layer: str | None) -> tuple[str | None, dict]:
+    idx = _blender_index(names)
+    if layer is not None:
+        if layer not in idx:
+            layers = ", ".join(repr(k) for k in sorted(idx)) or "none"
+            raise FrameFormatError(f"layer {layer!r} not found (layers: {layers})")
+        candidates = [layer]
+    else:
+        candidates = sorted(idx)
+    best, best_fields, best_score = None, {}, -1
+    for lay in candidates:
+        fl = {f: r for f in FIELDS if (r := _blender_field(idx[lay], f)) is not None}
+        score = 10 * sum(f in fl for f in REQUIRED) + len(fl)
+        if score > best_score:
+            best, best_fields, best_score = lay, fl, score
+    return best, best_fields
+
+
+def plan_frame(names: Iterable[str], mapping: Mapping | None = None, source: str = "",
+               required: Iterable[str] = REQUIRED) -> Plan:
+    """Detect the layout of a file with these channel names and apply `mapping` (see module doc).
+
+    FrameFormatError (naming `source`, listing the file's channels) when a required field has no channels.
+    """
+    names = set(names)
+    mapping = dict(mapping or {})
+    layer = mapping.pop("layer", None)
+    layer = layer[0] if layer else None
+    canon = _canonical_fields(names)
+    if layer is None and "color" in canon:
+        layout, lay, fields = "canonical", None, canon
+    else:
+        try:
+            lay, fields = _blender_fields(names, layer)
+        except FrameFormatError as exc:
+            raise FrameFormatError(f"{source}: {exc}; the file has: {_listing(names)}") from None
+        layout = "blender"
+        if not fields.get("color") and canon:
+            layout, lay, fields = "canonical", None, canon
+        if lay == "" and layout == "blender":
+            lay = None
+    fields = dict(fields)
+    if mapping:
+        layout += "+map"
+        for f, chans in mapping.items():
+            if chans is None:
+                fields.pop(f, None)
+                continue
+            fields[f] = tuple(_resolve(c, names, lay, source, f) for c in chans)
+    missing = [f for f in required if f not in fields]
+    if missing:
+        raise FrameFormatError(_missing_message(source, missing, names, layout))
+    return Plan(layout, fields, lay)
+
+
+def _resolve(spec: str, names: set[str], layer: str | None, source: str, f: str) -> ChannelRef:
+    sign = 1.0
+    if spec.startswith("-"):
+        sign, spec = -1.0, spec[1:]
+    for cand in (spec, f"{layer}.{spec}" if layer else None):
+        if cand and cand in names:
+            return ChannelRef(cand, sign)
+    raise FrameFormatError(f"{source}: --map {f}: no channel {spec!r}; the file has: {_listing(names)}")
+
+
+def _missing_message(source: str, missing: list[str], names: set[str], layout: str) -> str:
+    want = []
+    for f in missing:
+        canon = "/".join(CANONICAL[f])
+        blender = " or ".join(f"<layer>.{p}.*" for p in BLENDER_PASSES[f][0])
+        want.append(f"{f} ({canon}, or {blender})")
+    hint = ""
+    if "normal" in missing and any(split_channel(n)[1] == "Denoising Normal" for n in names):
+        hint = (" (Denoising Normal is not used as it is not in world space; pass --map "
+                "normal=Denoising Normal.X,Denoising Normal.Y,Denoising Normal.Z to use it anyway)")
+    return (f"{source}: missing {'; '.join(want)}{hint}; the file has: {_listing(names)}")
+
+
+def plan_field(names: Iterable[str], f: str, mapping_chans: tuple[str, ...] | None = None,
+               source: str = "") -> tuple[ChannelRef, ...]:
+    """Channels of field `f` in a file that holds only that AOV (``--normal normal_####.exr``).
+
+    Tried in order: the mapping, canonical names, Blender pass names, then generic letters
+    (``R G B`` / ``X Y Z``; ``X Y`` for motion; one channel for depth and id). Motion read with
+    generic letters is taken in our convention (pixels, previous - current, y down).
+    """
+    names = set(names)
+    if mapping_chans:
+        return tuple(_resolve(c, names, None, source, f) for c in mapping_chans)
+    canon = CANONICAL[f]
+    if all(c in names for c in canon):
+        return tuple(ChannelRef(c) for c in canon)
+    _, bl = _blender_fields(names, None)
+    if f in bl:
+        return bl[f]
+    n = NCHANNELS[f]
+    if n == 1 and len(names) == 1:
+        return (ChannelRef(next(iter(names))),)
+    for letters in GENERIC_LETTERS[n]:
+        if all(c in names for c in letters):
+            return tuple(ChannelRef(c) for c in letters)
+    raise FrameFormatError(f"{source}: no channels for {f} (expected {'/'.join(canon)}, "
+                           f"{' or '.join('/'.join(ls) for ls in GENERIC_LETTERS[n])}); "
+                           f"the file has: {_listing(names)}")
+
+
+# --- decoding ---------------------------------------------------------------------------------------
+def extract(ch: Mapping[str, np.ndarray], fields: Mapping[str, tuple[ChannelRef, ...]],
+            blender: bool = False) -> dict[str, np.ndarray | None]:
+    """Arrays per field from channels, in `Frame`'s dtypes; Blender conventions applied if `blender`."""
+    out: dict[str, np.ndarray | None] = {}
+    for f, refs in fields.items():
+        if f == "object_id":
+            a = np.asarray(ch[refs[0].name])
+            if a.dtype.kind == "f":
+                a = np.rint(np.nan_to_num(np.abs(a), nan=0.0, posinf=0.0))
+            a = a.astype(np.uint32)
+            if blender and not a.any():
+                a = None  # no pass indices set: every object reads 0, so no id test
+            out[f] = a
+            continue
+        arrs = []
+        for r in refs:
+            a = np.asarray(ch[r.name], dtype=np.float32)
+            arrs.append(-a if r.sign < 0 else a)
+        a = arrs[0] if len(arrs) == 1 else np.stack(arrs, axis=-1)
+        if f == "depth":
+            a = np.where(a >= 1e9, np.float32(np.inf), a).astype(np.float32)
+        out[f] = np.ascontiguousarray(a)
+    return out
+
+
+def assemble(arrays: Mapping[str, np.ndarray | None], index: int = 0, source: str = "") -> Frame:
+    """A validated `Frame` from field arrays; FrameFormatError naming `source` if they do not fit."""
+    try:
+        g = GBuffer(normal=arrays.get("normal"), depth=arrays.get("depth"), albedo=arrays.get("albedo"),
+                    position=arrays.get("position"), object_id=arrays.get("object_id"),
+                    motion=arrays.get("motion"), emission=arrays.get("emission"))
+        return Frame(arrays.get("color"), g, index=int(index))
+    except ValueError as exc:
+        raise FrameFormatError(f"{source}: {exc}") from exc
+
+
+_last_logged: dict[str, str] = {}
+_log_lock = threading.Lock()
+
+
+def log_plan(plan: Plan, source: str, key: str = "frame") -> None:
+    """One INFO line naming which channels map to which field; repeats of the same mapping go to DEBUG."""
+    text = plan.describe()
+    with _log_lock:
+        first = _last_logged.get(key) != text
+        _last_logged[key] = text
+    log.log(logging.INFO if first else logging.DEBUG, "%s: %s", source, text)

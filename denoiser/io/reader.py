@@ -1,0 +1,151 @@
+"""Read a `Frame` from an EXR as it is: canonical, Blender Cycles multilayer, or one file per AOV.
+
+    frame = read_frame("render/frame_0001.exr", index=1)         # layout auto-detected, logged
+    frame = read_frame(request_body)                             # bytes (HTTP) work the same
+    frame = read_aov_frame({"color": "beauty_0001.exr", "normal": "normal_0001.exr",
+                            "depth": "depth_0001.exr"}, index=1)
+    rgb = read_color("reference/frame_0001.exr")                 # colour only (for metrics)
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from denoiser.frame import Frame
+from denoiser.io.canonical import FrameFormatError
+from denoiser.io.exr import describe_source, read_exr
+from denoiser.io.layout import (
+    FIELDS,
+    REQUIRED,
+    ChannelRef,
+    Plan,
+    assemble,
+    extract,
+    log_plan,
+    parse_mapping,
+    plan_field,
+    plan_frame,
+)
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+"""Per-AOV files in these formats are read with Pillow (colour, albedo, emission: sRGB; normal: n*0.5+0.5)."""
+
+
+def read_frame(src, index: int = 0, mapping=None) -> Frame:
+    """A `Frame` from an EXR path or its bytes, canonical or Blender layout (auto-detected).
+
+    `mapping` (dict or ``"field=chan,chan"`` strings, see :mod:`denoiser.io.layout`) overrides fields.
+    Logs one INFO line (logger ``svgf.io``) naming the channels used per field. Raises
+    FrameFormatError naming the file and what was wrong.
+    """
+    name = describe_source(src)
+    ch = read_exr(src)
+    plan = plan_frame(ch, _mapping(mapping, name), source=name)
+    log_plan(plan, name)
+    return assemble(extract(ch, plan.fields, blender=plan.layout.startswith("blender")), index, name)
+
+
+def read_color(src, mapping=None) -> np.ndarray:
+    """Only the colour (H,W,3) float32 of an EXR (canonical ``R G B``, Blender ``Combined``...) or PNG."""
+    name = describe_source(src)
+    if not isinstance(src, (bytes, bytearray, memoryview)) and Path(src).suffix.lower() in IMAGE_SUFFIXES:
+        return _read_image(src, "color")
+    ch = read_exr(src)
+    plan = plan_frame(ch, _mapping(mapping, name), source=name, required=("color",))
+    log_plan(plan, name, key="color")
+    c = extract(ch, {"color": plan.fields["color"]})["color"]
+    return np.where(np.isfinite(c), c, 0.0).astype(np.float32)
+
+
+def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None) -> Frame:
+    """A `Frame` from one file per field (``{"color": path, "normal": path, ...}``).
+
+    A source may also be the key ``"frame"``: a full frame file (canonical or Blender) that the other
+    files add to or override. EXR files may use canonical, Blender or plain (``R G B``, ``X Y Z``, one
+    channel) names; PNG/JPEG/TIFF work for colour, albedo, emission (sRGB) and normal (n * 0.5 + 0.5).
+    """
+    unknown = set(sources) - set(FIELDS) - {"frame"}
+    if unknown:
+        raise ValueError(f"{', '.join(sorted(unknown))}: not a frame field (fields: {', '.join(FIELDS)})")
+    maps = _mapping(mapping, "mapping")
+    arrays: dict[str, np.ndarray | None] = {}
+    used: dict[str, tuple[ChannelRef, ...]] = {}
+    names = []
+    base = sources.get("frame")
+    if base is not None:
+        bname = describe_source(base)
+        ch = read_exr(base)
+        want = tuple(f for f in REQUIRED if f not in sources)
+        plan = plan_frame(ch, {k: v for k, v in maps.items() if k not in sources}, bname, required=want)
+        arrays.update(extract(ch, plan.fields, blender=plan.layout.startswith("blender")))
+        used.update({f: tuple(ChannelRef(f"{bname}:{r.name}", r.sign) for r in refs)
+                     for f, refs in plan.fields.items()})
+        names.append(bname)
+    for f, src in sources.items():
+        if f == "frame":
+            continue
+        name = describe_source(src)
+        names.append(name)
+        if not isinstance(src, (bytes, bytearray, memoryview)) and Path(src).suffix.lower() in IMAGE_SUFFIXES:
+            arrays[f] = _read_image(src, f)
+            used[f] = (ChannelRef(f"{name}:image"),)
+            continue
+        ch = read_exr(src)
+        refs = plan_field(ch, f, maps.get(f), source=name)
+        arrays.update(extract(ch, {f: refs}, blender=True))  # an all-zero id file: no id test
+        used[f] = tuple(ChannelRef(f"{name}:{r.name}", r.sign) for r in refs)
+    for f, chans in maps.items():
+        if chans is None:
+            arrays.pop(f, None)
+    missing = [f for f in REQUIRED if arrays.get(f) is None]
+    if missing:
+        raise FrameFormatError(f"{', '.join(names)}: no file gives {', '.join(missing)} "
+                               f"(pass --{' --'.join(missing)} or a frame file that has them)")
+    shapes = {f"{f} {a.shape[1]}x{a.shape[0]}" for f, a in arrays.items() if a is not None}
+    if len({a.shape[:2] for a in arrays.values() if a is not None}) > 1:
+        raise FrameFormatError(f"{', '.join(names)}: the AOV files differ in resolution: "
+                               f"{', '.join(sorted(shapes))}")
+    plan = Plan("aov", {f: r for f, r in used.items() if arrays.get(f) is not None})
+    log_plan(plan, names[0], key="aov")
+    return assemble(arrays, index, ", ".join(names))
+
+
+def _mapping(mapping, name: str) -> dict:
+    try:
+        return parse_mapping(mapping)
+    except ValueError as exc:
+        raise FrameFormatError(f"{name}: {exc}") from exc
+
+
+def _srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def _read_image(path, f: str) -> np.ndarray:
+    """A PNG/JPEG/TIFF AOV as float32: sRGB decoded for colours, [0,1] -> [-1,1] for normals."""
+    if f not in ("color", "albedo", "emission", "normal"):
+        raise FrameFormatError(f"{path}: {f} cannot be read from an 8/16-bit image (no scale); use an EXR")
+    if not Path(path).is_file():
+        raise FrameFormatError(f"{path}: no such file")
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(os.fspath(path)) as im:
+            im.load()
+            mode = im.mode
+            if mode in ("I;16", "I;16B", "I;16L", "I"):
+                a = np.asarray(im, dtype=np.float32) / 65535.0
+                a = np.repeat(a[..., None], 3, axis=-1)
+            else:
+                a = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
+    except (OSError, UnidentifiedImageError) as exc:
+        raise FrameFormatError(f"{path}: not a readable image ({exc})") from exc
+    if f == "normal":
+        n = a * 2.0 - 1.0
+        length = np.linalg.norm(n, axis=-1, keepdims=True)
+        return np.where(length > 0.5, n / np.maximum(length, 1e-6), 0.0).astype(np.float32)
+    return _srgb_to_linear(a)
