@@ -1,0 +1,368 @@
+"""The numpy twin of every OpenCL pass (kernels/*.cl), float32 throughout, same order of
+operations, and `ReferenceDenoiser`, the same pipeline as `Denoiser` on the host.
+
+Images here are (H,W,C) arrays; the kernels' planar layout is a storage detail. Inputs that the
+device stores as half (albedo, emission, normals) are quantised the same way (`to_half`).
+Tests compare each function with its kernel (rtol ~1e-4) and run the scenario tests on both.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from denoiser.frame import MISS_DEPTH, Frame
+from denoiser.settings import LUMINANCE_WEIGHTS, DenoiserSettings
+
+F = np.float32
+FLT_MIN = np.finfo(np.float32).tiny
+B3 = np.array([1 / 16, 1 / 4, 3 / 8, 1 / 4, 1 / 16], np.float32)
+G3 = np.array([0.25, 0.5, 0.25], np.float32)
+LR, LG, LB = (F(v) for v in LUMINANCE_WEIGHTS)
+
+
+def to_half(a: np.ndarray) -> np.ndarray:
+    """What the device sees of an input stored as half: round to float16 (nearest even), widen."""
+    return a.astype(np.float16).astype(np.float32)
+
+
+def luminance(c: np.ndarray) -> np.ndarray:
+    return LR * c[..., 0] + LG * c[..., 1] + LB * c[..., 2]
+
+
+def hit_mask(depth: np.ndarray) -> np.ndarray:
+    return depth < F(MISS_DEPTH)
+
+
+def shifted(a: np.ndarray, dx: int, dy: int):
+    """(b, inside): b[y, x] = a[y+dy, x+dx] with clamped indices; inside marks real neighbours."""
+    h, w = a.shape[:2]
+    xs, ys = np.arange(w) + dx, np.arange(h) + dy
+    inside = ((ys >= 0) & (ys < h))[:, None] & ((xs >= 0) & (xs < w))[None, :]
+    return a[np.clip(ys, 0, h - 1)][:, np.clip(xs, 0, w - 1)], inside
+
+
+def _pick_gradient(zc, zm, okm, zp, okp):
+    dm, dp = zc - zm, zp - zc
+    both = np.where(np.abs(dm) <= np.abs(dp), dm, dp)
+    g = np.where(okp, dp, F(0))
+    g = np.where(okm, dm, g)
+    return np.where(okm & okp, both, g).astype(F)
+
+
+def depth_gradient(depth: np.ndarray):
+    """(dz/dx, dz/dy): the one-sided difference of smaller magnitude, 0 without a valid neighbour."""
+    with np.errstate(invalid="ignore"):
+        out = []
+        for dx, dy in ((1, 0), (0, 1)):
+            zm, im = shifted(depth, -dx, -dy)
+            zp, ip = shifted(depth, dx, dy)
+            out.append(_pick_gradient(depth, zm, im & hit_mask(zm), zp, ip & hit_mask(zp)))
+    return out[0], out[1]
+
+
+# -- step 1 and 7 ----------------------------------------------------------------------------------
+def demodulate(color, albedo, emission, depth, albedo_eps):
+    """illum = (color - emission) / max(albedo, eps); misses pass through. albedo/emission: half."""
+    v = color.astype(F).copy()
+    hit = hit_mask(depth)[..., None]
+    if emission is not None:
+        v = np.where(hit, v - emission, v)
+    if albedo is not None:
+        v = np.where(hit, v / np.maximum(albedo, F(albedo_eps)), v)
+    return v.astype(F)
+
+
+def remodulate(illum, albedo, emission, depth, albedo_eps):
+    """out = illum * max(albedo, eps) + emission; misses pass through."""
+    v = illum.astype(F).copy()
+    hit = hit_mask(depth)[..., None]
+    if albedo is not None:
+        v = np.where(hit, v * np.maximum(albedo, F(albedo_eps)), v)
+    if emission is not None:
+        v = np.where(hit, v + emission, v)
+    return v.astype(F)
+
+
+# -- step 2 ------------------------------------------------------------------------------------------
+def outlier_removal(illum, depth, radius: int, k: float):
+    """Clamp luminance to mu +- k sigma of the window (centre and misses excluded), by scaling."""
+    s = s2 = cnt = np.zeros(depth.shape, F)
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            if dx == 0 and dy == 0:
+                continue
+            c, inside = shifted(illum, dx, dy)
+            z, _ = shifted(depth, dx, dy)
+            ok = inside & hit_mask(z)
+            lum = np.where(ok, luminance(c), F(0))
+            s = s + lum
+            s2 = s2 + lum * lum
+            cnt = cnt + ok.astype(F)
+    inv = F(1) / np.maximum(cnt, F(1))
+    mu = s * inv
+    sigma = np.sqrt(np.maximum(s2 * inv - mu * mu, F(0)))
+    hi, lo = mu + F(k) * sigma, np.maximum(mu - F(k) * sigma, F(0))
+    lum = luminance(illum)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(lum > hi, hi / lum, F(1))
+        scale = np.where((lum < lo) & (lum > 0), lo / lum, scale)
+    scale = np.where((cnt > 0) & hit_mask(depth), scale, F(1)).astype(F)
+    return (illum * scale[..., None]).astype(F)
+
+
+# -- steps 3-4 -----------------------------------------------------------------------------------------
+def _ycocg(c):
+    r, g, b = c[..., 0], c[..., 1], c[..., 2]
+    return np.stack([F(0.25) * r + F(0.5) * g + F(0.25) * b, F(0.5) * r - F(0.5) * b,
+                     F(-0.25) * r + F(0.5) * g - F(0.25) * b], -1)
+
+
+def _rgb(c):
+    y, co, cg = c[..., 0], c[..., 1], c[..., 2]
+    return np.stack([y + co - cg, y + cg, y - co - cg], -1)
+
+
+def temporal_accumulate(illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color,
+                        prev_moments, has_history: bool, s: DenoiserSettings):
+    """Back projection + accumulation. Returns (colour (H,W,3), moments (H,W,3): m1, m2, length).
+
+    normal/prev_normal: the half-quantised normals; prev_moments: (H,W,3) m1, m2, length."""
+    h, w = depth.shape
+    lum = luminance(illum)
+    hit = hit_mask(depth)
+    col = illum.astype(F).copy()
+    m1, m2 = lum.copy(), (lum * lum).astype(F)
+    length = np.zeros((h, w), F)
+    sumw = np.zeros((h, w), F)
+    hc = np.zeros((h, w, 3), F)
+    hm1, hm2, hl = (np.zeros((h, w), F) for _ in range(3))
+    use_ids = ids is not None and prev_ids is not None
+    if has_history:
+        gx, gy = depth_gradient(depth)
+        ztol = F(s.reproj_depth_tolerance) * (np.abs(gx) + np.abs(gy)) + F(s.reproj_depth_relative) * depth
+        mv = motion if motion is not None else np.zeros((h, w, 2), F)
+        xs, ys = np.meshgrid(np.arange(w, dtype=F), np.arange(h, dtype=F))
+        qx, qy = xs + F(0.5) + mv[..., 0], ys + F(0.5) + mv[..., 1]
+        bx, by = np.floor(qx - F(0.5)), np.floor(qy - F(0.5))
+        fx, fy = qx - F(0.5) - bx, qy - F(0.5) - by
+        ix, iy = bx.astype(np.int64), by.astype(np.int64)
+
+        def tap(tx, ty):
+            inside = (tx >= 0) & (ty >= 0) & (tx < w) & (ty < h)
+            cx, cy = np.clip(tx, 0, w - 1), np.clip(ty, 0, h - 1)
+            zp = prev_depth[cy, cx]
+            with np.errstate(invalid="ignore"):
+                ok = inside & hit_mask(zp) & ~(np.abs(zp - depth) > ztol)
+            nd = np.sum(normal * prev_normal[cy, cx], axis=-1, dtype=F)
+            ok &= ~(nd < F(s.reproj_normal_cos))
+            if use_ids:
+                ok &= prev_ids[cy, cx] == ids
+            return ok & hit, cy, cx
+
+        for t in range(4):
+            ok, cy, cx = tap(ix + (t & 1), iy + (t >> 1))
+            wt = ((fx if t & 1 else F(1) - fx) * (fy if t >> 1 else F(1) - fy)).astype(F)
+            wt = np.where(ok, wt, F(0))
+            hc = hc + wt[..., None] * prev_color[cy, cx]
+            hm1 = hm1 + wt * prev_moments[cy, cx, 0]
+            hm2 = hm2 + wt * prev_moments[cy, cx, 1]
+            hl = hl + wt * prev_moments[cy, cx, 2]
+            sumw = sumw + wt
+        fb = hit & (sumw < F(s.reproj_min_weight))
+        if fb.any():
+            fc = np.zeros((h, w, 3), F)
+            f1, f2, fl, fw = (np.zeros((h, w), F) for _ in range(4))
+            cx0, cy0 = np.floor(qx).astype(np.int64), np.floor(qy).astype(np.int64)
+            for dy in (-1, 0, 1):
+                for dx in (-1, 0, 1):
+                    ok, cy, cx = tap(cx0 + dx, cy0 + dy)
+                    wt = ok.astype(F)
+                    fc = fc + wt[..., None] * prev_color[cy, cx]
+                    f1 = f1 + wt * prev_moments[cy, cx, 0]
+                    f2 = f2 + wt * prev_moments[cy, cx, 1]
+                    fl = fl + wt * prev_moments[cy, cx, 2]
+                    fw = fw + wt
+            hc = np.where(fb[..., None], fc, hc)
+            hm1, hm2, hl, sumw = (np.where(fb, a, b) for a, b in ((f1, hm1), (f2, hm2), (fl, hl), (fw, sumw)))
+    acc = hit & (sumw > 0)
+    inv = F(1) / np.where(acc, sumw, F(1))
+    hcol = hc * inv[..., None]
+    hlen = hl * inv
+    if s.clamp_history and acc.any():
+        r = s.clamp_radius
+        mu = np.zeros((h, w, 3), F)
+        mu2 = np.zeros((h, w, 3), F)
+        cnt = np.zeros((h, w), F)
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                c, inside = shifted(illum, dx, dy)
+                z, _ = shifted(depth, dx, dy)
+                ok = (inside & hit_mask(z)).astype(F)[..., None]
+                yc = _ycocg(c)
+                mu = mu + ok * yc
+                mu2 = mu2 + ok * yc * yc
+                cnt = cnt + ok[..., 0]
+        cnt = np.maximum(cnt, F(1))[..., None]
+        mu = mu / cnt
+        sigma = np.sqrt(np.maximum(mu2 / cnt - mu * mu, F(0)))
+        k = F(s.clamp_k)
+        hcol = np.where(acc[..., None], _rgb(np.clip(_ycocg(hcol), mu - k * sigma, mu + k * sigma)), hcol)
+    a = np.maximum(F(s.alpha), F(1) / (hlen + F(1)))
+    am = np.maximum(F(s.alpha_moments), F(1) / (hlen + F(1)))
+    col = np.where(acc[..., None], hcol + a[..., None] * (illum - hcol), col)
+    m1 = np.where(acc, hm1 * inv + am * (lum - hm1 * inv), m1)
+    m2 = np.where(acc, hm2 * inv + am * (lum * lum - hm2 * inv), m2)
+    length = np.where(acc, np.minimum(hlen + F(1), F(s.history_cap)), np.where(hit, F(1), F(0)))
+    return col.astype(F), np.stack([m1, m2, length], -1).astype(F)
+
+
+# -- edge-stopping weights shared by steps 5 and 6 ------------------------------------------------------
+def _edge_weight(zc, z, gx, gy, ox, oy, nc, nn, lc, lp, phi_l, s: DenoiserSettings):
+    nd = np.sum(nc * nn, axis=-1, dtype=F)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        wz = np.abs(zc - z) / (F(s.sigma_depth) * np.abs(gx * F(ox) + gy * F(oy)) + F(s.eps_depth))
+        wl = np.abs(lc - lp) / phi_l
+        w = np.exp(F(s.sigma_normal) * np.log(np.maximum(nd, FLT_MIN)) - wz - wl)
+    return w.astype(F), nd > 0
+
+
+# -- step 5 ----------------------------------------------------------------------------------------------
+def estimate_variance(color, moments, depth, normal, s: DenoiserSettings):
+    """(colour, variance): temporal where length >= min_history, else spatial bilateral + boost."""
+    m1, m2, length = moments[..., 0], moments[..., 1], moments[..., 2]
+    hit = hit_mask(depth)
+    var = np.where(hit, np.maximum(m2 - m1 * m1, F(0)), F(0)).astype(F)
+    spatial = hit & (length < F(s.variance_min_history))
+    col = color.astype(F).copy()
+    if spatial.any():
+        gx, gy = depth_gradient(depth)
+        lc = luminance(color)
+        sw, s1, s2 = (np.zeros(depth.shape, F) for _ in range(3))
+        sc = np.zeros(color.shape, F)
+        r = s.variance_radius
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                z, inside = shifted(depth, dx, dy)
+                c, _ = shifted(color, dx, dy)
+                nn, _ = shifted(normal, dx, dy)
+                mm, _ = shifted(moments, dx, dy)
+                w, npos = _edge_weight(depth, z, gx, gy, dx, dy, normal, nn, lc, luminance(c),
+                                       F(s.sigma_luminance), s)
+                w = np.where(inside & hit_mask(z) & npos, w, F(0))
+                sw = sw + w
+                s1 = s1 + w * mm[..., 0]
+                s2 = s2 + w * mm[..., 1]
+                sc = sc + w[..., None] * c
+        inv = F(1) / np.maximum(sw, FLT_MIN)
+        mu1 = s1 * inv
+        svar = np.maximum(s2 * inv - mu1 * mu1, F(0)) * (F(s.variance_min_history) / np.maximum(length, F(1)))
+        use = spatial & (sw > 0)
+        var = np.where(use, svar, var).astype(F)
+        col = np.where(use[..., None], sc * inv[..., None], col).astype(F)
+    return col, var
+
+
+# -- step 6 ------------------------------------------------------------------------------------------------
+def gaussian3x3_variance(var, depth):
+    """g3x3(Var): separable (1/4, 1/2, 1/4), renormalised over valid pixels."""
+    gv = gw = np.zeros(depth.shape, F)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            v, inside = shifted(var, dx, dy)
+            z, _ = shifted(depth, dx, dy)
+            k = np.where(inside & hit_mask(z), G3[dx + 1] * G3[dy + 1], F(0)).astype(F)
+            gv = gv + k * v
+            gw = gw + k
+    return (gv / np.maximum(gw, FLT_MIN)).astype(F)
+
+
+def atrous(color, var, depth, normal, step: int, s: DenoiserSettings):
+    """One à-trous iteration; returns (colour, variance)."""
+    hit = hit_mask(depth)
+    gx, gy = depth_gradient(depth)
+    lc = luminance(color)
+    phi_l = F(s.sigma_luminance) * np.sqrt(np.maximum(gaussian3x3_variance(var, depth), F(0))) + F(s.eps_luminance)
+    sw, sv = np.zeros(depth.shape, F), np.zeros(depth.shape, F)
+    sc = np.zeros(color.shape, F)
+    for j in range(5):
+        oy = (j - 2) * step
+        for i in range(5):
+            ox = (i - 2) * step
+            z, inside = shifted(depth, ox, oy)
+            c, _ = shifted(color, ox, oy)
+            v, _ = shifted(var, ox, oy)
+            nn, _ = shifted(normal, ox, oy)
+            w, npos = _edge_weight(depth, z, gx, gy, ox, oy, normal, nn, lc, luminance(c), phi_l, s)
+            w = np.where(inside & hit_mask(z) & npos, (B3[i] * B3[j]) * w, F(0)).astype(F)
+            sw = sw + w
+            sv = sv + w * w * v
+            sc = sc + w[..., None] * c
+    inv = F(1) / np.maximum(sw, FLT_MIN)
+    use = hit & (sw > 0)
+    return (np.where(use[..., None], sc * inv[..., None], color).astype(F),
+            np.where(use, sv * inv * inv, var).astype(F))
+
+
+class ReferenceDenoiser:
+    """The numpy pipeline, same interface and state handling as `denoiser.Denoiser`."""
+
+    def __init__(self, width: int, height: int, settings: DenoiserSettings | None = None, device=None):
+        if width < 1 or height < 1:
+            raise ValueError(f"width, height: expected positive ints, got {width!r} x {height!r}")
+        self.width, self.height = int(width), int(height)
+        self.settings = settings if settings is not None else DenoiserSettings()
+        self.frames = 0
+        self.reset()
+        self._hist = self._mom = None
+        self._prev = None
+        self._last_var = self._last_len = None
+
+    def reset(self) -> None:
+        self._has_history = False
+
+    def history_length(self) -> np.ndarray:
+        return self._last_len.copy()
+
+    def variance(self) -> np.ndarray:
+        if self._last_var is None:
+            return np.maximum(self._mom[..., 1] - self._mom[..., 0] ** 2, 0).astype(F)
+        return self._last_var.copy()
+
+    def memory_bytes(self) -> int:
+        return 0
+
+    def denoise(self, frame: Frame) -> np.ndarray:
+        if not isinstance(frame, Frame):
+            raise ValueError(f"frame: expected a denoiser.Frame, got {type(frame).__name__}")
+        frame.validate(self.height, self.width)
+        s, g = self.settings, frame.gbuffer
+        albedo = to_half(g.albedo) if (s.demodulate and g.albedo is not None) else None
+        emission = to_half(g.emission) if g.emission is not None else None
+        normal = to_half(g.normal)
+        depth = g.depth
+        ids = g.object_id
+        illum = demodulate(frame.color, albedo, emission, depth, s.albedo_epsilon)
+        if s.outlier_removal:
+            illum = outlier_removal(illum, depth, s.outlier_radius, s.outlier_k)
+        has_history = self._has_history and s.temporal
+        prev = self._prev if has_history else (depth, normal, None)
+        hist = self._hist if has_history else illum
+        pmom = self._mom if has_history else np.zeros(illum.shape, F)
+        integ, mom = temporal_accumulate(illum, g.motion, depth, normal, ids, prev[0], prev[1],
+                                         prev[2] if ids is not None else None, hist, pmom, has_history, s)
+        tap = s.effective_feedback_tap
+        new_hist = integ if tap < 0 else None
+        final, final_var = integ, None
+        if s.effective_iterations > 0:
+            c, v = estimate_variance(integ, mom, depth, normal, s)
+            for it in range(s.effective_iterations):
+                c, v = atrous(c, v, depth, normal, 1 << it, s)
+                if it == tap:
+                    new_hist = c
+            final, final_var = c, v
+        out = remodulate(final, albedo, emission, depth, s.albedo_epsilon)
+        self._hist, self._mom, self._prev = new_hist, mom, (depth, normal, ids)
+        self._last_var, self._last_len = final_var, mom[..., 2].copy()
+        self._has_history = True
+        self.frames += 1
+        return out

@@ -1,0 +1,95 @@
+/* Step 6, one à-trous wavelet iteration (step = 1, 2, 4, ...): 5x5 B3-spline taps spaced by step,
+ * each weighted by
+ *     w = h(dx) h(dy) * exp(-|dz| / (sigma_z |grad z . dp| + eps_z)
+ *                           -|dl| / (sigma_l sqrt(g3x3(Var)) + eps_l)) * max(0, n . n')^sigma_n
+ * (the normal term is folded into the exponent as sigma_n * log(n . n')). Colour is the weighted
+ * mean; variance is filtered with squared weights. g3x3(Var) is the 3x3 Gaussian
+ * (1/4, 1/2, 1/4 separable) of the variance around the centre, renormalised over valid pixels.
+ * Misses pass through and are never used as taps. Vectorised: VW adjacent pixels per work-item. */
+#include "common.h"
+
+__constant float B3[5] = {1.0f / 16.0f, 1.0f / 4.0f, 3.0f / 8.0f, 1.0f / 4.0f, 1.0f / 16.0f};
+__constant float G3[3] = {0.25f, 0.5f, 0.25f};
+
+__kernel void atrous(const __global float *color, const __global float *variance,
+                     const __global float *depth, const __global half *normal,
+                     __global float *out_color, __global float *out_var, const int W, const int H,
+                     const int step, const float sigma_depth, const float sigma_normal,
+                     const float sigma_luminance, const float eps_depth, const float eps_luminance)
+{
+    const int x0 = get_global_id(0) * VW, y = get_global_id(1);
+    const int n = W * H;
+    if (x0 >= W || y >= H)
+        return;
+    intV in_c;
+    const floatV cr = load_row(color, x0, y, W, &in_c);
+    const floatV cg = load_row(color + n, x0, y, W, &in_c);
+    const floatV cb = load_row(color + 2 * n, x0, y, W, &in_c);
+    const floatV cv = load_row(variance, x0, y, W, &in_c);
+    const floatV zc = load_row(depth, x0, y, W, &in_c);
+    const intV hit = zc < MISS_DEPTH;
+    if (!ANY(hit & in_c)) {
+        store_row(out_color, x0, y, W, cr);
+        store_row(out_color + n, x0, y, W, cg);
+        store_row(out_color + 2 * n, x0, y, W, cb);
+        store_row(out_var, x0, y, W, cv);
+        return;
+    }
+    const floatV ncx = load_row_half(normal, x0, y, W);
+    const floatV ncy = load_row_half(normal + n, x0, y, W);
+    const floatV ncz = load_row_half(normal + 2 * n, x0, y, W);
+    const floatV lc = luminance_v(cr, cg, cb);
+    floatV gx, gy;
+    depth_gradient_v(depth, x0, y, W, H, zc, &gx, &gy);
+
+    /* g3x3(Var) */
+    floatV gv = 0.0f, gw = 0.0f;
+    for (int dy = -1; dy <= 1; ++dy) {
+        const int yy = y + dy;
+        if (yy < 0 || yy >= H)
+            continue;
+        for (int dx = -1; dx <= 1; ++dx) {
+            intV inside;
+            const floatV z = load_row(depth, x0 + dx, yy, W, &inside);
+            const floatV v = load_row(variance, x0 + dx, yy, W, &inside);
+            const floatV k = select((floatV)(0.0f), (floatV)(G3[dx + 1] * G3[dy + 1]), inside & (z < MISS_DEPTH));
+            gv += k * v;
+            gw += k;
+        }
+    }
+    const floatV phi_l = sigma_luminance * sqrt(fmax(gv / fmax(gw, FLT_MIN), 0.0f)) + eps_luminance;
+
+    floatV sw = 0.0f, sv = 0.0f, sr = 0.0f, sg = 0.0f, sb = 0.0f;
+    for (int j = 0; j < 5; ++j) {
+        const int oy = (j - 2) * step, yy = y + oy;
+        if (yy < 0 || yy >= H)
+            continue;
+        for (int i = 0; i < 5; ++i) {
+            const int ox = (i - 2) * step, xx = x0 + ox;
+            intV inside;
+            const floatV z = load_row(depth, xx, yy, W, &inside);
+            const floatV pr = load_row(color, xx, yy, W, &inside);
+            const floatV pg = load_row(color + n, xx, yy, W, &inside);
+            const floatV pb = load_row(color + 2 * n, xx, yy, W, &inside);
+            const floatV pv = load_row(variance, xx, yy, W, &inside);
+            const floatV nd = ncx * load_row_half(normal, xx, yy, W) + ncy * load_row_half(normal + n, xx, yy, W) +
+                              ncz * load_row_half(normal + 2 * n, xx, yy, W);
+            const floatV wz = fabs(zc - z) / (sigma_depth * fabs(gx * (float)ox + gy * (float)oy) + eps_depth);
+            const floatV wl = fabs(lc - luminance_v(pr, pg, pb)) / phi_l;
+            const intV ok = inside & (z < MISS_DEPTH) & (nd > 0.0f);
+            floatV w = B3[i] * B3[j] * exp(sigma_normal * log(fmax(nd, FLT_MIN)) - wz - wl);
+            w = select((floatV)(0.0f), w, ok);
+            sw += w;
+            sv += w * w * pv;
+            sr += w * pr;
+            sg += w * pg;
+            sb += w * pb;
+        }
+    }
+    const floatV inv = 1.0f / fmax(sw, FLT_MIN);
+    const intV use = hit & (sw > 0.0f);
+    store_row(out_color, x0, y, W, select(cr, sr * inv, use));
+    store_row(out_color + n, x0, y, W, select(cg, sg * inv, use));
+    store_row(out_color + 2 * n, x0, y, W, select(cb, sb * inv, use));
+    store_row(out_var, x0, y, W, select(cv, sv * inv * inv, use));
+}

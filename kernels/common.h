@@ -1,0 +1,153 @@
+/* Shared maths of the denoiser kernels: vector-width macros, row loads with border masks,
+ * luminance, miss test, screen-space depth gradient.
+ *
+ * Layout: every image is planar, one plane of W*H values per channel, row-major, row 0 at the top.
+ * The vectorised kernels give each work-item VW horizontally adjacent pixels (x0 = gid0 * VW,
+ * y = gid1); VW is chosen per device at build time (16 on CPUs, 1 on GPUs).
+ * Build-time constants come from the host (denoiser/passes.py), never from literals here:
+ *   VW          pixels per work-item
+ *   MISS_DEPTH  depth at or above which a pixel is a miss (sky)
+ *   LUM_R/G/B   luminance weights (DenoiserSettings.LUMINANCE_WEIGHTS)
+ */
+#ifndef SVGF_COMMON_H
+#define SVGF_COMMON_H
+
+#ifndef VW
+#error "VW (pixels per work-item) must be defined by the host"
+#endif
+
+#define CAT_(a, b) a##b
+#define CAT(a, b) CAT_(a, b)
+
+#if VW == 1
+typedef float floatV;
+typedef int intV;
+#define VLOAD(p) (*(p))
+#define VSTORE(v, p) (*(p) = (v))
+#define VLOAD_HALF(p) vload_half(0, (p))
+#define LANES 0
+#define ANY(m) (m)
+#else
+typedef CAT(float, VW) floatV;
+typedef CAT(int, VW) intV;
+#define VLOAD(p) CAT(vload, VW)(0, (p))
+#define VSTORE(v, p) CAT(vstore, VW)((v), 0, (p))
+#define VLOAD_HALF(p) CAT(vload_half, VW)(0, (p))
+#define ANY(m) any(m)
+#if VW == 4
+#define LANES ((intV)(0, 1, 2, 3))
+#elif VW == 8
+#define LANES ((intV)(0, 1, 2, 3, 4, 5, 6, 7))
+#elif VW == 16
+#define LANES ((intV)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
+#else
+#error "VW must be 1, 4, 8 or 16"
+#endif
+#endif
+
+/* true lanes are all-ones (-1) in vectors and 1 for VW == 1: select() and & work for both */
+#define TRUE_V ((intV)(-1))
+
+inline float luminance(float r, float g, float b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
+inline floatV luminance_v(floatV r, floatV g, floatV b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
+
+inline int is_miss(float z) { return !(z < MISS_DEPTH); }
+
+/* Lanes of x0 + LANES inside [0, W). */
+inline intV lanes_inside(int x0, int W)
+{
+    intV xs = (intV)(x0) + LANES;
+    return (xs >= 0) & (xs < W);
+}
+
+/* VW consecutive values of row y of plane p starting at column x (which may stick out of the
+ * image): one vector load when the segment is inside, else a clamped gather. *inside gets the
+ * lanes whose column is inside [0, W). */
+inline floatV load_row(const __global float *p, int x, int y, int W, intV *inside)
+{
+    const __global float *row = p + (size_t)y * W;
+    if (x >= 0 && x + VW <= W) {
+        *inside = TRUE_V;
+        return VLOAD(row + x);
+    }
+    *inside = lanes_inside(x, W);
+    float tmp[VW];
+    for (int i = 0; i < VW; ++i)
+        tmp[i] = row[clamp(x + i, 0, W - 1)];
+    return VLOAD(tmp);
+}
+
+inline floatV load_row_half(const __global half *p, int x, int y, int W)
+{
+    const __global half *row = p + (size_t)y * W;
+    if (x >= 0 && x + VW <= W)
+        return VLOAD_HALF(row + x);
+    float tmp[VW];
+    for (int i = 0; i < VW; ++i)
+        tmp[i] = vload_half(0, row + clamp(x + i, 0, W - 1));
+    return VLOAD(tmp);
+}
+
+/* Store the lanes of v that fall inside the row. */
+inline void store_row(__global float *p, int x, int y, int W, floatV v)
+{
+    __global float *row = p + (size_t)y * W;
+    if (x + VW <= W) {
+        VSTORE(v, row + x);
+        return;
+    }
+    float tmp[VW];
+    VSTORE(v, tmp);
+    for (int i = 0; x + i < W; ++i)
+        row[x + i] = tmp[i];
+}
+
+/* One-sided depth difference with the smaller magnitude (robust at silhouettes); 0 when neither
+ * neighbour is a valid surface. Both the scalar and the vector version use exactly this rule. */
+inline float pick_gradient(float zc, float zm, int okm, float zp, int okp)
+{
+    float dm = zc - zm, dp = zp - zc;
+    if (okm && okp)
+        return fabs(dm) <= fabs(dp) ? dm : dp;
+    if (okm)
+        return dm;
+    if (okp)
+        return dp;
+    return 0.0f;
+}
+
+inline floatV pick_gradient_v(floatV zc, floatV zm, intV okm, floatV zp, intV okp)
+{
+    floatV dm = zc - zm, dp = zp - zc;
+    floatV both = select(dp, dm, fabs(dm) <= fabs(dp));
+    floatV g = select((floatV)(0.0f), dp, okp);
+    g = select(g, dm, okm);
+    return select(g, both, okm & okp);
+}
+
+/* Screen-space depth gradient (dz/dx, dz/dy) at pixel (x, y) of depth plane z. */
+inline float2 depth_gradient(const __global float *z, int x, int y, int W, int H)
+{
+    size_t i = (size_t)y * W + x;
+    float zc = z[i];
+    float zl = x > 0 ? z[i - 1] : MISS_DEPTH, zr = x + 1 < W ? z[i + 1] : MISS_DEPTH;
+    float zu = y > 0 ? z[i - W] : MISS_DEPTH, zd = y + 1 < H ? z[i + W] : MISS_DEPTH;
+    return (float2)(pick_gradient(zc, zl, !is_miss(zl), zr, !is_miss(zr)),
+                    pick_gradient(zc, zu, !is_miss(zu), zd, !is_miss(zd)));
+}
+
+/* Vector version for the VW pixels at (x0.., y); zc is their depth. */
+inline void depth_gradient_v(const __global float *z, int x0, int y, int W, int H, floatV zc,
+                             floatV *gx, floatV *gy)
+{
+    intV inl, inr, dummy;
+    floatV zl = load_row(z, x0 - 1, y, W, &inl);
+    floatV zr = load_row(z, x0 + 1, y, W, &inr);
+    intV okl = inl & (zl < MISS_DEPTH), okr = inr & (zr < MISS_DEPTH);
+    *gx = pick_gradient_v(zc, zl, okl, zr, okr);
+    floatV zu = y > 0 ? load_row(z, x0, y - 1, W, &dummy) : (floatV)(MISS_DEPTH);
+    floatV zd = y + 1 < H ? load_row(z, x0, y + 1, W, &dummy) : (floatV)(MISS_DEPTH);
+    *gy = pick_gradient_v(zc, zu, zu < MISS_DEPTH, zd, zd < MISS_DEPTH);
+}
+
+#endif

@@ -1,0 +1,25 @@
+/* Step 1, demodulation: illum = (color - emission) / max(albedo, albedo_eps), planar out.
+ * Reads the interleaved (H,W,3) colour as uploaded; albedo and emission are planar half (either
+ * may be absent: has_albedo / has_emission = 0). Misses (sky) pass through: illum = color. */
+#include "common.h"
+
+__kernel void demodulate(const __global float *color, const __global half *albedo,
+                         const __global half *emission, const __global float *depth,
+                         __global float *illum, const int has_albedo, const int has_emission,
+                         const float albedo_eps, const int n)
+{
+    const int i = get_global_id(0);
+    if (i >= n)
+        return;
+    const int miss = is_miss(depth[i]);
+    for (int c = 0; c < 3; ++c) {
+        float v = color[3 * i + c];
+        if (!miss) {
+            if (has_emission)
+                v -= vload_half(0, emission + c * n + i);
+            if (has_albedo)
+                v /= fmax(vload_half(0, albedo + c * n + i), albedo_eps);
+        }
+        illum[c * n + i] = v;
+    }
+}

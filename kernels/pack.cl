@@ -1,0 +1,13 @@
+/* Upload helpers: interleaved (H,W,3) float32 from the host -> planar half (3 planes). Inputs that
+ * are stored as half (albedo, emission, normals) are quantised here, once per frame. */
+#include "common.h"
+
+__kernel void pack_half3(const __global float *src, __global half *dst, const int n)
+{
+    const int i = get_global_id(0);
+    if (i >= n)
+        return;
+    vstore_half(src[3 * i + 0], 0, dst + i);
+    vstore_half(src[3 * i + 1], 0, dst + n + i);
+    vstore_half(src[3 * i + 2], 0, dst + 2 * n + i);
+}

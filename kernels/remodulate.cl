@@ -1,0 +1,25 @@
+/* Step 7, remodulation: out = illum * max(albedo, albedo_eps) + emission, interleaved (H,W,3)
+ * out for the host. The same albedo floor as demodulation makes the pair an exact inverse.
+ * Misses (sky) pass through: out = illum (which demodulation left equal to the input colour). */
+#include "common.h"
+
+__kernel void remodulate(const __global float *illum, const __global half *albedo,
+                         const __global half *emission, const __global float *depth,
+                         __global float *out, const int has_albedo, const int has_emission,
+                         const float albedo_eps, const int n)
+{
+    const int i = get_global_id(0);
+    if (i >= n)
+        return;
+    const int miss = is_miss(depth[i]);
+    for (int c = 0; c < 3; ++c) {
+        float v = illum[c * n + i];
+        if (!miss) {
+            if (has_albedo)
+                v *= fmax(vload_half(0, albedo + c * n + i), albedo_eps);
+            if (has_emission)
+                v += vload_half(0, emission + c * n + i);
+        }
+        out[3 * i + c] = v;
+    }
+}
