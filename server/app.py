@@ -1,0 +1,87 @@
+"""`create_app(config)`: the FastAPI service (DESIGN §5 HTTP, issue 5).
+
+The lifespan opens the OpenCL device once (``Engine``), compiles the kernels in the background
+(``/readyz`` says when), starts the idle-session sweeper and the worker pool that decodes,
+denoises and encodes frames so the event loop stays free.
+
+    uvicorn "server.app:create_app" --factory      # or: svgf serve --host 127.0.0.1 --port 8000
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from concurrent.futures import ThreadPoolExecutor
+
+from fastapi import FastAPI
+
+from server import errors
+from server.config import ServerConfig
+from server.engine import Engine
+from server.metrics import Metrics
+from server.routes import router, v1
+from server.sessions import SessionStore
+
+log = logging.getLogger("svgf.server")
+
+
+def create_app(config: ServerConfig | None = None, *, engine: Engine | None = None) -> FastAPI:
+    """The app. `config` defaults to ``ServerConfig.from_env()``; `engine` (tests) replaces the
+    OpenCL engine opened at start-up."""
+    config = config or ServerConfig.from_env()
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        st = app.state
+        st.engine = engine or Engine.open(config.device)  # a bad SVGF_DEVICE fails start-up here
+        st.pool = ThreadPoolExecutor(max_workers=config.workers, thread_name_prefix="svgf-worker")
+        st.ready = not config.warmup
+        st.not_ready = "compiling OpenCL kernels" if config.warmup else ""
+        loop = asyncio.get_running_loop()
+        log.info("svgf server on %s; limits: %d sessions, ttl %gs, %dx%d, body %d bytes, auth %s",
+                 st.engine.describe(), config.max_sessions, config.session_ttl_s, config.max_width,
+                 config.max_height, config.max_body_bytes, "on" if config.tokens else "off")
+
+        async def warm():
+            try:
+                await loop.run_in_executor(st.pool, st.engine.warm_up, config.settings)
+                st.ready, st.not_ready = True, ""
+            except Exception as exc:  # stay up: /readyz reports it, requests get 503 per frame
+                log.exception("kernel warm-up failed")
+                st.not_ready = f"kernel warm-up failed: {type(exc).__name__}: {exc}"
+
+        async def sweep():
+            period = min(max(config.session_ttl_s / 4, 0.05), 30.0)
+            while True:
+                await asyncio.sleep(period)
+                n = st.store.sweep()
+                if n:
+                    st.metrics.sessions_evicted(n)
+                    log.info("evicted %d idle session(s)", n)
+
+        tasks = [asyncio.create_task(sweep())]
+        if config.warmup:
+            tasks.append(asyncio.create_task(warm()))
+        try:
+            yield
+        finally:
+            for t in tasks:
+                t.cancel()
+            for t in tasks:
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await t
+            st.store.clear()
+            st.pool.shutdown(wait=True, cancel_futures=True)
+
+    app = FastAPI(title="SVGF denoise service", version="1", lifespan=lifespan,
+                  description="Temporal (SVGF) denoising of 1-spp path-traced EXR sequences. A session per "
+                              "stream holds its history on the OpenCL device. Errors are JSON "
+                              '`{"error": kind, "detail": text}`.')
+    app.state.config = config
+    app.state.metrics = Metrics()
+    app.state.store = SessionStore(config.max_sessions, config.session_ttl_s)
+    errors.install(app)
+    app.include_router(router)
+    app.include_router(v1)
+    return app

@@ -1,0 +1,63 @@
+"""`Engine`: the one OpenCL `Device` of the service and the way sessions get a `Denoiser`.
+
+Created once in the app's lifespan; every session's `Denoiser` shares its context, queue and
+program cache, so kernels compile once (at warm-up) and per-session cost is buffers only.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from denoiser.frame import Frame, GBuffer
+from denoiser.settings import DenoiserSettings
+
+log = logging.getLogger("svgf.server")
+
+
+def is_device_error(exc: BaseException) -> bool:
+    """True for OpenCL failures (pyopencl.Error and its MemoryError/LogicError/RuntimeError)."""
+    try:
+        import pyopencl as cl
+    except ImportError:  # pragma: no cover
+        return False
+    return isinstance(exc, cl.Error)
+
+
+def dummy_frame(width: int, height: int) -> Frame:
+    """A small flat frame for warm-up (compiles every kernel the settings use)."""
+    z = np.full((height, width), 2.0, np.float32)
+    n = np.zeros((height, width, 3), np.float32)
+    n[..., 2] = 1.0
+    c = np.full((height, width, 3), 0.5, np.float32)
+    return Frame(c, GBuffer(normal=n, depth=z, albedo=np.full_like(c, 0.8)))
+
+
+class Engine:
+    """Owns the device; `denoiser(w, h, settings)` makes a Denoiser on it."""
+
+    def __init__(self, device):
+        self.device = device
+
+    @classmethod
+    def open(cls, spec: str | None) -> Engine:
+        from denoiser.device import Device
+
+        return cls(Device.select(spec))
+
+    def describe(self) -> str:
+        return self.device.describe()
+
+    def denoiser(self, width: int, height: int, settings: DenoiserSettings):
+        from denoiser import Denoiser
+
+        return Denoiser(width, height, settings=settings, device=self.device)
+
+    def warm_up(self, settings: DenoiserSettings) -> None:
+        """Build the programs for `settings` and its spatial-only twin (used by /v1/denoise)."""
+        for s in (settings, settings.replace(temporal=False)):
+            den = self.denoiser(16, 16, s)
+            den.denoise(dummy_frame(16, 16))
+            den.denoise(dummy_frame(16, 16))
+        log.info("kernels compiled on %s", self.describe())

@@ -1,0 +1,368 @@
+"""The endpoints: ``/healthz``, ``/readyz``, ``/metrics`` and the ``/v1`` API.
+
+Frame bodies are read chunk by chunk and refused (413) as soon as they pass ``max_body_bytes``;
+decoding, denoising and encoding run in the worker pool; a session's frames hold its lock from
+the order check to the end of the worker's run.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import hmac
+import json
+import time
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi.responses import PlainTextResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from denoiser.settings import DenoiserSettings
+from server.codec import decode_frame, encode_image
+from server.engine import is_device_error
+from server.errors import ApiError
+from server.schemas import DeviceOut, ErrorOut, HealthOut, ReadyOut, SessionCreate, SessionOut
+from server.sessions import Session
+
+EXR_TYPES = ("image/x-exr", "image/aces", "application/octet-stream")
+AOVS = ("variance", "history")
+_BINARY = {"schema": {"type": "string", "format": "binary"}}
+EXR_BODY = {"requestBody": {"required": True, "description": "One frame as an EXR file: canonical layout "
+                            "(R G B, N.X/Y/Z, Z, optional albedo.*, motion.X/Y, id, ...) or Blender Cycles "
+                            "multilayer.", "content": {t: _BINARY for t in EXR_TYPES}}}
+EXR_OUT = {"description": "The denoised frame: EXR with R G B (half unless float=true) and the requested "
+           "AOVs as <name>.Y.", "content": {"image/x-exr": _BINARY}}
+
+
+def _err(*codes: int) -> dict:
+    return {c: {"model": ErrorOut} for c in codes}
+
+
+router = APIRouter()
+v1 = APIRouter(prefix="/v1", responses=_err(401, 422))
+_bearer = HTTPBearer(auto_error=False, description="SVGF_API_TOKEN, when the server sets one.")
+
+
+# --- helpers --------------------------------------------------------------------------------------
+def owner(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> str:
+    """Digest of the caller's token ("" when authentication is off); 401 if it is missing or wrong."""
+    tokens = request.app.state.config.tokens
+    if not tokens:
+        return ""
+    given = creds.credentials.encode() if creds is not None else b""
+    if not given or not any(hmac.compare_digest(given, t.encode()) for t in tokens):
+        what = "missing" if not given else "not accepted"
+        raise ApiError(401, "unauthorized", f"Authorization: Bearer token {what} (the server requires "
+                       "SVGF_API_TOKEN)", {"WWW-Authenticate": "Bearer"})
+    return hashlib.sha256(given).hexdigest()
+
+
+async def _run(request: Request, fn, *args):
+    return await asyncio.get_running_loop().run_in_executor(request.app.state.pool, fn, *args)
+
+
+async def _locked(request: Request, s: Session, fn):
+    """Run `fn` in the pool holding `s.lock` until the worker is done (even if the client leaves)."""
+    loop = asyncio.get_running_loop()
+    s.busy += 1
+    try:
+        await s.lock.acquire()
+    except BaseException:
+        s.busy -= 1
+        raise
+    try:
+        fut = loop.run_in_executor(request.app.state.pool, fn)
+    except BaseException:
+        s.busy -= 1
+        s.lock.release()
+        raise
+
+    def done(f):
+        s.busy -= 1
+        s.touch()
+        s.lock.release()
+        if not f.cancelled():
+            f.exception()  # retrieved: no "never retrieved" warning when the client went away
+
+    fut.add_done_callback(done)
+    return await asyncio.shield(fut)
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    """The body, refused with 413 once it passes `limit` bytes (Content-Length first, then while
+    streaming: an oversized body is never read to its end)."""
+    ctype = request.headers.get("content-type")
+    if ctype is not None and ctype.split(";")[0].strip().lower() not in EXR_TYPES:
+        raise ApiError(415, "unsupported_media_type", f"Content-Type: {ctype!r}; send the EXR as one of "
+                       f"{', '.join(EXR_TYPES)}")
+    too_big = ApiError(413, "body_too_large", f"body: larger than max_body_bytes={limit} "
+                       "(SVGF_MAX_BODY_BYTES)", {"Connection": "close"})
+    declared = request.headers.get("content-length")
+    if declared is not None:
+        try:
+            if int(declared) > limit:
+                raise too_big
+        except ValueError as exc:
+            raise ApiError(400, "bad_request", f"Content-Length: {declared!r} is not an integer") from exc
+    buf = bytearray()
+    async for chunk in request.stream():
+        buf += chunk
+        if len(buf) > limit:
+            raise too_big
+    if not buf:
+        raise ApiError(400, "empty_body", "body: empty; send one EXR frame")
+    return bytes(buf)
+
+
+def _parse_aov(aov: str | None) -> tuple[str, ...]:
+    names = tuple(dict.fromkeys(a.strip() for a in (aov or "").split(",") if a.strip()))
+    bad = [a for a in names if a not in AOVS]
+    if bad:
+        raise ApiError(422, "validation_error",
+                       f"aov: {', '.join(map(repr, bad))} not one of {', '.join(AOVS)}")
+    return names
+
+
+def _settings(base: DenoiserSettings, changes: dict, where: str) -> DenoiserSettings:
+    try:
+        return base.replace(**changes)
+    except ValueError as exc:
+        raise ApiError(422, "invalid_settings", f"{where}.{exc}") from exc
+
+
+def _session_out(s: Session, ttl: float) -> SessionOut:
+    return SessionOut(id=s.id, width=s.width, height=s.height, frames=s.frames, last_index=s.last_index,
+                      next_index=0 if s.last_index is None else s.last_index + 1, resets=s.resets,
+                      device_errors=s.device_errors, memory_bytes=s.memory_bytes(),
+                      idle_s=round(time.monotonic() - s.last_used, 3), ttl_s=ttl, created=s.created,
+                      settings=s.settings.to_dict())
+
+
+def _denoise_error(exc: Exception, what: str) -> ApiError:
+    if is_device_error(exc):
+        return ApiError(503, "device_error", f"OpenCL error while {what}: {exc}", {"Retry-After": "1"})
+    return ApiError(500, "internal_error", f"{type(exc).__name__} while {what}: {exc}")
+
+
+def _outputs(den, out: np.ndarray, aovs: tuple[str, ...]) -> tuple[dict, float]:
+    hist = np.asarray(den.history_length(), dtype=np.float32)
+    extra = {}
+    if "variance" in aovs:
+        extra["variance"] = den.variance()
+    if "history" in aovs:
+        extra["history"] = hist
+    return extra, float(hist.mean()) if hist.size else 0.0
+
+
+def _frame_response(body: bytes, idx: int, t0: float, t_denoise: float, hist_mean: float) -> Response:
+    return Response(body, media_type="image/x-exr", headers={
+        "X-Frame-Index": str(idx), "X-Elapsed-Ms": f"{(time.perf_counter() - t0) * 1e3:.2f}",
+        "X-Denoise-Ms": f"{t_denoise * 1e3:.2f}", "X-History-Mean": f"{hist_mean:.3f}"})
+
+
+# --- service endpoints ----------------------------------------------------------------------------
+@router.get("/healthz", response_model=HealthOut, tags=["service"])
+async def healthz() -> HealthOut:
+    """Liveness: the process answers."""
+    return HealthOut(status="ok")
+
+
+@router.get("/readyz", response_model=ReadyOut, responses=_err(503), tags=["service"])
+async def readyz(request: Request):
+    """Readiness: device open and kernels compiled (503 with the reason until then)."""
+    st = request.app.state
+    if not getattr(st, "ready", False):
+        raise ApiError(503, "not_ready", getattr(st, "not_ready", "") or "starting", {"Retry-After": "1"})
+    return ReadyOut(status="ready", device=st.engine.describe(), sessions=len(st.store))
+
+
+@router.get("/metrics", response_class=PlainTextResponse, tags=["service"])
+async def metrics(request: Request) -> PlainTextResponse:
+    """Prometheus text format: frames, latency histogram, sessions, errors by kind."""
+    st = request.app.state
+    text = st.metrics.render(len(st.store), st.store.device_bytes())
+    return PlainTextResponse(text, media_type="text/plain; version=0.0.4; charset=utf-8")
+
+
+# --- /v1 ------------------------------------------------------------------------------------------
+@v1.get("/devices", response_model=list[DeviceOut], tags=["service"])
+async def devices(request: Request, _owner: str = Depends(owner)) -> list[DeviceOut]:
+    """Every OpenCL device; `selected` marks the one this server uses."""
+    from denoiser.device import list_devices
+
+    info = getattr(getattr(request.app.state.engine, "device", None), "info", None)
+    rows = await _run(request, list_devices)
+    return [DeviceOut(spec=r.spec, platform=r.platform, name=r.name, kind=r.kind, version=r.version,
+                      compute_units=r.compute_units, global_mem_bytes=r.global_mem_bytes,
+                      selected=info is not None and r.spec == info.spec) for r in rows]
+
+
+@v1.post("/sessions", status_code=201, response_model=SessionOut, responses=_err(429, 503), tags=["sessions"])
+async def create_session(body: SessionCreate, request: Request, response: Response,
+                         who: str = Depends(owner)) -> SessionOut:
+    """Start a temporal session (one stream): its history lives on the device until DELETE or TTL."""
+    st = request.app.state
+    cfg = st.config
+    for name, v, lim in (("width", body.width, cfg.max_width), ("height", body.height, cfg.max_height)):
+        if v > lim:
+            raise ApiError(422, "limit_exceeded", f"{name}: {v} exceeds the server's max_{name}={lim} "
+                           f"(SVGF_MAX_{name.upper()})")
+    changes = body.settings.model_dump(exclude_none=True) if body.settings is not None else {}
+    settings = _settings(cfg.settings, changes, "settings")
+    st.store.reserve()
+    try:
+        den = await _run(request, st.engine.denoiser, body.width, body.height, settings)
+    except Exception as exc:
+        raise _denoise_error(exc, f"allocating a {body.width}x{body.height} session") from exc
+    finally:
+        st.store.release()
+    s = st.store.add(who, body.width, body.height, settings, den)
+    st.metrics.session_created()
+    response.headers["Location"] = f"/v1/sessions/{s.id}"
+    return _session_out(s, cfg.session_ttl_s)
+
+
+@v1.get("/sessions/{session_id}", response_model=SessionOut, responses=_err(404), tags=["sessions"])
+async def get_session(session_id: str, request: Request, who: str = Depends(owner)) -> SessionOut:
+    """Frames, last index, device memory and settings of a session."""
+    st = request.app.state
+    s = st.store.get(session_id, who)
+    return _session_out(s, st.config.session_ttl_s)
+
+
+@v1.delete("/sessions/{session_id}", status_code=204, responses=_err(404), tags=["sessions"])
+async def delete_session(session_id: str, request: Request, who: str = Depends(owner)) -> Response:
+    """End a session and free its device memory (a frame in flight finishes first)."""
+    st = request.app.state
+    st.store.remove(st.store.get(session_id, who))
+    return Response(status_code=204)
+
+
+@v1.post("/sessions/{session_id}/reset", response_model=SessionOut, responses=_err(404, 503),
+         tags=["sessions"])
+async def reset_session(session_id: str, request: Request, who: str = Depends(owner)) -> SessionOut:
+    """Drop the history (a cut): the next frame may have any frame_index."""
+    st = request.app.state
+    s = st.store.get(session_id, who)
+
+    def work():
+        _check_open(s)
+        _reset(s)
+
+    await _locked(request, s, work)
+    return _session_out(s, st.config.session_ttl_s)
+
+
+def _check_open(s: Session) -> None:
+    if s.closed:
+        raise ApiError(404, "session_not_found", f"session {s.id!r}: deleted or evicted")
+
+
+def _reset(s: Session) -> None:
+    """Drop `s`'s history; if the denoiser cannot even reset, a new one is made on the next frame."""
+    s.resets += 1
+    s.last_index = None
+    try:
+        if s.denoiser is not None:
+            s.denoiser.reset()
+    except Exception:
+        s.denoiser = None
+
+
+@v1.post("/sessions/{session_id}/frames", response_class=Response, openapi_extra=EXR_BODY,
+         responses={200: EXR_OUT, **_err(400, 404, 409, 413, 415, 503)}, tags=["sessions"])
+async def post_frame(
+    session_id: str, request: Request, who: str = Depends(owner),
+    frame_index: int | None = Query(None, ge=0, le=2**53, description="Must exceed the last frame's "
+                                    "index (409 otherwise). Default: last + 1."),
+    reset: bool = Query(False, description="Drop the history first (a cut); any frame_index is accepted."),
+    as_float: bool = Query(False, alias="float", description="Write float32 instead of half."),
+    aov: str | None = Query(None, description="Extra outputs, comma-separated: variance, history."),
+) -> Response:
+    """Denoise the next frame of a session: EXR in, denoised EXR out."""
+    st = request.app.state
+    cfg = st.config
+    s = st.store.get(session_id, who)
+    aovs = _parse_aov(aov)
+    data = await read_body(request, cfg.max_body_bytes)
+    t0 = time.perf_counter()
+    label = frame_index if frame_index is not None else (0 if s.last_index is None else s.last_index + 1)
+    frame = await _run(request, lambda: decode_frame(data, label, max_size=(cfg.max_width, cfg.max_height),
+                                                     expect=(s.width, s.height)))
+
+    def work():
+        _check_open(s)
+        if reset:
+            _reset(s)
+        idx = frame_index if frame_index is not None else (0 if s.last_index is None else s.last_index + 1)
+        if s.last_index is not None and idx <= s.last_index:
+            raise ApiError(409, "frame_out_of_order", f"frame_index: {idx} is not after this session's "
+                           f"last frame {s.last_index}; send >= {s.last_index + 1}, or reset=true "
+                           "for a new sequence")
+        if s.denoiser is None:
+            s.denoiser = st.engine.denoiser(s.width, s.height, s.settings)
+        t1 = time.perf_counter()
+        try:
+            out = s.denoiser.denoise(frame)
+            extra, hist_mean = _outputs(s.denoiser, out, aovs)
+        except Exception as exc:
+            s.device_errors += is_device_error(exc)
+            _reset(s)
+            err = _denoise_error(exc, f"denoising frame {idx}")
+            err.detail += "; this session's history was reset (as by /reset): resend the frame"
+            raise err from exc
+        t_den = time.perf_counter() - t1
+        s.last_index = idx
+        s.frames += 1
+        return encode_image(out, extra, half=not as_float), idx, t_den, hist_mean
+
+    body, idx, t_den, hist_mean = await _locked(request, s, work)
+    resp = _frame_response(body, idx, t0, t_den, hist_mean)
+    st.metrics.frame("session", time.perf_counter() - t0)
+    return resp
+
+
+@v1.post("/denoise", response_class=Response, openapi_extra=EXR_BODY,
+         responses={200: EXR_OUT, **_err(400, 413, 415, 503)}, tags=["stateless"])
+async def denoise_one(
+    request: Request, who: str = Depends(owner),
+    settings: str | None = Query(None, description="JSON object of DenoiserSettings fields to override."),
+    as_float: bool = Query(False, alias="float", description="Write float32 instead of half."),
+    aov: str | None = Query(None, description="Extra outputs, comma-separated: variance, history."),
+) -> Response:
+    """One frame without a session: spatial filtering only (no history)."""
+    st = request.app.state
+    cfg = st.config
+    aovs = _parse_aov(aov)
+    changes: dict = {}
+    if settings:
+        try:
+            changes = json.loads(settings)
+        except ValueError as exc:
+            raise ApiError(422, "invalid_settings", f"settings: not JSON ({exc})") from exc
+        if not isinstance(changes, dict):
+            raise ApiError(422, "invalid_settings",
+                           "settings: expected a JSON object of DenoiserSettings fields")
+    changes.update(temporal=False, spatial=True)
+    s_eff = _settings(cfg.settings, changes, "settings")
+    data = await read_body(request, cfg.max_body_bytes)
+    t0 = time.perf_counter()
+
+    def work():
+        frame = decode_frame(data, 0, max_size=(cfg.max_width, cfg.max_height))
+        t1 = time.perf_counter()
+        try:
+            den = st.engine.denoiser(frame.width, frame.height, s_eff)
+            out = den.denoise(frame)
+            extra, hist_mean = _outputs(den, out, aovs)
+        except Exception as exc:
+            raise _denoise_error(exc, "denoising a stateless frame") from exc
+        t_den = time.perf_counter() - t1
+        return encode_image(out, extra, half=not as_float), t_den, hist_mean
+
+    body, t_den, hist_mean = await _run(request, work)
+    resp = _frame_response(body, 0, t0, t_den, hist_mean)
+    st.metrics.frame("stateless", time.perf_counter() - t0)
+    return resp
+
