@@ -64,6 +64,55 @@ def demo(output: str, device: str | None, frames: int, size: str) -> None:
     run_demo(output, width=w, height=h, frames=frames, device=device, echo=click.echo)
 
 
+@cli.command()
+@click.option("--host", default=None, help="Bind address [SVGF_HOST; default 127.0.0.1].")
+@click.option("--port", type=int, default=None, help="TCP port [SVGF_PORT; default 8000].")
+@click.option("--device", default=None, help="OpenCL device spec P:D or name substring [SVGF_DEVICE].")
+@click.option("--max-sessions", type=int, default=None, help="Live sessions at most (429 above) "
+              "[SVGF_MAX_SESSIONS; 16].")
+@click.option("--session-ttl", type=float, default=None, help="Idle seconds before a session is evicted "
+              "[SVGF_SESSION_TTL; 300].")
+@click.option("--max-body-mb", type=float, default=None, help="Largest request body in MiB (413 above) "
+              "[SVGF_MAX_BODY_BYTES in bytes; 128 MiB].")
+@click.option("--max-width", type=int, default=None, help="Largest frame width [SVGF_MAX_WIDTH; 4096].")
+@click.option("--max-height", type=int, default=None, help="Largest frame height [SVGF_MAX_HEIGHT; 4096].")
+@click.option("--workers", type=int, default=None, help="Worker threads for decode/denoise/encode "
+              "[SVGF_WORKERS; 4].")
+@click.option("--settings", "settings_json", default=None, help="Default DenoiserSettings as JSON, or "
+              "@file.json [SVGF_SETTINGS].")
+@click.option("--warmup/--no-warmup", default=None, help="Compile kernels at start-up [SVGF_WARMUP; on].")
+@click.option("--log-level", default=None, help="uvicorn log level [SVGF_LOG_LEVEL; info].")
+@click.option("--access-log/--no-access-log", default=True, show_default=True, help="Log every request.")
+def serve(host, port, device, max_sessions, session_ttl, max_body_mb, max_width, max_height, workers,
+          settings_json, warmup, log_level, access_log) -> None:
+    """Run the HTTP denoise service (FastAPI + uvicorn; API under /v1, docs at /docs).
+
+    Flags override SVGF_* environment variables. The bearer token is read from SVGF_API_TOKEN only
+    (never a flag: it would show in ps).
+    """
+    import json
+    from pathlib import Path
+
+    from server.config import ServerConfig
+    from server.serve import run
+
+    settings = None
+    if settings_json:
+        text = Path(settings_json[1:]).read_text() if settings_json.startswith("@") else settings_json
+        try:
+            settings = json.loads(text)
+        except ValueError as exc:
+            raise click.BadParameter(f"not JSON: {exc}", param_hint="--settings") from exc
+    try:
+        config = ServerConfig.from_env(
+            host=host, port=port, device=device, max_sessions=max_sessions, session_ttl_s=session_ttl,
+            max_body_bytes=None if max_body_mb is None else int(max_body_mb * 2**20), max_width=max_width,
+            max_height=max_height, workers=workers, settings=settings, warmup=warmup, log_level=log_level)
+        run(config, access_log=access_log)
+    except (ValueError, RuntimeError) as exc:
+        raise InputError(str(exc)) from exc
+
+
 def main() -> None:
     try:
         cli.main(standalone_mode=True)
