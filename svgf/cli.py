@@ -113,6 +113,156 @@ def serve(host, port, device, max_sessions, session_ttl, max_body_mb, max_width,
         raise InputError(str(exc)) from exc
 
 
+# --- denoise / compare (EXR sequences; logic in denoiser.sequence and denoiser.compare) -----------
+_AOV_FIELDS = ("color", "albedo", "normal", "depth", "position", "object_id", "motion", "emission")
+_COMPRESSIONS = ("none", "zip", "zips", "piz", "rle", "dwaa")  # denoiser.io.canonical.COMPRESSIONS
+
+
+def _settings_options(f):
+    """One flag per DenoiserSettings field (``--sigma-luminance 8``, ``--no-temporal``...)."""
+    from denoiser.settings import DenoiserSettings
+
+    for name, default, rng, doc in reversed(DenoiserSettings.describe_fields()):
+        flag = name.replace("_", "-")
+        if isinstance(default, bool):
+            f = click.option(f"--{flag}/--no-{flag}", f"s_{name}", default=None,
+                             help=f"{doc} [default: {'on' if default else 'off'}]")(f)
+        else:
+            typ = int if isinstance(default, int) else float
+            f = click.option(f"--{flag}", f"s_{name}", type=typ, default=None, metavar=typ.__name__.upper(),
+                             help=f"{doc} [{rng[0]}; {rng[1]}], default {default}.")(f)
+    return f
+
+
+def _settings_from(kw: dict):
+    from denoiser.settings import DenoiserSettings
+
+    given = {k[2:]: v for k, v in kw.items() if k.startswith("s_") and v is not None}
+    try:
+        return DenoiserSettings(**given)
+    except ValueError as exc:
+        raise click.UsageError(f"denoiser settings: {exc}") from exc
+
+
+def _aov_options(f):
+    for name in reversed(_AOV_FIELDS):
+        f = click.option(f"--{name.replace('_', '-')}", f"aov_{name}", default=None, metavar="PATTERN",
+                         help=f"Read {name} from its own files (e.g. {name}_####.exr); overrides INPUT's.")(f)
+    return f
+
+
+@cli.command()
+@click.argument("input", required=False)
+@click.option("-o", "--output", required=True, help="Output pattern (out/frame_####.exr), folder (input "
+              "names kept) or, for one frame, file.")
+@click.option("--frames", default=None, help="Frames to process: 1-100, 1-100:2, 1,5,9-12 [default: what is "
+              "on disk; a gap is a missing frame].")
+@_aov_options
+@click.option("--map", "mapping", multiple=True, metavar="FIELD=CH[,CH..]", help="Override the detected "
+              "channels, e.g. normal=N.X,N.Y,N.Z or motion=Vector.X,-Vector.Y or object_id=none "
+              "(repeatable; layer=NAME picks a Blender view layer).")
+@click.option("--device", default=None, help="OpenCL device spec P:D or name substring [SVGF_DEVICE; auto].")
+@click.option("--reference", is_flag=True, help="Use the numpy reference denoiser (no OpenCL; slow).")
+@click.option("--aov", default="", metavar="LIST", help="Extra output channels: variance,history.")
+@click.option("--preview", type=click.Choice(["png"]), default=None,
+              help="Also write a tonemapped PNG per frame.")
+@click.option("--reset-at", default=None, metavar="LIST",
+              help="Drop the history at these frames (cuts): 1,50.")
+@click.option("--float", "use_float", is_flag=True, help="Write float32 EXRs (default half).")
+@click.option("--compression", type=click.Choice(_COMPRESSIONS), default="zip", show_default=True)
+@click.option("--force", is_flag=True, help="Overwrite existing outputs (inputs are never overwritten).")
+@click.option("--skip-missing", is_flag=True, help="Go on past missing frames (history resets after a gap).")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar, mapping line or summary.")
+@_settings_options
+def denoise(input, output, frames, mapping, device, reference, aov, preview, reset_at, use_float, compression,
+            force, skip_missing, quiet, **kw) -> None:
+    """Denoise an EXR sequence (canonical, Blender Cycles multilayer, or one file per AOV) to OUTPUT.
+
+    INPUT: frame_####.exr, frame_%04d.exr or one file. Streams: the next frame is read while the current
+    one is denoised. Exit 2 on bad input (missing/truncated file, missing channel, resolution change).
+    """
+    import logging as _logging
+
+    from denoiser.io.canonical import FrameFormatError
+    from denoiser.sequence import SequenceError, make_denoiser_factory, plan_denoise, run_denoise
+
+    settings = _settings_from(kw)
+    inputs = {f: kw[f"aov_{f}"] for f in _AOV_FIELDS if kw.get(f"aov_{f}")}
+    if input:
+        inputs = {"frame": input, **inputs}
+    if not inputs:
+        raise click.UsageError("give INPUT (frame_####.exr) or per-AOV patterns (--color ... --normal ...)")
+    if not quiet:
+        _logging.getLogger("svgf.io").setLevel(_logging.INFO)
+    try:
+        job = plan_denoise(inputs, output, frames=frames, aovs=aov, preview=preview, half=not use_float,
+                           compression=compression, mapping=list(mapping) or None, reset_at=reset_at,
+                           force=force, skip_missing=skip_missing)
+        for p in job.skipped:
+            click.echo(f"warning: {p}: missing, skipped", err=True)
+        make = make_denoiser_factory(settings, device=device, reference=reference)
+        summary = run_denoise(job, make, progress=not quiet and sys.stderr.isatty())
+    except (FrameFormatError, SequenceError) as exc:
+        raise InputError(str(exc)) from exc
+    except RuntimeError as exc:  # no OpenCL platform, device build failure
+        raise InputError(str(exc)) from exc
+    if not quiet:
+        click.echo(summary.line())
+
+
+@cli.command()
+@click.argument("test")
+@click.argument("ref")
+@click.option("--frames", default=None, help="Frames to compare: 1-100, 1,5,9-12 [default: TEST on disk].")
+@click.option("--skip", default=0, show_default=True, help="Warm-up frames left out of the means.")
+@click.option("--noisy", default=None, metavar="PATTERN",
+              help="Noisy input sequence (a column of the sheet).")
+@click.option("--sheet", default=None, metavar="PNG", help="Write a contact sheet: noisy | denoised | "
+              "reference | FLIP heatmap.")
+@click.option("--sheet-frames", default=None, metavar="LIST", help="Frames on the sheet [first after the "
+              "warm-up, middle, last].")
+@click.option("--json", "json_path", default=None, metavar="PATH",
+              help="Write the results as JSON ('-' = stdout).")
+@click.option("--fail-psnr", type=float, default=None, metavar="DB",
+              help="Exit 2 if the mean PSNR is below this.")
+@click.option("--exposure", type=float, default=1.0, show_default=True, help="Exposure before tonemapping.")
+@click.option("--force", is_flag=True, help="Overwrite an existing --sheet / --json file.")
+@click.option("-q", "--quiet", is_flag=True, help="Only the mean line (and errors).")
+def compare(test, ref, frames, skip, noisy, sheet, sheet_frames, json_path, fail_psnr, exposure, force,
+            quiet) -> None:
+    """Per-frame and mean PSNR, SSIM (tonemapped), FLIP (HDR), relMSE and temporal error of TEST vs REF.
+
+    TEST and REF are sequences (frame_####.exr) or single files, matched by frame number.
+    """
+    from pathlib import Path
+
+    from denoiser.compare import compare_sequences, table, to_json, write_json
+    from denoiser.io.canonical import FrameFormatError
+    from denoiser.sequence import SequenceError, check_outputs, parse_frames, resolve
+
+    try:
+        outs = [Path(p) for p in (sheet, json_path) if p and p != "-"]
+        if outs:
+            pats = {"a": test, "b": ref, **({"c": noisy} if noisy else {})}
+            items, _ = resolve(pats, parse_frames(frames), skip_missing=True)
+            check_outputs(outs, [p for _, ps in items for p in ps.values()], force)
+        result = compare_sequences(test, ref, frames=frames, skip=skip, noisy=noisy, sheet=sheet,
+                                   sheet_frames=sheet_frames, exposure=exposure)
+    except (FrameFormatError, SequenceError) as exc:
+        raise InputError(str(exc)) from exc
+    if json_path == "-":
+        click.echo(to_json(result))
+    else:
+        if json_path:
+            write_json(json_path, result)
+        click.echo(table(result, per_frame=not quiet))
+        if sheet and not quiet:
+            click.echo(f"contact sheet: {sheet}")
+    mean_psnr = result["mean"]["psnr"]
+    if fail_psnr is not None and mean_psnr is not None and not (mean_psnr >= fail_psnr):
+        raise InputError(f"mean PSNR {mean_psnr:.2f} dB is below --fail-psnr {fail_psnr:g}")
+
+
 def main() -> None:
     try:
         cli.main(standalone_mode=True)

@@ -337,10 +337,13 @@ _last_logged: dict[str, str] = {}
 _log_lock = threading.Lock()
 
 
-def log_plan(plan: Plan, source: str, key: str = "frame") -> None:
-    """One INFO line naming which channels map to which field; repeats of the same mapping go to DEBUG."""
+def log_plan(plan: Plan, source: str, key: str | None = None) -> None:
+    """One INFO line naming which channels map to which field. With a `key` (one per sequence), a
+    mapping that repeats the last one logged under that key goes to DEBUG instead."""
     text = plan.describe()
-    with _log_lock:
-        first = _last_logged.get(key) != text
-        _last_logged[key] = text
+    first = True
+    if key is not None:
+        with _log_lock:
+            first = _last_logged.get(key) != text
+            _last_logged[key] = text
     log.log(logging.INFO if first else logging.DEBUG, "%s: %s", source, text)

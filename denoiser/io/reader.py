@@ -35,33 +35,35 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 """Per-AOV files in these formats are read with Pillow (colour, albedo, emission: sRGB; normal: n*0.5+0.5)."""
 
 
-def read_frame(src, index: int = 0, mapping=None) -> Frame:
+def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None) -> Frame:
     """A `Frame` from an EXR path or its bytes, canonical or Blender layout (auto-detected).
 
     `mapping` (dict or ``"field=chan,chan"`` strings, see :mod:`denoiser.io.layout`) overrides fields.
-    Logs one INFO line (logger ``svgf.io``) naming the channels used per field. Raises
-    FrameFormatError naming the file and what was wrong.
+    Logs one INFO line (logger ``svgf.io``) naming the channels used per field (with `log_key`, only
+    when it differs from the last one under that key: sequences). Raises FrameFormatError naming the
+    file and what was wrong.
     """
     name = describe_source(src)
     ch = read_exr(src)
     plan = plan_frame(ch, _mapping(mapping, name), source=name)
-    log_plan(plan, name)
+    log_plan(plan, name, key=log_key)
     return assemble(extract(ch, plan.fields, blender=plan.layout.startswith("blender")), index, name)
 
 
-def read_color(src, mapping=None) -> np.ndarray:
+def read_color(src, mapping=None, *, log_key: str | None = None) -> np.ndarray:
     """Only the colour (H,W,3) float32 of an EXR (canonical ``R G B``, Blender ``Combined``...) or PNG."""
     name = describe_source(src)
     if not isinstance(src, (bytes, bytearray, memoryview)) and Path(src).suffix.lower() in IMAGE_SUFFIXES:
         return _read_image(src, "color")
     ch = read_exr(src)
     plan = plan_frame(ch, _mapping(mapping, name), source=name, required=("color",))
-    log_plan(plan, name, key="color")
+    log_plan(plan, name, key=log_key)
     c = extract(ch, {"color": plan.fields["color"]})["color"]
     return np.where(np.isfinite(c), c, 0.0).astype(np.float32)
 
 
-def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None) -> Frame:
+def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None, *,
+                   log_key: str | None = None) -> Frame:
     """A `Frame` from one file per field (``{"color": path, "normal": path, ...}``).
 
     A source may also be the key ``"frame"``: a full frame file (canonical or Blender) that the other
@@ -110,7 +112,7 @@ def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None) 
         raise FrameFormatError(f"{', '.join(names)}: the AOV files differ in resolution: "
                                f"{', '.join(sorted(shapes))}")
     plan = Plan("aov", {f: r for f, r in used.items() if arrays.get(f) is not None})
-    log_plan(plan, names[0], key="aov")
+    log_plan(plan, names[0], key=log_key)
     return assemble(arrays, index, ", ".join(names))
 
 

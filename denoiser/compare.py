@@ -1,0 +1,138 @@
+"""``svgf compare TEST REF``: per-frame and mean quality of a denoised sequence against references.
+
+Frames are matched by number. TEST drives the list (``--frames`` or what is on disk); each needs
+its REF (and NOISY, when a contact sheet with a noisy column is asked for). The first `skip` frames
+are listed but left out of the means (temporal warm-up). Metrics: :mod:`denoiser.metrics`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from denoiser import metrics
+from denoiser.io.reader import read_color
+from denoiser.io.sheet import tile, write_sheet
+from denoiser.sequence import SequenceError, parse_frames, parse_index_list, resolve
+
+METRICS = ("psnr", "ssim", "flip", "relmse", "temporal")
+UNITS = {"psnr": "dB", "ssim": "", "flip": "", "relmse": "", "temporal": ""}
+
+
+def _finite_mean(vals: list[float]) -> float | None:
+    vals = [v for v in vals if v is not None]
+    if not vals:
+        return None
+    if any(math.isinf(v) for v in vals):
+        return math.inf if all(v > 0 for v in vals if math.isinf(v)) else math.nan
+    return float(np.mean(vals))
+
+
+def compare_sequences(test: str, ref: str, frames: str | None = None, skip: int = 0, noisy: str | None = None,
+                      sheet: str | None = None, sheet_frames: str | None = None, exposure: float = 1.0,
+                      mapping=None, on_frame: Callable[[dict], None] | None = None) -> dict:
+    """Compare TEST with REF frame by frame; returns ``{"frames": [...], "mean": {...}, ...}``.
+
+    Writes a contact sheet (noisy | denoised | reference | FLIP) of `sheet_frames` (default: first
+    after the warm-up, middle, last) to `sheet` if given. SequenceError / FrameFormatError name the file.
+    """
+    if skip < 0:
+        raise SequenceError(f"--skip: {skip} must be >= 0")
+    pats = {"color": test, "ref": ref}
+    if noisy:
+        pats["noisy"] = noisy
+    items, _ = resolve(pats, parse_frames(frames))
+    if skip >= len(items):
+        raise SequenceError(f"--skip {skip}: the sequence has only {len(items)} frames")
+    idx = [i for i, _ in items]
+    chosen = parse_index_list(sheet_frames) if sheet_frames else None
+    if sheet and not chosen:
+        rest = idx[skip:]
+        chosen = {rest[0], rest[len(rest) // 2], rest[-1]}
+    if sheet and chosen and not (chosen & set(idx)):
+        raise SequenceError(f"--sheet-frames: none of {sorted(chosen)} is among the compared frames")
+    rows, per_frame = [], []
+    prev = None
+    shape = None
+    key = f"compare-{id(items)}"
+    for k, (i, paths) in enumerate(items):
+        t = read_color(paths["color"], mapping=mapping, log_key=key + "t")
+        r = read_color(paths["ref"], log_key=key + "r")
+        if t.shape != r.shape:
+            raise SequenceError(f"{paths['ref']}: resolution {r.shape[1]}x{r.shape[0]} differs from the test "
+                                f"frame's {t.shape[1]}x{t.shape[0]} ({paths['color']})")
+        if shape is None:
+            shape = t.shape
+        elif t.shape != shape:
+            raise SequenceError(f"{paths['color']}: resolution {t.shape[1]}x{t.shape[0]} differs from the "
+                                f"sequence's {shape[1]}x{shape[0]}")
+        m = metrics.frame_metrics(t, r, prev=prev, exposure=exposure)
+        row = {"frame": i, "test": str(paths["color"]), "ref": str(paths["ref"]), "warmup": k < skip, **m}
+        per_frame.append(row)
+        if on_frame is not None:
+            on_frame(row)
+        if sheet and i in chosen:
+            tiles = []
+            if noisy:
+                tiles.append(tile(read_color(paths["noisy"], mapping=mapping), exposure=exposure))
+            tiles += [tile(t, exposure=exposure), tile(r, exposure=exposure),
+                      tile(metrics.flip(t, r, heatmap=True)[1], ldr=True)]
+            rows.append((f"frame {i}: PSNR {m['psnr']:.2f} dB, FLIP {m['flip']:.4f}", tiles))
+        prev = (t, r)
+    used = [row for row in per_frame if not row["warmup"]]
+    mean = {name: _finite_mean([row[name] for row in used]) for name in METRICS}
+    result = {"test": test, "ref": ref, "frames_compared": len(per_frame), "skip": skip,
+              "width": shape[1], "height": shape[0], "mean": mean, "frames": per_frame,
+              "notes": "psnr/ssim/temporal on Reinhard+sRGB tonemapped images; flip (HDR) and relmse "
+                       "(eps 1e-2) on linear radiance; means exclude the first `skip` frames"}
+    if sheet:
+        cols = (["noisy"] if noisy else []) + ["denoised", "reference", "FLIP (HDR)"]
+        write_sheet(sheet, rows, cols)
+        result["sheet"] = str(sheet)
+    return result
+
+
+def _fmt(v, name: str) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float) and math.isinf(v):
+        return "inf"
+    return f"{v:.2f}" if name == "psnr" else f"{v:.4f}"
+
+
+def table(result: dict, per_frame: bool = True) -> str:
+    """A plain-text table of the result (per frame, then the mean)."""
+    head = f"{'frame':>7} " + " ".join(f"{n + (' ' + UNITS[n] if UNITS[n] else ''):>10}" for n in METRICS)
+    lines = [head]
+    if per_frame:
+        for row in result["frames"]:
+            mark = "*" if row["warmup"] else " "
+            lines.append(f"{row['frame']:>6}{mark} " + " ".join(f"{_fmt(row[n], n):>10}" for n in METRICS))
+    lines.append(f"{'mean':>7} " + " ".join(f"{_fmt(result['mean'][n], n):>10}" for n in METRICS))
+    if result["skip"] and per_frame:
+        lines.append(f"(* warm-up: first {result['skip']} frames left out of the mean)")
+    return "\n".join(lines)
+
+
+def _jsonable(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return "inf" if x > 0 else ("-inf" if x < 0 else "nan")
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def to_json(result: dict) -> str:
+    """Strict JSON (non-finite numbers, e.g. PSNR of identical images, become the strings "inf"/"nan")."""
+    return json.dumps(_jsonable(result), indent=2)
+
+
+def write_json(path, result: dict) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(to_json(result) + "\n")

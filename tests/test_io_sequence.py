@@ -1,0 +1,156 @@
+"""Frame patterns, --frames ranges, output naming and the streaming loop (with a stand-in denoiser)."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from denoiser.io import read_color, write_canonical
+from denoiser.io.canonical import FrameFormatError
+from denoiser.sequence import (
+    FramePattern,
+    SequenceError,
+    check_outputs,
+    output_paths,
+    parse_frames,
+    plan_denoise,
+    resolve,
+    run_denoise,
+)
+from denoiser.synthetic import scene
+
+
+def test_patterns():
+    assert FramePattern("a/frame_####.exr").path(7).as_posix() == "a/frame_0007.exr"
+    assert FramePattern("a/frame_%04d.exr").path(12345).as_posix() == "a/frame_12345.exr"
+    assert FramePattern("f%d.exr").path(3).as_posix() == "f3.exr"
+    assert not FramePattern("one.exr").is_sequence
+    with pytest.raises(SequenceError, match="more than one"):
+        FramePattern("a_##_##.exr")
+
+
+def test_parse_frames():
+    assert parse_frames("1-3") == [1, 2, 3]
+    assert parse_frames("1-9:4") == [1, 5, 9]
+    assert parse_frames("5,1-2,2") == [1, 2, 5]
+    assert parse_frames(None) is None
+    for bad in ("a-b", "5-1", "1-3:0"):
+        with pytest.raises(SequenceError, match="--frames"):
+            parse_frames(bad)
+
+
+def _seq(folder, idx, w=16, h=12):
+    for i in idx:
+        write_canonical(folder / f"frame_{i:04d}.exr", scene(w, h, i)[0])
+
+
+def test_resolve_scan_gap_and_frames(tmp_path):
+    _seq(tmp_path, [1, 2, 4])
+    pat = str(tmp_path / "frame_####.exr")
+    with pytest.raises(SequenceError, match=r"frame_0003\.exr: frame 3 is missing"):
+        resolve({"frame": pat})
+    items, missing = resolve({"frame": pat}, skip_missing=True)
+    assert [i for i, _ in items] == [1, 2, 4] and missing[0].name == "frame_0003.exr"
+    items, _ = resolve({"frame": str(tmp_path / "frame_%04d.exr")}, frames=[2, 4])
+    assert [i for i, _ in items] == [2, 4]
+    with pytest.raises(SequenceError, match="no files match"):
+        resolve({"frame": str(tmp_path / "other_####.exr")})
+
+
+def test_outputs_never_overwrite_inputs(tmp_path):
+    _seq(tmp_path, [1, 2])
+    items, _ = resolve({"frame": str(tmp_path / "frame_####.exr")})
+    outs = output_paths(str(tmp_path), items)  # a folder: the input names are kept -> the inputs
+    with pytest.raises(SequenceError, match="is an input file; refusing"):
+        check_outputs(outs, [p for _, d in items for p in d.values()], force=True)
+    outs = output_paths(str(tmp_path / "out" / "d_####.exr"), items)
+    outs[0].parent.mkdir()
+    outs[0].write_bytes(b"x")
+    with pytest.raises(SequenceError, match="already exists .*--force"):
+        check_outputs(outs, [], force=False)
+    check_outputs(outs, [], force=True)
+    with pytest.raises(SequenceError, match="names one file but there are 2 frames"):
+        output_paths(str(tmp_path / "one.exr"), items)
+
+
+class _Stub:
+    """Stand-in denoiser: returns the colour halved, records calls; checks it runs on one thread."""
+
+    def __init__(self, w, h):
+        self.w, self.h, self.calls, self.resets = w, h, [], 0
+        self.thread = threading.get_ident()
+
+    def denoise(self, f):
+        assert threading.get_ident() == self.thread
+        self.calls.append(f.index)
+        return f.color * 0.5
+
+    def reset(self):
+        self.resets += 1
+
+    def variance(self):
+        return np.ones((self.h, self.w), np.float32)
+
+    def history_length(self):
+        return np.full((self.h, self.w), len(self.calls), np.float32)
+
+
+def test_run_denoise_streams_in_order_with_resets(tmp_path):
+    _seq(tmp_path, range(1, 6))
+    job = plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o" / "d_####.exr"),
+                       aovs="variance,history", reset_at="3", preview="png", half=False)
+    made = []
+
+    def make(w, h):
+        made.append(_Stub(w, h))
+        return made[-1]
+
+    s = run_denoise(job, make)
+    assert len(made) == 1 and made[0].calls == [1, 2, 3, 4, 5] and made[0].resets == 1 and s.resets == [3]
+    assert s.frames == 5 and (s.width, s.height) == (16, 12) and "denoised 5 frames (16x12)" in s.line()
+    np.testing.assert_allclose(read_color(tmp_path / "o" / "d_0002.exr"), scene(16, 12, 2)[0].color * 0.5)
+    assert (tmp_path / "o" / "d_0005.png").is_file()
+
+
+def test_run_denoise_resolution_change_and_truncated(tmp_path):
+    _seq(tmp_path, [1, 2])
+    write_canonical(tmp_path / "frame_0003.exr", scene(8, 8, 3)[0])
+    job = plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o"))
+    with pytest.raises(SequenceError, match=r"frame_0003\.exr: resolution 8x8 differs from .* 16x12"):
+        run_denoise(job, _Stub)
+    assert (tmp_path / "o" / "frame_0002.exr").is_file()  # what was done stays
+    data = (tmp_path / "frame_0002.exr").read_bytes()
+    (tmp_path / "frame_0002.exr").write_bytes(data[: len(data) // 2])
+    job = plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o2"))
+    with pytest.raises(FrameFormatError, match=r"frame_0002\.exr: truncated or corrupt"):
+        run_denoise(job, _Stub)
+
+
+def test_reader_holds_at_most_one_frame_ahead(tmp_path, monkeypatch):
+    _seq(tmp_path, range(1, 7))
+    import denoiser.sequence as seq
+
+    state = {"read": 0, "done": 0, "max_ahead": 0}
+    real = seq._read_item
+
+    def counting(i, paths, mapping, log_key=None):
+        fr = real(i, paths, mapping, log_key)
+        state["read"] += 1
+        state["max_ahead"] = max(state["max_ahead"], state["read"] - state["done"])
+        return fr
+
+    monkeypatch.setattr(seq, "_read_item", counting)
+
+    class Slow(_Stub):
+        def denoise(self, f):
+            import time
+
+            time.sleep(0.02)  # the reader would race ahead if it were not gated
+            out = super().denoise(f)
+            state["done"] += 1
+            return out
+
+    run_denoise(plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o")), Slow)
+    assert state["read"] == 6 and state["max_ahead"] <= 2  # the one being denoised + the next
