@@ -129,14 +129,16 @@ class Device:
     _default: Device | None = None
     _default_lock = threading.Lock()
 
-    def __init__(self, info: DeviceInfo):
+    def __init__(self, info: DeviceInfo, profiling: bool = False):
         cl = _cl()
         self.cl = cl
         self.info = info
         plat = _platforms(cl)[info.platform_index]
         self.device = plat.get_devices()[info.device_index]
         self.context = cl.Context([self.device])
-        self.queue = cl.CommandQueue(self.context, self.device)
+        props = cl.command_queue_properties.PROFILING_ENABLE if profiling else 0
+        self.queue = cl.CommandQueue(self.context, self.device, properties=props)
+        self.profiling = profiling
         self._programs: dict[tuple[str, tuple[str, ...]], object] = {}
         self._lock = threading.Lock()
         # Pixels per work-item in the vectorised kernels: explicit float16 on CPUs (PoCL does not
@@ -146,10 +148,11 @@ class Device:
                  info.platform, info.name, info.kind, info.version, info.compute_units, self.vector_width)
 
     @classmethod
-    def select(cls, spec: str | None = None) -> Device:
-        """A new Device from `spec`, else ``SVGF_DEVICE``, else GPU, else the best CPU platform."""
+    def select(cls, spec: str | None = None, profiling: bool = False) -> Device:
+        """A new Device from `spec`, else ``SVGF_DEVICE``, else GPU, else the best CPU platform.
+        `profiling` enables OpenCL event timing (for benchmarks: per-pass times)."""
         spec = spec if spec is not None else os.environ.get("SVGF_DEVICE") or None
-        return cls(choose(list_devices(), spec))
+        return cls(choose(list_devices(), spec), profiling=profiling)
 
     @classmethod
     def default(cls) -> Device:

@@ -15,10 +15,17 @@ from denoiser.settings import LUMINANCE_WEIGHTS, DenoiserSettings
 i32, f32 = np.int32, np.float32
 
 
+WEIGHT_EXP2_MIN = -50.0
+"""log2 of the smallest edge-stopping weight kept; smaller weights are 0. 2^-50 is nothing beside the
+centre tap's weight (>= 0.1), and the cut keeps w and w^2 out of the float denormal range, where x86
+arithmetic is ~100x slower (measured: 4x on the whole à-trous pass)."""
+
+
 def build_defines() -> dict[str, str]:
     """The ``-D`` constants every denoiser kernel is built with (no literals in kernels)."""
     r, g, b = LUMINANCE_WEIGHTS
-    return {"MISS_DEPTH": f"{MISS_DEPTH:.1f}f", "LUM_R": f"{r!r}f", "LUM_G": f"{g!r}f", "LUM_B": f"{b!r}f"}
+    return {"MISS_DEPTH": f"{MISS_DEPTH:.1f}f", "LUM_R": f"{r!r}f", "LUM_G": f"{g!r}f", "LUM_B": f"{b!r}f",
+            "WEIGHT_EXP2_MIN": f"{WEIGHT_EXP2_MIN:.1f}f"}
 
 
 class Passes:
@@ -33,8 +40,10 @@ class Passes:
         vw = device.vector_width
         self.grid_v = (-(-width // vw), height)  # vectorised kernels
         self.grid_2d = (width, height)
-        self.grid_1d = (self.n,)
+        self.grid_1d = (-(-self.n // vw),)  # elementwise kernels: VW pixels per work-item
         d = build_defines()
+        # (pass name, event) of each launch when the device queue has profiling on (benchmarks)
+        self.events: list | None = [] if device.profiling else None
 
         def kernel(file, name, dtypes):
             k = cl.Kernel(device.program(file, d), name)
@@ -49,11 +58,13 @@ class Passes:
         self._temporal = kernel("temporal.cl", "temporal_accumulate",
                                 [B] * 12 + [i32] * 5 + [f32] * 7 + [i32, i32, f32])
         self._variance = kernel("variance.cl", "estimate_variance",
-                                [B] * 6 + [i32, i32, f32, i32] + [f32] * 4)
-        self._atrous = kernel("atrous.cl", "atrous", [B] * 6 + [i32] * 3 + [f32] * 5)
+                                [B] * 6 + [i32, i32, f32, i32, f32, i32, f32, f32])
+        self._atrous = kernel("atrous.cl", "atrous", [B] * 6 + [i32] * 3 + [f32, i32, f32, f32, f32])
 
     def _run(self, k, grid, *args):
-        k(self.queue, grid, None, *args)
+        ev = k(self.queue, grid, None, *args)
+        if self.events is not None:
+            self.events.append((k.function_name, ev))
 
     # -- step 0: upload helper ---------------------------------------------------------------------
     def pack_half3(self, src, dst):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from denoiser.frame import MISS_DEPTH, Frame
+from denoiser.passes import WEIGHT_EXP2_MIN
 from denoiser.settings import LUMINANCE_WEIGHTS, DenoiserSettings
 
 F = np.float32
@@ -217,12 +218,30 @@ def temporal_accumulate(illum, motion, depth, normal, ids, prev_depth, prev_norm
 
 
 # -- edge-stopping weights shared by steps 5 and 6 ------------------------------------------------------
-def _edge_weight(zc, z, gx, gy, ox, oy, nc, nn, lc, lp, phi_l, s: DenoiserSettings):
+def pow_int(b: np.ndarray, e: int) -> np.ndarray:
+    """b^e by repeated squaring: the same products as the kernels' pow_int."""
+    r = np.ones_like(b, dtype=F)
+    b = b.astype(F)
+    while e:
+        if e & 1:
+            r = r * b
+        b = b * b
+        e >>= 1
+    return r
+
+
+def exp2_cut(x: np.ndarray) -> np.ndarray:
+    """2^x, 0 below WEIGHT_EXP2_MIN (the kernels' fast_exp2)."""
+    with np.errstate(over="ignore", under="ignore"):
+        return np.where(x < F(WEIGHT_EXP2_MIN), F(0), np.exp2(np.maximum(x, F(WEIGHT_EXP2_MIN)))).astype(F)
+
+
+def _edge_weight(zc, z, gx, gy, ox, oy, nc, nn, lc, lp, inv_phi_l, s: DenoiserSettings):
     nd = np.sum(nc * nn, axis=-1, dtype=F)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         wz = np.abs(zc - z) / (F(s.sigma_depth) * np.abs(gx * F(ox) + gy * F(oy)) + F(s.eps_depth))
-        wl = np.abs(lc - lp) / phi_l
-        w = np.exp(F(s.sigma_normal) * np.log(np.maximum(nd, FLT_MIN)) - wz - wl)
+        wl = np.abs(lc - lp) * inv_phi_l
+        w = pow_int(np.maximum(nd, F(0)), s.sigma_normal) * exp2_cut(-(wz + wl) * F(np.log2(np.e)))
     return w.astype(F), nd > 0
 
 
@@ -247,7 +266,7 @@ def estimate_variance(color, moments, depth, normal, s: DenoiserSettings):
                 nn, _ = shifted(normal, dx, dy)
                 mm, _ = shifted(moments, dx, dy)
                 w, npos = _edge_weight(depth, z, gx, gy, dx, dy, normal, nn, lc, luminance(c),
-                                       F(s.sigma_luminance), s)
+                                       F(1) / F(s.sigma_luminance), s)
                 w = np.where(inside & hit_mask(z) & npos, w, F(0))
                 sw = sw + w
                 s1 = s1 + w * mm[..., 0]
@@ -281,7 +300,8 @@ def atrous(color, var, depth, normal, step: int, s: DenoiserSettings):
     hit = hit_mask(depth)
     gx, gy = depth_gradient(depth)
     lc = luminance(color)
-    phi_l = F(s.sigma_luminance) * np.sqrt(np.maximum(gaussian3x3_variance(var, depth), F(0))) + F(s.eps_luminance)
+    inv_phi_l = F(1) / (F(s.sigma_luminance) * np.sqrt(np.maximum(gaussian3x3_variance(var, depth), F(0)))
+                        + F(s.eps_luminance))
     sw, sv = np.zeros(depth.shape, F), np.zeros(depth.shape, F)
     sc = np.zeros(color.shape, F)
     for j in range(5):
@@ -292,7 +312,7 @@ def atrous(color, var, depth, normal, step: int, s: DenoiserSettings):
             c, _ = shifted(color, ox, oy)
             v, _ = shifted(var, ox, oy)
             nn, _ = shifted(normal, ox, oy)
-            w, npos = _edge_weight(depth, z, gx, gy, ox, oy, normal, nn, lc, luminance(c), phi_l, s)
+            w, npos = _edge_weight(depth, z, gx, gy, ox, oy, normal, nn, lc, luminance(c), inv_phi_l, s)
             w = np.where(inside & hit_mask(z) & npos, (B3[i] * B3[j]) * w, F(0)).astype(F)
             sw = sw + w
             sv = sv + w * w * v

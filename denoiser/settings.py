@@ -61,7 +61,7 @@ class DenoiserSettings:
     feedback_tap: int = _f(0, -1, 7, "Output of this iteration becomes the next frame's colour history; "
                            "-1 = the unfiltered accumulated colour.")
     sigma_depth: float = _f(1.0, 0.0, 1000.0, "sigma_z of w_z = |dz| / (sigma_z |grad z . dp| + eps_depth).")
-    sigma_normal: float = _f(128.0, 0.0, 1024.0, "Exponent of w_n = max(0, n . n')^sigma_n.")
+    sigma_normal: int = _f(128, 0, 1024, "Integer exponent of w_n = max(0, n . n')^sigma_n (repeated squaring).")
     sigma_luminance: float = _f(4.0, 0.01, 1000.0, "sigma_l of w_l = |dl| / (sigma_l sqrt(g3x3(Var)) + eps_luminance).")
     eps_depth: float = _f(1e-3, 1e-9, 10.0, "Guard of the depth weight's denominator (depth units).")
     eps_luminance: float = _f(1e-10, 1e-12, 1.0, "Guard of the luminance weight's denominator.")

@@ -2,7 +2,7 @@
  * each weighted by
  *     w = h(dx) h(dy) * exp(-|dz| / (sigma_z |grad z . dp| + eps_z)
  *                           -|dl| / (sigma_l sqrt(g3x3(Var)) + eps_l)) * max(0, n . n')^sigma_n
- * (the normal term is folded into the exponent as sigma_n * log(n . n')). Colour is the weighted
+ * (sigma_n is an integer exponent: repeated squaring, see edge_weight in common.h). Colour is the weighted
  * mean; variance is filtered with squared weights. g3x3(Var) is the 3x3 Gaussian
  * (1/4, 1/2, 1/4 separable) of the variance around the centre, renormalised over valid pixels.
  * Misses pass through and are never used as taps. Vectorised: VW adjacent pixels per work-item. */
@@ -14,7 +14,7 @@ __constant float G3[3] = {0.25f, 0.5f, 0.25f};
 __kernel void atrous(const __global float *color, const __global float *variance,
                      const __global float *depth, const __global half *normal,
                      __global float *out_color, __global float *out_var, const int W, const int H,
-                     const int step, const float sigma_depth, const float sigma_normal,
+                     const int step, const float sigma_depth, const int sigma_normal,
                      const float sigma_luminance, const float eps_depth, const float eps_luminance)
 {
     const int x0 = get_global_id(0) * VW, y = get_global_id(1);
@@ -57,7 +57,7 @@ __kernel void atrous(const __global float *color, const __global float *variance
             gw += k;
         }
     }
-    const floatV phi_l = sigma_luminance * sqrt(fmax(gv / fmax(gw, FLT_MIN), 0.0f)) + eps_luminance;
+    const floatV inv_phi_l = 1.0f / (sigma_luminance * sqrt(fmax(gv / fmax(gw, FLT_MIN), 0.0f)) + eps_luminance);
 
     floatV sw = 0.0f, sv = 0.0f, sr = 0.0f, sg = 0.0f, sb = 0.0f;
     for (int j = 0; j < 5; ++j) {
@@ -75,9 +75,9 @@ __kernel void atrous(const __global float *color, const __global float *variance
             const floatV nd = ncx * load_row_half(normal, xx, yy, W) + ncy * load_row_half(normal + n, xx, yy, W) +
                               ncz * load_row_half(normal + 2 * n, xx, yy, W);
             const floatV wz = fabs(zc - z) / (sigma_depth * fabs(gx * (float)ox + gy * (float)oy) + eps_depth);
-            const floatV wl = fabs(lc - luminance_v(pr, pg, pb)) / phi_l;
+            const floatV wl = fabs(lc - luminance_v(pr, pg, pb)) * inv_phi_l;
             const intV ok = inside & (z < MISS_DEPTH) & (nd > 0.0f);
-            floatV w = B3[i] * B3[j] * exp(sigma_normal * log(fmax(nd, FLT_MIN)) - wz - wl);
+            floatV w = B3[i] * B3[j] * edge_weight(nd, wz, wl, sigma_normal);
             w = select((floatV)(0.0f), w, ok);
             sw += w;
             sv += w * w * pv;

@@ -8,6 +8,7 @@
  *   VW          pixels per work-item
  *   MISS_DEPTH  depth at or above which a pixel is a miss (sky)
  *   LUM_R/G/B   luminance weights (DenoiserSettings.LUMINANCE_WEIGHTS)
+ *   WEIGHT_EXP2_MIN  log2 of the smallest edge-stopping weight kept (smaller ones are 0)
  */
 #ifndef SVGF_COMMON_H
 #define SVGF_COMMON_H
@@ -27,7 +28,15 @@ typedef int intV;
 #define VLOAD_HALF(p) vload_half(0, (p))
 #define LANES 0
 #define ANY(m) (m)
+#define AS_INTV as_int
+#define AS_FLOATV as_float
+#define CONVERT_INTV convert_int
+#define CONVERT_FLOATV convert_float
 #else
+#define AS_INTV CAT(as_int, VW)
+#define AS_FLOATV CAT(as_float, VW)
+#define CONVERT_INTV CAT(convert_int, VW)
+#define CONVERT_FLOATV CAT(convert_float, VW)
 typedef CAT(float, VW) floatV;
 typedef CAT(int, VW) intV;
 #define VLOAD(p) CAT(vload, VW)(0, (p))
@@ -50,6 +59,50 @@ typedef CAT(int, VW) intV;
 
 inline float luminance(float r, float g, float b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
 inline floatV luminance_v(floatV r, floatV g, floatV b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
+
+/* 2^x for x in [WEIGHT_EXP2_MIN, 127], 0 below WEIGHT_EXP2_MIN (a host define, about -50: a weight
+ * that small is nothing beside the centre's, and cutting it keeps w and w^2 out of the denormal
+ * range, where x86 arithmetic is ~100x slower): round-to-nearest range reduction, then the degree-6 Taylor
+ * series of 2^f = e^(f ln 2) on [-1/2, 1/2] (relative error < 2e-7). Written out because PoCL's
+ * vector exp is a library call that costs as much as the rest of an à-trous tap. The coefficients are
+ * (ln 2)^k / k!, not tuning constants. */
+inline floatV fast_exp2(floatV x)
+{
+    const floatV xc = fmax(x, WEIGHT_EXP2_MIN);
+    /* round to nearest without a library call: adding 1.5 * 2^23 leaves the integer in the low
+     * mantissa bits (exact for |x| < 2^22) */
+    const floatV t = xc + 12582912.0f;
+    const intV i = AS_INTV(t) - 0x4B400000;
+    const floatV f = xc - (t - 12582912.0f);
+    floatV p = 1.5403530393381606e-4f;
+    p = mad(p, f, 1.3333558146428443e-3f);
+    p = mad(p, f, 9.618129107628477e-3f);
+    p = mad(p, f, 5.550410866482158e-2f);
+    p = mad(p, f, 2.402265069591007e-1f);
+    p = mad(p, f, 6.931471805599453e-1f);
+    p = mad(p, f, 1.0f);
+    const floatV r = p * AS_FLOATV((i + 127) << 23);
+    return select(r, (floatV)(0.0f), x < WEIGHT_EXP2_MIN);
+}
+
+/* b^e for an integer e >= 0 by repeated squaring (exact same products as the numpy twin). */
+inline floatV pow_int(floatV b, int e)
+{
+    floatV r = 1.0f;
+    for (; e; e >>= 1) {
+        if (e & 1)
+            r *= b;
+        b *= b;
+    }
+    return r;
+}
+
+/* The edge-stopping weight max(0, nd)^sigma_n * exp(-wz - wl) shared by the variance estimate
+ * and the à-trous filter. */
+inline floatV edge_weight(floatV nd, floatV wz, floatV wl, int sigma_normal)
+{
+    return pow_int(fmax(nd, 0.0f), sigma_normal) * fast_exp2(-(wz + wl) * M_LOG2E_F);
+}
 
 inline int is_miss(float z) { return !(z < MISS_DEPTH); }
 

@@ -4,10 +4,11 @@
 
 __kernel void pack_half3(const __global float *src, __global half *dst, const int n)
 {
-    const int i = get_global_id(0);
-    if (i >= n)
-        return;
-    vstore_half(src[3 * i + 0], 0, dst + i);
-    vstore_half(src[3 * i + 1], 0, dst + n + i);
-    vstore_half(src[3 * i + 2], 0, dst + 2 * n + i);
+    /* VW consecutive pixels per work-item: a short loop amortises the per-work-item overhead */
+    const int i0 = get_global_id(0) * VW, i1 = min(i0 + VW, n);
+    for (int i = i0; i < i1; ++i) {
+        vstore_half(src[3 * i + 0], 0, dst + i);
+        vstore_half(src[3 * i + 1], 0, dst + n + i);
+        vstore_half(src[3 * i + 2], 0, dst + 2 * n + i);
+    }
 }

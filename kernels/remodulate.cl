@@ -8,18 +8,19 @@ __kernel void remodulate(const __global float *illum, const __global half *albed
                          __global float *out, const int has_albedo, const int has_emission,
                          const float albedo_eps, const int n)
 {
-    const int i = get_global_id(0);
-    if (i >= n)
-        return;
-    const int miss = is_miss(depth[i]);
-    for (int c = 0; c < 3; ++c) {
-        float v = illum[c * n + i];
-        if (!miss) {
-            if (has_albedo)
-                v *= fmax(vload_half(0, albedo + c * n + i), albedo_eps);
-            if (has_emission)
-                v += vload_half(0, emission + c * n + i);
+    /* VW consecutive pixels per work-item: a short loop amortises the per-work-item overhead */
+    const int i0 = get_global_id(0) * VW, i1 = min(i0 + VW, n);
+    for (int i = i0; i < i1; ++i) {
+        const int miss = is_miss(depth[i]);
+        for (int c = 0; c < 3; ++c) {
+            float v = illum[c * n + i];
+            if (!miss) {
+                if (has_albedo)
+                    v *= fmax(vload_half(0, albedo + c * n + i), albedo_eps);
+                if (has_emission)
+                    v += vload_half(0, emission + c * n + i);
+            }
+            out[3 * i + c] = v;
         }
-        out[3 * i + c] = v;
     }
 }

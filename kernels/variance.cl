@@ -10,7 +10,7 @@ __kernel void estimate_variance(const __global float *color, const __global floa
                                 const __global float *depth, const __global half *normal,
                                 __global float *out_color, __global float *out_var, const int W,
                                 const int H, const float min_history, const int radius,
-                                const float sigma_depth, const float sigma_normal,
+                                const float sigma_depth, const int sigma_normal,
                                 const float sigma_luminance, const float eps_depth)
 {
     const int x0 = get_global_id(0) * VW, y = get_global_id(1);
@@ -34,6 +34,7 @@ __kernel void estimate_variance(const __global float *color, const __global floa
         const floatV ncy = load_row_half(normal + n, x0, y, W);
         const floatV ncz = load_row_half(normal + 2 * n, x0, y, W);
         const floatV lc = luminance_v(r, g, b);
+        const float inv_sigma_l = 1.0f / sigma_luminance;
         floatV gx, gy;
         depth_gradient_v(depth, x0, y, W, H, zc, &gx, &gy);
         floatV sw = 0.0f, s1 = 0.0f, s2 = 0.0f, sr = 0.0f, sg = 0.0f, sb = 0.0f;
@@ -52,9 +53,9 @@ __kernel void estimate_variance(const __global float *color, const __global floa
                                   ncy * load_row_half(normal + n, xx, yy, W) +
                                   ncz * load_row_half(normal + 2 * n, xx, yy, W);
                 const floatV wz = fabs(zc - z) / (sigma_depth * fabs(gx * (float)dx + gy * (float)dy) + eps_depth);
-                const floatV wl = fabs(lc - luminance_v(pr, pg, pb)) / sigma_luminance;
+                const floatV wl = fabs(lc - luminance_v(pr, pg, pb)) * inv_sigma_l;
                 const intV ok = inside & (z < MISS_DEPTH) & (nd > 0.0f);
-                floatV w = exp(sigma_normal * log(fmax(nd, FLT_MIN)) - wz - wl);
+                floatV w = edge_weight(nd, wz, wl, sigma_normal);
                 w = select((floatV)(0.0f), w, ok);
                 sw += w;
                 s1 += w * load_row(moments, xx, yy, W, &inside);

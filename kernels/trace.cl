@@ -1,0 +1,208 @@
+/* Path tracer: noise-free G-buffer through the pixel centre (trace_gbuffer) and jittered path
+ * samples accumulated into a radiance buffer (trace_paths). Layouts: trace_common.h.
+ *
+ * Integrator (one sample): next-event estimation to emissive triangles + BSDF sampling, combined
+ * with the power heuristic; Russian roulette from bounce `rr_depth`; at most `max_depth` bounces,
+ * so a white furnace of albedo a and emission E gives E·(1 + a + ... + a^max_depth).
+ */
+#include "trace_common.h"
+#include "trace_bvh.h"
+#include "trace_bsdf.h"
+
+#define SCENE_ARGS                                                                                    \
+    __global const float4 *nodes, __global const float4 *tris, __global const float4 *tnorm,          \
+        __global const int2 *tinfo, __global const float4 *mats, __global const float4 *inst, int n_inst
+#define SCENE nodes, tris, inst, n_inst
+
+typedef struct {
+    float3 p;  /* world position */
+    float3 ng; /* geometric normal facing the incoming ray */
+    float3 ns; /* shading normal, same side as ng */
+    int mat;
+    int object;
+} Surface;
+
+inline Surface surface_at(SCENE_ARGS, Hit h, float3 o, float3 d) {
+    Surface s;
+    __global const float4 *w2o = inst + INST_STRIDE * h.inst;
+    s.p = o + h.t * d;
+    float3 e1 = tris[3 * h.tri + 1].xyz, e2 = tris[3 * h.tri + 2].xyz;
+    s.ng = xform_normal(w2o, cross(e1, e2));
+    float w = 1.0f - h.u - h.v;
+    float3 n = w * tnorm[3 * h.tri].xyz + h.u * tnorm[3 * h.tri + 1].xyz + h.v * tnorm[3 * h.tri + 2].xyz;
+    s.ns = xform_normal(w2o, n);
+    if (dot(s.ng, d) > 0.0f) s.ng = -s.ng;
+    if (dot(s.ns, s.ng) < 0.0f) s.ns = -s.ns;
+    int2 info = tinfo[h.tri];
+    s.mat = info.x;
+    s.object = info.y;
+    return s;
+}
+
+inline float3 sky(float3 d, float4 zenith, float4 horizon) {
+    float t = clamp(d.y, 0.0f, 1.0f);
+    return mix(horizon.xyz, zenith.xyz, t);
+}
+
+inline float3 offset_origin(float3 p, float3 n) {
+    float m = fmax(fmax(fabs(p.x), fabs(p.y)), fabs(p.z));
+    return p + n * (RAY_EPS * (1.0f + m));
+}
+
+inline float power_heuristic(float a, float b) {
+    float a2 = a * a, b2 = b * b;
+    return a2 / fmax(a2 + b2, 1e-30f);
+}
+
+__kernel void trace_gbuffer(SCENE_ARGS, __global const float4 *cam, int width, int height, float4 sky_zenith,
+                            float4 sky_horizon, __global float *depth, __global float *normal,
+                            __global float *albedo, __global float *position, __global float *emission,
+                            __global uint *object_id, __global float *motion) {
+    int x = get_global_id(0), y = get_global_id(1);
+    if (x >= width || y >= height) return;
+    int pix = y * width + x;
+    float2 centre = (float2)(x + 0.5f, y + 0.5f);
+    float3 o = cam[0].xyz;
+    float3 d = camera_dir(cam, centre.x, centre.y, width, height);
+    Hit h;
+    float2 prev = centre;
+    if (!scene_intersect(SCENE, o, d, INFINITY, &h, false)) {
+        depth[pix] = INFINITY;
+        vstore3((float3)(0.0f), pix, normal);
+        vstore3((float3)(0.0f), pix, albedo);
+        vstore3((float3)(0.0f), pix, position);
+        vstore3(sky(d, sky_zenith, sky_horizon), pix, emission);
+        object_id[pix] = 0u;
+        /* the sky is at infinity: only the camera's rotation moves it */
+        if (!camera_project_dir(cam + 4, d, width, height, &prev)) prev = (float2)(-1e4f, -1e4f);
+        vstore2(prev - centre, pix, motion);
+        return;
+    }
+    Surface s = surface_at(nodes, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
+    Material m = load_material(mats, s.mat);
+    depth[pix] = dot(s.p - o, cam[3].xyz);
+    vstore3(s.ns, pix, normal);
+    vstore3(gbuffer_albedo(m), pix, albedo);
+    vstore3(s.p, pix, position);
+    vstore3(m.emission, pix, emission);
+    object_id[pix] = (uint)s.object;
+    /* exact motion: object space of this frame -> world of the previous frame -> previous camera */
+    __global const float4 *in = inst + INST_STRIDE * h.inst;
+    float3 p_prev = xform_point(in + 3, xform_point(in, s.p));
+    if (!camera_project_dir(cam + 4, p_prev - cam[4].xyz, width, height, &prev)) prev = (float2)(-1e4f, -1e4f);
+    vstore2(prev - centre, pix, motion);
+}
+
+/* one path sample through image point (px, py) */
+inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const float *lcdf,
+                       __global const float *tlpdf, int n_lights, float4 sky_zenith, float4 sky_horizon,
+                       float3 o, float3 d, int max_depth, int rr_depth, uint rng_base, uint *n_rays) {
+    float3 L = (float3)(0.0f), beta = (float3)(1.0f);
+    Hit h;
+    *n_rays += 1u;
+    if (!scene_intersect(SCENE, o, d, INFINITY, &h, false)) return sky(d, sky_zenith, sky_horizon);
+    Surface s = surface_at(nodes, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
+    Material m = load_material(mats, s.mat);
+    L += m.emission; /* bounce 0: seen directly */
+    for (int depth = 1; depth <= max_depth; ++depth) {
+        uint rng = pcg_hash(rng_base + (uint)depth);
+        float3 t, b;
+        onb(s.ns, &t, &b);
+        float3 wo_w = -d;
+        float3 wo = (float3)(dot(wo_w, t), dot(wo_w, b), dot(wo_w, s.ns));
+        float3 origin = offset_origin(s.p, s.ng);
+
+        /* 1. next-event estimation: one point on one emitter, MIS-weighted against the BSDF */
+        if (n_lights > 0) {
+            float ul = rng_next(&rng), u1 = rng_next(&rng), u2 = rng_next(&rng);
+            int lo = 0, hi = n_lights - 1;
+            while (lo < hi) {
+                int mid = (lo + hi) >> 1;
+                if (lcdf[mid] <= ul) lo = mid + 1; else hi = mid;
+            }
+            float4 lv0 = lights[3 * lo];
+            float3 le1 = lights[3 * lo + 1].xyz, le2 = lights[3 * lo + 2].xyz;
+            int ltri = as_int(lv0.w);
+            float su = sqrt(u1);
+            float3 lp = lv0.xyz + le1 * (su * (1.0f - u2)) + le2 * (su * u2);
+            float3 ln = normalize(cross(le1, le2));
+            float3 to = lp - origin;
+            float dist2 = dot(to, to);
+            float dist = sqrt(dist2);
+            float3 wi_w = to / dist;
+            float cos_l = fabs(dot(ln, wi_w));
+            float3 wi = (float3)(dot(wi_w, t), dot(wi_w, b), dot(wi_w, s.ns));
+            if (cos_l > 1e-6f && dot(wi_w, s.ng) > 0.0f && wi.z > 0.0f) {
+                float pdf_b;
+                float3 f = bsdf_eval(m, wo, wi, &pdf_b);
+                float pdf_l = tlpdf[ltri] * dist2 / cos_l;
+                if (pdf_b > 0.0f && pdf_l > 0.0f) {
+                    Hit sh;
+                    *n_rays += 1u;
+                    if (!scene_intersect(SCENE, origin, wi_w, dist * (1.0f - 1e-3f), &sh, true)) {
+                        float3 le = load_material(mats, tinfo[ltri].x).emission;
+                        L += beta * f * le * (wi.z * power_heuristic(pdf_l, pdf_b) / pdf_l);
+                    }
+                }
+            }
+        }
+
+        /* 2. continue the path by sampling the BSDF */
+        float u0 = rng_next(&rng), u1 = rng_next(&rng), u2 = rng_next(&rng);
+        float3 wi;
+        float pdf_b;
+        float3 w = bsdf_sample(m, wo, u0, u1, u2, &wi, &pdf_b);
+        if (!(pdf_b > 0.0f)) break;
+        d = normalize(wi.x * t + wi.y * b + wi.z * s.ns);
+        if (dot(d, s.ng) <= 0.0f) break; /* shading normal sent it below the surface */
+        beta *= w;
+        o = origin;
+        *n_rays += 1u;
+        if (!scene_intersect(SCENE, o, d, INFINITY, &h, false)) {
+            L += beta * sky(d, sky_zenith, sky_horizon);
+            break;
+        }
+        s = surface_at(nodes, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
+        m = load_material(mats, s.mat);
+
+        /* 3. emission found by the BSDF sample, MIS-weighted against next-event estimation */
+        if (m.emission.x > 0.0f || m.emission.y > 0.0f || m.emission.z > 0.0f) {
+            float cos_l = fabs(dot(s.ng, d));
+            float pdf_l = tlpdf[h.tri] * h.t * h.t / fmax(cos_l, 1e-12f);
+            L += beta * m.emission * power_heuristic(pdf_b, pdf_l);
+        }
+
+        /* 4. Russian roulette on the path throughput */
+        if (depth >= rr_depth) {
+            float q = fmin(fmax(fmax(beta.x, beta.y), beta.z), 0.95f);
+            if (rng_next(&rng) >= q) break;
+            beta /= q;
+        }
+    }
+    return L;
+}
+
+__kernel void trace_paths(SCENE_ARGS, __global const float4 *lights, __global const float *lcdf,
+                          __global const float *tlpdf, int n_lights, __global const float4 *cam, int width,
+                          int height, float4 sky_zenith, float4 sky_horizon, uint seed, uint frame,
+                          int sample0, int n_samples, int max_depth, int rr_depth, __global float *accum,
+                          __global uint *ray_count) {
+    int x = get_global_id(0), y = get_global_id(1);
+    if (x >= width || y >= height) return;
+    int pix = y * width + x;
+    float3 sum = vload3(pix, accum);
+    uint n_rays = 0u;
+    for (int k = 0; k < n_samples; ++k) {
+        uint sample = (uint)(sample0 + k);
+        /* bounce 0 stream: the pixel jitter; bounce b >= 1 streams: pcg_hash(base + b) */
+        uint rng = rng_init(seed, frame, (uint)pix, sample, 0u);
+        float jx = rng_next(&rng), jy = rng_next(&rng);
+        uint base = pcg_hash(rng);
+        float3 d = camera_dir(cam, x + jx, y + jy, width, height);
+        float3 L = radiance(nodes, tris, tnorm, tinfo, mats, inst, n_inst, lights, lcdf, tlpdf, n_lights,
+                            sky_zenith, sky_horizon, cam[0].xyz, d, max_depth, rr_depth, base, &n_rays);
+        if (isfinite(L.x) && isfinite(L.y) && isfinite(L.z)) sum += fmax(L, (float3)(0.0f));
+    }
+    vstore3(sum, pix, accum);
+    ray_count[pix] += n_rays; /* rays traced (primary, bounce and shadow), for benchmarks */
+}
