@@ -1,0 +1,151 @@
+"""I/O share of `svgf denoise` on an EXR sequence on disk (default 1280x720, 8 frames).
+
+    python benchmarks/io_overhead.py [--size 1280x720] [--frames 8] [--device P:D] [--half-input]
+
+Writes a synthetic noisy sequence in the canonical layout (float32, ZIP: what a renderer writes),
+then measures, on one warm Denoiser (kernels compiled before timing):
+
+* **denoiser alone**: `Denoiser.denoise` on the frames already in memory;
+* **serial**: read -> denoise -> write, one after the other (no overlap), per-step times;
+* **streamed**: `denoiser.sequence.run_denoise`, the `svgf denoise` loop (reader thread one frame ahead,
+  writer thread one behind), half-float ZIP output.
+
+Overhead = streamed wall / denoiser alone - 1; target (issue 4): <= 30 %. The share columns are of
+each run's own wall time. Prints a table, writes benchmarks/results/io_overhead.json. The machine may
+be shared: "cpu s" is this process's CPU time over the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def _cpu() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", default="1280x720")
+    ap.add_argument("--frames", type=int, default=8)
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--reference", action="store_true", help="numpy ReferenceDenoiser instead of OpenCL")
+    ap.add_argument("--half-input", action="store_true", help="write the input sequence as half floats")
+    ap.add_argument("--dir", default=None, help="folder for the sequence (default: a temporary one)")
+    ap.add_argument("--out", default=str(RESULTS / "io_overhead.json"))
+    args = ap.parse_args(argv)
+
+    from denoiser.io import read_frame, write_canonical, write_image
+    from denoiser.sequence import plan_denoise, run_denoise
+    from denoiser.synthetic import scene
+
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    n = args.frames
+    root = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="svgf_io_"))
+    src, dst = root / "in", root / "out"
+    src.mkdir(parents=True, exist_ok=True)
+    frames = []
+    for t in range(n):
+        fr = scene(w, h, t, speed=2.0)[0]
+        write_canonical(src / f"frame_{t:04d}.exr", fr, half=args.half_input)
+        frames.append(fr)
+    in_mb = sum(p.stat().st_size for p in src.glob("*.exr")) / n / 2**20
+
+    if args.reference:
+        from denoiser import ReferenceDenoiser
+
+        den = ReferenceDenoiser(w, h)
+        dev_name = "numpy ReferenceDenoiser"
+    else:
+        from denoiser import Denoiser
+        from denoiser.device import Device
+
+        dev = Device.select(args.device) if args.device else Device.default()
+        den = Denoiser(w, h, device=dev)
+        dev_name = dev.describe()
+    den.denoise(frames[0])  # warm-up: kernel build, first launch
+
+    # 1. denoiser alone, frames in memory
+    den.reset()
+    t0, c0 = time.perf_counter(), _cpu()
+    for fr in frames:
+        den.denoise(fr)
+    alone = time.perf_counter() - t0
+    alone_cpu = _cpu() - c0
+    del frames
+
+    # 2. serial: read, denoise, write one after the other
+    den.reset()
+    shutil.rmtree(dst, ignore_errors=True)
+    tr = td = tw = 0.0
+    t0, c0 = time.perf_counter(), _cpu()
+    for t in range(n):
+        a = time.perf_counter()
+        fr = read_frame(src / f"frame_{t:04d}.exr", index=t, log_key="bench")
+        b = time.perf_counter()
+        out = den.denoise(fr)
+        c = time.perf_counter()
+        write_image(dst / f"frame_{t:04d}.exr", out)
+        tr, td, tw = tr + b - a, td + c - b, tw + time.perf_counter() - c
+    serial = time.perf_counter() - t0
+    serial_cpu = _cpu() - c0
+
+    # 3. streamed: the svgf denoise loop
+    den.reset()
+    shutil.rmtree(dst, ignore_errors=True)
+    job = plan_denoise({"frame": str(src / "frame_####.exr")}, str(dst))
+    c0 = _cpu()
+    s = run_denoise(job, lambda _w, _h: den)
+    stream_cpu = _cpu() - c0
+    out_mb = sum(p.stat().st_size for p in dst.glob("*.exr")) / n / 2**20
+    if not args.dir:
+        shutil.rmtree(root, ignore_errors=True)
+
+    overhead = s.run_s / alone - 1.0
+    rows = [
+        ("denoiser alone", alone, alone, 0.0, 0.0, alone_cpu),
+        ("serial r/d/w", serial, td, tr, tw, serial_cpu),
+        ("streamed", s.run_s, s.denoise_s, s.read_s, s.write_s, stream_cpu),
+    ]
+    print(f"{w}x{h}, {n} frames, input {in_mb:.1f} MiB/frame ({'half' if args.half_input else 'float'}, "
+          f"zip), output {out_mb:.1f} MiB/frame (half, zip); device: {dev_name}; {os.cpu_count()} cores")
+    print(f"{'run':16s} {'wall s':>8s} {'ms/frame':>9s} {'denoise s':>10s} {'read s':>8s} {'write s':>8s} "
+          f"{'read %':>7s} {'write %':>8s} {'cpu s':>7s}")
+    for name, wall, d, r, wr, cpu in rows:
+        print(f"{name:16s} {wall:8.3f} {1000 * wall / n:9.1f} {d:10.3f} {r:8.3f} {wr:8.3f} "
+              f"{100 * r / wall:6.1f}% {100 * wr / wall:7.1f}% {cpu:7.2f}")
+    print(f"streamed: main thread waited {s.wait_read_s:.3f} s for reads, {s.wait_write_s:.3f} s for writes; "
+          f"I/O not hidden {s.io_share:.0%} of its wall")
+    verdict = "meets" if overhead <= 0.30 else "misses"
+    print(f"overhead of streamed over denoiser alone: {overhead:+.1%} (target <= +30%: {verdict}); "
+          f"serial would be {serial / alone - 1:+.1%}")
+
+    res = {
+        "benchmark": "io_overhead", "width": w, "height": h, "frames": n, "device": dev_name,
+        "cores": os.cpu_count(), "python": platform.python_version(), "input_mib_per_frame": in_mb,
+        "input_half": args.half_input, "output_mib_per_frame": out_mb,
+        "denoiser_alone_s": alone, "serial": {"wall_s": serial, "read_s": tr, "denoise_s": td, "write_s": tw},
+        "streamed": {"wall_s": s.run_s, "read_s": s.read_s, "denoise_s": s.denoise_s, "write_s": s.write_s,
+                     "wait_read_s": s.wait_read_s, "wait_write_s": s.wait_write_s,
+                     "read_share": s.read_s / s.run_s, "write_share": s.write_s / s.run_s},
+        "overhead_vs_denoiser_alone": overhead, "serial_overhead": serial / alone - 1.0,
+        "target_overhead": 0.30, "meets_target": overhead <= 0.30,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
