@@ -61,7 +61,7 @@ def compare_sequences(test: str, ref: str, frames: str | None = None, skip: int 
     key = f"compare-{id(items)}"
     for k, (i, paths) in enumerate(items):
         t = read_color(paths["color"], mapping=mapping, log_key=key + "t")
-        r = read_color(paths["ref"], log_key=key + "r")
+        r = read_color(paths["ref"], final=True, log_key=key + "r")
         if t.shape != r.shape:
             raise SequenceError(f"{paths['ref']}: resolution {r.shape[1]}x{r.shape[0]} differs from the test "
                                 f"frame's {t.shape[1]}x{t.shape[0]} ({paths['color']})")

@@ -155,6 +155,8 @@ def test_blender_noisy_image_preferred_and_dotted_layer(tmp_path):
     _write(tmp_path / "b.exr", ch)
     fr = read_frame(tmp_path / "b.exr")
     np.testing.assert_array_equal(fr.color, ex["color"])  # Noisy Image, not Blender's denoised Combined
+    assert (read_color(tmp_path / "b.exr", final=True) == 0.5).all()  # a reference: the final image
+    np.testing.assert_array_equal(read_color(tmp_path / "b.exr"), ex["color"])
     np.testing.assert_array_equal(fr.gbuffer.normal, ex["normal"])
     assert split_channel("Render.Layer.1.Denoising Albedo.R") == ("Render.Layer.1", "Denoising Albedo", "R")
 

@@ -175,8 +175,15 @@ def _blender_index(names: Iterable[str]) -> dict[str, dict[str, dict[str, str]]]
     return idx
 
 
-def _blender_field(passes: dict[str, dict[str, str]], f: str) -> tuple[ChannelRef, ...] | None:
+# a reference render wants Blender's final image, not the noisy one that its denoiser started from
+FINAL_COLOR_PASSES = ("Combined", "Image", "Noisy Image")
+
+
+def _blender_field(passes: dict[str, dict[str, str]], f: str,
+                   final: bool = False) -> tuple[ChannelRef, ...] | None:
     pass_names, letter_sets = BLENDER_PASSES[f]
+    if final and f == "color":
+        pass_names = FINAL_COLOR_PASSES
     signs = BLENDER_SIGNS.get(f, (1.0,) * NCHANNELS[f])
     for p in pass_names:
         chans = passes.get(p)
@@ -190,7 +197,7 @@ def _blender_field(passes: dict[str, dict[str, str]], f: str) -> tuple[ChannelRe
     return None
 
 
-def _blender_fields(names: Iterable[str], layer: str | None) -> tuple[str | None, dict]:
+def _blender_fields(names: Iterable[str], layer: str | None, final: bool = False) -> tuple[str | None, dict]:
     idx = _blender_index(names)
     if layer is not None:
         if layer not in idx:
@@ -201,7 +208,7 @@ def _blender_fields(names: Iterable[str], layer: str | None) -> tuple[str | None
         candidates = sorted(idx)
     best, best_fields, best_score = None, {}, -1
     for lay in candidates:
-        fl = {f: r for f in FIELDS if (r := _blender_field(idx[lay], f)) is not None}
+        fl = {f: r for f in FIELDS if (r := _blender_field(idx[lay], f, final)) is not None}
         score = 10 * sum(f in fl for f in REQUIRED) + len(fl)
         if score > best_score:
             best, best_fields, best_score = lay, fl, score
@@ -209,8 +216,10 @@ def _blender_fields(names: Iterable[str], layer: str | None) -> tuple[str | None
 
 
 def plan_frame(names: Iterable[str], mapping: Mapping | None = None, source: str = "",
-               required: Iterable[str] = REQUIRED) -> Plan:
+               required: Iterable[str] = REQUIRED, final: bool = False) -> Plan:
     """Detect the layout of a file with these channel names and apply `mapping` (see module doc).
+
+    `final`: colour from Blender's ``Combined`` even when ``Noisy Image`` exists (for references).
 
     FrameFormatError (naming `source`, listing the file's channels) when a required field has no channels.
     """
@@ -223,7 +232,7 @@ def plan_frame(names: Iterable[str], mapping: Mapping | None = None, source: str
         layout, lay, fields = "canonical", None, canon
     else:
         try:
-            lay, fields = _blender_fields(names, layer)
+            lay, fields = _blender_fields(names, layer, final)
         except FrameFormatError as exc:
             raise FrameFormatError(f"{source}: {exc}; the file has: {_listing(names)}") from None
         layout = "blender"

@@ -50,13 +50,17 @@ def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None)
     return assemble(extract(ch, plan.fields, blender=plan.layout.startswith("blender")), index, name)
 
 
-def read_color(src, mapping=None, *, log_key: str | None = None) -> np.ndarray:
-    """Only the colour (H,W,3) float32 of an EXR (canonical ``R G B``, Blender ``Combined``...) or PNG."""
+def read_color(src, mapping=None, *, final: bool = False, log_key: str | None = None) -> np.ndarray:
+    """Only the colour (H,W,3) float32 of an EXR (canonical ``R G B``, Blender ``Combined``...) or PNG.
+
+    Blender files: ``Noisy Image`` (the raw render when Blender's denoiser was on) is preferred to
+    ``Combined``, unless `final` (a reference: Blender's final image).
+    """
     name = describe_source(src)
     if not isinstance(src, (bytes, bytearray, memoryview)) and Path(src).suffix.lower() in IMAGE_SUFFIXES:
         return _read_image(src, "color")
     ch = read_exr(src)
-    plan = plan_frame(ch, _mapping(mapping, name), source=name, required=("color",))
+    plan = plan_frame(ch, _mapping(mapping, name), source=name, required=("color",), final=final)
     log_plan(plan, name, key=log_key)
     c = extract(ch, {"color": plan.fields["color"]})["color"]
     return np.where(np.isfinite(c), c, 0.0).astype(np.float32)
