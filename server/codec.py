@@ -15,7 +15,7 @@ import numpy as np
 import OpenEXR
 
 from denoiser.frame import Frame
-from denoiser.io import FrameFormatError, read_frame
+from denoiser.io import COMPRESSIONS, FrameFormatError, read_frame
 from server.errors import ApiError
 
 EXR_MAGIC = b"\x76\x2f\x31\x01"
@@ -55,13 +55,15 @@ def decode_frame(data: bytes, index: int, *, max_size: tuple[int, int],
         raise ApiError(422, "invalid_frame", f"body: {exc}") from exc
 
 
-def encode_image(rgb: np.ndarray, aovs: dict[str, np.ndarray] | None = None, half: bool = True) -> bytes:
-    """An EXR with ``R G B`` (+ ``<aov>.Y``), half unless `half` is False, ZIP compressed."""
+def encode_image(rgb: np.ndarray, aovs: dict[str, np.ndarray] | None = None, half: bool = True,
+                 compression: str = "zip") -> bytes:
+    """An EXR with ``R G B`` (+ ``<aov>.Y``), half unless `half` is False; `compression` is a key of
+    ``denoiser.io.COMPRESSIONS`` (ZIP costs ~15 ms at 640x360 on one core, ``none`` ~1 ms)."""
     fdt = np.float16 if half else np.float32
     ch = {c: np.ascontiguousarray(rgb[..., i], dtype=np.float32).astype(fdt) for i, c in enumerate("RGB")}
     for name, a in (aovs or {}).items():
         ch[f"{name}.Y"] = np.ascontiguousarray(a, dtype=np.float32).astype(fdt)
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    header = {"compression": COMPRESSIONS[compression], "type": OpenEXR.scanlineimage}
     buf = io.BytesIO()
     with OpenEXR.File(header, ch) as f:
         f.write(buf)

@@ -12,6 +12,7 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 
+from denoiser.io import COMPRESSIONS
 from denoiser.settings import DenoiserSettings
 
 
@@ -40,6 +41,9 @@ class ServerConfig:
     warmup: bool = _env("SVGF_WARMUP", "Compile the kernels at start-up (readyz is 503 until done).", True)
     settings: DenoiserSettings = _env("SVGF_SETTINGS", "Default DenoiserSettings as JSON (each session "
                                       "may override fields).", None)
+    output_compression: str = _env("SVGF_OUTPUT_COMPRESSION", "EXR compression of responses unless a "
+                                    "request names one (?compression=): zip, none, rle, zips, piz, dwaa.",
+                                    "zip")
     log_level: str = _env("SVGF_LOG_LEVEL", "uvicorn/log level.", "info")
 
     def __post_init__(self):
@@ -51,6 +55,9 @@ class ServerConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "port" else 1):
                 raise ValueError(f"{name} ({ENV[name]}): expected a positive integer, got {v!r}")
+        if self.output_compression not in COMPRESSIONS:
+            raise ValueError(f"output_compression (SVGF_OUTPUT_COMPRESSION): {self.output_compression!r} "
+                             f"is not one of {', '.join(COMPRESSIONS)}")
         if not self.session_ttl_s > 0:
             raise ValueError(f"session_ttl_s (SVGF_SESSION_TTL): expected > 0 seconds, "
                              f"got {self.session_ttl_s!r}")

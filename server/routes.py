@@ -18,6 +18,7 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.responses import PlainTextResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from denoiser.io import COMPRESSIONS
 from denoiser.settings import DenoiserSettings
 from server.codec import decode_frame, encode_image
 from server.engine import is_device_error
@@ -27,6 +28,8 @@ from server.sessions import Session
 
 EXR_TYPES = ("image/x-exr", "image/aces", "application/octet-stream")
 AOVS = ("variance", "history")
+COMPRESSION_DOC = ("EXR compression of the response: zip, none, rle, zips, piz, dwaa (default: the server's "
+                   "SVGF_OUTPUT_COMPRESSION, zip). none is ~15x cheaper to write at 640x360.")
 _BINARY = {"schema": {"type": "string", "format": "binary"}}
 EXR_BODY = {"requestBody": {"required": True, "description": "One frame as an EXR file: canonical layout "
                             "(R G B, N.X/Y/Z, Z, optional albedo.*, motion.X/Y, id, ...) or Blender Cycles "
@@ -122,6 +125,13 @@ def _parse_aov(aov: str | None) -> tuple[str, ...]:
         raise ApiError(422, "validation_error",
                        f"aov: {', '.join(map(repr, bad))} not one of {', '.join(AOVS)}")
     return names
+
+
+def _compression(name: str | None, cfg) -> str:
+    name = cfg.output_compression if name is None else name
+    if name not in COMPRESSIONS:
+        raise ApiError(422, "validation_error", f"compression: {name!r} not one of {', '.join(COMPRESSIONS)}")
+    return name
 
 
 def _settings(base: DenoiserSettings, changes: dict, where: str) -> DenoiserSettings:
@@ -279,12 +289,14 @@ async def post_frame(
     reset: bool = Query(False, description="Drop the history first (a cut); any frame_index is accepted."),
     as_float: bool = Query(False, alias="float", description="Write float32 instead of half."),
     aov: str | None = Query(None, description="Extra outputs, comma-separated: variance, history."),
+    compression: str | None = Query(None, description=COMPRESSION_DOC),
 ) -> Response:
     """Denoise the next frame of a session: EXR in, denoised EXR out."""
     st = request.app.state
     cfg = st.config
     s = st.store.get(session_id, who)
     aovs = _parse_aov(aov)
+    comp = _compression(compression, cfg)
     data = await read_body(request, cfg.max_body_bytes)
     t0 = time.perf_counter()
     label = frame_index if frame_index is not None else (0 if s.last_index is None else s.last_index + 1)
@@ -315,7 +327,7 @@ async def post_frame(
         t_den = time.perf_counter() - t1
         s.last_index = idx
         s.frames += 1
-        return encode_image(out, extra, half=not as_float), idx, t_den, hist_mean
+        return encode_image(out, extra, half=not as_float, compression=comp), idx, t_den, hist_mean
 
     body, idx, t_den, hist_mean = await _locked(request, s, work)
     resp = _frame_response(body, idx, t0, t_den, hist_mean)
@@ -330,11 +342,13 @@ async def denoise_one(
     settings: str | None = Query(None, description="JSON object of DenoiserSettings fields to override."),
     as_float: bool = Query(False, alias="float", description="Write float32 instead of half."),
     aov: str | None = Query(None, description="Extra outputs, comma-separated: variance, history."),
+    compression: str | None = Query(None, description=COMPRESSION_DOC),
 ) -> Response:
     """One frame without a session: spatial filtering only (no history)."""
     st = request.app.state
     cfg = st.config
     aovs = _parse_aov(aov)
+    comp = _compression(compression, cfg)
     changes: dict = {}
     if settings:
         try:
@@ -359,7 +373,7 @@ async def denoise_one(
         except Exception as exc:
             raise _denoise_error(exc, "denoising a stateless frame") from exc
         t_den = time.perf_counter() - t1
-        return encode_image(out, extra, half=not as_float), t_den, hist_mean
+        return encode_image(out, extra, half=not as_float, compression=comp), t_den, hist_mean
 
     body, t_den, hist_mean = await _run(request, work)
     resp = _frame_response(body, 0, t0, t_den, hist_mean)

@@ -81,10 +81,12 @@ def demo(output: str, device: str | None, frames: int, size: str) -> None:
 @click.option("--settings", "settings_json", default=None, help="Default DenoiserSettings as JSON, or "
               "@file.json [SVGF_SETTINGS].")
 @click.option("--warmup/--no-warmup", default=None, help="Compile kernels at start-up [SVGF_WARMUP; on].")
+@click.option("--output-compression", default=None, help="EXR compression of responses unless a request "
+              "asks (?compression=) [SVGF_OUTPUT_COMPRESSION; zip]: zip, none, rle, zips, piz, dwaa.")
 @click.option("--log-level", default=None, help="uvicorn log level [SVGF_LOG_LEVEL; info].")
 @click.option("--access-log/--no-access-log", default=True, show_default=True, help="Log every request.")
 def serve(host, port, device, max_sessions, session_ttl, max_body_mb, max_width, max_height, workers,
-          settings_json, warmup, log_level, access_log) -> None:
+          settings_json, warmup, output_compression, log_level, access_log) -> None:
     """Run the HTTP denoise service (FastAPI + uvicorn; API under /v1, docs at /docs).
 
     Flags override SVGF_* environment variables. The bearer token is read from SVGF_API_TOKEN only
@@ -107,7 +109,8 @@ def serve(host, port, device, max_sessions, session_ttl, max_body_mb, max_width,
         config = ServerConfig.from_env(
             host=host, port=port, device=device, max_sessions=max_sessions, session_ttl_s=session_ttl,
             max_body_bytes=None if max_body_mb is None else int(max_body_mb * 2**20), max_width=max_width,
-            max_height=max_height, workers=workers, settings=settings, warmup=warmup, log_level=log_level)
+            max_height=max_height, workers=workers, settings=settings, warmup=warmup,
+            output_compression=output_compression, log_level=log_level)
         run(config, access_log=access_log)
     except (ValueError, RuntimeError) as exc:
         raise InputError(str(exc)) from exc

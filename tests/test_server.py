@@ -151,6 +151,37 @@ def test_output_matches_denoiser_and_formats(client):
         assert r.status_code == 200, r.text
 
 
+def test_response_compression(client):
+    import io
+
+    import OpenEXR
+
+    sid = _session(client)
+    url = f"/v1/sessions/{sid}/frames"
+    for comp, want in (
+        ("none", OpenEXR.NO_COMPRESSION),
+        ("rle", OpenEXR.RLE_COMPRESSION),
+        (None, OpenEXR.ZIP_COMPRESSION),
+    ):
+        r = client.post(
+            url, content=frame_bytes(W, H), headers=EXR, params={"compression": comp} if comp else {}
+        )
+        assert r.status_code == 200, r.text
+        with OpenEXR.File(io.BytesIO(r.content), header_only=True) as f:
+            assert f.header()["compression"] == want
+    assert "compression" in _err(
+        client.post(url, content=frame_bytes(W, H), headers=EXR, params={"compression": "lzma"}),
+        422,
+        "validation_error",
+    )
+    with _client(output_compression="none") as c:
+        r = c.post("/v1/denoise", content=frame_bytes(W, H), headers=EXR)
+        with OpenEXR.File(io.BytesIO(r.content), header_only=True) as f:
+            assert f.header()["compression"] == OpenEXR.NO_COMPRESSION
+    with pytest.raises(ValueError, match="SVGF_OUTPUT_COMPRESSION"):
+        ServerConfig(output_compression="lzma")
+
+
 def test_frame_order_409_and_reset(client):
     sid = _session(client)
     body = frame_bytes(W, H)
