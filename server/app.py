@@ -79,6 +79,8 @@ def create_app(config: ServerConfig | None = None, *, engine: Engine | None = No
                               "stream holds its history on the OpenCL device. Errors are JSON "
                               '`{"error": kind, "detail": text}`.')
     app.state.config = config
+    app.state.device_error_streak = 0  # consecutive OpenCL failures; /readyz turns 503 at the limit
+    app.state.last_device_error = ""
     app.state.metrics = Metrics()
     app.state.store = SessionStore(config.max_sessions, config.session_ttl_s)
     errors.install(app)

@@ -44,6 +44,9 @@ class ServerConfig:
     output_compression: str = _env("SVGF_OUTPUT_COMPRESSION", "EXR compression of responses unless a "
                                     "request names one (?compression=): zip, none, rle, zips, piz, dwaa.",
                                     "zip")
+    unready_after_errors: int = _env("SVGF_UNREADY_AFTER_ERRORS", "Consecutive OpenCL errors (any session, "
+                                     "no success between) after which /readyz turns 503 so an orchestrator "
+                                     "restarts the process (a lost device context does not come back).", 5)
     log_level: str = _env("SVGF_LOG_LEVEL", "uvicorn/log level.", "info")
 
     def __post_init__(self):
@@ -51,7 +54,8 @@ class ServerConfig:
             object.__setattr__(self, "settings", DenoiserSettings())
         elif isinstance(self.settings, Mapping):
             object.__setattr__(self, "settings", DenoiserSettings.from_dict(dict(self.settings)))
-        for name in ("port", "max_body_bytes", "max_sessions", "max_width", "max_height", "workers"):
+        for name in ("port", "max_body_bytes", "max_sessions", "max_width", "max_height", "workers",
+                     "unready_after_errors"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "port" else 1):
                 raise ValueError(f"{name} ({ENV[name]}): expected a positive integer, got {v!r}")
@@ -97,7 +101,8 @@ def _parse(f, raw: str):
     try:
         if f.name == "settings":
             return DenoiserSettings.from_dict(json.loads(raw))
-        if f.name in ("port", "max_body_bytes", "max_sessions", "max_width", "max_height", "workers"):
+        if f.name in ("port", "max_body_bytes", "max_sessions", "max_width", "max_height", "workers",
+                      "unready_after_errors"):
             return int(raw)
         if f.name == "session_ttl_s":
             return float(raw)

@@ -149,8 +149,11 @@ def _session_out(s: Session, ttl: float) -> SessionOut:
                       settings=s.settings.to_dict())
 
 
-def _denoise_error(exc: Exception, what: str) -> ApiError:
+def _denoise_error(exc: Exception, what: str, state=None) -> ApiError:
     if is_device_error(exc):
+        if state is not None:
+            state.device_error_streak += 1
+            state.last_device_error = f"{what}: {exc}"
         return ApiError(503, "device_error", f"OpenCL error while {what}: {exc}", {"Retry-After": "1"})
     return ApiError(500, "internal_error", f"{type(exc).__name__} while {what}: {exc}")
 
@@ -184,6 +187,10 @@ async def readyz(request: Request):
     st = request.app.state
     if not getattr(st, "ready", False):
         raise ApiError(503, "not_ready", getattr(st, "not_ready", "") or "starting", {"Retry-After": "1"})
+    if st.device_error_streak >= st.config.unready_after_errors:
+        raise ApiError(503, "device_failing", f"{st.device_error_streak} consecutive OpenCL errors "
+                       f"(unready_after_errors={st.config.unready_after_errors}, SVGF_UNREADY_AFTER_ERRORS); "
+                       f"last: {st.last_device_error}; restart the service")
     return ReadyOut(status="ready", device=st.engine.describe(), sessions=len(st.store))
 
 
@@ -224,7 +231,7 @@ async def create_session(body: SessionCreate, request: Request, response: Respon
     try:
         den = await _run(request, st.engine.denoiser, body.width, body.height, settings)
     except Exception as exc:
-        raise _denoise_error(exc, f"allocating a {body.width}x{body.height} session") from exc
+        raise _denoise_error(exc, f"allocating a {body.width}x{body.height} session", st) from exc
     finally:
         st.store.release()
     s = st.store.add(who, body.width, body.height, settings, den)
@@ -321,10 +328,11 @@ async def post_frame(
         except Exception as exc:
             s.device_errors += is_device_error(exc)
             _reset(s)
-            err = _denoise_error(exc, f"denoising frame {idx}")
+            err = _denoise_error(exc, f"denoising frame {idx}", st)
             err.detail += "; this session's history was reset (as by /reset): resend the frame"
             raise err from exc
         t_den = time.perf_counter() - t1
+        st.device_error_streak = 0
         s.last_index = idx
         s.frames += 1
         return encode_image(out, extra, half=not as_float, compression=comp), idx, t_den, hist_mean
@@ -371,8 +379,9 @@ async def denoise_one(
             out = den.denoise(frame)
             extra, hist_mean = _outputs(den, out, aovs)
         except Exception as exc:
-            raise _denoise_error(exc, "denoising a stateless frame") from exc
+            raise _denoise_error(exc, "denoising a stateless frame", st) from exc
         t_den = time.perf_counter() - t1
+        st.device_error_streak = 0
         return encode_image(out, extra, half=not as_float, compression=comp), t_den, hist_mean
 
     body, t_den, hist_mean = await _run(request, work)

@@ -377,6 +377,20 @@ def test_device_error_503_resets_history_and_server_keeps_serving(client):
     assert 'svgf_errors_total{kind="device_error"} 1' in client.get("/metrics").text
 
 
+def test_repeated_device_errors_turn_readyz_503():
+    with _client(unready_after_errors=2) as c:
+        sid = _session(c)
+        url = f"/v1/sessions/{sid}/frames"
+        FakeDenoiser.fail_next = [cl.LogicError("INVALID_COMMAND_QUEUE")] * 2
+        _err(c.post(url, content=frame_bytes(W, H), headers=EXR), 503, "device_error")
+        assert c.get("/readyz").status_code == 200  # one error: still ready
+        _err(c.post(url, content=frame_bytes(W, H), headers=EXR), 503, "device_error")
+        d = _err(c.get("/readyz"), 503, "device_failing")
+        assert "INVALID_COMMAND_QUEUE" in d and "SVGF_UNREADY_AFTER_ERRORS" in d
+        assert c.post(url, content=frame_bytes(W, H), headers=EXR).status_code == 200
+        assert c.get("/readyz").status_code == 200  # a success clears the streak
+
+
 def test_stateless_denoise(client):
     r = client.post("/v1/denoise", content=frame_bytes(20, 10, 1), headers=EXR, params={"aov": "history"})
     assert r.status_code == 200, r.text

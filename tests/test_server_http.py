@@ -147,3 +147,37 @@ def test_serve_bad_device_spec_fails_fast():
     )
     assert p.returncode == 2
     assert "no-such-device-xyz" in p.stderr and "matches no device" in p.stderr
+
+
+def test_opencl_error_mid_frame_resets_history_real_pipeline():
+    """A pass failing halfway (history half-updated) gives 503; the next frame equals a fresh start."""
+    import pyopencl as cl
+    from fastapi.testclient import TestClient
+
+    from denoiser import Denoiser
+    from server.app import create_app
+    from server.config import ServerConfig
+
+    with TestClient(create_app(ServerConfig(warmup=False))) as c:
+        sid = c.post("/v1/sessions", json={"width": W, "height": H}).json()["id"]
+        for i in range(3):
+            assert (
+                c.post(f"/v1/sessions/{sid}/frames", content=frame_bytes(W, H, 4, i), headers=EXR).status_code
+                == 200
+            )
+        session = c.app.state.store.get(sid, "")
+        passes = session.denoiser.passes
+        real = passes.atrous
+
+        def broken(*a, **k):
+            raise cl.RuntimeError("clEnqueueNDRangeKernel failed: OUT_OF_RESOURCES (injected)")
+
+        passes.atrous = broken
+        r = c.post(f"/v1/sessions/{sid}/frames", content=frame_bytes(W, H, 4, 3), headers=EXR)
+        assert r.status_code == 503 and r.json()["error"] == "device_error", r.text
+        passes.atrous = real
+        r = c.post(f"/v1/sessions/{sid}/frames?frame_index=4", content=frame_bytes(W, H, 4, 4), headers=EXR)
+        assert r.status_code == 200 and r.headers["x-history-mean"] == "1.000"
+        fresh = Denoiser(W, H, device=c.app.state.engine.device).denoise(make_frame(W, H, 4, 4))
+        _close(rgb_of(r.content), fresh)
+        assert c.get("/readyz").status_code == 200
