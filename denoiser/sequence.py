@@ -5,7 +5,8 @@ single file. ``frames="1-100"`` (also ``"1-100:2"``, ``"1,5,9-12"``) lists the i
 pattern is matched on disk and a gap in the numbers counts as a missing frame.
 
 The loop streams: one frame is denoised while a reader thread reads the next (never more than the
-current frame and the next one in memory) and a writer thread writes the previous result.
+current frame and the next one in memory) and a writer thread writes the previous result;
+``io_threads=N`` reads N frames ahead (and writes N behind) in parallel, for fast GPU denoisers.
 """
 
 from __future__ import annotations
@@ -290,47 +291,62 @@ def _read_item(index: int, paths: dict[str, Path], mapping, log_key: str | None 
 
 
 def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], progress: bool = False,
-                on_frame: Callable[[int], None] | None = None) -> DenoiseSummary:
-    """Denoise `job`'s frames in order, streaming: read ahead one frame, write behind one frame.
+                on_frame: Callable[[int], None] | None = None, io_threads: int = 1) -> DenoiseSummary:
+    """Denoise `job`'s frames in order, streaming: read ahead, write behind, on background threads.
+
+    `io_threads` readers decode the next frames in parallel (and as many writers encode finished
+    ones): at most the frame being denoised plus `io_threads` more are in memory. 1 (the default)
+    is "one frame in memory, the next one being read"; more helps when decoding a frame takes longer
+    than denoising it and there are cores to spare (a GPU denoiser on a many-core host).
 
     `make_denoiser(width, height)` builds the denoiser for the first frame's resolution (an object with
     ``denoise(frame)``, ``reset()``, and ``variance()`` / ``history_length()`` if AOVs are asked for).
     FrameFormatError / SequenceError name the file that was wrong; outputs written so far stay.
     """
+    if io_threads < 1:
+        raise SequenceError(f"--io-threads: {io_threads} must be >= 1")
     summ = DenoiseSummary(skipped=[str(p) for p in job.skipped])
     stop = threading.Event()
-    token = threading.Semaphore(1)  # the reader may hold one frame beyond the one being denoised
-    frames_q: queue.Queue = queue.Queue()
-    write_q: queue.Queue = queue.Queue(maxsize=1)
+    tokens = threading.Semaphore(io_threads)  # frames the readers may hold beyond the one being denoised
+    ready: dict[int, tuple] = {}
+    cond = threading.Condition()
+    cursor = [0]
+    write_q: queue.Queue = queue.Queue(maxsize=io_threads)
     times = {"read": 0.0, "write": 0.0}
+    lock = threading.Lock()
     log_key = f"sequence-{id(job)}-{time.monotonic_ns()}"  # the mapping line once per run (and on change)
+    n = len(job.items)
 
     def reader():
-        for i, paths in job.items:
-            token.acquire()
-            if stop.is_set():
-                return
+        while True:
+            tokens.acquire()
+            with cond:
+                k = cursor[0]
+                if stop.is_set() or k >= n:
+                    tokens.release()  # let the other readers see the end too
+                    return
+                cursor[0] += 1
+            i, paths = job.items[k]
             t = time.perf_counter()
             try:
-                item = (i, paths, _read_item(i, paths, job.mapping, log_key))
-            except BaseException as exc:  # handed to the main thread, which raises it
-                item = (i, paths, exc)
-            times["read"] += time.perf_counter() - t
-            frames_q.put(item)
-            if isinstance(item[2], BaseException):
-                return
-        frames_q.put(_END)
+                fr = _read_item(i, paths, job.mapping, log_key)
+            except BaseException as exc:  # handed to the main thread, which raises it in frame order
+                fr = exc
+            with cond:
+                times["read"] += time.perf_counter() - t
+                ready[k] = (i, paths, fr)
+                cond.notify_all()
 
     write_err: list[BaseException] = []
 
     def writer():
         while True:
-            job_ = write_q.get()
-            if job_ is _END:
+            item = write_q.get()
+            if item is _END:
                 return
             if write_err:
                 continue
-            out, rgb, aovs, prev = job_
+            out, rgb, aovs, prev = item
             t = time.perf_counter()
             try:
                 write_image(out, rgb, aovs, half=job.half, compression=job.compression)
@@ -338,33 +354,36 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
                     write_png(prev, rgb)
             except BaseException as exc:
                 write_err.append(exc)
-            times["write"] += time.perf_counter() - t
+            with lock:
+                times["write"] += time.perf_counter() - t
 
-    rt = threading.Thread(target=reader, name="svgf-reader", daemon=True)
-    wt = threading.Thread(target=writer, name="svgf-writer", daemon=True)
+    readers = [threading.Thread(target=reader, name=f"svgf-reader-{j}", daemon=True)
+               for j in range(io_threads)]
+    writers = [threading.Thread(target=writer, name=f"svgf-writer-{j}", daemon=True)
+               for j in range(io_threads)]
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(job.items), unit="frame", dynamic_ncols=True, leave=False)
+        bar = tqdm(total=n, unit="frame", dynamic_ncols=True, leave=False)
     t0 = time.perf_counter()
-    rt.start()
-    wt.start()
+    for th in readers + writers:
+        th.start()
     den = None
     first_src = None
     prev_index = None
     gaps = _gap_starts(job)
     try:
-        for k in range(len(job.items)):
+        for k in range(n):
             t = time.perf_counter()
-            item = frames_q.get()
+            with cond:
+                while k not in ready:
+                    cond.wait()
+                i, paths, fr = ready.pop(k)
             summ.wait_read_s += time.perf_counter() - t
-            if item is _END:
-                break
-            i, paths, fr = item
             if isinstance(fr, BaseException):
                 raise fr
-            token.release()  # start reading the next frame while this one is denoised
+            tokens.release()  # a reader may start on a further frame while this one is denoised
             src = paths.get("frame") or paths.get("color") or next(iter(paths.values()))
             if den is None:
                 summ.width, summ.height, first_src = fr.width, fr.height, src
@@ -401,20 +420,21 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
                 bar.update(1)
             if on_frame is not None:
                 on_frame(i)
-        t = time.perf_counter()
-        write_q.put(_END)
-        wt.join()
-        summ.wait_write_s += time.perf_counter() - t
-        if write_err:
-            raise write_err[0]
     finally:
         stop.set()
-        token.release()
-        if wt.is_alive():  # an error: let the writer finish the frames already denoised, then stop
+        for _ in readers:
+            tokens.release()
+        # let the writers finish the frames already denoised (also after an error), then stop them
+        t = time.perf_counter()
+        for _ in writers:
             write_q.put(_END)
-            wt.join()
+        for th in writers:
+            th.join()
+        summ.wait_write_s += time.perf_counter() - t
         if bar is not None:
             bar.close()
+    if write_err:
+        raise write_err[0]
     summ.wall_s = time.perf_counter() - t0
     summ.read_s, summ.write_s = times["read"], times["write"]
     return summ

@@ -175,10 +175,12 @@ def _aov_options(f):
 @click.option("--compression", type=click.Choice(_COMPRESSIONS), default="zip", show_default=True)
 @click.option("--force", is_flag=True, help="Overwrite existing outputs (inputs are never overwritten).")
 @click.option("--skip-missing", is_flag=True, help="Go on past missing frames (history resets after a gap).")
+@click.option("--io-threads", default=1, show_default=True, help="Frames read ahead (and written behind) in "
+              "parallel; each holds one frame in memory. Raise it when decoding is slower than denoising.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar, mapping line or summary.")
 @_settings_options
 def denoise(input, output, frames, mapping, device, reference, aov, preview, reset_at, use_float, compression,
-            force, skip_missing, quiet, **kw) -> None:
+            force, skip_missing, io_threads, quiet, **kw) -> None:
     """Denoise an EXR sequence (canonical, Blender Cycles multilayer, or one file per AOV) to OUTPUT.
 
     INPUT: frame_####.exr, frame_%04d.exr or one file. Streams: the next frame is read while the current
@@ -204,7 +206,7 @@ def denoise(input, output, frames, mapping, device, reference, aov, preview, res
         for p in job.skipped:
             click.echo(f"warning: {p}: missing, skipped", err=True)
         make = make_denoiser_factory(settings, device=device, reference=reference)
-        summary = run_denoise(job, make, progress=not quiet and sys.stderr.isatty())
+        summary = run_denoise(job, make, progress=not quiet and sys.stderr.isatty(), io_threads=io_threads)
     except (FrameFormatError, SequenceError) as exc:
         raise InputError(str(exc)) from exc
     except RuntimeError as exc:  # no OpenCL platform, device build failure

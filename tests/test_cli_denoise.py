@@ -51,7 +51,7 @@ def test_denoise_then_compare_opencl(seq, tmp_path, caplog):
     out = tmp_path / "out"
     caplog.set_level("INFO", logger="svgf.io")
     code, text = run("denoise", seq / "in" / "frame_####.exr", "-o", out, "--aov", "variance,history",
-                     "--preview", "png", "--sigma-luminance", "4")
+                     "--preview", "png", "--sigma-luminance", "4", "--io-threads", "2")
     assert code == 0, text
     assert f"denoised {N} frames ({W}x{H})" in text  # summary line
     assert "canonical: color <- R,G,B; albedo" in caplog.text  # the mapping line

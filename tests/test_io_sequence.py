@@ -126,19 +126,28 @@ def test_run_denoise_resolution_change_and_truncated(tmp_path):
     job = plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o2"))
     with pytest.raises(FrameFormatError, match=r"frame_0002\.exr: truncated or corrupt"):
         run_denoise(job, _Stub)
+    job = plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o3"))
+    with pytest.raises(FrameFormatError, match=r"frame_0002\.exr: truncated or corrupt"):
+        run_denoise(job, _Stub, io_threads=3)  # frame 3 may be read first: the error still comes in order
+    assert (tmp_path / "o3" / "frame_0001.exr").is_file()
+    assert not (tmp_path / "o3" / "frame_0003.exr").exists()
 
 
-def test_reader_holds_at_most_one_frame_ahead(tmp_path, monkeypatch):
-    _seq(tmp_path, range(1, 7))
+@pytest.mark.parametrize("io_threads", [1, 3])
+def test_reader_holds_at_most_io_threads_frames_ahead(tmp_path, monkeypatch, io_threads):
+    _seq(tmp_path, range(1, 9))
     import denoiser.sequence as seq
 
     state = {"read": 0, "done": 0, "max_ahead": 0}
     real = seq._read_item
 
+    lock = threading.Lock()
+
     def counting(i, paths, mapping, log_key=None):
         fr = real(i, paths, mapping, log_key)
-        state["read"] += 1
-        state["max_ahead"] = max(state["max_ahead"], state["read"] - state["done"])
+        with lock:
+            state["read"] += 1
+            state["max_ahead"] = max(state["max_ahead"], state["read"] - state["done"])
         return fr
 
     monkeypatch.setattr(seq, "_read_item", counting)
@@ -152,5 +161,14 @@ def test_reader_holds_at_most_one_frame_ahead(tmp_path, monkeypatch):
             state["done"] += 1
             return out
 
-    run_denoise(plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o")), Slow)
-    assert state["read"] == 6 and state["max_ahead"] <= 2  # the one being denoised + the next
+    made = []
+
+    def make(w, h):
+        made.append(Slow(w, h))
+        return made[-1]
+
+    run_denoise(plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o")), make,
+                io_threads=io_threads)
+    assert state["read"] == 8 and made[0].calls == list(range(1, 9))  # in order, even when read in parallel
+    assert state["max_ahead"] <= 1 + io_threads  # the one being denoised + io_threads read ahead
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == [f"frame_{i:04d}.exr" for i in range(1, 9)]
