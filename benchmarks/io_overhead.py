@@ -10,8 +10,13 @@ then measures, on one warm Denoiser (kernels compiled before timing):
 * **streamed**: `denoiser.sequence.run_denoise`, the `svgf denoise` loop (reader thread one frame ahead,
   writer thread one behind), half-float ZIP output.
 
+With an OpenCL *CPU* device the denoiser already keeps every core busy, so EXR decoding cannot be
+hidden behind it; `--simulate-ms` replaces it by a stand-in that waits without using the CPU, as a
+GPU denoiser does from the host's point of view, to show what the overlap buys there.
+
 Overhead = streamed wall / denoiser alone - 1; target (issue 4): <= 30 %. The share columns are of
-each run's own wall time. Prints a table, writes benchmarks/results/io_overhead.json. The machine may
+each run's own wall time. The three are run `--repeat` times interleaved; the median (or `--best`)
+is shown. Prints a table, writes benchmarks/results/io_overhead.json. The machine may
 be shared: "cpu s" is this process's CPU time over the run.
 """
 
@@ -34,14 +39,34 @@ def _cpu() -> float:
     return t.user + t.system
 
 
+class _IdleDenoiser:
+    """Returns the colour after `seconds` of sleep: the host side of a GPU denoiser (CPU idle, GIL free)."""
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+
+    def reset(self):
+        pass
+
+    def denoise(self, frame):
+        time.sleep(self.seconds)
+        return frame.color
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="1280x720")
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--device", default=None)
     ap.add_argument("--reference", action="store_true", help="numpy ReferenceDenoiser instead of OpenCL")
+    ap.add_argument("--simulate-ms", type=float, default=None, metavar="MS",
+                    help="stand-in denoiser that sleeps MS per frame (a GPU's view from the host): shows the "
+                         "overlap where the denoiser does not compete with EXR decoding for the CPU")
+    ap.add_argument("--io-threads", type=int, default=1, help="run_denoise's parallel readers/writers")
     ap.add_argument("--half-input", action="store_true", help="write the input sequence as half floats")
     ap.add_argument("--dir", default=None, help="folder for the sequence (default: a temporary one)")
+    ap.add_argument("--repeat", type=int, default=3, help="interleaved runs of each configuration")
+    ap.add_argument("--best", action="store_true", help="report the fastest run of each, not the median")
     ap.add_argument("--out", default=str(RESULTS / "io_overhead.json"))
     args = ap.parse_args(argv)
 
@@ -61,7 +86,10 @@ def main(argv=None) -> int:
         frames.append(fr)
     in_mb = sum(p.stat().st_size for p in src.glob("*.exr")) / n / 2**20
 
-    if args.reference:
+    if args.simulate_ms is not None:
+        den = _IdleDenoiser(args.simulate_ms / 1000.0)
+        dev_name = f"stand-in: waits {args.simulate_ms:g} ms per frame without using the CPU (like a GPU)"
+    elif args.reference:
         from denoiser import ReferenceDenoiser
 
         den = ReferenceDenoiser(w, h)
@@ -75,57 +103,65 @@ def main(argv=None) -> int:
         dev_name = dev.describe()
     den.denoise(frames[0])  # warm-up: kernel build, first launch
 
-    # 1. denoiser alone, frames in memory
-    den.reset()
-    t0, c0 = time.perf_counter(), _cpu()
-    for fr in frames:
-        den.denoise(fr)
-    alone = time.perf_counter() - t0
-    alone_cpu = _cpu() - c0
-    del frames
+    def run_alone():  # 1. the denoiser alone, frames already in memory
+        den.reset()
+        t0, c0 = time.perf_counter(), _cpu()
+        for fr in frames:
+            den.denoise(fr)
+        return {"wall_s": time.perf_counter() - t0, "denoise_s": time.perf_counter() - t0, "read_s": 0.0,
+                "write_s": 0.0, "cpu_s": _cpu() - c0}
 
-    # 2. serial: read, denoise, write one after the other
-    den.reset()
-    shutil.rmtree(dst, ignore_errors=True)
-    tr = td = tw = 0.0
-    t0, c0 = time.perf_counter(), _cpu()
-    for t in range(n):
-        a = time.perf_counter()
-        fr = read_frame(src / f"frame_{t:04d}.exr", index=t, log_key="bench")
-        b = time.perf_counter()
-        out = den.denoise(fr)
-        c = time.perf_counter()
-        write_image(dst / f"frame_{t:04d}.exr", out)
-        tr, td, tw = tr + b - a, td + c - b, tw + time.perf_counter() - c
-    serial = time.perf_counter() - t0
-    serial_cpu = _cpu() - c0
+    def run_serial():  # 2. read, denoise, write one after the other
+        den.reset()
+        shutil.rmtree(dst, ignore_errors=True)
+        tr = td = tw = 0.0
+        t0, c0 = time.perf_counter(), _cpu()
+        for t in range(n):
+            a = time.perf_counter()
+            fr = read_frame(src / f"frame_{t:04d}.exr", index=t, log_key="bench")
+            b = time.perf_counter()
+            out = den.denoise(fr)
+            c = time.perf_counter()
+            write_image(dst / f"frame_{t:04d}.exr", out)
+            tr, td, tw = tr + b - a, td + c - b, tw + time.perf_counter() - c
+        return {"wall_s": time.perf_counter() - t0, "denoise_s": td, "read_s": tr, "write_s": tw,
+                "cpu_s": _cpu() - c0}
 
-    # 3. streamed: the svgf denoise loop
-    den.reset()
-    shutil.rmtree(dst, ignore_errors=True)
-    job = plan_denoise({"frame": str(src / "frame_####.exr")}, str(dst))
-    c0 = _cpu()
-    s = run_denoise(job, lambda _w, _h: den)
-    stream_cpu = _cpu() - c0
+    def run_streamed():  # 3. the svgf denoise loop
+        den.reset()
+        shutil.rmtree(dst, ignore_errors=True)
+        job = plan_denoise({"frame": str(src / "frame_####.exr")}, str(dst))
+        c0 = _cpu()
+        s = run_denoise(job, lambda _w, _h: den, io_threads=args.io_threads)
+        return {"wall_s": s.run_s, "denoise_s": s.denoise_s, "read_s": s.read_s, "write_s": s.write_s,
+                "cpu_s": _cpu() - c0, "wait_read_s": s.wait_read_s, "wait_write_s": s.wait_write_s}
+
+    runs = {"denoiser alone": [], "serial r/d/w": [], "streamed": []}
+    for _ in range(args.repeat):  # interleaved, so a busy neighbour hurts all three alike
+        runs["denoiser alone"].append(run_alone())
+        runs["serial r/d/w"].append(run_serial())
+        runs["streamed"].append(run_streamed())
+    def pick(v):
+        v = sorted(v, key=lambda r: r["wall_s"])
+        return v[0] if args.best else v[len(v) // 2]
+
+    med = {k: pick(v) for k, v in runs.items()}
     out_mb = sum(p.stat().st_size for p in dst.glob("*.exr")) / n / 2**20
     if not args.dir:
         shutil.rmtree(root, ignore_errors=True)
-
-    overhead = s.run_s / alone - 1.0
-    rows = [
-        ("denoiser alone", alone, alone, 0.0, 0.0, alone_cpu),
-        ("serial r/d/w", serial, td, tr, tw, serial_cpu),
-        ("streamed", s.run_s, s.denoise_s, s.read_s, s.write_s, stream_cpu),
-    ]
-    print(f"{w}x{h}, {n} frames, input {in_mb:.1f} MiB/frame ({'half' if args.half_input else 'float'}, "
+    alone, serial, s = med["denoiser alone"]["wall_s"], med["serial r/d/w"]["wall_s"], med["streamed"]
+    overhead = s["wall_s"] / alone - 1.0
+    print(f"io_threads={args.io_threads}; {w}x{h}, {n} frames, "
+          f"input {in_mb:.1f} MiB/frame ({'half' if args.half_input else 'float'}, "
           f"zip), output {out_mb:.1f} MiB/frame (half, zip); device: {dev_name}; {os.cpu_count()} cores")
     print(f"{'run':16s} {'wall s':>8s} {'ms/frame':>9s} {'denoise s':>10s} {'read s':>8s} {'write s':>8s} "
           f"{'read %':>7s} {'write %':>8s} {'cpu s':>7s}")
-    for name, wall, d, r, wr, cpu in rows:
+    for name, r_ in med.items():
+        wall, d, r, wr, cpu = (r_[k] for k in ("wall_s", "denoise_s", "read_s", "write_s", "cpu_s"))
         print(f"{name:16s} {wall:8.3f} {1000 * wall / n:9.1f} {d:10.3f} {r:8.3f} {wr:8.3f} "
               f"{100 * r / wall:6.1f}% {100 * wr / wall:7.1f}% {cpu:7.2f}")
-    print(f"streamed: main thread waited {s.wait_read_s:.3f} s for reads, {s.wait_write_s:.3f} s for writes; "
-          f"I/O not hidden {s.io_share:.0%} of its wall")
+    print(f"streamed: main thread waited {s['wait_read_s']:.3f} s for reads, {s['wait_write_s']:.3f} s for "
+          f"writes; {'best' if args.best else 'median'} of {args.repeat} interleaved runs each")
     verdict = "meets" if overhead <= 0.30 else "misses"
     print(f"overhead of streamed over denoiser alone: {overhead:+.1%} (target <= +30%: {verdict}); "
           f"serial would be {serial / alone - 1:+.1%}")
@@ -133,11 +169,11 @@ def main(argv=None) -> int:
     res = {
         "benchmark": "io_overhead", "width": w, "height": h, "frames": n, "device": dev_name,
         "cores": os.cpu_count(), "python": platform.python_version(), "input_mib_per_frame": in_mb,
-        "input_half": args.half_input, "output_mib_per_frame": out_mb,
-        "denoiser_alone_s": alone, "serial": {"wall_s": serial, "read_s": tr, "denoise_s": td, "write_s": tw},
-        "streamed": {"wall_s": s.run_s, "read_s": s.read_s, "denoise_s": s.denoise_s, "write_s": s.write_s,
-                     "wait_read_s": s.wait_read_s, "wait_write_s": s.wait_write_s,
-                     "read_share": s.read_s / s.run_s, "write_share": s.write_s / s.run_s},
+        "input_half": args.half_input, "io_threads": args.io_threads, "output_mib_per_frame": out_mb,
+        "repeat": args.repeat, "statistic": "best" if args.best else "median",
+        "denoiser_alone_s": alone, "serial": med["serial r/d/w"],
+        "streamed": {**s, "read_share": s["read_s"] / s["wall_s"], "write_share": s["write_s"] / s["wall_s"]},
+        "all_runs": runs,
         "overhead_vs_denoiser_alone": overhead, "serial_overhead": serial / alone - 1.0,
         "target_overhead": 0.30, "meets_target": overhead <= 0.30,
     }

@@ -320,14 +320,17 @@ def extract(ch: Mapping[str, np.ndarray], fields: Mapping[str, tuple[ChannelRef,
                 a = None  # no pass indices set: every object reads 0, so no id test
             out[f] = a
             continue
-        arrs = []
-        for r in refs:
-            a = np.asarray(ch[r.name], dtype=np.float32)
-            arrs.append(-a if r.sign < 0 else a)
-        a = arrs[0] if len(arrs) == 1 else np.stack(arrs, axis=-1)
+        first = np.asarray(ch[refs[0].name])
+        a = np.empty(first.shape + ((len(refs),) if len(refs) > 1 else ()), np.float32)
+        for c, r in enumerate(refs):
+            dst = a[..., c] if len(refs) > 1 else a
+            if r.sign < 0:
+                np.negative(ch[r.name], out=dst, casting="unsafe")
+            else:
+                np.copyto(dst, ch[r.name], casting="unsafe")
         if f == "depth":
-            a = np.where(a >= 1e9, np.float32(np.inf), a).astype(np.float32)
-        out[f] = np.ascontiguousarray(a)
+            a[a >= 1e9] = np.inf
+        out[f] = a
     return out
 
 
