@@ -86,7 +86,8 @@ def remodulate(illum, albedo, emission, depth, albedo_eps):
 
 # -- step 2 ------------------------------------------------------------------------------------------
 def outlier_removal(illum, depth, radius: int, k: float):
-    """Clamp luminance to mu +- k sigma of the window (centre and misses excluded), by scaling."""
+    """Clamp luminance to mu +- k sigma of the window (centre and misses excluded), by scaling;
+    a pixel with a black neighbourhood (mu + k sigma = 0) is left alone."""
     s = s2 = cnt = np.zeros(depth.shape, F)
     for dy in range(-radius, radius + 1):
         for dx in range(-radius, radius + 1):
@@ -107,7 +108,7 @@ def outlier_removal(illum, depth, radius: int, k: float):
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = np.where(lum > hi, hi / lum, F(1))
         scale = np.where((lum < lo) & (lum > 0), lo / lum, scale)
-    scale = np.where((cnt > 0) & hit_mask(depth), scale, F(1)).astype(F)
+    scale = np.where((cnt > 0) & (hi > 0) & hit_mask(depth), scale, F(1)).astype(F)
     return (illum * scale[..., None]).astype(F)
 
 

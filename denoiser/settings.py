@@ -45,8 +45,10 @@ class DenoiserSettings:
                                   "footprint counts as failed (then the 3x3 fallback is tried).")
 
     # --- outlier removal and history clamping ---------------------------------------------------
-    outlier_radius: int = _f(1, 1, 3, "Window radius of outlier removal: 1 = 3x3, 3 = 7x7 (centre excluded).")
-    outlier_k: float = _f(3.0, 0.0, 100.0, "Luminance is clamped to mu +- k sigma of the window.")
+    outlier_radius: int = _f(3, 1, 3, "Window radius of outlier removal: 1 = 3x3, 3 = 7x7 (centre excluded).")
+    outlier_k: float = _f(20.0, 0.0, 100.0, "Luminance is clamped to mu +- k sigma of the window. 1-spp noise is so "
+                          "skewed that a small k clips the ordinary tail (k = 3 on 3x3 darkened a synthetic test "
+                          "scene by 32%): this only catches fireflies.")
     clamp_radius: int = _f(1, 1, 3, "Window radius of history clamping (1 = 3x3).")
     clamp_k: float = _f(1.5, 0.0, 100.0, "History is clamped to mu +- k sigma of the current window (YCoCg).")
 
@@ -58,8 +60,9 @@ class DenoiserSettings:
 
     # --- à-trous edge-stopping ------------------------------------------------------------------
     atrous_iterations: int = _f(5, 0, 8, "À-trous iterations (steps 1, 2, 4, ...).")
-    feedback_tap: int = _f(0, -1, 7, "Output of this iteration becomes the next frame's colour history; "
-                           "-1 = the unfiltered accumulated colour.")
+    feedback_tap: int = _f(-1, -1, 7, "Output of this iteration becomes the next frame's colour history; "
+                           "-1 = the unfiltered accumulated colour (measured best: the filter's bias towards the "
+                           "dark samples of 1-spp noise accumulates when fed back).")
     sigma_depth: float = _f(1.0, 0.0, 1000.0, "sigma_z of w_z = |dz| / (sigma_z |grad z . dp| + eps_depth).")
     sigma_normal: int = _f(128, 0, 1024, "Integer exponent of w_n = max(0, n . n')^sigma_n (repeated squaring).")
     sigma_luminance: float = _f(4.0, 0.01, 1000.0, "sigma_l of w_l = |dl| / (sigma_l sqrt(g3x3(Var)) + eps_luminance).")

@@ -1,6 +1,6 @@
 /* Step 2, outlier removal (before history): each pixel's luminance is clamped to mu +- k sigma
- * of its (2r+1)^2 neighbourhood, centre excluded, misses excluded. Clamping scales the colour,
- * it never zeroes it. Vectorised: VW adjacent pixels per work-item. */
+ * of its (2r+1)^2 neighbourhood, centre excluded, misses excluded. Clamping scales the colour;
+ * a pixel whose neighbourhood is black (mu + k sigma = 0) is left alone rather than zeroed. Vectorised: VW adjacent pixels per work-item. */
 #include "common.h"
 
 __kernel void outlier_removal(const __global float *src, const __global float *depth,
@@ -43,7 +43,8 @@ __kernel void outlier_removal(const __global float *src, const __global float *d
     floatV l = luminance_v(r, g, b);
     floatV scale = select((floatV)(1.0f), hi / l, l > hi);
     scale = select(scale, lo / l, (l < lo) & (l > 0.0f));
-    scale = select((floatV)(1.0f), scale, (cnt > 0.0f) & (zc < MISS_DEPTH));
+    /* nothing to compare with (no valid neighbour, or a black neighbourhood): leave it alone */
+    scale = select((floatV)(1.0f), scale, (cnt > 0.0f) & (hi > 0.0f) & (zc < MISS_DEPTH));
     store_row(dst, x0, y, W, r * scale);
     store_row(dst + n, x0, y, W, g * scale);
     store_row(dst + 2 * n, x0, y, W, b * scale);

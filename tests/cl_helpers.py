@@ -1,0 +1,76 @@
+"""Test helpers: run one pass on numpy inputs (Harness), random and structured G-buffers."""
+
+from __future__ import annotations
+
+import numpy as np
+
+F = np.float32
+
+
+def planar(a: np.ndarray) -> np.ndarray:
+    """(H,W,C) -> contiguous (C,H,W); (H,W) stays."""
+    return np.ascontiguousarray(np.moveaxis(a, -1, 0)) if a.ndim == 3 else np.ascontiguousarray(a)
+
+
+def interleaved(p: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(np.moveaxis(p, 0, -1))
+
+
+class Harness:
+    """Upload numpy arrays, run a `denoiser.passes.Passes` method, read the results back."""
+
+    def __init__(self, device, width, height):
+        from denoiser.passes import Passes
+
+        self.dev, self.W, self.H = device, width, height
+        self.passes = Passes(device, width, height)
+        self.cl = device.cl
+
+    def buf(self, arr=None, nbytes=None):
+        mf = self.cl.mem_flags
+        if arr is None:
+            return self.cl.Buffer(self.dev.context, mf.READ_WRITE, size=max(int(nbytes), 4))
+        a = np.ascontiguousarray(arr)
+        return self.cl.Buffer(self.dev.context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=a)
+
+    def planes(self, a):
+        return self.buf(planar(a))
+
+    def half_planes(self, a):
+        return self.buf(planar(a).astype(np.float16))
+
+    def read_raw(self, buf, shape, dtype=np.float32):
+        out = np.empty(shape, dtype)
+        self.cl.enqueue_copy(self.dev.queue, out, buf, is_blocking=True)
+        return out
+
+    def read(self, buf, channels, dtype=np.float32):
+        """A planar buffer as (H,W,C) (or (H,W) for one channel)."""
+        shape = (channels, self.H, self.W) if channels > 1 else (self.H, self.W)
+        out = np.empty(shape, dtype)
+        self.cl.enqueue_copy(self.dev.queue, out, buf, is_blocking=True)
+        return interleaved(out) if channels > 1 else out
+
+
+def random_gbuffer(rng, h, w, sky_fraction=0.1, n_ids=4):
+    """Depth with discontinuities and sky, unit normals around a few directions, ids, motion."""
+    ys, xs = np.meshgrid(np.arange(h, dtype=F), np.arange(w, dtype=F), indexing="ij")
+    region = ((xs // 7 + ys // 5) % n_ids).astype(np.uint32) + 1
+    depth = (2.0 + region * 1.5 + 0.05 * xs + 0.03 * ys + 0.01 * rng.random((h, w))).astype(F)
+    base = np.array([[0, 0, 1], [0, 1, 0], [1, 0, 0], [0.6, 0.0, 0.8], [0, 0.8, 0.6]], F)
+    normal = base[region % len(base)] + 0.05 * rng.normal(size=(h, w, 3)).astype(F)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    sky = rng.random((h, w)) < sky_fraction
+    depth[sky] = np.inf
+    normal[sky] = 0
+    region[sky] = 0
+    motion = (rng.normal(size=(h, w, 2)) * 1.5).astype(F)
+    return depth, normal.astype(F), region, motion
+
+
+def heavy_tailed(rng, shape, scale=1.0):
+    """1-spp-like: mostly 0, sometimes large, some fireflies."""
+    hit = rng.random(shape[:-1] + (1,)) < 0.3
+    v = np.where(hit, rng.exponential(3.0 * scale, shape), 0.0)
+    fire = rng.random(shape[:-1] + (1,)) < 0.01
+    return (v + fire * 100.0 * scale).astype(F)

@@ -1,0 +1,204 @@
+"""Every OpenCL pass against its numpy twin (denoiser/reference.py): random and structured inputs,
+widths that are and are not multiples of the vector width, borders, sky pixels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from denoiser import reference as ref
+from denoiser.settings import DenoiserSettings
+
+from cl_helpers import F, Harness, heavy_tailed, random_gbuffer
+
+SIZES = [(37, 23), (64, 16), (5, 3), (1, 1), (130, 9)]
+RTOL, ATOL = 1e-4, 1e-5
+
+
+def close(a, b, rtol=RTOL, atol=ATOL):
+    np.testing.assert_allclose(a, b, rtol=rtol, atol=atol * max(1.0, float(np.abs(b).max(initial=0))))
+
+
+@pytest.fixture(params=SIZES, ids=lambda s: f"{s[0]}x{s[1]}")
+def case(request, cl_device):
+    w, h = request.param
+    rng = np.random.default_rng(w * 1000 + h)
+    depth, normal, ids, motion = random_gbuffer(rng, h, w)
+    return Harness(cl_device, w, h), rng, depth, ref.to_half(normal), ids, motion
+
+
+def test_pack_half3_rounds_like_numpy(case):
+    hx, rng, *_ = case
+    a = (rng.normal(size=(hx.H, hx.W, 3)) * 3).astype(F)
+    out = hx.buf(nbytes=6 * hx.W * hx.H)
+    hx.passes.pack_half3(hx.buf(a), out)
+    got = hx.read(out, 3, np.float16).astype(F)
+    np.testing.assert_array_equal(got, ref.to_half(a))
+
+
+@pytest.mark.parametrize("with_albedo,with_emission", [(True, True), (True, False), (False, True), (False, False)])
+def test_demodulate_and_remodulate(case, with_albedo, with_emission):
+    hx, rng, depth, *_ = case
+    s = DenoiserSettings()
+    color = heavy_tailed(rng, (hx.H, hx.W, 3))
+    albedo = ref.to_half(rng.random((hx.H, hx.W, 3)).astype(F) * (rng.random((hx.H, hx.W, 1)) > 0.1))
+    emission = ref.to_half(rng.random((hx.H, hx.W, 3)).astype(F) * (rng.random((hx.H, hx.W, 1)) < 0.1))
+    a = hx.half_planes(albedo) if with_albedo else None
+    e = hx.half_planes(emission) if with_emission else None
+    zb = hx.buf(depth)
+    illum = hx.buf(nbytes=12 * hx.W * hx.H)
+    hx.passes.demodulate(hx.buf(color), a, e, zb, illum, s)
+    want = ref.demodulate(color, albedo if with_albedo else None, emission if with_emission else None, depth,
+                          s.albedo_epsilon)
+    got = hx.read(illum, 3)
+    close(got, want)
+    out = hx.buf(nbytes=12 * hx.W * hx.H)
+    hx.passes.remodulate(illum, a, e, zb, out, s)
+    back = hx.read_raw(out, (hx.H, hx.W, 3))  # interleaved
+    close(back, ref.remodulate(want, albedo if with_albedo else None, emission if with_emission else None, depth,
+                               s.albedo_epsilon))
+    close(back, color, atol=1e-4)  # an exact inverse pair
+
+
+def test_remodulate_output_is_interleaved(cl_device):
+    hx = Harness(cl_device, 3, 2)
+    illum = np.arange(18, dtype=F).reshape(2, 3, 3)
+    depth = np.ones((2, 3), F)
+    out = hx.buf(nbytes=4 * 18)
+    hx.passes.remodulate(hx.planes(illum), None, None, hx.buf(depth), out, DenoiserSettings())
+    np.testing.assert_array_equal(hx.read_raw(out, (2, 3, 3)), illum)
+
+
+@pytest.mark.parametrize("radius,k", [(1, 3.0), (3, 1.5), (2, 0.0)])
+def test_outlier_removal(case, radius, k):
+    hx, rng, depth, *_ = case
+    s = DenoiserSettings(outlier_radius=radius, outlier_k=k)
+    illum = heavy_tailed(rng, (hx.H, hx.W, 3))
+    out = hx.buf(nbytes=12 * hx.W * hx.H)
+    hx.passes.outlier_removal(hx.planes(illum), hx.buf(depth), out, s)
+    close(hx.read(out, 3), ref.outlier_removal(illum, depth, radius, k))
+
+
+def test_outlier_removal_clamps_a_firefly_without_zeroing(cl_device):
+    hx = Harness(cl_device, 20, 10)
+    illum = np.full((10, 20, 3), 0.5, F)
+    illum[5, 7] = 1000.0
+    depth = np.ones((10, 20), F)
+    out = hx.buf(nbytes=12 * 200)
+    hx.passes.outlier_removal(hx.planes(illum), hx.buf(depth), out, DenoiserSettings())
+    got = hx.read(out, 3)
+    assert 0 < got[5, 7, 0] <= 0.5 + 1e-5  # neighbourhood sigma is 0: clamped to the mean, not zeroed
+    np.testing.assert_array_equal(np.delete(got.reshape(-1, 3), 5 * 20 + 7, 0), 0.5)
+
+
+@pytest.mark.parametrize("settings", [
+    DenoiserSettings(),
+    DenoiserSettings(clamp_history=True, clamp_radius=2, clamp_k=1.0),
+    DenoiserSettings(alpha=0.05, alpha_moments=0.5, history_cap=4, reproj_normal_cos=0.5,
+                     reproj_depth_tolerance=20.0, reproj_min_weight=0.5),
+], ids=["default", "clamp", "tuned"])
+@pytest.mark.parametrize("with_ids", [True, False])
+def test_temporal_accumulate(case, settings, with_ids):
+    hx, rng, depth, normal, ids, motion = case
+    h, w = hx.H, hx.W
+    illum = heavy_tailed(rng, (h, w, 3))
+    # previous frame: the same surfaces, slightly perturbed, some changed (disocclusions)
+    prev_depth = depth * (1 + 0.01 * rng.random((h, w)).astype(F))
+    changed = rng.random((h, w)) < 0.2
+    prev_depth[changed] *= 1.5
+    prev_normal = normal.copy()
+    prev_ids = ids.copy()
+    prev_ids[rng.random((h, w)) < 0.1] += 1
+    prev_color = rng.random((h, w, 3)).astype(F) * 2
+    m1 = rng.random((h, w)).astype(F)
+    prev_mom = np.stack([m1, m1 * m1 + rng.random((h, w)).astype(F), rng.integers(0, 40, (h, w)).astype(F)], -1)
+    out_c = hx.buf(nbytes=12 * w * h)
+    out_m = hx.buf(nbytes=12 * w * h)
+    hx.passes.temporal_accumulate(hx.planes(illum), hx.buf(motion), hx.buf(depth), hx.half_planes(normal),
+                                  hx.buf(ids) if with_ids else None, hx.buf(prev_depth.astype(F)),
+                                  hx.half_planes(prev_normal), hx.buf(prev_ids) if with_ids else None,
+                                  hx.planes(prev_color), hx.planes(prev_mom), out_c, out_m, True, settings)
+    want_c, want_m = ref.temporal_accumulate(illum, motion, depth, normal, ids if with_ids else None,
+                                             prev_depth.astype(F), prev_normal, prev_ids if with_ids else None,
+                                             prev_color, prev_mom, True, settings)
+    close(hx.read(out_c, 3), want_c)
+    close(hx.read(out_m, 3), want_m)
+    if h * w > 100:  # the case exercises every branch: accepted, fallback, disoccluded, sky
+        lengths = want_m[..., 2]
+        assert (lengths > 1).any() and (lengths == 1).any() and (lengths == 0).any()
+
+
+def test_temporal_without_history_starts_every_pixel_at_one(case):
+    hx, rng, depth, normal, ids, motion = case
+    s = DenoiserSettings()
+    illum = heavy_tailed(rng, (hx.H, hx.W, 3))
+    out_c, out_m = hx.buf(nbytes=12 * hx.W * hx.H), hx.buf(nbytes=12 * hx.W * hx.H)
+    zb = hx.buf(depth)
+    nb = hx.half_planes(normal)
+    hx.passes.temporal_accumulate(hx.planes(illum), None, zb, nb, None, zb, nb, None, hx.planes(illum),
+                                  hx.planes(np.zeros((hx.H, hx.W, 3), F)), out_c, out_m, False, s)
+    close(hx.read(out_c, 3), illum)
+    m = hx.read(out_m, 3)
+    np.testing.assert_array_equal(m[..., 2], np.isfinite(depth).astype(F))
+
+
+@pytest.mark.parametrize("settings", [DenoiserSettings(), DenoiserSettings(variance_radius=1, sigma_normal=16,
+                                                                          sigma_depth=4.0, variance_min_history=8)],
+                         ids=["default", "tuned"])
+def test_estimate_variance(case, settings):
+    hx, rng, depth, normal, *_ = case
+    h, w = hx.H, hx.W
+    color = rng.random((h, w, 3)).astype(F) * 3
+    m1 = rng.random((h, w)).astype(F)
+    mom = np.stack([m1, m1 * m1 + rng.random((h, w)).astype(F), rng.integers(0, 8, (h, w)).astype(F)], -1)
+    oc, ov = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=4 * w * h)
+    hx.passes.estimate_variance(hx.planes(color), hx.planes(mom), hx.buf(depth), hx.half_planes(normal), oc, ov,
+                                settings)
+    want_c, want_v = ref.estimate_variance(color, mom, depth, normal, settings)
+    close(hx.read(oc, 3), want_c)
+    close(hx.read(ov, 1), want_v)
+
+
+@pytest.mark.parametrize("step", [1, 2, 4, 16])
+def test_atrous(case, step):
+    hx, rng, depth, normal, *_ = case
+    h, w = hx.H, hx.W
+    s = DenoiserSettings()
+    color = heavy_tailed(rng, (h, w, 3), 0.3)
+    var = (rng.random((h, w)) * 2).astype(F)
+    oc, ov = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=4 * w * h)
+    hx.passes.atrous(hx.planes(color), hx.buf(var), hx.buf(depth), hx.half_planes(normal), oc, ov, step, s)
+    want_c, want_v = ref.atrous(color, var, depth, normal, step, s)
+    close(hx.read(oc, 3), want_c)
+    close(hx.read(ov, 1), want_v)
+
+
+def test_atrous_structured_edge_and_sky(cl_device):
+    """Two planes meeting at a depth edge plus a sky band: nothing leaks across, sky passes through."""
+    w, h = 48, 20
+    hx = Harness(cl_device, w, h)
+    depth = np.full((h, w), 3.0, F)
+    depth[:, w // 2:] = 9.0
+    depth[:3] = np.inf
+    normal = np.zeros((h, w, 3), F)
+    normal[3:, :, 2] = 1
+    color = np.zeros((h, w, 3), F)
+    color[:, : w // 2] = 1.0
+    color[:, w // 2:] = 5.0
+    color[:3] = (0.2, 0.3, 0.9)
+    var = np.full((h, w), 4.0, F)
+    s = DenoiserSettings()
+    oc, ov = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=4 * w * h)
+    hx.passes.atrous(hx.planes(color), hx.buf(var), hx.buf(depth), hx.half_planes(ref.to_half(normal)), oc, ov, 2, s)
+    got = hx.read(oc, 3)
+    close(got, ref.atrous(color, var, depth, ref.to_half(normal), 2, s)[0])
+    np.testing.assert_allclose(got[3:, : w // 2], 1.0, rtol=1e-5)
+    np.testing.assert_allclose(got[3:, w // 2:], 5.0, rtol=1e-5)
+    np.testing.assert_array_equal(got[:3], color[:3])
+
+
+def test_reference_pow_int_and_exp2_cut():
+    b = np.array([0.0, 0.5, 0.999, 1.0], F)
+    np.testing.assert_allclose(ref.pow_int(b, 128), b.astype(np.float64) ** 128, rtol=1e-5)
+    np.testing.assert_array_equal(ref.pow_int(b, 0), 1.0)
+    np.testing.assert_array_equal(ref.exp2_cut(np.array([-60.0, -1.0], F)), [0.0, 0.5])

@@ -1,0 +1,176 @@
+"""Scenario tests of the whole pipeline, each on both implementations (OpenCL `Denoiser` and numpy
+`ReferenceDenoiser`), and the two compared frame by frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from denoiser import Denoiser, DenoiserSettings, Frame, GBuffer, ReferenceDenoiser, denoise_sequence, synthetic
+
+F = np.float32
+
+
+@pytest.fixture(params=["opencl", "numpy"])
+def make(request):
+    if request.param == "opencl":
+        dev = request.getfixturevalue("cl_device")
+        return lambda w, h, s=None: Denoiser(w, h, s, device=dev)
+    return lambda w, h, s=None: ReferenceDenoiser(w, h, s)
+
+
+def mse(a, b, mask):
+    return float(np.mean((a - b)[mask] ** 2))
+
+
+def flat_frame(w, h, value, index=0):
+    n = np.zeros((h, w, 3), F)
+    n[..., 2] = 1
+    return Frame(np.full((h, w, 3), value, F), GBuffer(normal=n, depth=np.full((h, w), 4.0, F),
+                                                       albedo=np.full((h, w, 3), 0.5, F)), index=index)
+
+
+def test_constant_image_stays_constant(make):
+    den = make(40, 24)
+    for t in range(5):
+        out = den.denoise(flat_frame(40, 24, 0.7, t))
+        np.testing.assert_allclose(out, 0.7, rtol=2e-4)
+
+
+def test_static_noisy_sequence_converges_and_beats_both_baselines(make):
+    """The issue's acceptance: after 8 frames, output MSE >= 10x below the input's and below both
+    temporal-only and spatial-only."""
+    w, h = 96, 64
+    seq = synthetic.sequence(w, h, 8, seed=3)
+    results = {}
+    for name, s in (("svgf", DenoiserSettings()), ("temporal", DenoiserSettings.temporal_only()),
+                    ("spatial", DenoiserSettings.spatial_only())):
+        den = make(w, h, s)
+        errs = []
+        for f, clean in seq:
+            out = den.denoise(f)
+            errs.append(mse(out, clean, ~f.gbuffer.miss_mask()))
+        results[name] = errs
+    f, clean = seq[-1]
+    hit = ~f.gbuffer.miss_mask()
+    noisy = mse(f.color, clean, hit)
+    assert results["svgf"][-1] * 10 <= noisy
+    assert results["svgf"][-1] < results["temporal"][-1]
+    assert results["svgf"][-1] < results["spatial"][-1]
+    assert results["svgf"][-1] < results["svgf"][0]  # it converges over time
+
+
+def test_moving_object_keeps_edges_and_resets_disoccluded_history(make):
+    w, h, speed = 96, 64, 3.0
+    seq = synthetic.sequence(w, h, 6, speed=speed, seed=5)
+    den = make(w, h)
+    for f, clean in seq:
+        out = den.denoise(f)
+    f, clean = seq[-1]
+    hist = den.history_length()
+    ids = f.gbuffer.object_id
+    # the strip the box uncovered this frame (box id 3 in the previous frame, not now)
+    prev_ids = seq[-2][0].gbuffer.object_id
+    uncovered = (prev_ids == 3) & (ids != 3)
+    # its interior (whole 3x3 uncovered: even the 3x3 fallback finds only the box there) restarts
+    interior = uncovered.copy()
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            interior &= np.roll(np.roll(uncovered, dy, 0), dx, 1)
+    assert interior.sum() > 0
+    assert np.all(hist[interior] <= 1.0)
+    # the box itself and the static background far from it keep their history
+    box_inside = (ids == 3) & np.roll(ids == 3, 4, axis=1) & np.roll(ids == 3, -4, axis=1)
+    assert np.median(hist[box_inside]) >= len(seq) - 1
+    # no ghost trail: the uncovered strip is not tinted by the box's red
+    red = out[..., 0] / np.maximum(out[..., 1], 1e-3)
+    red_clean = clean[..., 0] / np.maximum(clean[..., 1], 1e-3)
+    assert np.mean(np.abs(red - red_clean)[uncovered]) < 0.5
+    # edges stay sharp: across the box's left edge, the output steps like the clean image
+    row = int(0.5 * h)
+    xs = np.nonzero(ids[row] == 3)[0]
+    x0 = xs[0]
+    lum = out[row].sum(-1)
+    lum_clean = clean[row].sum(-1)
+    step_out = abs(lum[x0 + 1] - lum[x0 - 2])
+    step_clean = abs(lum_clean[x0 + 1] - lum_clean[x0 - 2])
+    assert step_out > 0.6 * step_clean
+
+
+def test_nan_and_inf_never_reach_output_or_history(make):
+    w, h = 48, 32
+    seq = synthetic.sequence(w, h, 4, seed=1)
+    den = make(w, h)
+    for i, (f, _) in enumerate(seq):
+        c = f.color.copy()
+        if i == 1:
+            c[3:9, 4:20] = np.nan
+            c[10, 10] = np.inf
+            c[11, 11] = -5.0
+        bad = Frame(c, f.gbuffer, index=f.index)
+        if i == 1:
+            assert bad.stats["color"] == 6 * 16 * 3 + 3 + 3
+        out = den.denoise(bad)
+        assert np.isfinite(out).all()
+        assert np.isfinite(den.history_length()).all() and np.isfinite(den.variance()).all()
+
+
+def test_sky_pixels_pass_through(make):
+    f, _ = synthetic.scene(48, 32, 0)
+    den = make(48, 32)
+    out = den.denoise(f)
+    miss = f.gbuffer.miss_mask()
+    assert miss.any()
+    np.testing.assert_array_equal(out[miss], f.color[miss])
+
+
+def test_reset_drops_history(make):
+    seq = synthetic.sequence(32, 24, 3)
+    den = make(32, 24)
+    for f, _ in seq:
+        den.denoise(f)
+    assert den.history_length().max() >= 3
+    den.reset()
+    den.denoise(seq[0][0])
+    assert den.history_length().max() <= 1
+
+
+def test_opencl_equals_numpy_over_a_moving_sequence(cl_device):
+    w, h = 70, 45  # not a multiple of the vector width
+    seq = synthetic.sequence(w, h, 5, speed=2.5, seed=9)
+    for s in (DenoiserSettings(), DenoiserSettings(clamp_history=True, feedback_tap=1, atrous_iterations=3),
+              DenoiserSettings(feedback_tap=-1, demodulate=False, outlier_removal=False),
+              DenoiserSettings.temporal_only(), DenoiserSettings.spatial_only()):
+        a, b = Denoiser(w, h, s, device=cl_device), ReferenceDenoiser(w, h, s)
+        for f, _ in seq:
+            x, y = a.denoise(f), b.denoise(f)
+            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5 * float(np.abs(y).max()))
+            np.testing.assert_allclose(a.history_length(), b.history_length(), rtol=1e-5)
+            # variance = m2 - m1^2 cancels where the two are close: ulp-level differences in the moments
+            # grow there, so the end-to-end AOV gets an absolute tolerance on the variance's scale
+            np.testing.assert_allclose(a.variance(), b.variance(), rtol=1e-3, atol=1e-3 * float(b.variance().max()))
+
+
+def test_bad_input_raises_naming_the_field(make):
+    den = make(32, 24)
+    good, _ = synthetic.scene(32, 24, 0)
+    other, _ = synthetic.scene(16, 24, 0)
+    with pytest.raises(ValueError, match="depth: expected resolution 32x24"):
+        den.denoise(other)
+    with pytest.raises(ValueError, match="frame"):
+        den.denoise(good.color)
+    with pytest.raises(ValueError, match="color: expected dtype float32"):
+        Frame(good.color.astype(np.float64), good.gbuffer)
+    with pytest.raises(ValueError, match=r"normal: expected shape \(24, 32, 3\)"):
+        GBuffer(normal=np.zeros((24, 32), F), depth=good.gbuffer.depth)
+
+
+def test_memory_and_sequence_helpers(cl_device):
+    den = Denoiser(64, 48, device=cl_device)
+    assert den.memory_bytes() / (64 * 48) <= 110  # the budget the pipeline's docstring states
+    seq = synthetic.sequence(20, 10, 2)
+    outs = list(denoise_sequence([f for f, _ in seq], device=cl_device))
+    assert len(outs) == 2 and outs[0].shape == (10, 20, 3)
+    bad = [seq[0][0], synthetic.scene(22, 10, 1)[0]]
+    with pytest.raises(ValueError, match="frame 1: resolution 22x10"):
+        list(denoise_sequence(bad, device=cl_device))
