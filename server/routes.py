@@ -11,6 +11,7 @@ import asyncio
 import hashlib
 import hmac
 import json
+import logging
 import time
 
 import numpy as np
@@ -25,6 +26,8 @@ from server.engine import is_device_error
 from server.errors import ApiError
 from server.schemas import DeviceOut, ErrorOut, HealthOut, ReadyOut, SessionCreate, SessionOut
 from server.sessions import Session
+
+log = logging.getLogger("svgf.server")
 
 EXR_TYPES = ("image/x-exr", "image/aces", "application/octet-stream")
 AOVS = ("variance", "history")
@@ -298,7 +301,13 @@ async def post_frame(
     aov: str | None = Query(None, description="Extra outputs, comma-separated: variance, history."),
     compression: str | None = Query(None, description=COMPRESSION_DOC),
 ) -> Response:
-    """Denoise the next frame of a session: EXR in, denoised EXR out."""
+    """Denoise the next frame of a session: EXR in, denoised EXR out.
+
+    Headers: ``X-Frame-Index``; ``X-Elapsed-Ms`` (server time after the body arrived: decode, wait for
+    the session's previous frame, denoise, encode); ``X-Denoise-Ms`` (the denoiser alone);
+    ``X-History-Mean`` (mean history length in frames: 1 after a reset or cut). After a 503 the
+    session's history is reset (as by /reset) and the frame may be resent.
+    """
     st = request.app.state
     cfg = st.config
     s = st.store.get(session_id, who)
@@ -329,6 +338,8 @@ async def post_frame(
             s.device_errors += is_device_error(exc)
             _reset(s)
             err = _denoise_error(exc, f"denoising frame {idx}", st)
+            log.warning("session %s…: frame %d failed (%s: %s); history reset", s.id[:6], idx,
+                        type(exc).__name__, exc)
             err.detail += "; this session's history was reset (as by /reset): resend the frame"
             raise err from exc
         t_den = time.perf_counter() - t1

@@ -2,18 +2,23 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from denoiser.settings import DenoiserSettings
 
+_TYPES = {"bool": bool, "int": int, "float": float}
+
 
 def _settings_model() -> type[BaseModel]:
     """Every DenoiserSettings field, optional, with its [lo; hi] range and doc in the schema."""
     defs: dict[str, Any] = {}
+    types = {f.name: f.type for f in fields(DenoiserSettings)}
     for name, default, rng, doc in DenoiserSettings.describe_fields():
-        typ = type(default)
+        ann = types[name]  # a string under `from __future__ import annotations`
+        typ = ann if isinstance(ann, type) else _TYPES.get(ann, type(default))
         kw: dict[str, Any] = {"description": f"{doc} Default {default!r}."}
         if rng is not None:
             kw["ge"], kw["le"] = rng

@@ -15,6 +15,8 @@ def run(config: ServerConfig, access_log: bool = True) -> None:
     from server.app import create_app
     from server.engine import Engine
 
+    if config.log_level.lower() in ("info", "debug", "trace"):
+        logging.getLogger("svgf.server").setLevel(logging.INFO)  # start-up line, evictions, device errors
     engine = Engine.open(config.device)  # ValueError/RuntimeError naming the spec and the devices
     if config.host not in ("127.0.0.1", "localhost", "::1"):
         log.warning("binding %s: the service is reachable from other machines (auth %s, no TLS)",
