@@ -87,7 +87,8 @@ def test_outlier_removal_clamps_a_firefly_without_zeroing(cl_device):
     out = hx.buf(nbytes=12 * 200)
     hx.passes.outlier_removal(hx.planes(illum), hx.buf(depth), out, DenoiserSettings())
     got = hx.read(out, 3)
-    assert 0 < got[5, 7, 0] <= 0.5 + 1e-5  # neighbourhood sigma is 0: clamped to the mean, not zeroed
+    # neighbourhood sigma is 0 (up to float cancellation): clamped to about the mean, not zeroed
+    assert 0.5 <= got[5, 7, 0] <= 0.51
     np.testing.assert_array_equal(np.delete(got.reshape(-1, 3), 5 * 20 + 7, 0), 0.5)
 
 
