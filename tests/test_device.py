@@ -1,0 +1,54 @@
+"""Device selection rules (pure, no OpenCL needed) and the program cache."""
+
+from __future__ import annotations
+
+import pytest
+
+from denoiser.device import INSTALL_HINT, DeviceInfo, choose
+
+
+def row(p, d, kind, pver="OpenCL 3.0 PoCL 3.0", cu=2, plat="Portable Computing Language", name="cpu"):
+    return DeviceInfo(p, d, plat, pver, name, "OpenCL 3.0", kind, cu, 1 << 30)
+
+
+ROWS = [row(0, 0, "CPU", "OpenCL 3.0 PoCL 3.0-rc2"), row(1, 0, "CPU", "OpenCL 3.0 PoCL 3.1+debian", name="skylake"),
+        row(2, 0, "GPU", "OpenCL 3.0 CUDA", plat="NVIDIA CUDA", name="H100")]
+
+
+def test_gpu_first_then_newest_pocl():
+    assert choose(ROWS, None).name == "H100"
+    assert choose(ROWS[:2], None).spec == "1:0"  # PoCL 3.1 beats 3.0
+    assert choose([row(0, 0, "CPU", cu=2), row(1, 0, "CPU", cu=8)], None).spec == "1:0"
+
+
+def test_spec_by_index_and_substring():
+    assert choose(ROWS, "0:0").spec == "0:0"
+    assert choose(ROWS, "nvidia").spec == "2:0"
+    assert choose(ROWS, "SKYLAKE").spec == "1:0"
+    with pytest.raises(ValueError, match="matches no device; have: 0:0"):
+        choose(ROWS, "5:0")
+    with pytest.raises(ValueError, match="'amd'"):
+        choose(ROWS, "amd")
+
+
+def test_no_platform_says_what_to_install():
+    with pytest.raises(RuntimeError, match="pocl-binary-distribution"):
+        choose([], None)
+    assert "pip install" in INSTALL_HINT
+
+
+def test_programs_are_built_once_per_device(cl_device):
+    from denoiser.passes import build_defines
+
+    a = cl_device.program("atrous.cl", build_defines())
+    b = cl_device.program("atrous.cl", build_defines())
+    assert a is b
+    assert cl_device.program("atrous.cl", {**build_defines(), "EXTRA": 1}) is not a
+    assert "vector width" in cl_device.describe()
+
+
+def test_missing_kernel_source_lists_what_exists():
+    import kernels
+
+    with pytest.raises(FileNotFoundError, match="atrous.cl"):
+        kernels.source("nope.cl")
