@@ -16,19 +16,6 @@ from svgf.cli import cli
 W, H, N = 32, 24, 4
 
 
-def _opencl_ok() -> bool:
-    try:
-        from denoiser.device import list_devices
-
-        return bool(list_devices())
-    except Exception:
-        return False
-
-
-needs_opencl = pytest.mark.skipif(not _opencl_ok(),
-                                  reason="no OpenCL platform (install pocl-binary-distribution)")
-
-
 def run(*args):
     r = CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
     return r.exit_code, r.output
@@ -46,8 +33,7 @@ def seq(tmp_path_factory):
     return d
 
 
-@needs_opencl
-def test_denoise_then_compare_opencl(seq, tmp_path, caplog):
+def test_denoise_then_compare_opencl(seq, tmp_path, caplog, cl_device):
     out = tmp_path / "out"
     caplog.set_level("INFO", logger="svgf.io")
     code, text = run("denoise", seq / "in" / "frame_####.exr", "-o", out, "--aov", "variance,history",

@@ -295,3 +295,15 @@ def test_wrong_dtype_channel_named(tmp_path):
     # ... but a mapping that asks for it must exist
     with pytest.raises(FrameFormatError, match="no channel 'motion.Y'"):
         read_frame(tmp_path / "f.exr", mapping={"motion": "motion.X,motion.Y"})
+
+
+def test_blender_several_view_layers(tmp_path):
+    full, ex = blender_channels(layer="Main")
+    partial = {k.replace("Main.", "Fg."): v for k, v in full.items() if ".Combined." in k}
+    _write(tmp_path / "b.exr", {**full, **partial})
+    fr = read_frame(tmp_path / "b.exr")  # the layer that has every required pass wins
+    np.testing.assert_array_equal(fr.gbuffer.normal, ex["normal"])
+    with pytest.raises(FrameFormatError, match="missing normal"):
+        read_frame(tmp_path / "b.exr", mapping="layer=Fg")
+    with pytest.raises(FrameFormatError, match="layer 'Nope' not found"):
+        read_frame(tmp_path / "b.exr", mapping="layer=Nope")
