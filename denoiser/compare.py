@@ -70,17 +70,18 @@ def compare_sequences(test: str, ref: str, frames: str | None = None, skip: int 
         elif t.shape != shape:
             raise SequenceError(f"{paths['color']}: resolution {t.shape[1]}x{t.shape[0]} differs from the "
                                 f"sequence's {shape[1]}x{shape[0]}")
-        m = metrics.frame_metrics(t, r, prev=prev, exposure=exposure)
+        on_sheet = bool(sheet) and i in chosen
+        m = metrics.frame_metrics(t, r, prev=prev, exposure=exposure, heatmap=on_sheet)
+        fmap = m.pop("flip_map", None)
         row = {"frame": i, "test": str(paths["color"]), "ref": str(paths["ref"]), "warmup": k < skip, **m}
         per_frame.append(row)
         if on_frame is not None:
             on_frame(row)
-        if sheet and i in chosen:
+        if on_sheet:
             tiles = []
             if noisy:
                 tiles.append(tile(read_color(paths["noisy"], mapping=mapping), exposure=exposure))
-            tiles += [tile(t, exposure=exposure), tile(r, exposure=exposure),
-                      tile(metrics.flip(t, r, heatmap=True)[1], ldr=True)]
+            tiles += [tile(t, exposure=exposure), tile(r, exposure=exposure), tile(fmap, ldr=True)]
             rows.append((f"frame {i}: PSNR {m['psnr']:.2f} dB, FLIP {m['flip']:.4f}", tiles))
         prev = (t, r)
     used = [row for row in per_frame if not row["warmup"]]

@@ -45,7 +45,7 @@ def psnr(test: np.ndarray, ref: np.ndarray, peak: float = 1.0) -> float:
 def _gauss_blur(x: np.ndarray, sigma: float, radius: int) -> np.ndarray:
     """Separable Gaussian blur of (H, W[, C]) with symmetric borders."""
     k = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
-    k /= k.sum()
+    k = (k / k.sum()).astype(x.dtype)
     pad = [(radius, radius), (radius, radius)] + [(0, 0)] * (x.ndim - 2)
     p = np.pad(x, pad, mode="symmetric")
     h, w = x.shape[:2]
@@ -55,14 +55,14 @@ def _gauss_blur(x: np.ndarray, sigma: float, radius: int) -> np.ndarray:
 
 def ssim(test: np.ndarray, ref: np.ndarray, data_range: float = 1.0) -> float:
     """Mean SSIM (Wang et al. 2004, Gaussian window) over pixels and channels of images in [0, data_range]."""
-    t, r = _pair(test, ref)
+    t, r = (a.astype(np.float32) for a in _pair(test, ref))
     c1, c2 = (SSIM_K1 * data_range) ** 2, (SSIM_K2 * data_range) ** 2
     mt, mr = _gauss_blur(t, SSIM_SIGMA, SSIM_RADIUS), _gauss_blur(r, SSIM_SIGMA, SSIM_RADIUS)
     vt = _gauss_blur(t * t, SSIM_SIGMA, SSIM_RADIUS) - mt * mt
     vr = _gauss_blur(r * r, SSIM_SIGMA, SSIM_RADIUS) - mr * mr
     cov = _gauss_blur(t * r, SSIM_SIGMA, SSIM_RADIUS) - mt * mr
     s = ((2 * mt * mr + c1) * (2 * cov + c2)) / ((mt * mt + mr * mr + c1) * (vt + vr + c2))
-    return float(np.mean(s))
+    return float(np.mean(s, dtype=np.float64))
 
 
 def relmse(test: np.ndarray, ref: np.ndarray, eps: float = RELMSE_EPS) -> float:
@@ -102,16 +102,23 @@ def temporal_error(out_t: np.ndarray, out_prev: np.ndarray, ref_t: np.ndarray, r
 
 def frame_metrics(test_hdr: np.ndarray, ref_hdr: np.ndarray,
                   prev: tuple[np.ndarray, np.ndarray] | None = None,
-                  exposure: float = 1.0) -> dict[str, float | None]:
-    """Every metric of one frame of linear HDR images; `prev` = (test, ref) HDR of the previous frame."""
+                  exposure: float = 1.0, heatmap: bool = False) -> dict:
+    """Every metric of one frame of linear HDR images; `prev` = (test, ref) HDR of the previous frame.
+
+    With `heatmap`, the FLIP heatmap (H,W,3) is returned too, under ``"flip_map"``.
+    """
     tt, tr = tonemap(test_hdr, exposure), tonemap(ref_hdr, exposure)
     temporal = None
     if prev is not None:
         temporal = temporal_error(tt, tonemap(prev[0], exposure), tr, tonemap(prev[1], exposure))
-    return {
+    fl, fmap = flip(test_hdr, ref_hdr, heatmap=heatmap)
+    out = {
         "psnr": psnr(tt, tr),
         "ssim": ssim(tt, tr),
-        "flip": flip(test_hdr, ref_hdr)[0],
+        "flip": fl,
         "relmse": relmse(test_hdr, ref_hdr),
         "temporal": temporal,
     }
+    if heatmap:
+        out["flip_map"] = fmap
+    return out

@@ -24,12 +24,12 @@ def test_psnr_identical_is_inf_and_known_mse():
 
 
 def test_ssim_known_values():
-    assert metrics.ssim(IMG, IMG) == pytest.approx(1.0, abs=1e-12)
+    assert metrics.ssim(IMG, IMG) == pytest.approx(1.0, abs=1e-6)
     # constant images: variances and covariance vanish, SSIM = (2ab + C1) / (a^2 + b^2 + C1)
     a, b, c1 = 0.3, 0.6, 0.01**2
     want = (2 * a * b + c1) / (a * a + b * b + c1)
     got = metrics.ssim(np.full((16, 16, 3), a), np.full((16, 16, 3), b))
-    assert got == pytest.approx(want, rel=1e-9)
+    assert got == pytest.approx(want, rel=1e-6)
     assert metrics.ssim(IMG, 1 - IMG) < 0  # anti-correlated noise
     assert metrics.ssim(IMG, IMG + 0.05 * RNG.normal(size=IMG.shape)) < 0.99
 
