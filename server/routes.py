@@ -1,8 +1,8 @@
 """The endpoints: ``/healthz``, ``/readyz``, ``/metrics`` and the ``/v1`` API.
 
 Frame bodies are read chunk by chunk and refused (413) as soon as they pass ``max_body_bytes``;
-decoding, denoising and encoding run in the worker pool; a session's frames hold its lock from
-the order check to the end of the worker's run.
+decoding, denoising and encoding run in the worker pool; a session's requests run one at a time
+in arrival order (`_in_order`), decoding overlapping the previous frame.
 """
 
 from __future__ import annotations
@@ -68,31 +68,47 @@ async def _run(request: Request, fn, *args):
     return await asyncio.get_running_loop().run_in_executor(request.app.state.pool, fn, *args)
 
 
-async def _locked(request: Request, s: Session, fn):
-    """Run `fn` in the pool holding `s.lock` until the worker is done (even if the client leaves)."""
-    loop = asyncio.get_running_loop()
-    s.busy += 1
-    try:
-        await s.lock.acquire()
-    except BaseException:
-        s.busy -= 1
-        raise
-    try:
-        fut = loop.run_in_executor(request.app.state.pool, fn)
-    except BaseException:
-        s.busy -= 1
-        s.lock.release()
-        raise
+async def _in_order(request: Request, s: Session, work, prepare=None):
+    """Run ``work(prepare())`` in the pool after every earlier request of `s` has finished.
 
-    def done(f):
+    Requests of one session form a chain in arrival order: each waits for its predecessor's
+    completion, so frames never run concurrently and are processed in the order they arrived, while
+    `prepare` (reading and decoding the body) overlaps the predecessor's denoising. A request that
+    fails or is abandoned (client gone) still passes its turn on, and only once its worker is done.
+    """
+    loop = asyncio.get_running_loop()
+    prev, mine = s.tail, loop.create_future()
+    s.tail = mine
+    s.busy += 1
+    started = False
+
+    def finish(_=None):
         s.busy -= 1
         s.touch()
-        s.lock.release()
-        if not f.cancelled():
-            f.exception()  # retrieved: no "never retrieved" warning when the client went away
+        mine.set_result(None)
+        if s.tail is mine:
+            s.tail = None
 
-    fut.add_done_callback(done)
-    return await asyncio.shield(fut)
+    try:
+        arg = await prepare() if prepare is not None else None
+        if prev is not None and not prev.done():
+            await asyncio.wait([prev])  # (unlike `await prev`, a cancellation here leaves prev alone)
+        fut = loop.run_in_executor(request.app.state.pool, work, arg)
+        started = True
+
+        def done(f):
+            if not f.cancelled():
+                f.exception()  # retrieved: no "never retrieved" warning when the client went away
+            finish()
+
+        fut.add_done_callback(done)
+        return await asyncio.shield(fut)
+    finally:
+        if not started:
+            if prev is None or prev.done():
+                finish()
+            else:
+                prev.add_done_callback(finish)
 
 
 async def read_body(request: Request, limit: int) -> bytes:
@@ -266,11 +282,11 @@ async def reset_session(session_id: str, request: Request, who: str = Depends(ow
     st = request.app.state
     s = st.store.get(session_id, who)
 
-    def work():
+    def work(_):
         _check_open(s)
         _reset(s)
 
-    await _locked(request, s, work)
+    await _in_order(request, s, work)
     return _session_out(s, st.config.session_ttl_s)
 
 
@@ -313,13 +329,17 @@ async def post_frame(
     s = st.store.get(session_id, who)
     aovs = _parse_aov(aov)
     comp = _compression(compression, cfg)
-    data = await read_body(request, cfg.max_body_bytes)
-    t0 = time.perf_counter()
-    label = frame_index if frame_index is not None else (0 if s.last_index is None else s.last_index + 1)
-    frame = await _run(request, lambda: decode_frame(data, label, max_size=(cfg.max_width, cfg.max_height),
-                                                     expect=(s.width, s.height)))
+    t0 = 0.0
 
-    def work():
+    async def prepare():  # overlaps the session's previous frame
+        nonlocal t0
+        data = await read_body(request, cfg.max_body_bytes)
+        t0 = time.perf_counter()
+        label = frame_index if frame_index is not None else 0
+        return await _run(request, lambda: decode_frame(data, label, max_size=(cfg.max_width, cfg.max_height),
+                                                        expect=(s.width, s.height)))
+
+    def work(frame):
         _check_open(s)
         if reset:
             _reset(s)
@@ -346,9 +366,11 @@ async def post_frame(
         st.device_error_streak = 0
         s.last_index = idx
         s.frames += 1
-        return encode_image(out, extra, half=not as_float, compression=comp), idx, t_den, hist_mean
+        return out, extra, idx, t_den, hist_mean
 
-    body, idx, t_den, hist_mean = await _locked(request, s, work)
+    out, extra, idx, t_den, hist_mean = await _in_order(request, s, work, prepare)
+    # encoding runs after the session's turn is passed on: it overlaps the next frame's denoising
+    body = await _run(request, lambda: encode_image(out, extra, half=not as_float, compression=comp))
     resp = _frame_response(body, idx, t0, t_den, hist_mean)
     st.metrics.frame("session", time.perf_counter() - t0)
     return resp

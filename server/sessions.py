@@ -1,7 +1,8 @@
 """Temporal sessions: one `Denoiser` (its history on the device) per stream, with limits.
 
 The store is touched from the event loop only; a session's frames run in the worker pool one at
-a time (`Session.lock` is held until the worker has finished, even if the client went away).
+a time, in arrival order (``routes._in_order`` chains them on `Session.tail`; a turn is passed on only
+when the worker has finished, even if the client went away).
 Ids are ``secrets.token_urlsafe(24)`` (192 bits) and bound to a digest of the token that made them:
 another token gets 404, exactly as for an id that does not exist.
 """
@@ -35,7 +36,7 @@ class Session:
     device_errors: int = 0
     busy: int = 0
     closed: bool = False
-    lock: asyncio.Lock = field(default_factory=asyncio.Lock, repr=False)
+    tail: asyncio.Future | None = field(default=None, repr=False)  # completion of the last queued request
 
     def touch(self) -> None:
         self.last_used = time.monotonic()

@@ -558,3 +558,41 @@ def test_config_from_env_and_overrides():
         "SVGF_MAX_WIDTH",
         "SVGF_SESSION_TTL",
     }
+
+
+def test_requests_of_a_session_run_in_arrival_order(monkeypatch):
+    """Frame 1 arrives while frame 0 is still decoding: it waits its turn instead of jumping ahead
+    (which would make frame 0 a 409). A failing request passes its turn on."""
+    import threading
+
+    import server.routes as routes
+
+    real = routes.decode_frame
+
+    def slow(data, index, **kw):
+        if index == 0:
+            time.sleep(0.3)
+        return real(data, index, **kw)
+
+    monkeypatch.setattr(routes, "decode_frame", slow)
+    with _client() as c:
+        sid = _session(c)
+        res = {}
+
+        def post(i, body):
+            res[i] = c.post(f"/v1/sessions/{sid}/frames?frame_index={i}", content=body, headers=EXR)
+
+        t0 = threading.Thread(target=post, args=(0, frame_bytes(W, H, 0, 0)))
+        t0.start()
+        time.sleep(0.1)
+        post(1, frame_bytes(W, H, 0, 1))
+        t0.join()
+        assert res[0].status_code == 200 and res[1].status_code == 200, (res[0].text, res[1].text)
+        assert res[1].headers["x-history-mean"] == "2.000"
+        t2 = threading.Thread(target=post, args=(0, b"not an exr"))  # slow, then 400
+        t2.start()
+        time.sleep(0.1)
+        post(2, frame_bytes(W, H, 0, 2))
+        t2.join()
+        assert res[0].status_code == 400 and res[2].status_code == 200
+        assert c.get(f"/v1/sessions/{sid}").json()["last_index"] == 2
