@@ -57,10 +57,14 @@ def ssim(test: np.ndarray, ref: np.ndarray, data_range: float = 1.0) -> float:
     """Mean SSIM (Wang et al. 2004, Gaussian window) over pixels and channels of images in [0, data_range]."""
     t, r = (a.astype(np.float32) for a in _pair(test, ref))
     c1, c2 = (SSIM_K1 * data_range) ** 2, (SSIM_K2 * data_range) ** 2
-    mt, mr = _gauss_blur(t, SSIM_SIGMA, SSIM_RADIUS), _gauss_blur(r, SSIM_SIGMA, SSIM_RADIUS)
-    vt = _gauss_blur(t * t, SSIM_SIGMA, SSIM_RADIUS) - mt * mt
-    vr = _gauss_blur(r * r, SSIM_SIGMA, SSIM_RADIUS) - mr * mr
-    cov = _gauss_blur(t * r, SSIM_SIGMA, SSIM_RADIUS) - mt * mr
+    # moments of the mean-free images: float32 then loses nothing to E[x^2] - E[x]^2 cancellation
+    ct, cr = np.float32(t.mean()), np.float32(r.mean())
+    t, r = t - ct, r - cr
+    dt, dr = _gauss_blur(t, SSIM_SIGMA, SSIM_RADIUS), _gauss_blur(r, SSIM_SIGMA, SSIM_RADIUS)
+    vt = _gauss_blur(t * t, SSIM_SIGMA, SSIM_RADIUS) - dt * dt
+    vr = _gauss_blur(r * r, SSIM_SIGMA, SSIM_RADIUS) - dr * dr
+    cov = _gauss_blur(t * r, SSIM_SIGMA, SSIM_RADIUS) - dt * dr
+    mt, mr = dt + ct, dr + cr
     s = ((2 * mt * mr + c1) * (2 * cov + c2)) / ((mt * mt + mr * mr + c1) * (vt + vr + c2))
     return float(np.mean(s, dtype=np.float64))
 
