@@ -268,6 +268,61 @@ def compare(test, ref, frames, skip, noisy, sheet, sheet_frames, json_path, fail
         raise InputError(f"mean PSNR {mean_psnr:.2f} dB is below --fail-psnr {fail_psnr:g}")
 
 
+@cli.command()
+@click.argument("scene", required=False)
+@click.option("--list", "list_scenes", is_flag=True, help="List the built-in scenes and exit.")
+@click.option("--frames", default="1-24", show_default=True, help="Frames: 1-24, 5, 1-10,20.")
+@click.option("--spp", type=int, default=1, show_default=True, help="Samples per pixel of the noisy frames.")
+@click.option("--size", default="640x360", show_default=True, help="WxH.")
+@click.option("-o", "--output", default="out/frame_####.exr", show_default=True,
+              help="Output pattern (#### or %04d = frame number); canonical EXR layout.")
+@click.option("--reference-spp", type=int, default=None, help="Also render references with this many spp.")
+@click.option("--reference-out", default=None, help="Reference output pattern (ref/frame_####.exr).")
+@click.option("--depth", "max_depth", type=int, default=4, show_default=True,
+              help="Bounces after the first hit.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same seed, same image).")
+@click.option("--half", is_flag=True, help="Write colour and G-buffer as half floats.")
+@click.option("--device", default=None, help="Device spec (P:D or name substring); default SVGF_DEVICE/auto.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar or summary.")
+def render(scene, list_scenes, frames, spp, size, output, reference_spp, reference_out, max_depth, seed, half,
+           device, quiet) -> None:
+    """Path-trace built-in SCENE (OpenCL, noisy + G-buffer + motion) to canonical EXRs."""
+    from tracer import scenes
+    from tracer.sequence import parse_frames, parse_size, render_sequence
+
+    if list_scenes:
+        for name, desc in scenes.describe().items():
+            click.echo(f"{name:16s} {desc}")
+        return
+    if not scene:
+        raise click.UsageError("SCENE is required (svgf render --list shows them)")
+    if scene not in scenes.names():
+        raise click.BadParameter(f"unknown scene {scene!r}; have: {', '.join(scenes.names())}",
+                                 param_hint="SCENE")
+    try:
+        frame_list = parse_frames(frames)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--frames") from exc
+    try:
+        w, h = parse_size(size)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc), param_hint="--size") from exc
+    if spp < 1 or (reference_spp is not None and reference_spp < 1):
+        raise click.BadParameter("expected >= 1", param_hint="--spp/--reference-spp")
+    if (reference_spp is None) != (reference_out is None):
+        raise click.UsageError("--reference-spp and --reference-out go together")
+    try:
+        written = render_sequence(scene, frame_list, output, spp=spp, size=(w, h),
+                                  reference_spp=reference_spp, reference_out=reference_out, device=device,
+                                  seed=seed, max_depth=max_depth,
+                                  half=half, progress=None if not quiet else False,
+                                  echo=None if quiet else click.echo)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from exc
+    if not quiet:
+        click.echo(f"wrote {len(written)} files ({written[0]} ... {written[-1]})")
+
+
 def main() -> None:
     try:
         cli.main(standalone_mode=True)

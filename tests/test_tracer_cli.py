@@ -1,0 +1,42 @@
+"""`svgf render`: scene list, EXR sequence + references in the canonical layout, argument errors."""
+
+from __future__ import annotations
+
+import numpy as np
+from click.testing import CliRunner
+
+from svgf.cli import cli
+
+
+def test_render_list():
+    r = CliRunner().invoke(cli, ["render", "--list"])
+    assert r.exit_code == 0
+    assert "cornell-moving" in r.output and "room" in r.output
+
+
+def test_render_writes_canonical_sequence_and_references(tmp_path, cl_device):
+    from denoiser.io.canonical import read_canonical
+
+    out, ref = tmp_path / "out" / "frame_####.exr", tmp_path / "ref" / "frame_%04d.exr"
+    args = ["render", "cornell-moving", "--frames", "2-3", "--size", "24x16", "-o", str(out),
+            "--reference-spp", "8", "--reference-out", str(ref), "--quiet"]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    for f in (2, 3):
+        a = read_canonical(tmp_path / "out" / f"frame_{f:04d}.exr")
+        b = read_canonical(tmp_path / "ref" / f"frame_{f:04d}.exr")
+        assert a.color.shape == (16, 24, 3)
+        assert a.gbuffer.motion is not None and a.gbuffer.object_id is not None
+        np.testing.assert_array_equal(a.gbuffer.depth, b.gbuffer.depth)  # same G-buffer
+        assert not np.array_equal(a.color, b.color)
+
+
+def test_render_argument_errors(tmp_path):
+    run = CliRunner().invoke
+    assert run(cli, ["render"]).exit_code != 0
+    r = run(cli, ["render", "nope"])
+    assert r.exit_code != 0 and "have:" in r.output
+    r = run(cli, ["render", "cornell", "--size", "big"])
+    assert r.exit_code != 0 and "WxH" in r.output
+    r = run(cli, ["render", "cornell", "--reference-spp", "4"])
+    assert r.exit_code != 0 and "together" in r.output

@@ -1,0 +1,284 @@
+"""`PathTracer`: uploads a `Scene` once, renders any frame of it as a `Frame` (DESIGN §3).
+
+    pt = PathTracer(scenes.get("room"), 640, 360)
+    frame = pt.render(5)            # 1 spp noisy colour + noise-free G-buffer + exact motion
+    ref = pt.render(5, spp=256)     # reference: the average of 256 samples of the same frame
+
+Geometry is split into instances: every static object is baked into one world-space BVH, every
+animated object gets its own object-space BVH, so a frame only updates instance matrices and the
+(world-space) emitter list. The G-buffer comes from one ray through each pixel centre; colour
+samples are jittered inside the pixel.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from denoiser.frame import Frame, GBuffer
+from tracer import bvh as bvh_mod
+from tracer.camera import Camera
+from tracer.scene import KINDS, Scene
+
+PROGRAM = "trace.cl"
+INST_STRIDE = 8  # float4 rows per instance, as in kernels/trace_common.h
+CHUNK_SPP = 16  # samples per kernel launch (keeps a launch short on GPUs with watchdogs)
+
+
+@dataclass
+class _Group:
+    objects: list[int]  # 0-based object indices
+    static: bool
+    root: int = 0  # root node in the concatenated node array
+    lo: np.ndarray | None = None  # object-space bounds of the root
+    hi: np.ndarray | None = None
+
+
+class PathTracer:
+    """Renders frames of `scene` at `width` x `height`.
+
+    max_depth: bounces after the primary hit (default 4). rr_depth: first bounce at which Russian
+    roulette may end a path. seed: the same seed gives the same image (per frame, pixel, sample).
+    """
+
+    def __init__(self, scene: Scene, width: int, height: int, *, max_depth: int = 4, rr_depth: int = 3,
+                 seed: int = 0, device=None):
+        if width < 1 or height < 1:
+            raise ValueError(f"size: expected positive width and height, got {width}x{height}")
+        if max_depth < 0:
+            raise ValueError(f"max_depth: expected >= 0, got {max_depth}")
+        from denoiser.device import Device
+
+        self.scene = scene
+        self.width, self.height = int(width), int(height)
+        self.max_depth, self.rr_depth, self.seed = int(max_depth), int(rr_depth), int(seed) & 0xFFFFFFFF
+        self.device = device if device is not None else Device.default()
+        self.build_seconds = 0.0
+        self._prepare()
+        cl = self.device.cl
+        self._prog = self.device.program(PROGRAM)
+        self._k_gbuf = cl.Kernel(self._prog, "trace_gbuffer")
+        self._k_path = cl.Kernel(self._prog, "trace_paths")
+        self._upload_static()
+
+    # ---- host-side scene preparation -------------------------------------------------------------
+    def _prepare(self) -> None:
+        t0 = time.perf_counter()
+        sc = self.scene
+        mats, mat_of = [], []
+        for o in sc.objects:
+            if o.material not in mats:
+                mats.append(o.material)
+            mat_of.append(mats.index(o.material))
+        self._materials = mats
+        static = [i for i, o in enumerate(sc.objects) if o.is_static]
+        groups = [_Group(static, True)] if static else []
+        groups += [_Group([i], False) for i, o in enumerate(sc.objects) if not o.is_static]
+        nodes, tris, norms, info = [], [], [], []
+        node_off = tri_off = 0
+        self._emissive = []  # (group index, object index, local triangle rows in group order)
+        for gi, g in enumerate(groups):
+            t_list, n_list, i_list = [], [], []
+            for oi in g.objects:
+                o = sc.objects[oi]
+                t, n = o.mesh.triangles().astype(np.float64), o.mesh.corner_normals().astype(np.float64)
+                if g.static:  # bake the constant transform into world space
+                    m = o.transform(sc.frames[0])
+                    t = t @ m[:3, :3].T + m[:3, 3]
+                    nm = np.linalg.inv(m[:3, :3]).T
+                    n = n @ nm.T
+                    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
+                t_list.append(t)
+                n_list.append(n)
+                i_list.append(np.tile([mat_of[oi], oi + 1], (len(t), 1)))
+            t, n, inf = np.concatenate(t_list), np.concatenate(n_list), np.concatenate(i_list)
+            b = bvh_mod.build(t)
+            t, n, inf = t[b.order], n[b.order], inf[b.order]
+            packed = b.packed()
+            first = b.first.astype(np.int64) + np.where(b.count > 0, tri_off, node_off)
+            packed[:, 0, 3] = first.astype(np.int32).view(np.float32)
+            nodes.append(packed)
+            g.root, g.lo, g.hi = node_off, b.lo[0].astype(np.float64), b.hi[0].astype(np.float64)
+            tri4 = np.zeros((len(t), 3, 4), np.float32)
+            tri4[:, 0, :3] = t[:, 0]
+            tri4[:, 1, :3] = t[:, 1] - t[:, 0]
+            tri4[:, 2, :3] = t[:, 2] - t[:, 0]
+            tris.append(tri4)
+            n4 = np.zeros((len(t), 3, 4), np.float32)
+            n4[:, :, :3] = n
+            norms.append(n4)
+            info.append(inf.astype(np.int32))
+            emissive = np.flatnonzero([mats[mi].is_emissive for mi in inf[:, 0]])
+            if len(emissive):
+                self._emissive.append((gi, tri_off + emissive, t[emissive]))
+            node_off += b.nodes
+            tri_off += len(t)
+        self._groups = groups
+        self._nodes = np.ascontiguousarray(np.concatenate(nodes).reshape(-1, 4))
+        self._tris = np.ascontiguousarray(np.concatenate(tris).reshape(-1, 4))
+        self._tnorm = np.ascontiguousarray(np.concatenate(norms).reshape(-1, 4))
+        self._tinfo = np.ascontiguousarray(np.concatenate(info))
+        self.n_triangles = tri_off
+        self.n_nodes = node_off
+        m4 = np.zeros((len(mats), 3, 4), np.float32)
+        for i, m in enumerate(mats):
+            m4[i, 0] = (*m.albedo, KINDS[m.kind])
+            m4[i, 1] = (*m.emission, max(m.roughness ** 2, 1e-3))
+            m4[i, 2, 0] = m.specular
+        self._mats = m4.reshape(-1, 4)
+        self.build_seconds = time.perf_counter() - t0
+
+    def _group_matrix(self, g: _Group, frame: float) -> np.ndarray:
+        return np.eye(4) if g.static else self.scene.objects[g.objects[0]].transform(frame)
+
+    def _instances(self, frame: int) -> np.ndarray:
+        out = np.zeros((len(self._groups), INST_STRIDE, 4), np.float32)
+        for i, g in enumerate(self._groups):
+            cur, prev = self._group_matrix(g, frame), self._group_matrix(g, frame - 1)
+            out[i, 0:3] = np.linalg.inv(cur)[:3]
+            out[i, 3:6] = prev[:3]
+            corners = np.array([[x, y, z] for x in (g.lo[0], g.hi[0]) for y in (g.lo[1], g.hi[1])
+                                for z in (g.lo[2], g.hi[2])])
+            w = corners @ cur[:3, :3].T + cur[:3, 3]
+            pad = 1e-5 * (1.0 + np.abs(w).max())
+            out[i, 6, :3] = w.min(axis=0) - pad
+            out[i, 7, :3] = w.max(axis=0) + pad
+            out[i, 6, 3] = np.array([g.root], np.int32).view(np.float32)[0]
+        return out.reshape(-1, 4)
+
+    def _lights(self, frame: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """World-space emitter triangles, their cumulative selection probabilities, per-triangle pdf."""
+        tlpdf = np.zeros(self.n_triangles, np.float32)
+        if not self._emissive:
+            return np.zeros((1, 4), np.float32), np.ones(1, np.float32), tlpdf
+        idx, tw = [], []
+        for gi, rows, t in self._emissive:
+            m = self._group_matrix(self._groups[gi], frame)
+            idx.append(rows)
+            tw.append(t @ m[:3, :3].T + m[:3, 3])
+        idx, tw = np.concatenate(idx), np.concatenate(tw)
+        e1, e2 = tw[:, 1] - tw[:, 0], tw[:, 2] - tw[:, 0]
+        area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+        em = np.array([self._materials[self._tinfo[i, 0]].emission for i in idx])
+        weight = area * (em @ np.array([0.2126, 0.7152, 0.0722]))
+        p = weight / weight.sum()
+        cdf = np.cumsum(p)
+        cdf[-1] = 1.0
+        tlpdf[idx] = (p / np.maximum(area, 1e-30)).astype(np.float32)
+        lights = np.zeros((len(idx), 3, 4), np.float32)
+        lights[:, 0, :3], lights[:, 1, :3], lights[:, 2, :3] = tw[:, 0], e1, e2
+        lights[:, 0, 3] = idx.astype(np.int32).view(np.float32)
+        return lights.reshape(-1, 4), cdf.astype(np.float32), tlpdf
+
+    @property
+    def n_lights(self) -> int:
+        return int(sum(len(r) for _, r, _ in self._emissive))
+
+    def camera(self, frame: int) -> Camera:
+        return Camera.from_key(self.scene.camera_at(frame), self.width, self.height)
+
+    # ---- device side -----------------------------------------------------------------------------
+    def _upload_static(self) -> None:
+        cl = self.device.cl
+        ctx = self.device.context
+        mf = cl.mem_flags
+        ro = mf.READ_ONLY | mf.COPY_HOST_PTR
+        self._b_nodes = cl.Buffer(ctx, ro, hostbuf=self._nodes)
+        self._b_tris = cl.Buffer(ctx, ro, hostbuf=self._tris)
+        self._b_tnorm = cl.Buffer(ctx, ro, hostbuf=self._tnorm)
+        self._b_tinfo = cl.Buffer(ctx, ro, hostbuf=self._tinfo)
+        self._b_mats = cl.Buffer(ctx, ro, hostbuf=self._mats)
+        n = self.width * self.height
+        rw = mf.READ_WRITE
+        self._b_out = {name: cl.Buffer(ctx, rw, size=n * c * 4) for name, c in
+                       (("depth", 1), ("normal", 3), ("albedo", 3), ("position", 3), ("emission", 3),
+                        ("object_id", 1), ("motion", 2), ("accum", 3), ("rays", 1))}
+        self.last_rays = 0  # rays traced by the latest render_color (primary + bounce + shadow)
+
+    def _frame_buffers(self, frame: int):
+        cl = self.device.cl
+        ctx = self.device.context
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        lights, cdf, tlpdf = self._lights(frame)
+        cam = np.concatenate([self.camera(frame).packed(), self.camera(frame - 1).packed()])
+        inst = self._instances(frame)
+        return (cl.Buffer(ctx, ro, hostbuf=inst), cl.Buffer(ctx, ro, hostbuf=lights),
+                cl.Buffer(ctx, ro, hostbuf=cdf), cl.Buffer(ctx, ro, hostbuf=tlpdf),
+                cl.Buffer(ctx, ro, hostbuf=cam), len(cdf) if self._emissive else 0)
+
+    def _sky(self):
+        z, h = self.scene.sky.colors()
+        return np.array([*z, 0], np.float32), np.array([*h, 0], np.float32)
+
+    def render(self, frame_index: int, spp: int = 1) -> Frame:
+        """Frame `frame_index`: the average of `spp` path samples per pixel + G-buffer + motion."""
+        if spp < 1:
+            raise ValueError(f"spp: expected >= 1, got {spp}")
+        gbuf = self.render_gbuffer_buffers(frame_index)
+        color = self.render_color(frame_index, spp, _buffers=gbuf[1])
+        return self._assemble(frame_index, color, gbuf[0])
+
+    def render_gbuffer_buffers(self, frame_index: int):
+        cl = self.device.cl
+        q = self.device.queue
+        bufs = self._frame_buffers(frame_index)
+        inst, _, _, _, cam, _ = bufs
+        sz, sh = self._sky()
+        o = self._b_out
+        scene_args = (self._b_nodes, self._b_tris, self._b_tnorm, self._b_tinfo, self._b_mats, inst,
+                      np.int32(len(self._groups)))
+        self._k_gbuf.set_args(*scene_args, cam, np.int32(self.width), np.int32(self.height), sz, sh,
+                              o["depth"], o["normal"], o["albedo"], o["position"], o["emission"],
+                              o["object_id"], o["motion"])
+        cl.enqueue_nd_range_kernel(q, self._k_gbuf, (self.width, self.height), None)
+        n = self.width * self.height
+        host = {"depth": np.empty(n, np.float32), "normal": np.empty((n, 3), np.float32),
+                "albedo": np.empty((n, 3), np.float32), "position": np.empty((n, 3), np.float32),
+                "emission": np.empty((n, 3), np.float32), "object_id": np.empty(n, np.uint32),
+                "motion": np.empty((n, 2), np.float32)}
+        for k, a in host.items():
+            cl.enqueue_copy(q, a, o[k])
+        q.finish()
+        return host, bufs
+
+    def render_color(self, frame_index: int, spp: int = 1, _buffers=None) -> np.ndarray:
+        """(H,W,3) float32 radiance: the mean of `spp` samples (samples 0..spp-1 of this frame)."""
+        cl = self.device.cl
+        q = self.device.queue
+        inst, lights, cdf, tlpdf, cam, n_lights = _buffers or self._frame_buffers(frame_index)
+        sz, sh = self._sky()
+        accum = self._b_out["accum"]
+        cl.enqueue_fill_buffer(q, accum, np.float32(0), 0, self.width * self.height * 12)
+        cl.enqueue_fill_buffer(q, self._b_out["rays"], np.uint32(0), 0, self.width * self.height * 4)
+        scene_args = (self._b_nodes, self._b_tris, self._b_tnorm, self._b_tinfo, self._b_mats, inst,
+                      np.int32(len(self._groups)))
+        for s0 in range(0, spp, CHUNK_SPP):
+            ns = min(CHUNK_SPP, spp - s0)
+            self._k_path.set_args(*scene_args, lights, cdf, tlpdf, np.int32(n_lights), cam,
+                                  np.int32(self.width), np.int32(self.height), sz, sh,
+                                  np.uint32(self.seed), np.uint32(frame_index & 0xFFFFFFFF), np.int32(s0),
+                                  np.int32(ns), np.int32(self.max_depth), np.int32(self.rr_depth), accum,
+                                  self._b_out["rays"])
+            cl.enqueue_nd_range_kernel(q, self._k_path, (self.width, self.height), None)
+        out = np.empty((self.height, self.width, 3), np.float32)
+        cl.enqueue_copy(q, out, accum)
+        rays = np.empty(self.width * self.height, np.uint32)
+        cl.enqueue_copy(q, rays, self._b_out["rays"])
+        q.finish()
+        self.last_rays = int(rays.sum(dtype=np.int64))
+        return out / np.float32(spp)
+
+    def _assemble(self, frame_index: int, color: np.ndarray, host: dict) -> Frame:
+        h, w = self.height, self.width
+        g = GBuffer(normal=host["normal"].reshape(h, w, 3), depth=host["depth"].reshape(h, w),
+                    albedo=host["albedo"].reshape(h, w, 3), position=host["position"].reshape(h, w, 3),
+                    object_id=host["object_id"].reshape(h, w), motion=host["motion"].reshape(h, w, 2),
+                    emission=host["emission"].reshape(h, w, 3))
+        return Frame(color, g, index=int(frame_index))
+
+    def describe(self) -> str:
+        return (f"{self.scene.name}: {self.n_triangles} triangles, {self.n_nodes} BVH nodes, "
+                f"{len(self._groups)} instances, {self.n_lights} emitter triangles, "
+                f"{self.width}x{self.height}, depth {self.max_depth}")
