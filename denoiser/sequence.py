@@ -1,8 +1,9 @@
 """Frame sequences on disk and the streaming denoise loop behind ``svgf denoise``.
 
-Patterns: ``frame_####.exr`` (as many digits as ``#``, more allowed), ``frame_%04d.exr`` / ``%d``, or a
-single file. ``frames="1-100"`` (also ``"1-100:2"``, ``"1,5,9-12"``) lists the indices; without it the
-pattern is matched on disk and a gap in the numbers counts as a missing frame.
+Patterns: ``frame_####.exr`` (as many digits as ``#``, more allowed), ``frame_%04d.exr`` / ``%d``, a
+single file, or a folder holding one numbered sequence. ``frames="1-100"`` (also ``"1-100:2"``,
+``"1,5,9-12"``) lists the indices; without it the pattern is matched on disk and a gap in the
+numbers counts as a missing frame.
 
 The loop streams: one frame is denoised while a reader thread reads the next (never more than the
 current frame and the next one in memory) and a writer thread writes the previous result;
@@ -93,6 +94,26 @@ class FramePattern:
         return self.text
 
 
+def infer_pattern(folder: str | os.PathLike, suffix: str = ".exr") -> str:
+    """The one numbered sequence in `folder` (``render/`` -> ``render/shot_####.exr``); SequenceError if
+    there is none or there are several."""
+    groups: dict[tuple[str, int], int] = {}
+    for entry in os.scandir(folder):
+        if not entry.name.lower().endswith(suffix) or entry.name.endswith(".part"):
+            continue
+        m = re.fullmatch(r"(.*?)(\d+)", entry.name[: -len(suffix)])
+        if m:
+            key = (m.group(1), len(m.group(2)))
+            groups[key] = groups.get(key, 0) + 1
+    if not groups:
+        raise SequenceError(f"{folder}: no numbered {suffix} files in this folder")
+    if len(groups) > 1:
+        found = ", ".join(f"{p}{'#' * w}{suffix} ({n} files)" for (p, w), n in sorted(groups.items()))
+        raise SequenceError(f"{folder}: several sequences in this folder ({found}); give a pattern")
+    (prefix, width), = groups
+    return os.path.join(os.fspath(folder), prefix + "#" * width + suffix)
+
+
 def single_index(path: Path) -> int:
     """The frame number at the end of a file's stem (``shot_0042.exr`` -> 42), else 0."""
     m = re.search(r"(\d+)$", Path(path).stem)
@@ -135,7 +156,8 @@ def resolve(patterns: Mapping[str, str], frames: list[int] | None = None,
     ``frame``/``color`` (else any) drives the scan. SequenceError names the first missing file unless
     `skip_missing`.
     """
-    pats = {k: FramePattern(str(v)) for k, v in patterns.items() if v is not None}
+    pats = {k: FramePattern(infer_pattern(v) if os.path.isdir(v) else str(v))
+            for k, v in patterns.items() if v is not None}
     if not pats:
         raise SequenceError("no input given")
     lead_key = next((k for k in ("frame", "color") if k in pats), next(iter(pats)))

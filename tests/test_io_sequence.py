@@ -172,3 +172,12 @@ def test_reader_holds_at_most_io_threads_frames_ahead(tmp_path, monkeypatch, io_
     assert state["read"] == 8 and made[0].calls == list(range(1, 9))  # in order, even when read in parallel
     assert state["max_ahead"] <= 1 + io_threads  # the one being denoised + io_threads read ahead
     assert sorted(p.name for p in (tmp_path / "o").iterdir()) == [f"frame_{i:04d}.exr" for i in range(1, 9)]
+
+
+def test_folder_input_infers_the_pattern(tmp_path):
+    _seq(tmp_path, [1, 2, 3])
+    items, _ = resolve({"frame": str(tmp_path)})
+    assert [p["frame"].name for _, p in items] == ["frame_0001.exr", "frame_0002.exr", "frame_0003.exr"]
+    write_canonical(tmp_path / "other_01.exr", scene(16, 12, 1)[0])
+    with pytest.raises(SequenceError, match=r"several sequences .*frame_####\.exr \(3 files\)"):
+        resolve({"frame": str(tmp_path)})
