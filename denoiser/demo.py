@@ -80,7 +80,8 @@ def run_demo(output, width: int = 320, height: int = 180, frames: int = 16, devi
     for name, m in summary.items():
         tmp = "-" if m["temporal"] is None else f"{m['temporal']:.4f}"
         ms = "-" if m["ms_per_frame"] is None else f"{m['ms_per_frame']:.1f}"
-        lines.append(f"| {name} | {m['psnr']:.2f} | {m['ssim']:.4f} | {m['flip']:.4f} | {m['relmse']:.4f} | {tmp} | {ms} |")
+        lines.append(f"| {name} | {m['psnr']:.2f} | {m['ssim']:.4f} | {m['flip']:.4f} | {m['relmse']:.4f} "
+                     f"| {tmp} | {ms} |")
     table = "\n".join(lines)
     (out / "metrics.md").write_text(table + "\n")
     (out / "metrics.json").write_text(json.dumps({"summary": summary, "per_frame": rows}, indent=1))

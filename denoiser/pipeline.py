@@ -166,7 +166,7 @@ class Denoiser:
         p.remodulate(final, albedo, emission, self._depth[cur], out_buf, s)
         out = np.empty((self.height, self.width, 3), np.float32)
         cl.enqueue_copy(q, out, out_buf, is_blocking=True)
-        del keep
+        keep.clear()  # the blocking read above finished every queued upload
         self._last_var = final_var
         self._had_ids = has_ids
         self._has_history = True

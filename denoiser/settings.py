@@ -82,7 +82,8 @@ class DenoiserSettings:
             lo, hi = f.metadata["range"]
             want_int = f.type in ("int", int)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or (want_int and not float(v).is_integer()):
-                raise ValueError(f"{f.name}: expected {'an int' if want_int else 'a number'} in [{lo}; {hi}], got {v!r}")
+                kind = "an int" if want_int else "a number"
+                raise ValueError(f"{f.name}: expected {kind} in [{lo}; {hi}], got {v!r}")
             if not (lo <= v <= hi):
                 raise ValueError(f"{f.name}: {v!r} is outside its range [{lo}; {hi}]")
             object.__setattr__(self, f.name, int(v) if want_int else float(v))

@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from cl_helpers import F, Harness, heavy_tailed, random_gbuffer
 
 from denoiser import reference as ref
 from denoiser.settings import DenoiserSettings
-
-from cl_helpers import F, Harness, heavy_tailed, random_gbuffer
 
 SIZES = [(37, 23), (64, 16), (5, 3), (1, 1), (130, 9)]
 RTOL, ATOL = 1e-4, 1e-5

@@ -64,7 +64,7 @@ def test_moving_object_keeps_edges_and_resets_disoccluded_history(make):
     w, h, speed = 96, 64, 3.0
     seq = synthetic.sequence(w, h, 6, speed=speed, seed=5)
     den = make(w, h)
-    for f, clean in seq:
+    for f, _ in seq:
         out = den.denoise(f)
     f, clean = seq[-1]
     hist = den.history_length()
