@@ -28,6 +28,8 @@ typedef int intV;
 #define VLOAD_HALF(p) vload_half(0, (p))
 #define LANES 0
 #define ANY(m) (m)
+#define ALL(m) (m)
+#define LANE0(v) (v)
 #define AS_INTV as_int
 #define AS_FLOATV as_float
 #define CONVERT_INTV convert_int
@@ -43,6 +45,8 @@ typedef CAT(int, VW) intV;
 #define VSTORE(v, p) CAT(vstore, VW)((v), 0, (p))
 #define VLOAD_HALF(p) CAT(vload_half, VW)(0, (p))
 #define ANY(m) any(m)
+#define ALL(m) all(m)
+#define LANE0(v) ((v).s0)
 #if VW == 4
 #define LANES ((intV)(0, 1, 2, 3))
 #elif VW == 8
@@ -138,6 +142,17 @@ inline floatV load_row_half(const __global half *p, int x, int y, int W)
     float tmp[VW];
     for (int i = 0; i < VW; ++i)
         tmp[i] = vload_half(0, row + clamp(x + i, 0, W - 1));
+    return VLOAD(tmp);
+}
+
+inline intV load_row_int(const __global int *p, int x, int y, int W)
+{
+    const __global int *row = p + (size_t)y * W;
+    if (x >= 0 && x + VW <= W)
+        return VLOAD(row + x);
+    int tmp[VW];
+    for (int i = 0; i < VW; ++i)
+        tmp[i] = row[clamp(x + i, 0, W - 1)];
     return VLOAD(tmp);
 }
 

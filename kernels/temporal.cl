@@ -36,19 +36,24 @@ inline float3 rgb_to_ycocg(float3 c)
 
 inline float3 ycocg_to_rgb(float3 c) { return (float3)(c.x + c.y - c.z, c.x + c.z, c.x - c.y - c.z); }
 
-__kernel void temporal_accumulate(
-    const __global float *illum, const __global float *motion, const __global float *depth,
-    const __global half *normal, const __global uint *ids, const __global float *prev_depth,
-    const __global half *prev_normal, const __global uint *prev_ids, const __global float *prev_color,
-    const __global float *prev_moments, __global float *out_color, __global float *moments,
-    const int W, const int H, const int has_history, const int has_motion, const int has_ids,
-    const float alpha, const float alpha_moments, const float cap, const float depth_tol,
-    const float depth_rel, const float normal_cos, const float min_weight, const int clamp_history,
-    const int clamp_radius, const float clamp_k)
+#define TEMPORAL_ARGS                                                                                  \
+    const __global float *illum, const __global float *motion, const __global float *depth,                \
+        const __global half *normal, const __global uint *ids, const __global float *prev_depth,           \
+        const __global half *prev_normal, const __global uint *prev_ids, const __global float *prev_color, \
+        const __global float *prev_moments, __global float *out_color, __global float *moments,            \
+        const int W, const int H, const int has_history, const int has_motion, const int has_ids,         \
+        const float alpha, const float alpha_moments, const float cap, const float depth_tol,              \
+        const float depth_rel, const float normal_cos, const float min_weight, const int clamp_history,    \
+        const int clamp_radius, const float clamp_k
+#define TEMPORAL_PASS                                                                                       \
+    illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color, prev_moments,        \
+        out_color, moments, W, H, has_history, has_motion, has_ids, alpha, alpha_moments, cap, depth_tol,  \
+        depth_rel, normal_cos, min_weight, clamp_history, clamp_radius, clamp_k
+
+/* The whole step for one pixel: the reference path, used where the vector path below does not
+ * apply (incoherent motion, a failed 2x2 footprint, GPUs). */
+inline void temporal_pixel(const int x, const int y, TEMPORAL_ARGS)
 {
-    const int x = get_global_id(0), y = get_global_id(1);
-    if (x >= W || y >= H)
-        return;
     const int n = W * H, i = y * W + x;
     const float3 cur = load3(illum, i, n);
     const float l = luminance(cur.x, cur.y, cur.z);
@@ -147,4 +152,153 @@ __kernel void temporal_accumulate(
     moments[i] = m1;
     moments[n + i] = m2;
     moments[2 * n + i] = len;
+}
+
+/* Motion of the VW pixels at (x0.., y): interleaved (x, y) pairs, split with even/odd swizzles. */
+inline void load_motion(const __global float *motion, int x0, int y, int W, floatV *mx, floatV *my)
+{
+    const __global float *p = motion + 2 * ((size_t)y * W + x0);
+#if VW == 1
+    *mx = p[0];
+    *my = p[1];
+#else
+    if (x0 + VW <= W) {
+        const floatV a = VLOAD(p), b = VLOAD(p + VW);
+        *mx = (floatV)(a.even, b.even);
+        *my = (floatV)(a.odd, b.odd);
+    } else {
+        float tx[VW], ty[VW];
+        for (int k = 0; k < VW; ++k) {
+            const int c = min(k, W - 1 - x0);
+            tx[k] = p[2 * c];
+            ty[k] = p[2 * c + 1];
+        }
+        *mx = VLOAD(tx);
+        *my = VLOAD(ty);
+    }
+#endif
+}
+
+inline floatV ycocg_y(floatV r, floatV g, floatV b) { return 0.25f * r + 0.5f * g + 0.25f * b; }
+inline floatV ycocg_co(floatV r, floatV g, floatV b) { return 0.5f * r - 0.5f * b; }
+inline floatV ycocg_cg(floatV r, floatV g, floatV b) { return -0.25f * r + 0.5f * g - 0.25f * b; }
+
+/* VW adjacent pixels per work-item. Where their 2x2 footprints are VW adjacent columns of one row
+ * (the usual case: motion locally constant to within a pixel) every fetch is a vector load and the
+ * maths is the per-pixel path's, lane-wise; other work-items, and lanes whose footprint fails,
+ * take temporal_pixel. */
+__kernel void temporal_accumulate(TEMPORAL_ARGS)
+{
+    const int x0 = get_global_id(0) * VW, y = get_global_id(1);
+    if (x0 >= W || y >= H)
+        return;
+    const int n = W * H;
+    intV in_c;
+    const floatV cr = load_row(illum, x0, y, W, &in_c);
+    const floatV cg = load_row(illum + n, x0, y, W, &in_c);
+    const floatV cb = load_row(illum + 2 * n, x0, y, W, &in_c);
+    const floatV z = load_row(depth, x0, y, W, &in_c);
+    const intV hit = in_c & (z < MISS_DEPTH);
+    if (!has_history || !ANY(hit)) {
+        for (int k = 0; k < VW && x0 + k < W; ++k)
+            temporal_pixel(x0 + k, y, TEMPORAL_PASS);
+        return;
+    }
+    floatV mx = 0.0f, my = 0.0f;
+    if (has_motion)
+        load_motion(motion, x0, y, W, &mx, &my);
+    const floatV qx = CONVERT_FLOATV((intV)(x0) + LANES) + 0.5f + mx, qy = (float)y + 0.5f + my;
+    const floatV bx = floor(qx - 0.5f), by = floor(qy - 0.5f);
+    const floatV fx = qx - 0.5f - bx, fy = qy - 0.5f - by;
+    const intV ix = CONVERT_INTV(bx), iy = CONVERT_INTV(by);
+    const int ix0 = LANE0(ix), iy0 = LANE0(iy);
+    if (!ALL((ix == (intV)(ix0) + LANES) & (iy == (intV)(iy0)))) {
+        for (int k = 0; k < VW && x0 + k < W; ++k)
+            temporal_pixel(x0 + k, y, TEMPORAL_PASS);
+        return;
+    }
+    const floatV ncx = load_row_half(normal, x0, y, W), ncy = load_row_half(normal + n, x0, y, W),
+                 ncz = load_row_half(normal + 2 * n, x0, y, W);
+    const intV idc = has_ids ? load_row_int((const __global int *)ids, x0, y, W) : (intV)(0);
+    floatV gx, gy;
+    depth_gradient_v(depth, x0, y, W, H, z, &gx, &gy);
+    const floatV ztol = depth_tol * (fabs(gx) + fabs(gy)) + depth_rel * z;
+    floatV hr = 0.0f, hg = 0.0f, hb = 0.0f, h1 = 0.0f, h2 = 0.0f, hl = 0.0f, sumw = 0.0f;
+    for (int t = 0; t < 4; ++t) {
+        const int tx = ix0 + (t & 1), ty = iy0 + (t >> 1);
+        if (ty < 0 || ty >= H)
+            continue;
+        intV inside;
+        const floatV zp = load_row(prev_depth, tx, ty, W, &inside);
+        const floatV nd = ncx * load_row_half(prev_normal, tx, ty, W) + ncy * load_row_half(prev_normal + n, tx, ty, W) +
+                          ncz * load_row_half(prev_normal + 2 * n, tx, ty, W);
+        intV ok = hit & inside & (zp < MISS_DEPTH) & (fabs(zp - z) <= ztol) & (nd >= normal_cos);
+        if (has_ids)
+            ok &= load_row_int((const __global int *)prev_ids, tx, ty, W) == idc;
+        const floatV w = select((floatV)(0.0f), ((t & 1) ? fx : 1.0f - fx) * ((t >> 1) ? fy : 1.0f - fy), ok);
+        hr += w * load_row(prev_color, tx, ty, W, &inside);
+        hg += w * load_row(prev_color + n, tx, ty, W, &inside);
+        hb += w * load_row(prev_color + 2 * n, tx, ty, W, &inside);
+        h1 += w * load_row(prev_moments, tx, ty, W, &inside);
+        h2 += w * load_row(prev_moments + n, tx, ty, W, &inside);
+        hl += w * load_row(prev_moments + 2 * n, tx, ty, W, &inside);
+        sumw += w;
+    }
+    const intV acc = hit & (sumw >= min_weight);
+    const floatV inv = 1.0f / select((floatV)(1.0f), sumw, acc);
+    floatV pr = hr * inv, pg = hg * inv, pb = hb * inv;
+    const floatV plen = hl * inv;
+    if (clamp_history) {
+        floatV s0 = 0.0f, s1 = 0.0f, s2 = 0.0f, q0 = 0.0f, q1 = 0.0f, q2 = 0.0f, cnt = 0.0f;
+        for (int dy = -clamp_radius; dy <= clamp_radius; ++dy) {
+            const int yy = y + dy;
+            if (yy < 0 || yy >= H)
+                continue;
+            for (int dx = -clamp_radius; dx <= clamp_radius; ++dx) {
+                intV inside;
+                const floatV zz = load_row(depth, x0 + dx, yy, W, &inside);
+                const floatV r = load_row(illum, x0 + dx, yy, W, &inside), g = load_row(illum + n, x0 + dx, yy, W, &inside),
+                             b = load_row(illum + 2 * n, x0 + dx, yy, W, &inside);
+                const floatV k = select((floatV)(0.0f), (floatV)(1.0f), inside & (zz < MISS_DEPTH));
+                const floatV a0 = ycocg_y(r, g, b), a1 = ycocg_co(r, g, b), a2 = ycocg_cg(r, g, b);
+                s0 += k * a0;
+                s1 += k * a1;
+                s2 += k * a2;
+                q0 += k * (a0 * a0);
+                q1 += k * (a1 * a1);
+                q2 += k * (a2 * a2);
+                cnt += k;
+            }
+        }
+        cnt = fmax(cnt, 1.0f);
+        s0 /= cnt;
+        s1 /= cnt;
+        s2 /= cnt;
+        const floatV d0 = clamp_k * sqrt(fmax(q0 / cnt - s0 * s0, 0.0f)), d1 = clamp_k * sqrt(fmax(q1 / cnt - s1 * s1, 0.0f)),
+                     d2 = clamp_k * sqrt(fmax(q2 / cnt - s2 * s2, 0.0f));
+        const floatV y_ = clamp(ycocg_y(pr, pg, pb), s0 - d0, s0 + d0);
+        const floatV co = clamp(ycocg_co(pr, pg, pb), s1 - d1, s1 + d1);
+        const floatV cg_ = clamp(ycocg_cg(pr, pg, pb), s2 - d2, s2 + d2);
+        pr = y_ + co - cg_;
+        pg = y_ + cg_;
+        pb = y_ - co - cg_;
+    }
+    const floatV l = luminance_v(cr, cg, cb);
+    const floatV a = fmax(alpha, 1.0f / (plen + 1.0f)), am = fmax(alpha_moments, 1.0f / (plen + 1.0f));
+    const floatV m1 = h1 * inv, m2 = h2 * inv;
+    store_row(out_color, x0, y, W, select(cr, pr + a * (cr - pr), acc));
+    store_row(out_color + n, x0, y, W, select(cg, pg + a * (cg - pg), acc));
+    store_row(out_color + 2 * n, x0, y, W, select(cb, pb + a * (cb - pb), acc));
+    store_row(moments, x0, y, W, select(l, m1 + am * (l - m1), acc));
+    store_row(moments + n, x0, y, W, select(l * l, m2 + am * (l * l - m2), acc));
+    store_row(moments + 2 * n, x0, y, W, select(select((floatV)(0.0f), (floatV)(1.0f), hit), fmin(plen + 1.0f, cap), acc));
+    /* lanes whose 2x2 footprint failed: the 3x3 fallback, per pixel */
+    const intV redo = hit & (sumw < min_weight);
+    if (ANY(redo)) {
+        int r[VW];
+        VSTORE(redo, r);
+        for (int k = 0; k < VW && x0 + k < W; ++k)
+            if (r[k])
+                temporal_pixel(x0 + k, y, TEMPORAL_PASS);
+    }
 }

@@ -98,9 +98,15 @@ def test_outlier_removal_clamps_a_firefly_without_zeroing(cl_device):
                      reproj_depth_tolerance=20.0, reproj_min_weight=0.5),
 ], ids=["default", "clamp", "tuned"])
 @pytest.mark.parametrize("with_ids", [True, False])
-def test_temporal_accumulate(case, settings, with_ids):
+@pytest.mark.parametrize("motion_kind", ["random", "smooth"])
+def test_temporal_accumulate(case, settings, with_ids, motion_kind):
+    """Random motion takes the per-pixel path; smooth motion (a constant fractional shift, as a camera
+    pan gives) the vectorised one, whose footprints are adjacent columns."""
     hx, rng, depth, normal, ids, motion = case
     h, w = hx.H, hx.W
+    if motion_kind == "smooth":
+        motion = np.empty((h, w, 2), F)
+        motion[...] = (0.37, -0.61)
     illum = heavy_tailed(rng, (h, w, 3))
     # previous frame: the same surfaces, slightly perturbed, some changed (disocclusions)
     prev_depth = depth * (1 + 0.01 * rng.random((h, w)).astype(F))
