@@ -1,7 +1,7 @@
 """HTTP service load: frames/s and p50/p99 latency with 1, 4 and 16 concurrent sessions, beside the
 library's in-process rate, in the same run on the same device.
 
-    python benchmarks/server_load.py [--size 640x360] [--seconds 10] [--sessions 1,4,16] [--workers 4]
+    python benchmarks/server_load.py [--size 640x360] [--seconds 6] [--sessions 1,4,16] [--inflight 2]
 
 Starts ``python -m svgf serve`` on a free loopback port. Each session is one client thread that
 streams canonical float EXR frames (the synthetic scene, 8 distinct frames cycled) and waits for
@@ -10,15 +10,19 @@ each half-float result, for `--seconds`. Rows:
 - ``library``: ``Denoiser.denoise`` in process (Frame in, array out);
 - ``library+exr``: the same plus decoding the request EXR and encoding the response EXR in process
   (what the server does besides HTTP);
-- ``http xN``: N sessions over HTTP; latency is client-side, per frame (request sent to response read).
+- ``http xN <codec>``: N sessions over HTTP, one request in flight each; latency is client-side,
+  per frame (request sent to response read);
+- ``http x1 <codec> qK``: one session keeping K requests in flight (a pipelining client: the server
+  decodes frame i+1 while it denoises frame i, frames still processed in order).
 
-"overhead" is mean latency over the library's (1 session), or library fps over HTTP fps (N > 1).
+"overhead" is mean latency over the library's (1 session, 1 in flight), else library fps over fps.
 Target (issue 5): HTTP + EXR overhead <= 25% at 640x360. Writes benchmarks/results/server_load.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import os
 import platform
@@ -27,7 +31,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -62,57 +65,73 @@ def _timed(seconds, fn, min_frames=5):
     return time.perf_counter() - t0, lat
 
 
-def _http_row(httpx, url, n, w, h, bodies, seconds, codec):
-    """`n` sessions, one client thread each, streaming for `seconds`; responses in `codec`."""
+async def _body(data: bytes, sent: asyncio.Event):
+    yield data
+    sent.set()
+
+
+async def _http_async(httpx, url, n, w, h, bodies, seconds, codec, inflight):
     exr = {"Content-Type": "image/x-exr"}
-    q = {"compression": codec}
-    lat_all: list[float] = []
-    lock = threading.Lock()
-    errors: list = []
-    clients = [httpx.Client(base_url=url, timeout=120) for _ in range(n)]
-    sids = [c.post("/v1/sessions", json={"width": w, "height": h}).json()["id"] for c in clients]
-    for c, sid in zip(clients, sids, strict=True):  # warm-up frame per session (untimed)
-        c.post(f"/v1/sessions/{sid}/frames", content=bodies[0], headers=exr, params=q)
-    start = threading.Barrier(n + 1)
+    lat: list[float] = []
+    limits = httpx.Limits(max_connections=inflight + 1, max_keepalive_connections=inflight + 1)
+    clients = [httpx.AsyncClient(base_url=url, timeout=120, limits=limits) for _ in range(n)]
+    try:
+        sids = []
+        for c in clients:
+            r = await c.post("/v1/sessions", json={"width": w, "height": h})
+            sids.append(r.json()["id"])
+            # warm-up frame (untimed): PoCL specialises kernels per size on the first launch
+            await c.post(f"/v1/sessions/{sids[-1]}/frames", content=bodies[0], headers=exr,
+                         params={"frame_index": 0, "compression": codec})
 
-    def client(c, sid):
-        start.wait()
+        async def one_session(c, sid):
+            pending: list = []
+            sent = None  # set once the previous request's body is handed to its socket
+            i, t0 = 1, time.perf_counter()
+            while True:
+                while len(pending) < inflight and time.perf_counter() - t0 < seconds:
+                    if sent is not None:
+                        await sent.wait()  # frames leave in order (one connection per request in flight)
+                    sent = asyncio.Event()
+                    q = {"frame_index": i, "compression": codec}
+                    req = c.post(f"/v1/sessions/{sid}/frames", content=_body(bodies[i % len(bodies)], sent),
+                                 headers=exr, params=q)
+                    pending.append((asyncio.ensure_future(req), time.perf_counter()))
+                    i += 1
+                if not pending:
+                    return
+                task, t1 = pending.pop(0)
+                r = await task
+                if r.status_code != 200:
+                    raise SystemExit(f"http x{n}: {r.status_code} {r.text}")
+                lat.append(time.perf_counter() - t1)
+
         t0 = time.perf_counter()
-        i, mine = 1, []
-        while time.perf_counter() - t0 < seconds:
-            t1 = time.perf_counter()
-            r = c.post(f"/v1/sessions/{sid}/frames", content=bodies[i % len(bodies)], headers=exr, params=q)
-            if r.status_code != 200:
-                errors.append(r.text)
-                return
-            mine.append(time.perf_counter() - t1)
-            i += 1
-        with lock:
-            lat_all.extend(mine)
+        await asyncio.gather(*(one_session(c, sid) for c, sid in zip(clients, sids, strict=True)))
+        wall = time.perf_counter() - t0
+        for c, sid in zip(clients, sids, strict=True):
+            await c.delete(f"/v1/sessions/{sid}")
+    finally:
+        for c in clients:
+            await c.aclose()
+    name = f"http x{n} {codec}" + (f" q{inflight}" if inflight > 1 else "")
+    return _row(name, n, len(lat), wall, lat)
 
-    threads = [threading.Thread(target=client, args=cs) for cs in zip(clients, sids, strict=True)]
-    for t in threads:
-        t.start()
-    start.wait()
-    t0 = time.perf_counter()
-    for t in threads:
-        t.join()
-    wall = time.perf_counter() - t0
-    for c, sid in zip(clients, sids, strict=True):
-        c.delete(f"/v1/sessions/{sid}")
-        c.close()
-    if errors:
-        raise SystemExit(f"http x{n}: {errors[0]}")
-    return _row(f"http x{n} {codec}", n, len(lat_all), wall, lat_all)
+
+def _http_row(httpx, url, n, w, h, bodies, seconds, codec, inflight=1):
+    """`n` sessions streaming for `seconds`, each keeping `inflight` requests in flight."""
+    return asyncio.run(_http_async(httpx, url, n, w, h, bodies, seconds, codec, inflight))
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="640x360")
-    ap.add_argument("--seconds", type=float, default=8.0, help="Per row (the run takes ~10x this).")
+    ap.add_argument("--seconds", type=float, default=6.0, help="Per row (the run takes ~14x this).")
     ap.add_argument("--codecs", default="zip,none", help="EXR compression of requests and responses, one "
                     "set of rows each (zip: what write_canonical writes; none: cheapest to code).")
     ap.add_argument("--sessions", default="1,4,16")
+    ap.add_argument("--inflight", type=int, default=2, help="Also run 1 session keeping this many requests "
+                    "in flight (pipelined: decode of frame i+1 overlaps denoising of frame i); 1 = off.")
     ap.add_argument("--workers", type=int, default=4, help="Server worker threads (svgf serve --workers).")
     ap.add_argument("--device", default=None)
     ap.add_argument("--out", default=str(RESULTS / "server_load.json"))
@@ -180,6 +199,8 @@ def main(argv=None) -> int:
         for codec in codecs:
             for n in counts:
                 rows.append(_http_row(httpx, url, n, w, h, bodies[codec], args.seconds, codec))
+            if args.inflight > 1:
+                rows.append(_http_row(httpx, url, 1, w, h, bodies[codec], args.seconds, codec, args.inflight))
     finally:
         server.terminate()
         server.wait(timeout=20)
@@ -187,16 +208,16 @@ def main(argv=None) -> int:
 
     lib = rows[0]
     for r in rows:
-        if r["sessions"] == 1:
+        if r["sessions"] == 1 and " q" not in r["mode"]:
             r["overhead_pct"] = round((r["mean_ms"] / lib["mean_ms"] - 1) * 100, 1)
         else:
             r["overhead_pct"] = round((lib["fps"] / r["fps"] - 1) * 100, 1)
     print(f"device: {dev.describe()}  size {w}x{h}  {args.seconds:g} s per row  server workers {args.workers}"
           f"  host CPUs {os.cpu_count()}")
-    print(f"{'mode':17s} {'sessions':>8s} {'frames':>7s} {'fps':>7s} {'mean ms':>8s} {'p50 ms':>8s} "
+    print(f"{'mode':20s} {'sessions':>8s} {'frames':>7s} {'fps':>7s} {'mean ms':>8s} {'p50 ms':>8s} "
           f"{'p99 ms':>8s} {'overhead':>9s}")
     for r in rows:
-        print(f"{r['mode']:17s} {r['sessions']:8d} {r['frames']:7d} {r['fps']:7.2f} {r['mean_ms']:8.2f} "
+        print(f"{r['mode']:20s} {r['sessions']:8d} {r['frames']:7d} {r['fps']:7.2f} {r['mean_ms']:8.2f} "
               f"{r['p50_ms']:8.2f} {r['p99_ms']:8.2f} {r['overhead_pct']:8.1f}%")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

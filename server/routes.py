@@ -2,7 +2,7 @@
 
 Frame bodies are read chunk by chunk and refused (413) as soon as they pass ``max_body_bytes``;
 decoding, denoising and encoding run in the worker pool; a session's requests run one at a time
-in arrival order (`_in_order`), decoding overlapping the previous frame.
+in order (`server.sessions.Turns`), decoding overlapping the previous frame.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ _bearer = HTTPBearer(auto_error=False, description="SVGF_API_TOKEN, when the ser
 
 
 # --- helpers --------------------------------------------------------------------------------------
-def owner(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> str:
+async def owner(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> str:
     """Digest of the caller's token ("" when authentication is off); 401 if it is missing or wrong."""
     tokens = request.app.state.config.tokens
     if not tokens:
@@ -68,31 +68,27 @@ async def _run(request: Request, fn, *args):
     return await asyncio.get_running_loop().run_in_executor(request.app.state.pool, fn, *args)
 
 
-async def _in_order(request: Request, s: Session, work, prepare=None):
-    """Run ``work(prepare())`` in the pool after every earlier request of `s` has finished.
+async def _in_order(request: Request, s: Session, work, prepare=None, index=None, barrier=True):
+    """Run ``work(await prepare())`` in the pool when it is this request's turn in `s` (`Turns`).
 
-    Requests of one session form a chain in arrival order: each waits for its predecessor's
-    completion, so frames never run concurrently and are processed in the order they arrived, while
-    `prepare` (reading and decoding the body) overlaps the predecessor's denoising. A request that
-    fails or is abandoned (client gone) still passes its turn on, and only once its worker is done.
+    `prepare` (reading and decoding the body) runs at once, overlapping earlier requests of the
+    session. A request that fails or is abandoned (client gone) still passes its turn on, and only
+    once its worker, if started, is done: frames of one session never run concurrently.
     """
     loop = asyncio.get_running_loop()
-    prev, mine = s.tail, loop.create_future()
-    s.tail = mine
+    turn = s.turns.enter(index, barrier)
     s.busy += 1
     started = False
 
     def finish(_=None):
         s.busy -= 1
         s.touch()
-        mine.set_result(None)
-        if s.tail is mine:
-            s.tail = None
+        s.turns.leave()
 
     try:
         arg = await prepare() if prepare is not None else None
-        if prev is not None and not prev.done():
-            await asyncio.wait([prev])  # (unlike `await prev`, a cancellation here leaves prev alone)
+        if not turn.done():
+            await asyncio.wait([turn])  # (unlike `await turn`, a cancellation here leaves it alone)
         fut = loop.run_in_executor(request.app.state.pool, work, arg)
         started = True
 
@@ -105,10 +101,10 @@ async def _in_order(request: Request, s: Session, work, prepare=None):
         return await asyncio.shield(fut)
     finally:
         if not started:
-            if prev is None or prev.done():
+            if turn.done():
                 finish()
             else:
-                prev.add_done_callback(finish)
+                turn.add_done_callback(finish)  # pass the turn on as soon as it comes
 
 
 async def read_body(request: Request, limit: int) -> bytes:
@@ -368,7 +364,8 @@ async def post_frame(
         s.frames += 1
         return out, extra, idx, t_den, hist_mean
 
-    out, extra, idx, t_den, hist_mean = await _in_order(request, s, work, prepare)
+    out, extra, idx, t_den, hist_mean = await _in_order(request, s, work, prepare, index=frame_index,
+                                                        barrier=reset or frame_index is None)
     # encoding runs after the session's turn is passed on: it overlaps the next frame's denoising
     body = await _run(request, lambda: encode_image(out, extra, half=not as_float, compression=comp))
     resp = _frame_response(body, idx, t0, t_den, hist_mean)

@@ -1,8 +1,7 @@
 """Temporal sessions: one `Denoiser` (its history on the device) per stream, with limits.
 
 The store is touched from the event loop only; a session's frames run in the worker pool one at
-a time, in arrival order (``routes._in_order`` chains them on `Session.tail`; a turn is passed on only
-when the worker has finished, even if the client went away).
+a time (`Turns`; a turn is passed on only when the worker has finished, even if the client went away).
 Ids are ``secrets.token_urlsafe(24)`` (192 bits) and bound to a digest of the token that made them:
 another token gets 404, exactly as for an id that does not exist.
 """
@@ -10,6 +9,7 @@ another token gets 404, exactly as for an id that does not exist.
 from __future__ import annotations
 
 import asyncio
+import heapq
 import hmac
 import math
 import secrets
@@ -18,6 +18,47 @@ from dataclasses import dataclass, field
 
 from denoiser.settings import DenoiserSettings
 from server.errors import ApiError
+
+
+class Turns:
+    """Which request of a session runs next: one at a time, in arrival order, except that frames with
+    an explicit ``frame_index`` that wait together run in index order. A pipelining client (frame
+    i+1 sent before frame i's answer, on another connection) may have i+1 arrive first; it then
+    still runs after i whenever i arrives before i's turn comes, instead of making i a 409.
+    Requests without an index, with ``reset=true`` and ``/reset`` are barriers: strictly in arrival
+    order relative to everything else.
+    """
+
+    def __init__(self):
+        self._heap: list = []
+        self._seq = 0
+        self._epoch = 0
+        self.running = False
+
+    def enter(self, index: int | None, barrier: bool = False) -> asyncio.Future:
+        """Queue a request; the returned future completes when it is this request's turn."""
+        self._seq += 1
+        if barrier or index is None:
+            self._epoch += 1
+            key = (self._epoch, -1, self._seq)  # after everything before it, before everything after
+        else:
+            key = (self._epoch, index, self._seq)
+        fut = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._heap, (key, id(fut), fut))
+        self._grant()
+        return fut
+
+    def leave(self, _=None) -> None:
+        """The running request is done: grant the next turn."""
+        self.running = False
+        self._grant()
+
+    def _grant(self) -> None:
+        while not self.running and self._heap:
+            *_, fut = heapq.heappop(self._heap)
+            if not fut.done():
+                self.running = True
+                fut.set_result(None)
 
 
 @dataclass
@@ -36,7 +77,7 @@ class Session:
     device_errors: int = 0
     busy: int = 0
     closed: bool = False
-    tail: asyncio.Future | None = field(default=None, repr=False)  # completion of the last queued request
+    turns: Turns = field(default_factory=lambda: Turns(), repr=False)
 
     def touch(self) -> None:
         self.last_used = time.monotonic()

@@ -96,9 +96,7 @@ def test_session_lifecycle(client):
     assert len(s["id"]) >= 32 and s["settings"]["alpha"] == 0.5 and s["next_index"] == 0
     sid = s["id"]
     for i in range(3):
-        r = client.post(
-            f"/v1/sessions/{sid}/frames?frame_index={i}", content=frame_bytes(W, H, 0, i), headers=EXR
-        )
+        r = client.post(f"/v1/sessions/{sid}/frames?frame_index={i}", content=frame_bytes(W, H, 0, i), headers=EXR)
         assert r.status_code == 200, r.text
         assert r.headers["content-type"] == "image/x-exr"
         assert r.headers["x-frame-index"] == str(i)
@@ -163,9 +161,7 @@ def test_response_compression(client):
         ("rle", OpenEXR.RLE_COMPRESSION),
         (None, OpenEXR.ZIP_COMPRESSION),
     ):
-        r = client.post(
-            url, content=frame_bytes(W, H), headers=EXR, params={"compression": comp} if comp else {}
-        )
+        r = client.post(url, content=frame_bytes(W, H), headers=EXR, params={"compression": comp} if comp else {})
         assert r.status_code == 200, r.text
         with OpenEXR.File(io.BytesIO(r.content), header_only=True) as f:
             assert f.header()["compression"] == want
@@ -185,9 +181,7 @@ def test_response_compression(client):
 def test_frame_order_409_and_reset(client):
     sid = _session(client)
     body = frame_bytes(W, H)
-    assert (
-        client.post(f"/v1/sessions/{sid}/frames?frame_index=5", content=body, headers=EXR).status_code == 200
-    )
+    assert client.post(f"/v1/sessions/{sid}/frames?frame_index=5", content=body, headers=EXR).status_code == 200
     for idx in (5, 3):
         d = _err(
             client.post(f"/v1/sessions/{sid}/frames?frame_index={idx}", content=body, headers=EXR),
@@ -197,17 +191,13 @@ def test_frame_order_409_and_reset(client):
         assert "frame_index" in d and ">= 6" in d
     r = client.post(f"/v1/sessions/{sid}/frames?frame_index=0&reset=true", content=body, headers=EXR)
     assert r.status_code == 200 and r.headers["x-history-mean"] == "1.000"
-    assert (
-        client.post(f"/v1/sessions/{sid}/frames?frame_index=6", content=body, headers=EXR).status_code == 200
-    )
+    assert client.post(f"/v1/sessions/{sid}/frames?frame_index=6", content=body, headers=EXR).status_code == 200
     assert client.get(f"/v1/sessions/{sid}").json()["resets"] == 1
 
 
 def test_create_validation_errors(client):
     assert "width" in _err(client.post("/v1/sessions", json={"height": 4}), 422, "validation_error")
-    assert "width" in _err(
-        client.post("/v1/sessions", json={"width": 0, "height": 4}), 422, "validation_error"
-    )
+    assert "width" in _err(client.post("/v1/sessions", json={"width": 0, "height": 4}), 422, "validation_error")
     d = _err(client.post("/v1/sessions", json={"width": 5000, "height": 4}), 422, "limit_exceeded")
     assert "max_width=4096" in d and "SVGF_MAX_WIDTH" in d
     d = _err(client.post("/v1/sessions", json={"width": 4, "height": 9000}), 422, "limit_exceeded")
@@ -243,9 +233,7 @@ def test_create_validation_errors(client):
 def test_frame_body_errors(client):
     sid = _session(client)
     url = f"/v1/sessions/{sid}/frames"
-    assert "magic" in _err(
-        client.post(url, content=b"hello world, not an exr", headers=EXR), 400, "invalid_exr"
-    )
+    assert "magic" in _err(client.post(url, content=b"hello world, not an exr", headers=EXR), 400, "invalid_exr")
     _err(client.post(url, content=b"", headers=EXR), 400, "empty_body")
     assert "Content-Type" in _err(
         client.post(url, content=frame_bytes(W, H), headers={"Content-Type": "text/plain"}),
@@ -267,9 +255,7 @@ def test_frame_body_errors(client):
     assert "aov" in _err(
         client.post(url + "?aov=albedo", content=frame_bytes(W, H), headers=EXR), 422, "validation_error"
     )
-    _err(
-        client.post(url + "?frame_index=-1", content=frame_bytes(W, H), headers=EXR), 422, "validation_error"
-    )
+    _err(client.post(url + "?frame_index=-1", content=frame_bytes(W, H), headers=EXR), 422, "validation_error")
     _err(
         client.post("/v1/sessions/nope/frames", content=frame_bytes(W, H), headers=EXR),
         404,
@@ -355,10 +341,7 @@ def test_device_error_503_resets_history_and_server_keeps_serving(client):
     sid = _session(client)
     url = f"/v1/sessions/{sid}/frames"
     for i in range(3):
-        assert (
-            client.post(f"{url}?frame_index={i}", content=frame_bytes(W, H, 0, i), headers=EXR).status_code
-            == 200
-        )
+        assert client.post(f"{url}?frame_index={i}", content=frame_bytes(W, H, 0, i), headers=EXR).status_code == 200
     FakeDenoiser.fail_next = [cl.RuntimeError("clEnqueueNDRangeKernel failed: OUT_OF_RESOURCES")]
     r = client.post(f"{url}?frame_index=3", content=frame_bytes(W, H, 0, 3), headers=EXR)
     d = _err(r, 503, "device_error")
@@ -368,9 +351,7 @@ def test_device_error_503_resets_history_and_server_keeps_serving(client):
     r = client.post(f"{url}?frame_index=3", content=frame_bytes(W, H, 0, 3), headers=EXR)
     assert r.status_code == 200 and r.headers["x-history-mean"] == "1.000"  # history restarted
     other = _session(client)
-    assert (
-        client.post(f"/v1/sessions/{other}/frames", content=frame_bytes(W, H), headers=EXR).status_code == 200
-    )
+    assert client.post(f"/v1/sessions/{other}/frames", content=frame_bytes(W, H), headers=EXR).status_code == 200
     # a non-OpenCL failure is a 500 with the same JSON shape, and also resets
     FakeDenoiser.fail_next = [ValueError("boom")]
     _err(client.post(f"{url}?frame_index=9", content=frame_bytes(W, H), headers=EXR), 500, "internal_error")
@@ -404,9 +385,7 @@ def test_stateless_denoise(client):
     )
     assert r.status_code == 200 and read_rgb(r.content)["R"].dtype == np.float32
     assert "sigma_depth" in _err(
-        client.post(
-            "/v1/denoise", content=frame_bytes(8, 8), headers=EXR, params={"settings": '{"sigma_depth": -1}'}
-        ),
+        client.post("/v1/denoise", content=frame_bytes(8, 8), headers=EXR, params={"settings": '{"sigma_depth": -1}'}),
         422,
         "invalid_settings",
     )
@@ -467,9 +446,7 @@ def test_bearer_token_and_session_binding():
             "session_not_found",
         )
         _err(c.delete(f"/v1/sessions/{sid}", headers=B), 404, "session_not_found")
-        _err(
-            c.post(f"/v1/sessions/{sid}/frames", content=frame_bytes(W, H), headers=EXR), 401, "unauthorized"
-        )
+        _err(c.post(f"/v1/sessions/{sid}/frames", content=frame_bytes(W, H), headers=EXR), 401, "unauthorized")
         r = c.post(f"/v1/sessions/{sid}/frames", content=frame_bytes(W, H), headers={**A, **EXR})
         assert r.status_code == 200
 
@@ -512,9 +489,7 @@ def test_frames_of_one_session_never_overlap():
         with ThreadPoolExecutor(8) as ex:
             codes = list(
                 ex.map(
-                    lambda k: (
-                        c.post(f"/v1/sessions/{sids[k % 2]}/frames", content=body, headers=EXR).status_code
-                    ),
+                    lambda k: c.post(f"/v1/sessions/{sids[k % 2]}/frames", content=body, headers=EXR).status_code,
                     range(12),
                 )
             )
@@ -596,3 +571,62 @@ def test_requests_of_a_session_run_in_arrival_order(monkeypatch):
         t2.join()
         assert res[0].status_code == 400 and res[2].status_code == 200
         assert c.get(f"/v1/sessions/{sid}").json()["last_index"] == 2
+
+
+def test_pipelined_frames_arriving_out_of_order_run_in_index_order(monkeypatch):
+    import threading
+
+    import server.routes as routes
+
+    real = routes.decode_frame
+
+    def slow(data, index, **kw):
+        if index == 0:
+            time.sleep(0.4)
+        return real(data, index, **kw)
+
+    monkeypatch.setattr(routes, "decode_frame", slow)
+    with _client() as c:
+        sid = _session(c)
+        res = {}
+
+        def post(i):
+            res[i] = c.post(f"/v1/sessions/{sid}/frames?frame_index={i}", content=frame_bytes(W, H, 0, i), headers=EXR)
+
+        threads = []
+        for i in (0, 2, 1):  # 2 overtakes 1 on the way in, while 0 holds the session
+            threads.append(threading.Thread(target=post, args=(i,)))
+            threads[-1].start()
+            time.sleep(0.1)
+        for t in threads:
+            t.join()
+        assert [res[i].status_code for i in range(3)] == [200, 200, 200], [res[i].text for i in range(3)]
+        assert [res[i].headers["x-history-mean"] for i in range(3)] == ["1.000", "2.000", "3.000"]
+
+
+def test_turns_order_and_barriers():
+    from server.sessions import Turns
+
+    async def scenario():
+        t = Turns()
+        order = []
+        first = t.enter(0)  # granted at once
+        futs = {
+            name: t.enter(idx, barrier)
+            for name, idx, barrier in [
+                ("f5", 5, False),
+                ("f3", 3, False),
+                ("reset", 0, True),
+                ("g2", 2, False),
+                ("g1", 1, False),
+            ]
+        }
+        assert first.done() and not any(f.done() for f in futs.values())
+        t.leave()
+        while len(order) < len(futs):
+            name = next(n for n, f in futs.items() if f.done() and n not in order)
+            order.append(name)
+            t.leave()
+        return order
+
+    assert asyncio.run(scenario()) == ["f3", "f5", "reset", "g1", "g2"]

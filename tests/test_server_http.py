@@ -104,9 +104,7 @@ def test_eight_sessions_concurrently_without_cross_talk(url):
             try:
                 _close(g, w)
             except AssertionError as exc:
-                raise AssertionError(
-                    f"session seed {seed} frame {i} differs from its own library run"
-                ) from exc
+                raise AssertionError(f"session seed {seed} frame {i} differs from its own library run") from exc
     print(f"{n_sessions}x{n_frames} frames of {W}x{H} over HTTP in {wall:.2f}s")
 
 
@@ -161,10 +159,7 @@ def test_opencl_error_mid_frame_resets_history_real_pipeline():
     with TestClient(create_app(ServerConfig(warmup=False))) as c:
         sid = c.post("/v1/sessions", json={"width": W, "height": H}).json()["id"]
         for i in range(3):
-            assert (
-                c.post(f"/v1/sessions/{sid}/frames", content=frame_bytes(W, H, 4, i), headers=EXR).status_code
-                == 200
-            )
+            assert c.post(f"/v1/sessions/{sid}/frames", content=frame_bytes(W, H, 4, i), headers=EXR).status_code == 200
         session = c.app.state.store.get(sid, "")
         passes = session.denoiser.passes
         real = passes.atrous
@@ -181,3 +176,43 @@ def test_opencl_error_mid_frame_resets_history_real_pipeline():
         fresh = Denoiser(W, H, device=c.app.state.engine.device).denoise(make_frame(W, H, 4, 4))
         _close(rgb_of(r.content), fresh)
         assert c.get("/readyz").status_code == 200
+
+
+def test_pipelined_client_two_in_flight(url):
+    """Frame i+1 is sent (on a second connection) before frame i's answer: no 409, same output."""
+    import asyncio
+
+    async def run():
+        out = {}
+        async with httpx.AsyncClient(base_url=url, timeout=60) as c:
+            sid = (await c.post("/v1/sessions", json={"width": W, "height": H})).json()["id"]
+            sent = None
+            pending = []
+
+            async def body(data, ev):
+                yield data
+                ev.set()
+
+            for i in range(12):
+                if sent is not None:
+                    await sent.wait()  # the client's only duty: send frames in order
+                sent = asyncio.Event()
+                req = c.post(
+                    f"/v1/sessions/{sid}/frames",
+                    params={"frame_index": i},
+                    content=body(frame_bytes(W, H, 7, i), sent),
+                    headers=EXR,
+                )
+                pending.append((i, asyncio.ensure_future(req)))
+                if len(pending) == 2:
+                    j, task = pending.pop(0)
+                    out[j] = await task
+            for j, task in pending:
+                out[j] = await task
+            await c.delete(f"/v1/sessions/{sid}")
+        return out
+
+    out = asyncio.run(run())
+    assert all(r.status_code == 200 for r in out.values()), [r.text for r in out.values() if r.status_code != 200]
+    for i, want in enumerate(_library(7, 12)):
+        _close(rgb_of(out[i].content), want)
