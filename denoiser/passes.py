@@ -33,7 +33,7 @@ class Passes:
     device); the ``cl.Kernel`` objects are this instance's own, so two Denoisers (e.g. two server
     sessions in two threads) never share argument state."""
 
-    def __init__(self, device: Device, width: int, height: int):
+    def __init__(self, device: Device, width: int, height: int, settings: DenoiserSettings):
         cl = device.cl
         self.device, self.queue = device, device.queue
         self.W, self.H, self.n = width, height, width * height
@@ -42,11 +42,13 @@ class Passes:
         self.grid_2d = (width, height)
         self.grid_1d = (-(-self.n // vw),)  # elementwise kernels: VW pixels per work-item
         d = build_defines()
+        # the normal weight's exponent is a build constant (its squaring loop unrolls): one program per value
+        filt = {**d, "SIGMA_NORMAL": str(int(settings.sigma_normal))}
         # (pass name, event) of each launch when the device queue has profiling on (benchmarks)
         self.events: list | None = [] if device.profiling else None
 
-        def kernel(file, name, dtypes):
-            k = cl.Kernel(device.program(file, d), name)
+        def kernel(file, name, dtypes, defines=d):
+            k = cl.Kernel(device.program(file, defines), name)
             k.set_scalar_arg_dtypes(dtypes)
             return k
 
@@ -58,8 +60,9 @@ class Passes:
         self._temporal = kernel("temporal.cl", "temporal_accumulate",
                                 [B] * 12 + [i32] * 5 + [f32] * 7 + [i32, i32, f32])
         self._variance = kernel("variance.cl", "estimate_variance",
-                                [B] * 6 + [i32, i32, f32, i32, f32, i32, f32, f32])
-        self._atrous = kernel("atrous.cl", "atrous", [B] * 6 + [i32] * 3 + [f32, i32, f32, f32, f32])
+                                [B] * 6 + [i32, i32, f32, i32, f32, f32, f32], filt)
+        self._atrous = kernel("atrous.cl", "atrous", [B] * 6 + [i32] * 3 + [f32] * 4, filt)
+        self.sigma_normal = int(settings.sigma_normal)
 
     def _run(self, k, grid, *args):
         ev = k(self.queue, grid, None, *args)
@@ -95,12 +98,18 @@ class Passes:
                   s.reproj_normal_cos, s.reproj_min_weight, int(s.clamp_history), s.clamp_radius, s.clamp_k)
 
     # -- step 5 --------------------------------------------------------------------------------------
+    def _check_sigma_normal(self, s: DenoiserSettings):
+        if int(s.sigma_normal) != self.sigma_normal:
+            raise ValueError(f"sigma_normal: these kernels were built for {self.sigma_normal}, got {s.sigma_normal} "
+                             "(it is a build constant: make a new Passes/Denoiser)")
+
     def estimate_variance(self, color, moments, depth, normal, out_color, out_var, s: DenoiserSettings):
+        self._check_sigma_normal(s)
         self._run(self._variance, self.grid_v, color, moments, depth, normal, out_color, out_var, self.W, self.H,
-                  float(s.variance_min_history), s.variance_radius, s.sigma_depth, s.sigma_normal,
-                  s.sigma_luminance, s.eps_depth)
+                  float(s.variance_min_history), s.variance_radius, s.sigma_depth, s.sigma_luminance, s.eps_depth)
 
     # -- step 6 --------------------------------------------------------------------------------------
     def atrous(self, color, var, depth, normal, out_color, out_var, step: int, s: DenoiserSettings):
+        self._check_sigma_normal(s)
         self._run(self._atrous, self.grid_v, color, var, depth, normal, out_color, out_var, self.W, self.H,
-                  step, s.sigma_depth, s.sigma_normal, s.sigma_luminance, s.eps_depth, s.eps_luminance)
+                  step, s.sigma_depth, s.sigma_luminance, s.eps_depth, s.eps_luminance)

@@ -41,7 +41,7 @@ class Denoiser:
         if not isinstance(self.settings, DenoiserSettings):
             raise ValueError(f"settings: expected DenoiserSettings, got {type(self.settings).__name__}")
         self.device = device if device is not None else Device.default()
-        self.passes = Passes(self.device, self.width, self.height)
+        self.passes = Passes(self.device, self.width, self.height, self.settings)
         cl, ctx = self.device.cl, self.device.context
         n = self.n = self.width * self.height
         rw = cl.mem_flags.READ_WRITE

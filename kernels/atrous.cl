@@ -2,7 +2,7 @@
  * each weighted by
  *     w = h(dx) h(dy) * exp(-|dz| / (sigma_z |grad z . dp| + eps_z)
  *                           -|dl| / (sigma_l sqrt(g3x3(Var)) + eps_l)) * max(0, n . n')^sigma_n
- * (sigma_n is an integer exponent: repeated squaring, see edge_weight in common.h). Colour is the weighted
+ * (sigma_n is the integer build constant SIGMA_NORMAL: repeated squaring, see edge_weight). Colour is the weighted
  * mean; variance is filtered with squared weights. g3x3(Var) is the 3x3 Gaussian
  * (1/4, 1/2, 1/4 separable) of the variance around the centre, renormalised over valid pixels.
  * Misses pass through and are never used as taps. Vectorised: VW adjacent pixels per work-item. */
@@ -11,11 +11,68 @@
 __constant float B3[5] = {1.0f / 16.0f, 1.0f / 4.0f, 3.0f / 8.0f, 1.0f / 4.0f, 1.0f / 16.0f};
 __constant float G3[3] = {0.25f, 0.5f, 0.25f};
 
+/* The 25 taps; `interior` is a literal at both call sites, so each gets its own specialised copy. */
+inline void atrous_taps(const __global float *color, const __global float *variance, const __global float *depth,
+                        const __global half *normal, const int W, const int H, const int x0, const int y,
+                        const int step, const floatV zc, const floatV lc, const floatV gx, const floatV gy,
+                        const floatV ncx, const floatV ncy, const floatV ncz, const floatV inv_phi_l,
+                        const float sigma_depth, const float eps_depth, const int interior, floatV *sw_,
+                        floatV *sv_, floatV *sr_, floatV *sg_, floatV *sb_)
+{
+    const int n = W * H;
+    floatV sw = 0.0f, sv = 0.0f, sr = 0.0f, sg = 0.0f, sb = 0.0f;
+    for (int j = 0; j < 5; ++j) {
+        const int oy = (j - 2) * step, yy = y + oy;
+        if (yy < 0 || yy >= H)
+            continue;
+        for (int i = 0; i < 5; ++i) {
+            const int ox = (i - 2) * step, xx = x0 + ox;
+            intV inside = TRUE_V;
+            floatV z, pr, pg, pb, pv, qx, qy, qz;
+            if (interior) {
+                const size_t o = (size_t)yy * W + xx;
+                z = VLOAD(depth + o);
+                pr = VLOAD(color + o);
+                pg = VLOAD(color + n + o);
+                pb = VLOAD(color + 2 * n + o);
+                pv = VLOAD(variance + o);
+                qx = VLOAD_HALF(normal + o);
+                qy = VLOAD_HALF(normal + n + o);
+                qz = VLOAD_HALF(normal + 2 * n + o);
+            } else {
+                z = load_row(depth, xx, yy, W, &inside);
+                pr = load_row(color, xx, yy, W, &inside);
+                pg = load_row(color + n, xx, yy, W, &inside);
+                pb = load_row(color + 2 * n, xx, yy, W, &inside);
+                pv = load_row(variance, xx, yy, W, &inside);
+                qx = load_row_half(normal, xx, yy, W);
+                qy = load_row_half(normal + n, xx, yy, W);
+                qz = load_row_half(normal + 2 * n, xx, yy, W);
+            }
+            const floatV nd = ncx * qx + ncy * qy + ncz * qz;
+            const floatV wz = fabs(zc - z) / (sigma_depth * fabs(gx * (float)ox + gy * (float)oy) + eps_depth);
+            const floatV wl = fabs(lc - luminance_v(pr, pg, pb)) * inv_phi_l;
+            const intV ok = inside & (z < MISS_DEPTH) & (nd > 0.0f);
+            floatV w = B3[i] * B3[j] * edge_weight(nd, wz, wl);
+            w = select((floatV)(0.0f), w, ok);
+            sw += w;
+            sv += w * w * pv;
+            sr += w * pr;
+            sg += w * pg;
+            sb += w * pb;
+        }
+    }
+    *sw_ = sw;
+    *sv_ = sv;
+    *sr_ = sr;
+    *sg_ = sg;
+    *sb_ = sb;
+}
+
 __kernel void atrous(const __global float *color, const __global float *variance,
                      const __global float *depth, const __global half *normal,
                      __global float *out_color, __global float *out_var, const int W, const int H,
-                     const int step, const float sigma_depth, const int sigma_normal,
-                     const float sigma_luminance, const float eps_depth, const float eps_luminance)
+                     const int step, const float sigma_depth, const float sigma_luminance, const float eps_depth, const float eps_luminance)
 {
     const int x0 = get_global_id(0) * VW, y = get_global_id(1);
     const int n = W * H;
@@ -60,32 +117,13 @@ __kernel void atrous(const __global float *color, const __global float *variance
     const floatV inv_phi_l = 1.0f / (sigma_luminance * sqrt(fmax(gv / fmax(gw, FLT_MIN), 0.0f)) + eps_luminance);
 
     floatV sw = 0.0f, sv = 0.0f, sr = 0.0f, sg = 0.0f, sb = 0.0f;
-    for (int j = 0; j < 5; ++j) {
-        const int oy = (j - 2) * step, yy = y + oy;
-        if (yy < 0 || yy >= H)
-            continue;
-        for (int i = 0; i < 5; ++i) {
-            const int ox = (i - 2) * step, xx = x0 + ox;
-            intV inside;
-            const floatV z = load_row(depth, xx, yy, W, &inside);
-            const floatV pr = load_row(color, xx, yy, W, &inside);
-            const floatV pg = load_row(color + n, xx, yy, W, &inside);
-            const floatV pb = load_row(color + 2 * n, xx, yy, W, &inside);
-            const floatV pv = load_row(variance, xx, yy, W, &inside);
-            const floatV nd = ncx * load_row_half(normal, xx, yy, W) + ncy * load_row_half(normal + n, xx, yy, W) +
-                              ncz * load_row_half(normal + 2 * n, xx, yy, W);
-            const floatV wz = fabs(zc - z) / (sigma_depth * fabs(gx * (float)ox + gy * (float)oy) + eps_depth);
-            const floatV wl = fabs(lc - luminance_v(pr, pg, pb)) * inv_phi_l;
-            const intV ok = inside & (z < MISS_DEPTH) & (nd > 0.0f);
-            floatV w = B3[i] * B3[j] * edge_weight(nd, wz, wl, sigma_normal);
-            w = select((floatV)(0.0f), w, ok);
-            sw += w;
-            sv += w * w * pv;
-            sr += w * pr;
-            sg += w * pg;
-            sb += w * pb;
-        }
-    }
+    /* work-items whose whole 5x5 footprint lies inside the row need no per-load bounds checks */
+    if (x0 - 2 * step >= 0 && x0 + 2 * step + VW <= W)
+        atrous_taps(color, variance, depth, normal, W, H, x0, y, step, zc, lc, gx, gy, ncx, ncy, ncz, inv_phi_l,
+                    sigma_depth, eps_depth, 1, &sw, &sv, &sr, &sg, &sb);
+    else
+        atrous_taps(color, variance, depth, normal, W, H, x0, y, step, zc, lc, gx, gy, ncx, ncy, ncz, inv_phi_l,
+                    sigma_depth, eps_depth, 0, &sw, &sv, &sr, &sg, &sb);
     const floatV inv = 1.0f / fmax(sw, FLT_MIN);
     const intV use = hit & (sw > 0.0f);
     store_row(out_color, x0, y, W, select(cr, sr * inv, use));

@@ -9,6 +9,7 @@
  *   MISS_DEPTH  depth at or above which a pixel is a miss (sky)
  *   LUM_R/G/B   luminance weights (DenoiserSettings.LUMINANCE_WEIGHTS)
  *   WEIGHT_EXP2_MIN  log2 of the smallest edge-stopping weight kept (smaller ones are 0)
+ *   SIGMA_NORMAL  integer exponent of the normal weight (DenoiserSettings.sigma_normal)
  */
 #ifndef SVGF_COMMON_H
 #define SVGF_COMMON_H
@@ -102,11 +103,14 @@ inline floatV pow_int(floatV b, int e)
 }
 
 /* The edge-stopping weight max(0, nd)^sigma_n * exp(-wz - wl) shared by the variance estimate
- * and the à-trous filter. */
-inline floatV edge_weight(floatV nd, floatV wz, floatV wl, int sigma_normal)
+ * and the à-trous filter. sigma_n is the build constant SIGMA_NORMAL (DenoiserSettings.sigma_normal),
+ * so the squaring loop unrolls. */
+#ifdef SIGMA_NORMAL
+inline floatV edge_weight(floatV nd, floatV wz, floatV wl)
 {
-    return pow_int(fmax(nd, 0.0f), sigma_normal) * fast_exp2(-(wz + wl) * M_LOG2E_F);
+    return pow_int(fmax(nd, 0.0f), SIGMA_NORMAL) * fast_exp2(-(wz + wl) * M_LOG2E_F);
 }
+#endif
 
 inline int is_miss(float z) { return !(z < MISS_DEPTH); }
 

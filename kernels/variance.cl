@@ -10,7 +10,7 @@ __kernel void estimate_variance(const __global float *color, const __global floa
                                 const __global float *depth, const __global half *normal,
                                 __global float *out_color, __global float *out_var, const int W,
                                 const int H, const float min_history, const int radius,
-                                const float sigma_depth, const int sigma_normal,
+                                const float sigma_depth,
                                 const float sigma_luminance, const float eps_depth)
 {
     const int x0 = get_global_id(0) * VW, y = get_global_id(1);
@@ -55,7 +55,7 @@ __kernel void estimate_variance(const __global float *color, const __global floa
                 const floatV wz = fabs(zc - z) / (sigma_depth * fabs(gx * (float)dx + gy * (float)dy) + eps_depth);
                 const floatV wl = fabs(lc - luminance_v(pr, pg, pb)) * inv_sigma_l;
                 const intV ok = inside & (z < MISS_DEPTH) & (nd > 0.0f);
-                floatV w = edge_weight(nd, wz, wl, sigma_normal);
+                floatV w = edge_weight(nd, wz, wl);
                 w = select((floatV)(0.0f), w, ok);
                 sw += w;
                 s1 += w * load_row(moments, xx, yy, W, &inside);

@@ -19,11 +19,12 @@ def interleaved(p: np.ndarray) -> np.ndarray:
 class Harness:
     """Upload numpy arrays, run a `denoiser.passes.Passes` method, read the results back."""
 
-    def __init__(self, device, width, height):
+    def __init__(self, device, width, height, settings=None):
         from denoiser.passes import Passes
+        from denoiser.settings import DenoiserSettings
 
         self.dev, self.W, self.H = device, width, height
-        self.passes = Passes(device, width, height)
+        self.passes = Passes(device, width, height, settings or DenoiserSettings())
         self.cl = device.cl
 
     def buf(self, arr=None, nbytes=None):

@@ -153,6 +153,7 @@ def test_temporal_without_history_starts_every_pixel_at_one(case):
                          ids=["default", "tuned"])
 def test_estimate_variance(case, settings):
     hx, rng, depth, normal, *_ = case
+    hx = Harness(hx.dev, hx.W, hx.H, settings)  # sigma_normal is a build constant
     h, w = hx.H, hx.W
     color = rng.random((h, w, 3)).astype(F) * 3
     m1 = rng.random((h, w)).astype(F)
@@ -201,6 +202,12 @@ def test_atrous_structured_edge_and_sky(cl_device):
     np.testing.assert_allclose(got[3:, : w // 2], 1.0, rtol=1e-5)
     np.testing.assert_allclose(got[3:, w // 2:], 5.0, rtol=1e-5)
     np.testing.assert_array_equal(got[:3], color[:3])
+
+
+def test_sigma_normal_is_a_build_constant(cl_device):
+    hx = Harness(cl_device, 8, 4)
+    with pytest.raises(ValueError, match="sigma_normal: these kernels were built for 128"):
+        hx.passes.atrous(None, None, None, None, None, None, 1, DenoiserSettings(sigma_normal=64))
 
 
 def test_reference_pow_int_and_exp2_cut():
