@@ -323,11 +323,21 @@ def render(scene, list_scenes, frames, spp, size, output, reference_spp, referen
         click.echo(f"wrote {len(written)} files ({written[0]} ... {written[-1]})")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    """Entry point; exit codes (DESIGN §5): 0 ok, 1 usage error, 2 input error."""
     try:
-        cli.main(standalone_mode=True)
-    except KeyboardInterrupt:  # pragma: no cover
+        rv = cli.main(args=argv, prog_name="svgf", standalone_mode=False)
+    except click.UsageError as exc:  # bad flag or value: click's own code would be 2
+        exc.show()
+        sys.exit(1)
+    except click.ClickException as exc:  # InputError and friends carry their own code
+        exc.show()
+        sys.exit(exc.exit_code)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except (click.Abort, KeyboardInterrupt):  # pragma: no cover
         sys.exit(130)
+    sys.exit(rv if isinstance(rv, int) else 0)
 
 
 if __name__ == "__main__":
