@@ -7,7 +7,8 @@ remodulate -> read back.
 Device memory (planar buffers, n = W*H): two scratch colour buffers (3n float, one doubles as the
 upload staging area), two variance planes that first hold the motion vectors, the colour history
 (3n float), two moment buffers (m1, m2, length), two G-buffers (depth float, normal half3, id uint:
-current and previous) and albedo / emission (half3). About 108 bytes per pixel in all.
+current and previous) and, once a frame brings them, albedo and emission (half3): 96 bytes per pixel,
+102 with albedo, 108 with albedo and emission.
 """
 
 from __future__ import annotations
@@ -64,8 +65,8 @@ class Denoiser:
         self._depth = [buf(4 * n), buf(4 * n)]
         self._normal = [buf(6 * n), buf(6 * n)]
         self._ids = [buf(4 * n), buf(4 * n)]
-        self._albedo = buf(6 * n)
-        self._emission = buf(6 * n)
+        self._buf = buf
+        self._albedo = self._emission = None  # allocated by the first frame that has them
         self._cur = 0
         self._has_history = False
         self._had_ids = False
@@ -111,8 +112,15 @@ class Denoiser:
             keep.append(a)
             cl.enqueue_copy(q, dst, a, is_blocking=False)
 
-        albedo = self._albedo if (s.demodulate and g.albedo is not None) else None
-        emission = self._emission if g.emission is not None else None
+        albedo = emission = None
+        if s.demodulate and g.albedo is not None:
+            if self._albedo is None:
+                self._albedo = self._buf(6 * self.n)
+            albedo = self._albedo
+        if g.emission is not None:
+            if self._emission is None:
+                self._emission = self._buf(6 * self.n)
+            emission = self._emission
         if albedo is not None:
             upload(stage, g.albedo)
             p.pack_half3(stage, albedo)

@@ -167,7 +167,10 @@ def test_bad_input_raises_naming_the_field(make):
 
 def test_memory_and_sequence_helpers(cl_device):
     den = Denoiser(64, 48, device=cl_device)
-    assert den.memory_bytes() / (64 * 48) <= 110  # the budget the pipeline's docstring states
+    assert den.memory_bytes() / (64 * 48) <= 96  # the budget the pipeline's docstring states
+    f, _ = synthetic.scene(64, 48, 0)  # albedo, no emission
+    den.denoise(f)
+    assert den.memory_bytes() / (64 * 48) <= 102
     seq = synthetic.sequence(20, 10, 2)
     outs = list(denoise_sequence([f for f, _ in seq], device=cl_device))
     assert len(outs) == 2 and outs[0].shape == (10, 20, 3)
