@@ -111,8 +111,11 @@ def serve(host, port, device, max_sessions, session_ttl, max_body_mb, max_width,
             max_body_bytes=None if max_body_mb is None else int(max_body_mb * 2**20), max_width=max_width,
             max_height=max_height, workers=workers, settings=settings, warmup=warmup,
             output_compression=output_compression, log_level=log_level)
+    except ValueError as exc:  # a bad flag or SVGF_* value: usage error (exit 1)
+        raise click.UsageError(str(exc)) from exc
+    try:
         run(config, access_log=access_log)
-    except (ValueError, RuntimeError) as exc:
+    except (ValueError, RuntimeError) as exc:  # no such device, no OpenCL: input error (exit 2)
         raise InputError(str(exc)) from exc
 
 

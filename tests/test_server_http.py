@@ -135,6 +135,27 @@ def test_oversized_body_refused_while_streaming(url):
         c.delete(f"/v1/sessions/{sid}")
 
 
+def test_serve_bad_config_is_a_usage_error():
+    env = {**__import__("os").environ, "SVGF_MAX_WIDTH": "big"}
+    p = subprocess.run(
+        [sys.executable, "-m", "svgf", "serve", "--port", "0"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert p.returncode == 1 and "SVGF_MAX_WIDTH" in p.stderr
+    p = subprocess.run(
+        [sys.executable, "-m", "svgf", "serve", "--max-sessions", "0"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert p.returncode == 1 and "max_sessions" in p.stderr
+
+
 def test_serve_bad_device_spec_fails_fast():
     p = subprocess.run(
         [sys.executable, "-m", "svgf", "serve", "--port", "0", "--device", "no-such-device-xyz"],
