@@ -129,7 +129,7 @@ class Device:
     _default: Device | None = None
     _default_lock = threading.Lock()
 
-    def __init__(self, info: DeviceInfo, profiling: bool = False):
+    def __init__(self, info: DeviceInfo, profiling: bool = False, vector_width: int | None = None):
         cl = _cl()
         self.cl = cl
         self.info = info
@@ -142,17 +142,23 @@ class Device:
         self._programs: dict[tuple[str, tuple[str, ...]], object] = {}
         self._lock = threading.Lock()
         # Pixels per work-item in the vectorised kernels: explicit float16 on CPUs (PoCL does not
-        # vectorise the tap loops by itself), one pixel per work-item on GPUs.
-        self.vector_width = 16 if info.kind == "CPU" else 1
+        # vectorise the tap loops by itself), one pixel per work-item on GPUs. SVGF_VECTOR_WIDTH
+        # (1, 4, 8 or 16) overrides it, e.g. to run the GPU code path on a CPU.
+        vw = vector_width if vector_width is not None else os.environ.get("SVGF_VECTOR_WIDTH")
+        if vw is None:
+            vw = 16 if info.kind == "CPU" else 1
+        if str(vw) not in ("1", "4", "8", "16"):
+            raise ValueError(f"vector width (SVGF_VECTOR_WIDTH): expected 1, 4, 8 or 16, got {vw!r}")
+        self.vector_width = int(vw)
         log.info("OpenCL device %s: %s / %s (%s, %s, %d compute units, vector width %d)", info.spec,
                  info.platform, info.name, info.kind, info.version, info.compute_units, self.vector_width)
 
     @classmethod
-    def select(cls, spec: str | None = None, profiling: bool = False) -> Device:
+    def select(cls, spec: str | None = None, profiling: bool = False, vector_width: int | None = None) -> Device:
         """A new Device from `spec`, else ``SVGF_DEVICE``, else GPU, else the best CPU platform.
         `profiling` enables OpenCL event timing (for benchmarks: per-pass times)."""
         spec = spec if spec is not None else os.environ.get("SVGF_DEVICE") or None
-        return cls(choose(list_devices(), spec), profiling=profiling)
+        return cls(choose(list_devices(), spec), profiling=profiling, vector_width=vector_width)
 
     @classmethod
     def default(cls) -> Device:

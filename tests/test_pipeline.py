@@ -177,3 +177,20 @@ def test_memory_and_sequence_helpers(cl_device):
     bad = [seq[0][0], synthetic.scene(22, 10, 1)[0]]
     with pytest.raises(ValueError, match="frame 1: resolution 22x10"):
         list(denoise_sequence(bad, device=cl_device))
+
+
+@pytest.mark.parametrize("vw", [1, 8])
+def test_other_vector_widths_match_numpy(cl_device, vw):
+    """VW = 1 is the GPU code path (one pixel per work-item): compiled and checked here on the CPU."""
+    from denoiser import Device
+
+    dev = Device.select(cl_device.info.spec, vector_width=vw)
+    assert dev.vector_width == vw
+    w, h = 37, 21
+    seq = synthetic.sequence(w, h, 4, speed=1.5, seed=4)
+    for s in (DenoiserSettings(clamp_history=True), DenoiserSettings(feedback_tap=0, outlier_radius=1)):
+        a, b = Denoiser(w, h, s, device=dev), ReferenceDenoiser(w, h, s)
+        for f, _ in seq:
+            x, y = a.denoise(f), b.denoise(f)
+            np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5 * float(np.abs(y).max()))
+            np.testing.assert_array_equal(a.history_length(), b.history_length())
