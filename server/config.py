@@ -38,7 +38,8 @@ class ServerConfig:
     max_height: int = _env("SVGF_MAX_HEIGHT", "Largest frame height (422 above).", 4096)
     workers: int = _env("SVGF_WORKERS", "Threads that decode, denoise and encode frames (sessions run "
                         "concurrently up to this number).", 4)
-    warmup: bool = _env("SVGF_WARMUP", "Compile the kernels at start-up (readyz is 503 until done).", True)
+    warmup: bool = _env("SVGF_WARMUP", "Compile the kernels at start-up (readyz is 503 until "
+                         "done) and run one dummy frame in each new session.", True)
     settings: DenoiserSettings = _env("SVGF_SETTINGS", "Default DenoiserSettings as JSON (each session "
                                       "may override fields).", None)
     output_compression: str = _env("SVGF_OUTPUT_COMPRESSION", "EXR compression of responses unless a "

@@ -22,7 +22,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from denoiser.io import COMPRESSIONS
 from denoiser.settings import DenoiserSettings
 from server.codec import decode_frame, encode_image
-from server.engine import is_device_error
+from server.engine import dummy_frame, is_device_error
 from server.errors import ApiError
 from server.schemas import DeviceOut, ErrorOut, HealthOut, ReadyOut, SessionCreate, SessionOut
 from server.sessions import Session
@@ -233,7 +233,11 @@ async def devices(request: Request, _owner: str = Depends(owner)) -> list[Device
 @v1.post("/sessions", status_code=201, response_model=SessionOut, responses=_err(429, 503), tags=["sessions"])
 async def create_session(body: SessionCreate, request: Request, response: Response,
                          who: str = Depends(owner)) -> SessionOut:
-    """Start a temporal session (one stream): its history lives on the device until DELETE or TTL."""
+    """Start a temporal session (one stream): its history lives on the device until DELETE or TTL.
+
+    With warm-up on (SVGF_WARMUP) the new denoiser runs one dummy frame first, so the device's
+    first launch at this size (slow on PoCL CPU devices) happens here, not on frame 0.
+    """
     st = request.app.state
     cfg = st.config
     for name, v, lim in (("width", body.width, cfg.max_width), ("height", body.height, cfg.max_height)):
@@ -243,8 +247,16 @@ async def create_session(body: SessionCreate, request: Request, response: Respon
     changes = body.settings.model_dump(exclude_none=True) if body.settings is not None else {}
     settings = _settings(cfg.settings, changes, "settings")
     st.store.reserve()
+
+    def build():
+        den = st.engine.denoiser(body.width, body.height, settings)
+        if cfg.warmup:  # first launch at a new size is slow on PoCL (kernels specialise): not on frame 0
+            den.denoise(dummy_frame(body.width, body.height))
+            den.reset()
+        return den
+
     try:
-        den = await _run(request, st.engine.denoiser, body.width, body.height, settings)
+        den = await _run(request, build)
     except Exception as exc:
         raise _denoise_error(exc, f"allocating a {body.width}x{body.height} session", st) from exc
     finally:
