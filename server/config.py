@@ -30,7 +30,7 @@ class ServerConfig:
     api_token: str | None = _env("SVGF_API_TOKEN", "Bearer token(s) required on /v1 (comma-separated "
                                  "for several clients). Unset = no authentication.", None, repr=False)
     max_body_bytes: int = _env("SVGF_MAX_BODY_BYTES", "Largest accepted request body (413 above).",
-                               128 * 2**20)
+                               256 * 2**20)
     max_sessions: int = _env("SVGF_MAX_SESSIONS", "Most live sessions at once (429 above).", 16)
     session_ttl_s: float = _env("SVGF_SESSION_TTL", "Seconds of inactivity after which a session "
                                 "(and its device memory) is evicted.", 300.0)

@@ -73,7 +73,7 @@ def demo(output: str, device: str | None, frames: int, size: str) -> None:
 @click.option("--session-ttl", type=float, default=None, help="Idle seconds before a session is evicted "
               "[SVGF_SESSION_TTL; 300].")
 @click.option("--max-body-mb", type=float, default=None, help="Largest request body in MiB (413 above) "
-              "[SVGF_MAX_BODY_BYTES in bytes; 128 MiB].")
+              "[SVGF_MAX_BODY_BYTES in bytes; 256 MiB: a 1920x1080 uncompressed float frame].")
 @click.option("--max-width", type=int, default=None, help="Largest frame width [SVGF_MAX_WIDTH; 4096].")
 @click.option("--max-height", type=int, default=None, help="Largest frame height [SVGF_MAX_HEIGHT; 4096].")
 @click.option("--workers", type=int, default=None, help="Worker threads for decode/denoise/encode "
