@@ -69,7 +69,7 @@ def _kind(cl, dev) -> str:
 def _platforms(cl):
     try:
         return cl.get_platforms()
-    except cl.LogicError:  # "clGetPlatformIDs failed: PLATFORM_NOT_FOUND_KHR"
+    except cl.Error:  # "clGetPlatformIDs failed: PLATFORM_NOT_FOUND_KHR" and the like
         return []
 
 

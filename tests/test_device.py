@@ -40,10 +40,10 @@ def test_no_platform_says_what_to_install():
 def test_programs_are_built_once_per_device(cl_device):
     from denoiser.passes import build_defines
 
-    a = cl_device.program("atrous.cl", build_defines())
-    b = cl_device.program("atrous.cl", build_defines())
+    a = cl_device.program("outlier.cl", build_defines())
+    b = cl_device.program("outlier.cl", build_defines())
     assert a is b
-    assert cl_device.program("atrous.cl", {**build_defines(), "EXTRA": 1}) is not a
+    assert cl_device.program("outlier.cl", {**build_defines(), "EXTRA": 1}) is not a
     assert "vector width" in cl_device.describe()
 
 
