@@ -630,3 +630,30 @@ def test_turns_order_and_barriers():
         return order
 
     assert asyncio.run(scenario()) == ["f3", "f5", "reset", "g1", "g2"]
+
+
+def test_blender_multilayer_body(client):
+    """A Blender Cycles multilayer EXR (View Layer passes, Vector motion) is accepted as it is."""
+    import io
+
+    import OpenEXR
+
+    rng = np.random.default_rng(3)
+    color = rng.random((H, W, 3)).astype(np.float32)
+    p = "View.Layer.1."  # layer names may hold dots
+    ch = {f"{p}Combined.{c}": np.ascontiguousarray(color[..., i]) for i, c in enumerate("RGB")}
+    ch[f"{p}Combined.A"] = np.ones((H, W), np.float32)
+    for c in "XYZ":
+        ch[f"{p}Normal.{c}"] = np.full((H, W), float(c == "Z"), np.float32)
+    ch[f"{p}Depth.Z"] = np.full((H, W), 3.0, np.float32)
+    for c in "RGB":
+        ch[f"{p}Denoising Albedo.{c}"] = np.full((H, W), 0.5, np.float32)
+    for c in "XYZW":
+        ch[f"{p}Vector.{c}"] = np.zeros((H, W), np.float32)
+    buf = io.BytesIO()
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, ch) as f:
+        f.write(buf)
+    sid = _session(client)
+    r = client.post(f"/v1/sessions/{sid}/frames", content=buf.getvalue(), headers=EXR, params={"float": "1"})
+    assert r.status_code == 200, r.text
+    np.testing.assert_allclose(rgb_of(r.content), color, rtol=1e-6)  # the fake returns frame 0 as it is
