@@ -63,11 +63,11 @@ def depth_gradient(depth: np.ndarray):
 
 # -- step 1 and 7 ----------------------------------------------------------------------------------
 def demodulate(color, albedo, emission, depth, albedo_eps):
-    """illum = (color - emission) / max(albedo, eps); misses pass through. albedo/emission: half."""
+    """illum = max(color - emission, 0) / max(albedo, eps); misses pass through. albedo/emission: half."""
     v = color.astype(F).copy()
     hit = hit_mask(depth)[..., None]
     if emission is not None:
-        v = np.where(hit, v - emission, v)
+        v = np.where(hit, np.maximum(v - emission, F(0)), v)
     if albedo is not None:
         v = np.where(hit, v / np.maximum(albedo, F(albedo_eps)), v)
     return v.astype(F)

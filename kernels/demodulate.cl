@@ -1,4 +1,7 @@
-/* Step 1, demodulation: illum = (color - emission) / max(albedo, albedo_eps), planar out.
+/* Step 1, demodulation: illum = max(color - emission, 0) / max(albedo, albedo_eps), planar out.
+ * The clamp matters: reflected radiance cannot be negative, but a colour below its emission (a
+ * half-rounded emission, an inconsistent renderer) divided by an emitter's ~0 albedo would put
+ * -1e4 into the filter and spread it over the neighbours.
  * Reads the interleaved (H,W,3) colour as uploaded; albedo and emission are planar half (either
  * may be absent: has_albedo / has_emission = 0). Misses (sky) pass through: illum = color. */
 #include "common.h"
@@ -16,7 +19,7 @@ __kernel void demodulate(const __global float *color, const __global half *albed
             float v = color[3 * i + c];
             if (!miss) {
                 if (has_emission)
-                    v -= vload_half(0, emission + c * n + i);
+                    v = fmax(v - vload_half(0, emission + c * n + i), 0.0f);
                 if (has_albedo)
                     v /= fmax(vload_half(0, albedo + c * n + i), albedo_eps);
             }

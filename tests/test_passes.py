@@ -56,7 +56,11 @@ def test_demodulate_and_remodulate(case, with_albedo, with_emission):
     back = hx.read_raw(out, (hx.H, hx.W, 3))  # interleaved
     close(back, ref.remodulate(want, albedo if with_albedo else None, emission if with_emission else None, depth,
                                s.albedo_epsilon))
-    close(back, color, atol=1e-4)  # an exact inverse pair
+    # an exact inverse pair where the colour holds at least its emission
+    ok = np.all(color >= emission, axis=-1) if with_emission else np.ones(color.shape[:2], bool)
+    close(back[ok], color[ok], atol=1e-4)
+    if with_emission:
+        assert got.min() >= 0  # colour below emission does not demodulate to negative radiance
 
 
 def test_remodulate_output_is_interleaved(cl_device):

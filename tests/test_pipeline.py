@@ -194,3 +194,23 @@ def test_other_vector_widths_match_numpy(cl_device, vw):
             x, y = a.denoise(f), b.denoise(f)
             np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5 * float(np.abs(y).max()))
             np.testing.assert_array_equal(a.history_length(), b.history_length())
+
+
+def test_emitter_darker_than_its_emission_does_not_spread_negative_light(make):
+    """An emitter (albedo 0) whose noisy colour is below its emission must not turn into -1e4 of
+    demodulated radiance that the filter spreads over its neighbours."""
+    w, h = 40, 24
+    n = np.zeros((h, w, 3), F)
+    n[..., 2] = 1
+    albedo = np.full((h, w, 3), 0.6, F)
+    emission = np.zeros((h, w, 3), F)
+    emission[8:16, 15:25] = 17.0
+    albedo[8:16, 15:25] = 0.0
+    den = make(w, h)
+    rng = np.random.default_rng(0)
+    for t in range(4):
+        color = (albedo * rng.exponential(1.0, (h, w, 1)) + emission).astype(F)
+        color[(rng.random((h, w)) < 0.3) & (emission[..., 0] > 0)] = 0.0  # colour below the emission
+        out = den.denoise(Frame(color, GBuffer(normal=n, depth=np.full((h, w), 3.0, F), albedo=albedo,
+                                               emission=emission), index=t))
+        assert out.min() >= 0
