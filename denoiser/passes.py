@@ -16,9 +16,9 @@ i32, f32 = np.int32, np.float32
 
 
 WEIGHT_EXP2_MIN = -50.0
-"""log2 of the smallest edge-stopping weight kept; smaller weights are 0. 2^-50 is nothing beside the
-centre tap's weight (>= 0.1), and the cut keeps w and w^2 out of the float denormal range, where x86
-arithmetic is ~100x slower (measured: 4x on the whole à-trous pass)."""
+"""log2 of the floor of the edge-stopping exponential: exp(-wz - wl) is at least 2^-50. That is nothing
+beside the centre tap's weight (>= 0.1), and it keeps w and w^2 out of the float denormal range, where
+x86 arithmetic is ~100x slower (measured: 4x on the whole à-trous pass). Masked taps are still 0."""
 
 
 def build_defines() -> dict[str, str]:

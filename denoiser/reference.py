@@ -232,9 +232,9 @@ def pow_int(b: np.ndarray, e: int) -> np.ndarray:
 
 
 def exp2_cut(x: np.ndarray) -> np.ndarray:
-    """2^x, 0 below WEIGHT_EXP2_MIN (the kernels' fast_exp2)."""
-    with np.errstate(over="ignore", under="ignore"):
-        return np.where(x < F(WEIGHT_EXP2_MIN), F(0), np.exp2(np.maximum(x, F(WEIGHT_EXP2_MIN)))).astype(F)
+    """2^max(x, WEIGHT_EXP2_MIN) (the kernels' fast_exp2)."""
+    with np.errstate(over="ignore"):
+        return np.exp2(np.maximum(x, F(WEIGHT_EXP2_MIN))).astype(F)
 
 
 def _edge_weight(zc, z, gx, gy, ox, oy, nc, nn, lc, lp, inv_phi_l, s: DenoiserSettings):

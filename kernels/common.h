@@ -8,7 +8,7 @@
  *   VW          pixels per work-item
  *   MISS_DEPTH  depth at or above which a pixel is a miss (sky)
  *   LUM_R/G/B   luminance weights (DenoiserSettings.LUMINANCE_WEIGHTS)
- *   WEIGHT_EXP2_MIN  log2 of the smallest edge-stopping weight kept (smaller ones are 0)
+ *   WEIGHT_EXP2_MIN  log2 of the floor of the edge-stopping exponential
  *   SIGMA_NORMAL  integer exponent of the normal weight (DenoiserSettings.sigma_normal)
  */
 #ifndef SVGF_COMMON_H
@@ -65,12 +65,12 @@ typedef CAT(int, VW) intV;
 inline float luminance(float r, float g, float b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
 inline floatV luminance_v(floatV r, floatV g, floatV b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
 
-/* 2^x for x in [WEIGHT_EXP2_MIN, 127], 0 below WEIGHT_EXP2_MIN (a host define, about -50: a weight
- * that small is nothing beside the centre's, and cutting it keeps w and w^2 out of the denormal
- * range, where x86 arithmetic is ~100x slower): round-to-nearest range reduction, then the degree-6 Taylor
- * series of 2^f = e^(f ln 2) on [-1/2, 1/2] (relative error < 2e-7). Written out because PoCL's
- * vector exp is a library call that costs as much as the rest of an à-trous tap. The coefficients are
- * (ln 2)^k / k!, not tuning constants. */
+/* 2^max(x, WEIGHT_EXP2_MIN) for x <= 127. WEIGHT_EXP2_MIN (a host define, about -50) floors the
+ * edge-stopping weights: 2^-50 is nothing beside the centre's weight, and the floor keeps w and w^2
+ * out of the denormal range, where x86 arithmetic is ~100x slower. Round-to-nearest range
+ * reduction, then the degree-6 Taylor series of 2^f = e^(f ln 2) on [-1/2, 1/2] (relative error
+ * < 2e-7). Written out because PoCL's vector exp is a library call that costs as much as the rest
+ * of an à-trous tap. The coefficients are (ln 2)^k / k!, not tuning constants. */
 inline floatV fast_exp2(floatV x)
 {
     const floatV xc = fmax(x, WEIGHT_EXP2_MIN);
@@ -86,8 +86,7 @@ inline floatV fast_exp2(floatV x)
     p = mad(p, f, 2.402265069591007e-1f);
     p = mad(p, f, 6.931471805599453e-1f);
     p = mad(p, f, 1.0f);
-    const floatV r = p * AS_FLOATV((i + 127) << 23);
-    return select(r, (floatV)(0.0f), x < WEIGHT_EXP2_MIN);
+    return p * AS_FLOATV((i + 127) << 23);
 }
 
 /* b^e for an integer e >= 0 by repeated squaring (exact same products as the numpy twin). */

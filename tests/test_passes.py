@@ -218,4 +218,4 @@ def test_reference_pow_int_and_exp2_cut():
     b = np.array([0.0, 0.5, 0.999, 1.0], F)
     np.testing.assert_allclose(ref.pow_int(b, 128), b.astype(np.float64) ** 128, rtol=1e-5)
     np.testing.assert_array_equal(ref.pow_int(b, 0), 1.0)
-    np.testing.assert_array_equal(ref.exp2_cut(np.array([-60.0, -1.0], F)), [0.0, 0.5])
+    np.testing.assert_array_equal(ref.exp2_cut(np.array([-60.0, -1.0], F)), [2.0 ** -50, 0.5])
