@@ -51,17 +51,82 @@ def devices() -> None:
 @cli.command()
 @click.option("-o", "--output", default="demo", show_default=True, help="Output folder.")
 @click.option("--device", default=None, help="Device spec (P:D or name substring); default SVGF_DEVICE/auto.")
-@click.option("--frames", default=16, show_default=True, help="Frames in the sequence.")
+@click.option("--frames", default=16, show_default=True, help="Frames in the sequence (more than 4).")
 @click.option("--size", default="320x180", show_default=True, help="WxH.")
-def demo(output: str, device: str | None, frames: int, size: str) -> None:
-    """Denoise a built-in sequence and write EXRs, PNG previews and a metrics table to OUTPUT."""
-    from denoiser.demo import run_demo
+@click.option("--scene", default="cornell-moving", show_default=True, help="Built-in scene (svgf render --list).")
+@click.option("--reference-spp", type=int, default=64, show_default=True, help="Samples per pixel of the references.")
+def demo(output: str, device: str | None, frames: int, size: str, scene: str, reference_spp: int) -> None:
+    """Path-trace a built-in scene (1 spp + references), denoise it, write EXRs, PNGs, a sheet and metrics."""
+    from datasets_gen.demo import run_demo
+    from tracer import scenes
 
     try:
         w, h = (int(v) for v in size.lower().split("x"))
     except ValueError as exc:
         raise click.BadParameter(f"expected WxH like 320x180, got {size!r}", param_hint="--size") from exc
-    run_demo(output, width=w, height=h, frames=frames, device=device, echo=click.echo)
+    if scene not in scenes.names():
+        raise click.BadParameter(f"unknown scene {scene!r}; have: {', '.join(scenes.names())}", param_hint="--scene")
+    if frames <= 4 or reference_spp < 1:
+        raise click.BadParameter("--frames must be > 4 (warm-up) and --reference-spp >= 1")
+    try:
+        run_demo(output, width=w, height=h, frames=frames, device=device, scene=scene, reference_spp=reference_spp,
+                 echo=click.echo)
+    except RuntimeError as exc:  # no OpenCL platform, device build failure
+        raise InputError(str(exc)) from exc
+
+
+# --- datasets (logic in datasets_gen) -------------------------------------------------------------
+@cli.group()
+def datasets() -> None:
+    """Named, deterministic benchmark sequences (noisy 1 spp + references, canonical EXRs + manifest.json)."""
+
+
+@datasets.command("list")
+@click.option("--root", default=None, help="Datasets folder [SVGF_DATASETS; ./datasets].")
+def datasets_list(root: str | None) -> None:
+    """List the named datasets and how much of each is built under ROOT."""
+    from datasets_gen import dataset_dir, get, load_manifest, names
+
+    for name in names():
+        d = get(name)
+        m = load_manifest(name, root)
+        if m is None:
+            state = "not built"
+        else:
+            done = sum(s.get("frames_done", 0) for s in m["sequences"])
+            total = len(m["frames"]) * len(m["sequences"])
+            state = "built" if done == total else f"partial: {done}/{total} frames"
+            state += f" ({dataset_dir(name, root)})"
+        click.echo(f"{name:12s} {d.summary()}  [{state}]")
+        click.echo(f"{'':12s} {d.description}")
+
+
+@datasets.command("build")
+@click.argument("name")
+@click.option("--root", default=None, help="Datasets folder [SVGF_DATASETS; ./datasets].")
+@click.option("--scenes", default=None, metavar="LIST", help="Only these of the dataset's scenes (comma-separated).")
+@click.option("--device", default=None, help="Device spec (P:D or name substring); default SVGF_DEVICE/auto.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress or summary.")
+def datasets_build(name: str, root: str | None, scenes: str | None, device: str | None, quiet: bool) -> None:
+    """Render dataset NAME (what is missing: building again skips finished frames) and write its manifest."""
+    from datasets_gen import build as build_dataset
+    from datasets_gen import dataset_dir, names
+
+    if name not in names():
+        raise click.BadParameter(f"unknown dataset {name!r}; have: {', '.join(names())}", param_hint="NAME")
+    try:
+        m = build_dataset(name, root=root, device=device, scenes=scenes.split(",") if scenes else None,
+                          progress=False if quiet else None, echo=None if quiet else click.echo)
+    except KeyError as exc:
+        raise click.BadParameter(str(exc.args[0]), param_hint="--scenes") from exc
+    except RuntimeError as exc:
+        raise InputError(str(exc)) from exc
+    if not quiet:
+        for s in m["sequences"]:
+            click.echo(f"{s['scene']:16s} {s['frames_done']}/{len(m['frames'])} frames, reference {s['reference_spp']} "
+                       f"spp, mean motion {s['mean_motion_px'] or 0:.2f} px/frame, render "
+                       f"{s['render_seconds']['noisy'] + s['render_seconds']['reference']:.0f} s")
+        click.echo(f"manifest: {dataset_dir(name, root) / 'manifest.json'}")
 
 
 @cli.command()

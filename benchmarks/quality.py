@@ -1,0 +1,329 @@
+"""The quality scoreboard: every method and ablation on every sequence of a dataset, scored with the
+`svgf compare` metrics (`denoiser.metrics.frame_metrics`) after the dataset's warm-up frames.
+
+Methods: the noisy input; temporal accumulation only; à-trous spatial only; SVGF with the current
+`DenoiserSettings` defaults; SVGF ablations (outlier removal off, history clamping flipped, no
+demodulation, the other à-trous iteration count of 4/5, the other feedback taps of -1/0/1); Intel OIDN
+per frame (pyoidn, quality high, albedo + normal), when installed.
+
+    python benchmarks/quality.py                          # bench-small, build it first: svgf datasets build bench-small
+    python benchmarks/quality.py --dataset ci-tiny --root /tmp/ds --out /tmp/q
+
+Writes to --out (default benchmarks/results/): ``quality_<dataset>.md`` (the tables printed),
+``quality_<dataset>.json`` (every number, per frame too) and ``quality_<dataset>_<scene>.png``
+(noisy | temporal only | spatial only | SVGF | OIDN | reference | SVGF's FLIP map).
+
+FLIP (HDR) costs ~1.5 CPU-seconds per 320x180 frame (ten exposures), so it is computed on every
+``--flip-every``-th scored frame (and the last); PSNR, SSIM, relMSE and temporal error on all of them.
+SVGF vs OIDN is also broken down per frame and by pixel class (history < 4 frames, i.e. recently
+disoccluded, vs the rest) and by scene object, to say where SVGF loses and why.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from datasets_gen import dataset_dir, get, load_manifest
+from denoiser import metrics
+from denoiser.baselines import oidn_available, oidn_denoise
+from denoiser.compare import _finite_mean, to_json
+from denoiser.device import Device
+from denoiser.io import read_canonical, tonemap
+from denoiser.io.sheet import tile, write_sheet
+from denoiser.pipeline import Denoiser
+from denoiser.settings import DenoiserSettings
+
+METRICS = ("psnr", "ssim", "flip", "relmse", "temporal")
+FRESH_HISTORY = 4  # pixels with fewer frames of history than this count as "recently disoccluded"
+SHEET_METHODS = ("noisy", "temporal only", "spatial only", "svgf", "oidn")
+
+
+def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
+    """(label, settings or "noisy"/"oidn"). Ablation labels follow the current defaults."""
+    d = DenoiserSettings()
+    out: list[tuple[str, DenoiserSettings | str]] = [
+        ("noisy", "noisy"),
+        ("temporal only", DenoiserSettings.temporal_only()),
+        ("spatial only", DenoiserSettings.spatial_only()),
+        ("svgf", d),
+        ("svgf, outlier removal off" if d.outlier_removal else "svgf, outlier removal on",
+         d.replace(outlier_removal=not d.outlier_removal)),
+        ("svgf, history clamping off" if d.clamp_history else "svgf, history clamping on",
+         d.replace(clamp_history=not d.clamp_history)),
+        ("svgf, no demodulation" if d.demodulate else "svgf, demodulation on", d.replace(demodulate=not d.demodulate)),
+    ]
+    other_iter = 4 if d.atrous_iterations != 4 else 5
+    out.append((f"svgf, {other_iter} iterations", d.replace(atrous_iterations=other_iter)))
+    for tap in (-1, 0, 1):
+        if tap != d.feedback_tap:
+            out.append((f"svgf, feedback tap {tap}", d.replace(feedback_tap=tap)))
+    if oidn:
+        out.append(("oidn", "oidn"))
+    return out
+
+
+def _tm_sqerr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per-pixel squared error of the tonemapped images (the error PSNR averages)."""
+    return np.mean((tonemap(a) - tonemap(b)) ** 2, axis=-1)
+
+
+def _psnr_of(mse: float) -> float | None:
+    if mse is None or not np.isfinite(mse):
+        return None
+    return float("inf") if mse == 0 else float(-10.0 * np.log10(mse))
+
+
+def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every: int = 4, oidn: bool = True,
+                   sheet: Path | None = None, echo=print) -> dict:
+    """Run every method over one sequence of a built dataset; returns means, per-frame rows, analysis."""
+    from tracer import scenes as scene_lib
+    from tracer.sequence import frame_path
+
+    w, h = manifest["width"], manifest["height"]
+    frames = [f for f in manifest["frames"]
+              if (ds_root / frame_path(seq["noisy"], f)).exists()
+              and (ds_root / frame_path(seq["reference"], f)).exists()]
+    warmup = manifest.get("warmup", 4)
+    if len(frames) <= warmup:
+        raise ValueError(f"{seq['scene']}: only {len(frames)} frames rendered, need more than the {warmup} warm-up")
+    scored = frames[warmup:]
+    flip_frames = set(scored[::max(1, flip_every)]) | {scored[-1]}
+    sheet_frames = {scored[0], scored[len(scored) // 2], scored[-1]}
+    flip_frames |= sheet_frames
+    ms = methods(oidn)
+    dens = {name: Denoiser(w, h, s, device) for name, s in ms if isinstance(s, DenoiserSettings)}
+    rows: dict[str, list[dict]] = {name: [] for name, _ in ms}
+    secs: dict[str, float] = {name: 0.0 for name, _ in ms}
+    prev: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    sheet_rows = []
+    try:
+        obj_names = {i + 1: (o.name, o.material.kind) for i, o in enumerate(scene_lib.get(seq["scene"]).objects)}
+    except KeyError:
+        obj_names = {}
+    region = {m: {"fresh": [], "history": []} for m in ("svgf", "oidn")}
+    per_object: dict[str, dict[int, list[float]]] = {"svgf": {}, "oidn": {}}
+    fresh_share = []
+    t_seq = time.perf_counter()
+    for k, f in enumerate(frames):
+        frame = read_canonical(ds_root / frame_path(seq["noisy"], f), index=f)
+        ref = read_canonical(ds_root / frame_path(seq["reference"], f), index=f).color
+        outs: dict[str, np.ndarray] = {}
+        for name, s in ms:
+            t0 = time.perf_counter()
+            if s == "noisy":
+                outs[name] = frame.color
+            elif s == "oidn":
+                outs[name] = oidn_denoise(frame, quality="high")
+            else:
+                outs[name] = dens[name].denoise(frame)
+            if k >= warmup:
+                secs[name] += time.perf_counter() - t0
+        hist = dens["svgf"].history_length()
+        if k >= warmup:
+            want_flip = f in flip_frames
+            flip_maps = {}
+            for name, _ in ms:
+                m = metrics.frame_metrics(outs[name], ref, prev.get(name), heatmap=want_flip and name == "svgf") \
+                    if want_flip else _metrics_no_flip(outs[name], ref, prev.get(name))
+                if "flip_map" in m:
+                    flip_maps[name] = m.pop("flip_map")
+                rows[name].append({"frame": f, **m})
+            hit = ~frame.gbuffer.miss_mask()
+            fresh = hit & (hist < FRESH_HISTORY)
+            fresh_share.append(float(fresh.sum() / max(1, hit.sum())))
+            ids = frame.gbuffer.object_id
+            for name in ("svgf", "oidn"):
+                if name not in outs:
+                    continue
+                err = _tm_sqerr(outs[name], ref)
+                for key, mask in (("fresh", fresh), ("history", hit & ~fresh)):
+                    region[name][key].append((float(err[mask].sum()), int(mask.sum())))
+                if ids is not None:
+                    for oid in np.unique(ids[hit]):
+                        msk = ids == oid
+                        per_object[name].setdefault(int(oid), []).append((float(err[msk].sum()), int(msk.sum())))
+            if sheet is not None and f in sheet_frames:
+                cols = [tile(outs[n]) for n in SHEET_METHODS if n in outs] + [tile(ref)]
+                if "svgf" in flip_maps:
+                    cols.append(tile(flip_maps["svgf"], ldr=True))
+                r = rows["svgf"][-1]
+                sheet_rows.append((f"{seq['scene']} frame {f}: SVGF PSNR {r['psnr']:.2f} dB, FLIP {r['flip']:.4f}",
+                                   cols))
+        for name in outs:
+            prev[name] = (outs[name], ref)
+        echo(f"  {seq['scene']} frame {f} ({k + 1}/{len(frames)}){' [warm-up]' if k < warmup else ''}: "
+             f"{time.perf_counter() - t_seq:.0f} s")
+    if sheet is not None and sheet_rows:
+        write_sheet(sheet, sheet_rows, [n for n in SHEET_METHODS if n in rows] + ["reference", "SVGF FLIP"])
+    n_scored = len(scored)
+    mean = {name: {**{mt: _finite_mean([r[mt] for r in rs]) for mt in METRICS},
+                   "ms_per_frame": None if name == "noisy" else secs[name] / n_scored * 1000}
+            for name, rs in rows.items()}
+
+    def pooled(pairs):
+        s, n = sum(p[0] for p in pairs), sum(p[1] for p in pairs)
+        return _psnr_of(s / n) if n else None
+
+    analysis = {"fresh_pixel_share": float(np.mean(fresh_share)) if fresh_share else None,
+                "psnr_by_region": {m: {k: pooled(v) for k, v in reg.items()} for m, reg in region.items()
+                                   if reg["history"]},
+                "psnr_by_object": {}}
+    if rows.get("oidn"):
+        sv, oi = rows["svgf"], rows["oidn"]
+        analysis["frames_oidn_better_psnr"] = [a["frame"] for a, b in zip(sv, oi, strict=True) if b["psnr"] > a["psnr"]]
+        analysis["frames_oidn_better_flip"] = [a["frame"] for a, b in zip(sv, oi, strict=True)
+                                               if a["flip"] is not None and b["flip"] < a["flip"]]
+        for oid in sorted(per_object["svgf"]):
+            name, kind = obj_names.get(oid, (f"id {oid}", "?"))
+            analysis["psnr_by_object"][name] = {
+                "material": kind, "svgf": pooled(per_object["svgf"][oid]), "oidn": pooled(per_object["oidn"][oid]),
+                "pixel_share": sum(p[1] for p in per_object["svgf"][oid]) / (n_scored * w * h)}
+    return {"scene": seq["scene"], "reference_spp": seq["reference_spp"], "frames": frames, "scored": scored,
+            "flip_frames": sorted(flip_frames), "mean": mean, "per_frame": rows, "analysis": analysis,
+            "mean_motion_px": seq.get("mean_motion_px"), "sheet": str(sheet) if sheet and sheet_rows else None}
+
+
+def _metrics_no_flip(test, ref, prev) -> dict:
+    tt, tr = tonemap(test), tonemap(ref)
+    temporal = None
+    if prev is not None:
+        temporal = metrics.temporal_error(tt, tonemap(prev[0]), tr, tonemap(prev[1]))
+    return {"psnr": metrics.psnr(tt, tr), "ssim": metrics.ssim(tt, tr), "flip": None,
+            "relmse": metrics.relmse(test, ref), "temporal": temporal}
+
+
+def _f(v, nd=2):
+    if v is None:
+        return "-"
+    return "inf" if np.isinf(v) else f"{v:.{nd}f}"
+
+
+def targets(res: dict) -> list[str]:
+    """The issue's targets: SVGF beats temporal-only and spatial-only on PSNR and FLIP; temporal <= 0.5x OIDN's."""
+    m = res["mean"]
+    s = m["svgf"]
+    out = []
+    for base in ("temporal only", "spatial only"):
+        ok = s["psnr"] > m[base]["psnr"] and s["flip"] < m[base]["flip"]
+        out.append(f"SVGF beats {base} on PSNR and FLIP: {'yes' if ok else 'NO'} "
+                   f"({_f(s['psnr'])} vs {_f(m[base]['psnr'])} dB, {_f(s['flip'], 4)} vs {_f(m[base]['flip'], 4)})")
+    if "oidn" in m and m["oidn"]["temporal"]:
+        r = s["temporal"] / m["oidn"]["temporal"]
+        out.append(f"SVGF temporal error <= 0.5x OIDN's: {'yes' if r <= 0.5 else 'NO'} ({r:.2f}x: "
+                   f"{_f(s['temporal'], 4)} vs {_f(m['oidn']['temporal'], 4)})")
+    return out
+
+
+def markdown(result: dict) -> str:
+    seqs = result["sequences"]
+    names = list(seqs[0]["mean"]) if seqs else []
+    lines = [f"Dataset `{result['dataset']}` ({result['width']}x{result['height']}, 1 spp; means over frames after "
+             f"{result['warmup']} warm-up frames; FLIP on every {result['flip_every']}th scored frame and the last). "
+             f"PSNR dB (tonemapped) / FLIP (HDR) / temporal error (tonemapped).", ""]
+    head = "| method | " + " | ".join(f"{s['scene']} ({s['reference_spp']} spp ref) PSNR | FLIP | temporal"
+                                      for s in seqs) + " |"
+    lines += [head, "|---" * (1 + 3 * len(seqs)) + "|"]
+    for n in names:
+        cells = []
+        for s in seqs:
+            m = s["mean"][n]
+            cells += [_f(m["psnr"]), _f(m["flip"], 4), _f(m["temporal"], 4)]
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    for s in seqs:
+        lines += ["", f"### {s['scene']}: {len(s['scored'])} scored frames ({s['scored'][0]}-{s['scored'][-1]}), "
+                      f"reference {s['reference_spp']} spp, mean motion {_f(s['mean_motion_px'])} px/frame", "",
+                  "| method | PSNR dB | SSIM | FLIP | relMSE | temporal err | ms/frame |",
+                  "|---|---|---|---|---|---|---|"]
+        for n, m in s["mean"].items():
+            lines.append(f"| {n} | {_f(m['psnr'])} | {_f(m['ssim'], 4)} | {_f(m['flip'], 4)} | {_f(m['relmse'], 4)} "
+                         f"| {_f(m['temporal'], 4)} | {_f(m['ms_per_frame'], 1)} |")
+        lines.append("")
+        lines += [f"- {t}" for t in targets(s)]
+        a = s["analysis"]
+        if "frames_oidn_better_psnr" in a:
+            lines.append(f"- frames where OIDN beats SVGF: PSNR {len(a['frames_oidn_better_psnr'])}/{len(s['scored'])} "
+                         f"{a['frames_oidn_better_psnr']}, FLIP {len(a['frames_oidn_better_flip'])}/"
+                         f"{len(s['flip_frames'])} {a['frames_oidn_better_flip']}")
+            reg = a["psnr_by_region"]
+            lines.append(f"- pixels with < {FRESH_HISTORY} frames of SVGF history (disoccluded): "
+                         f"{100 * a['fresh_pixel_share']:.1f}% of hits; PSNR there SVGF {_f(reg['svgf']['fresh'])} "
+                         f"vs OIDN {_f(reg['oidn']['fresh'])} dB; elsewhere {_f(reg['svgf']['history'])} vs "
+                         f"{_f(reg['oidn']['history'])} dB")
+            worse = [(k, v) for k, v in a["psnr_by_object"].items()
+                     if v["svgf"] is not None and v["oidn"] is not None and v["oidn"] > v["svgf"]]
+            if worse:
+                lines.append("- objects where OIDN beats SVGF (PSNR dB, SVGF vs OIDN, share of the image): "
+                             + "; ".join(
+                    f"{k} ({v['material']}) {_f(v['svgf'])} vs {_f(v['oidn'])}, {100 * v['pixel_share']:.0f}%"
+                    for k, v in worse))
+    return "\n".join(lines)
+
+
+def run(dataset: str = "bench-small", root=None, out="benchmarks/results", scenes=None, device=None,
+        flip_every: int = 4, oidn: bool | None = None, sheets: bool = True, echo=print) -> dict:
+    ds = get(dataset)
+    ds_root = dataset_dir(dataset, root)
+    manifest = load_manifest(dataset, root)
+    if manifest is None:
+        raise FileNotFoundError(f"{ds_root}/manifest.json: dataset not built (svgf datasets build {dataset})")
+    use_oidn = oidn_available() if oidn is None else oidn
+    if not use_oidn:
+        echo("OIDN column skipped (pyoidn not installed, or --no-oidn)")
+    dev = device if isinstance(device, Device) else Device.select(device)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    result = {"benchmark": "quality", "dataset": dataset, "width": manifest["width"], "height": manifest["height"],
+              "warmup": manifest.get("warmup", ds.warmup), "flip_every": flip_every, "device": dev.describe(),
+              "host": platform.node(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+              "settings_default": DenoiserSettings().to_dict(),
+              "methods": {n: (s.to_dict() if isinstance(s, DenoiserSettings) else s) for n, s in methods(use_oidn)},
+              "sequences": []}
+    for seq in manifest["sequences"]:
+        if scenes and seq["scene"] not in scenes:
+            continue
+        if not seq.get("frames_done"):
+            echo(f"{seq['scene']}: not rendered yet, skipped")
+            continue
+        echo(f"{dataset}/{seq['scene']}: {seq['frames_done']}/{len(manifest['frames'])} frames")
+        sheet = out / f"quality_{dataset}_{seq['scene']}.png" if sheets else None
+        result["sequences"].append(score_sequence(ds_root, manifest, seq, dev, flip_every=flip_every,
+                                                  oidn=use_oidn, sheet=sheet, echo=echo))
+    if not result["sequences"]:
+        raise ValueError(f"{dataset}: no rendered sequence to score")
+    md = markdown(result)
+    (out / f"quality_{dataset}.md").write_text(md + "\n")
+    (out / f"quality_{dataset}.json").write_text(to_json(result) + "\n")
+    return result
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--dataset", default="bench-small")
+    ap.add_argument("--root", default=None, help="Datasets folder [SVGF_DATASETS or ./datasets].")
+    ap.add_argument("--out", default="benchmarks/results")
+    ap.add_argument("--scenes", default=None, help="Comma-separated subset of the dataset's scenes.")
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--flip-every", type=int, default=4, help="FLIP on every Nth scored frame (and the last).")
+    ap.add_argument("--no-oidn", action="store_true")
+    ap.add_argument("--no-sheets", action="store_true")
+    ap.add_argument("-q", "--quiet", action="store_true", help="Only the final tables.")
+    a = ap.parse_args(argv)
+    log = (lambda s: None) if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    try:
+        res = run(a.dataset, a.root, a.out, a.scenes.split(",") if a.scenes else None, a.device, a.flip_every,
+                  False if a.no_oidn else None, not a.no_sheets, echo=log)
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(markdown(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

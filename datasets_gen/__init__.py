@@ -1,0 +1,12 @@
+"""Named, deterministic datasets (scene x camera/object path x frames x size x reference spp) and the
+real-render `svgf demo`. May import `tracer` and `denoiser` (DESIGN §2).
+
+    from datasets_gen import build, get, names
+    manifest = build("ci-tiny")          # renders what is missing, returns the manifest dict
+"""
+
+from datasets_gen.build import build, dataset_dir, default_root, load_manifest
+from datasets_gen.registry import DATASETS, Dataset, Sequence, get, names
+
+__all__ = ["DATASETS", "Dataset", "Sequence", "build", "dataset_dir", "default_root", "get", "load_manifest",
+           "names"]

@@ -1,0 +1,194 @@
+"""Render a named dataset to canonical EXRs plus ``manifest.json`` (the logic of ``svgf datasets build``).
+
+Layout under the root (``--root``, else ``$SVGF_DATASETS``, else ``./datasets``)::
+
+    NAME/manifest.json
+    NAME/SCENE/noisy/frame_0001.exr        1 spp colour + G-buffer + motion (canonical layout)
+    NAME/SCENE/reference/frame_0001.exr    the same frame at the sequence's reference spp
+
+Building again skips every frame whose noisy and reference files both exist (the tracer is
+deterministic, so a frame rendered again would be the same); an interrupted build resumes. A sequence
+whose seed or reference spp changed in the registry since its frames were written is rendered again. The
+manifest is rewritten after every frame, so it always says how far a build got.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from datasets_gen.registry import Dataset, get
+
+REFERENCE_SEED_XOR = 0x5EED5EED  # as tracer.sequence.render_sequence: reference noise independent of the input
+MANIFEST_VERSION = 1
+
+
+def default_root() -> Path:
+    return Path(os.environ.get("SVGF_DATASETS") or "datasets")
+
+
+def dataset_dir(name: str, root=None) -> Path:
+    return Path(root if root is not None else default_root()) / name
+
+
+def load_manifest(name: str, root=None) -> dict | None:
+    p = dataset_dir(name, root) / "manifest.json"
+    if not p.exists():
+        return None
+    return json.loads(p.read_text())
+
+
+def tracer_fingerprint() -> str:
+    """sha1 of the tracer's sources (Python + kernels): frames on disk from another version may differ."""
+    import hashlib
+
+    import kernels
+    import tracer
+
+    h = hashlib.sha1()
+    files = sorted(Path(tracer.__file__).parent.glob("*.py")) + sorted(Path(kernels.include_dir()).glob("trace*"))
+    for p in files:
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def mean_motion(frame) -> float:
+    """Mean screen motion (pixels) over the pixels that hit geometry."""
+    g = frame.gbuffer
+    if g.motion is None:
+        return 0.0
+    hit = ~g.miss_mask()
+    if not hit.any():
+        return 0.0
+    return float(np.mean(np.hypot(g.motion[..., 0], g.motion[..., 1])[hit]))
+
+
+def _write_manifest(path: Path, manifest: dict) -> None:
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(json.dumps(manifest, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None = None,
+          progress: bool | None = None, echo: Callable[[str], None] | None = None) -> dict:
+    """Render what is missing of dataset `name` (or only its `scenes`); returns the manifest dict.
+
+    `device`: a `denoiser.device.Device`, a spec string or None (default device)."""
+    from denoiser.device import Device
+    from denoiser.io import read_canonical, write_canonical
+    from tracer import scenes as scene_lib
+    from tracer.pathtracer import PathTracer
+
+    ds = get(name) if isinstance(name, str) else name
+    if scenes:
+        unknown = [s for s in scenes if s not in ds.scenes]
+        if unknown:
+            raise KeyError(f"dataset {ds.name} has no scene {', '.join(unknown)}; it has {', '.join(ds.scenes)}")
+    out = dataset_dir(ds.name, root)
+    out.mkdir(parents=True, exist_ok=True)
+    mpath = out / "manifest.json"
+    old = json.loads(mpath.read_text()) if mpath.exists() else {}
+    old_seqs = {s["scene"]: s for s in old.get("sequences", [])}
+    if progress is None:
+        progress = sys.stderr.isatty()
+    dev = None
+    fp = tracer_fingerprint()
+    if old.get("tracer_fingerprint") not in (None, fp) and echo:
+        echo(f"warning: {ds.name}: frames on disk were rendered by another version of the tracer "
+             f"({old['tracer_fingerprint']}, now {fp}); delete {out} to render them again")
+    manifest = {
+        "version": MANIFEST_VERSION, "name": ds.name, "description": ds.description, "width": ds.width,
+        "height": ds.height, "frames": list(ds.frames), "spp": ds.spp, "warmup": ds.warmup, "notes": ds.notes,
+        "tracer_fingerprint": old.get("tracer_fingerprint", fp) if old.get("sequences") else fp,
+        "layout": {"noisy": "SCENE/noisy/frame_####.exr", "reference": "SCENE/reference/frame_####.exr"},
+        "sequences": [],
+    }
+    for seq in ds.sequences:
+        prev = old_seqs.get(seq.scene, {})
+        if prev and (prev.get("reference_spp"), prev.get("seed")) != (seq.reference_spp, seq.seed):
+            # the definition changed: frames on disk belong to the old one, render them again
+            for f in ds.frames:
+                for key in ("noisy", "reference"):
+                    _path(out, prev.get(key, f"{seq.scene}/{key}/frame_####.exr"), f).unlink(missing_ok=True)
+            prev = {}
+        entry = {
+            "scene": seq.scene, "seed": seq.seed, "reference_seed": seq.seed ^ REFERENCE_SEED_XOR,
+            "spp": ds.spp, "reference_spp": seq.reference_spp,
+            "noisy": f"{seq.scene}/noisy/frame_####.exr", "reference": f"{seq.scene}/reference/frame_####.exr",
+            "frames_done": 0, "complete": False,
+            "render_seconds": dict(prev.get("render_seconds") or {"noisy": 0.0, "reference": 0.0}),
+            "per_frame": {int(k): v for k, v in (prev.get("per_frame") or {}).items()},
+        }
+        manifest["sequences"].append(entry)
+    _write_manifest(mpath, manifest)
+    for seq, entry in zip(ds.sequences, manifest["sequences"], strict=True):
+        if scenes and seq.scene not in scenes:
+            _refresh(entry, out, ds, read_canonical)
+            continue
+        todo = [f for f in ds.frames if not (_path(out, entry["noisy"], f).exists()
+                                              and _path(out, entry["reference"], f).exists())]
+        if todo:
+            if dev is None:
+                dev = device if isinstance(device, Device) else (Device.select(device) if device
+                                                                  else Device.default())
+                manifest["device"] = dev.describe()
+            sc = scene_lib.get(seq.scene)
+            pt = PathTracer(sc, ds.width, ds.height, seed=seq.seed, device=dev)
+            ref = PathTracer(sc, ds.width, ds.height, seed=seq.seed ^ REFERENCE_SEED_XOR, device=dev)
+            entry["tracer"] = pt.describe()
+            if echo:
+                done = len(ds.frames) - len(todo)
+                echo(f"{ds.name}/{seq.scene}: rendering {len(todo)} frames ({done} already there), "
+                     f"reference {seq.reference_spp} spp; {pt.describe()}")
+            from tqdm import tqdm
+
+            bar = tqdm(todo, desc=f"{ds.name}/{seq.scene}", unit="frame", disable=not progress)
+            for k, f in enumerate(bar):
+                t0 = time.perf_counter()
+                frame = pt.render(f, spp=ds.spp)
+                t1 = time.perf_counter()
+                rf = ref.render(f, spp=seq.reference_spp)
+                t2 = time.perf_counter()
+                write_canonical(_path(out, entry["noisy"], f), frame)
+                write_canonical(_path(out, entry["reference"], f), rf)
+                entry["render_seconds"]["noisy"] += t1 - t0
+                entry["render_seconds"]["reference"] += t2 - t1
+                entry["per_frame"][f] = {"mean_motion_px": mean_motion(frame), "noisy_s": round(t1 - t0, 3),
+                                         "reference_s": round(t2 - t1, 3)}
+                _refresh(entry, out, ds, read_canonical, measure=False)
+                _write_manifest(mpath, manifest)
+                if echo and not progress:
+                    echo(f"  frame {f} ({k + 1}/{len(todo)}): {t2 - t0:.1f} s")
+        _refresh(entry, out, ds, read_canonical)
+        _write_manifest(mpath, manifest)
+    manifest["complete"] = all(e["complete"] for e in manifest["sequences"])
+    _write_manifest(mpath, manifest)
+    return manifest
+
+
+def _path(out: Path, pattern: str, frame: int) -> Path:
+    from tracer.sequence import frame_path
+
+    return out / frame_path(pattern, frame)
+
+
+def _refresh(entry: dict, out: Path, ds: Dataset, read_canonical, measure: bool = True) -> None:
+    """Count finished frames; fill in the mean motion of frames rendered before the manifest knew them."""
+    done = [f for f in ds.frames if _path(out, entry["noisy"], f).exists()
+            and _path(out, entry["reference"], f).exists()]
+    if measure:
+        for f in done:
+            if f not in entry["per_frame"]:
+                entry["per_frame"][f] = {"mean_motion_px": mean_motion(read_canonical(_path(out, entry["noisy"], f)))}
+    entry["frames_done"] = len(done)
+    entry["complete"] = len(done) == len(ds.frames)
+    motions = [entry["per_frame"][f]["mean_motion_px"] for f in done if f in entry["per_frame"]]
+    entry["mean_motion_px"] = float(np.mean(motions)) if motions else None
+    entry["render_seconds"] = {k: round(v, 2) for k, v in entry["render_seconds"].items()}

@@ -1,0 +1,72 @@
+"""The named datasets. Each is a fixed list of (scene, seed, reference spp) sequences at one size and
+frame range; the same name always renders the same pixels (the tracer is seeded per frame, pixel and
+sample), so a dataset is reproducible from its name alone.
+
+Frame numbers are the scenes' own (`tracer.scenes`: animations are keyed on frames 1-24 and hold
+their last key after it, so frames 25-32 of `bench-small` are a static tail: convergence after motion).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Sequence:
+    scene: str
+    reference_spp: int
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Dataset:
+    name: str
+    description: str
+    width: int
+    height: int
+    frames: tuple[int, ...]
+    sequences: tuple[Sequence, ...]
+    spp: int = 1  # samples per pixel of the noisy input
+    warmup: int = 4  # frames the scoreboard leaves out of its means (history warm-up)
+    notes: str = ""
+    tags: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def scenes(self) -> list[str]:
+        return [s.scene for s in self.sequences]
+
+    def summary(self) -> str:
+        spps = sorted({s.reference_spp for s in self.sequences})
+        ref = "/".join(str(s) for s in spps)
+        return (f"{self.width}x{self.height}, {len(self.frames)} frames, {self.spp} spp, {ref}-spp reference; "
+                f"{', '.join(self.scenes)}")
+
+
+DATASETS: dict[str, Dataset] = {}
+
+
+def _add(d: Dataset) -> None:
+    DATASETS[d.name] = d
+
+
+_add(Dataset("ci-tiny", "tiny moving Cornell box for tests (seconds)", 64, 64, tuple(range(1, 9)),
+             (Sequence("cornell-moving", 64),)))
+_add(Dataset(
+    "bench-small", "the quality scoreboard's sequences (about an hour on 2 CPU cores)", 320, 180,
+    tuple(range(1, 33)),
+    (Sequence("cornell-moving", 512), Sequence("room", 256), Sequence("fence", 512)),
+    notes="room's reference is 256 spp, not 512: at ~100 ms per sample per frame on a 2-core CPU, 512 spp "
+          "would take ~28 min for room alone; its reference noise caps the PSNR any method can reach there"))
+_add(Dataset("bench-720p", "720p sequences (hours on a CPU: run in the background or on a GPU)", 1280, 720,
+             tuple(range(1, 17)), (Sequence("cornell-moving", 256), Sequence("room", 256),
+                                   Sequence("fence", 256))))
+
+
+def names() -> list[str]:
+    return list(DATASETS)
+
+
+def get(name: str) -> Dataset:
+    if name not in DATASETS:
+        raise KeyError(f"unknown dataset {name!r}; have: {', '.join(DATASETS)}")
+    return DATASETS[name]
