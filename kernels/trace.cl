@@ -10,9 +10,10 @@
 #include "trace_bsdf.h"
 
 #define SCENE_ARGS                                                                                    \
-    __global const float4 *nodes, __global const float4 *tris, __global const float4 *tnorm,          \
-        __global const int2 *tinfo, __global const float4 *mats, __global const float4 *inst, int n_inst
-#define SCENE nodes, tris, inst, n_inst
+    __global const float4 *nodes, __global const float4 *packs, __global const float4 *tris,           \
+        __global const float4 *tnorm, __global const int2 *tinfo, __global const float4 *mats,            \
+        __global const float4 *inst, int n_inst
+#define SCENE nodes, packs, inst, n_inst
 
 typedef struct {
     float3 p;  /* world position */
@@ -78,7 +79,7 @@ __kernel void trace_gbuffer(SCENE_ARGS, __global const float4 *cam, int width, i
         vstore2(prev - centre, pix, motion);
         return;
     }
-    Surface s = surface_at(nodes, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
+    Surface s = surface_at(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
     Material m = load_material(mats, s.mat);
     depth[pix] = dot(s.p - o, cam[3].xyz);
     vstore3(s.ns, pix, normal);
@@ -101,7 +102,7 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
     Hit h;
     *n_rays += 1u;
     if (!scene_intersect(SCENE, o, d, INFINITY, &h, false)) return sky(d, sky_zenith, sky_horizon);
-    Surface s = surface_at(nodes, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
+    Surface s = surface_at(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
     Material m = load_material(mats, s.mat);
     L += m.emission; /* bounce 0: seen directly */
     for (int depth = 1; depth <= max_depth; ++depth) {
@@ -162,7 +163,7 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
             L += beta * sky(d, sky_zenith, sky_horizon);
             break;
         }
-        s = surface_at(nodes, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
+        s = surface_at(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
         m = load_material(mats, s.mat);
 
         /* 3. emission found by the BSDF sample, MIS-weighted against next-event estimation */
@@ -199,7 +200,7 @@ __kernel void trace_paths(SCENE_ARGS, __global const float4 *lights, __global co
         float jx = rng_next(&rng), jy = rng_next(&rng);
         uint base = pcg_hash(rng);
         float3 d = camera_dir(cam, x + jx, y + jy, width, height);
-        float3 L = radiance(nodes, tris, tnorm, tinfo, mats, inst, n_inst, lights, lcdf, tlpdf, n_lights,
+        float3 L = radiance(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, lights, lcdf, tlpdf, n_lights,
                             sky_zenith, sky_horizon, cam[0].xyz, d, max_depth, rr_depth, base, &n_rays);
         if (isfinite(L.x) && isfinite(L.y) && isfinite(L.z)) sum += fmax(L, (float3)(0.0f));
     }

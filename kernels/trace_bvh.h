@@ -1,8 +1,10 @@
-/* Ray queries: instances (linear list, world bounds) over per-instance BVHs (tracer/bvh.py layout). */
+/* Ray queries: instances (linear list, world bounds) over per-instance 4-wide BVHs (tracer/bvh.py Wide). */
 #ifndef TRACE_BVH_H
 #define TRACE_BVH_H
 
 #include "trace_common.h"
+
+#define BARY_EPS 1e-6f
 
 typedef struct {
     float t;    /* world distance (directions are unit in world space) */
@@ -29,70 +31,100 @@ inline float slab(float3 lo, float3 hi, float3 o, float3 inv, float tmax) {
     return tn <= tf ? tn : INFINITY;
 }
 
-/* Moller-Trumbore; updates *h if closer than h->t */
-inline bool tri_hit(__global const float4 *tris, int t, float3 o, float3 d, Hit *h) {
-    float3 v0 = tris[3 * t].xyz, e1 = tris[3 * t + 1].xyz, e2 = tris[3 * t + 2].xyz;
-    float3 pv = cross(d, e2);
-    float det = dot(e1, pv);
-    if (det == 0.0f) return false;
-    float inv = 1.0f / det;
-    float3 tv = o - v0;
-    float u = dot(tv, pv) * inv;
-    if (u < 0.0f || u > 1.0f) return false;
-    float3 qv = cross(tv, e1);
-    float v = dot(d, qv) * inv;
-    if (v < 0.0f || u + v > 1.0f) return false;
-    float tt = dot(e2, qv) * inv;
-    if (!(tt > 0.0f && tt < h->t)) return false;
-    h->t = tt;
-    h->u = u;
-    h->v = v;
-    h->tri = t;
+/* four triangles of a packet (SoA rows, tracer/bvh.py Wide) against one ray; updates *h */
+inline bool packet_hit(__global const float4 *pk, float3 o, float3 d, Hit *h) {
+    float4 e1x = pk[3], e1y = pk[4], e1z = pk[5], e2x = pk[6], e2y = pk[7], e2z = pk[8];
+    float4 px = d.y * e2z - d.z * e2y, py = d.z * e2x - d.x * e2z, pz = d.x * e2y - d.y * e2x;
+    float4 det = e1x * px + e1y * py + e1z * pz;
+    float4 inv = 1.0f / det;
+    float4 tx = o.x - pk[0], ty = o.y - pk[1], tz = o.z - pk[2];
+    float4 u = (tx * px + ty * py + tz * pz) * inv;
+    float4 qx = ty * e1z - tz * e1y, qy = tz * e1x - tx * e1z, qz = tx * e1y - ty * e1x;
+    float4 v = (d.x * qx + d.y * qy + d.z * qz) * inv;
+    float4 t = (e2x * qx + e2y * qy + e2z * qz) * inv;
+    /* a slightly widened barycentric test closes cracks along shared edges (rounding) */
+    int4 ok = (det != 0.0f) & (u >= -BARY_EPS) & (v >= -BARY_EPS) & (u + v <= 1.0f + BARY_EPS) & (t > 0.0f) &
+              (t < h->t);
+    if (!any(ok)) return false;
+    t = select((float4)(INFINITY), t, ok);
+    float tm = fmin(fmin(t.x, t.y), fmin(t.z, t.w));
+    int lane = t.x == tm ? 0 : (t.y == tm ? 1 : (t.z == tm ? 2 : 3));
+    float ua[4] = {u.x, u.y, u.z, u.w}, va[4] = {v.x, v.y, v.z, v.w};
+    int4 ids = as_int4(pk[9]);
+    int ia[4] = {ids.x, ids.y, ids.z, ids.w};
+    h->t = tm;
+    h->u = ua[lane];
+    h->v = va[lane];
+    h->tri = ia[lane];
     return true;
 }
 
-/* traverse one BVH from `root` with an object-space ray; any_hit: stop at the first hit */
-inline bool bvh_traverse(__global const float4 *nodes, __global const float4 *tris, int root, float3 o,
+/* traverse one 4-wide BVH from wide node `root` with an object-space ray; any_hit: stop at the
+ * first hit. Children are entered nearest first; popped nodes farther than the hit are skipped. */
+inline bool bvh_traverse(__global const float4 *nodes, __global const float4 *packs, int root, float3 o,
                          float3 d, Hit *h, bool any_hit) {
     float3 inv = safe_inv(d);
+    /* near/far planes by the ray's direction signs: rows 0..2 are lo, 3..5 hi */
+    int nx = inv.x >= 0.0f ? 0 : 3, ny = inv.y >= 0.0f ? 1 : 4, nz = inv.z >= 0.0f ? 2 : 5;
+    int fx = 3 - nx, fy = 5 - ny, fz = 7 - nz;
+    float4 ox = o.x * inv.x, oy = o.y * inv.y, oz = o.z * inv.z;
     int stack[STACK_SIZE];
     float stack_t[STACK_SIZE];
     int sp = 0;
     int node = root;
     bool found = false;
-    if (slab(nodes[2 * root].xyz, nodes[2 * root + 1].xyz, o, inv, h->t) == INFINITY) return false;
     for (;;) {
-        float4 a = nodes[2 * node], b = nodes[2 * node + 1];
-        int first = as_int(a.w), count = as_int(b.w);
-        if (count > 0) {
-            for (int i = 0; i < count; ++i) {
-                if (tri_hit(tris, first + i, o, d, h)) {
+        if (node >= 0) {
+            __global const float4 *nd = nodes + WIDE_ROWS * node;
+            float4 tn = fmax(fmax(nd[nx] * inv.x - ox, nd[ny] * inv.y - oy), fmax(nd[nz] * inv.z - oz, 0.0f));
+            float4 tf = fmin(fmin(nd[fx] * inv.x - ox, nd[fy] * inv.y - oy), fmin(nd[fz] * inv.z - oz, h->t));
+            int4 hit = tn <= tf;
+            if (any(hit)) {
+                int4 ch = as_int4(nd[6]);
+                float ta[4] = {tn.x, tn.y, tn.z, tn.w};
+                int ca[4] = {ch.x, ch.y, ch.z, ch.w};
+                int ha[4] = {hit.x, hit.y, hit.z, hit.w};
+                /* insertion sort of the entered children by entry distance */
+                float st[4];
+                int sc[4];
+                int n = 0;
+                for (int k = 0; k < 4; ++k) {
+                    if (!ha[k]) continue;
+                    int j = n++;
+                    while (j > 0 && st[j - 1] > ta[k]) {
+                        st[j] = st[j - 1];
+                        sc[j] = sc[j - 1];
+                        --j;
+                    }
+                    st[j] = ta[k];
+                    sc[j] = ca[k];
+                }
+                for (int k = n - 1; k >= 1 && sp < STACK_SIZE; --k) {
+                    stack_t[sp] = st[k];
+                    stack[sp++] = sc[k];
+                }
+                node = sc[0];
+                continue;
+            }
+        } else {
+            int code = -node - 1;
+            __global const float4 *pk = packs + PACKET_ROWS * (code >> 2);
+            for (int k = 0; k < (code & 3); ++k) {
+                if (packet_hit(pk + PACKET_ROWS * k, o, d, h)) {
                     found = true;
                     if (any_hit) return true;
                 }
-            }
-        } else {
-            int c0 = first, c1 = first + 1;
-            float t0 = slab(nodes[2 * c0].xyz, nodes[2 * c0 + 1].xyz, o, inv, h->t);
-            float t1 = slab(nodes[2 * c1].xyz, nodes[2 * c1 + 1].xyz, o, inv, h->t);
-            if (t1 < t0) {
-                int ci = c0; c0 = c1; c1 = ci;
-                float tt = t0; t0 = t1; t1 = tt;
-            }
-            if (t0 != INFINITY) {
-                if (t1 != INFINITY && sp < STACK_SIZE) {
-                    stack_t[sp] = t1;
-                    stack[sp++] = c1;
-                }
-                node = c0;
-                continue;
             }
         }
         /* pop the next node that is still closer than the current hit */
         bool more = false;
         while (sp > 0) {
             --sp;
-            if (stack_t[sp] < h->t) { node = stack[sp]; more = true; break; }
+            if (stack_t[sp] < h->t) {
+                node = stack[sp];
+                more = true;
+                break;
+            }
         }
         if (!more) break;
     }
@@ -100,7 +132,7 @@ inline bool bvh_traverse(__global const float4 *nodes, __global const float4 *tr
 }
 
 /* closest hit (any_hit = false) or occlusion test (true) over every instance, world-space ray */
-inline bool scene_intersect(__global const float4 *nodes, __global const float4 *tris,
+inline bool scene_intersect(__global const float4 *nodes, __global const float4 *packs,
                             __global const float4 *inst, int n_inst, float3 o, float3 d, float tmax,
                             Hit *h, bool any_hit) {
     h->t = tmax;
@@ -111,7 +143,7 @@ inline bool scene_intersect(__global const float4 *nodes, __global const float4 
         __global const float4 *in = inst + INST_STRIDE * i;
         if (slab(in[6].xyz, in[7].xyz, o, inv, h->t) == INFINITY) continue;
         float3 oo = xform_point(in, o), dd = xform_vector(in, d);
-        if (bvh_traverse(nodes, tris, as_int(in[6].w), oo, dd, h, any_hit)) {
+        if (bvh_traverse(nodes, packs, as_int(in[6].w), oo, dd, h, any_hit)) {
             h->inst = i;
             if (any_hit) return true;
         }

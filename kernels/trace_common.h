@@ -1,7 +1,9 @@
 /* Shared maths of the path tracer (kernels/trace.cl): random numbers, buffer layouts, camera.
  *
  * Buffer layouts (written by tracer/pathtracer.py):
- *   nodes  float4[2*N]  (lo.xyz, first as int bits), (hi.xyz, count as int bits); count>0 = leaf
+ *   nodes  float4[WIDE_ROWS*N]  4-wide nodes: children's lo.x, lo.y, lo.z, hi.x, hi.y, hi.z (SoA),
+ *                       child codes (int bits: >= 0 inner node, < 0 leaf -(1 + (packet << 2 | count)))
+ *   packs  float4[PACKET_ROWS*P]  4 triangles SoA: v0.xyz, e1.xyz, e2.xyz rows, triangle indices
  *   tris   float4[3*T]  v0, e1 = v1-v0, e2 = v2-v0 (object space of the owning instance)
  *   tnorm  float4[3*T]  shading normals at v0, v1, v2 (object space)
  *   tinfo  int2[T]      (material index, object id >= 1)
@@ -18,6 +20,8 @@
 
 #define PI_F 3.14159265358979f
 #define INST_STRIDE 8
+#define WIDE_ROWS 7
+#define PACKET_ROWS 10
 #define STACK_SIZE 64
 #define RAY_EPS 1e-4f
 

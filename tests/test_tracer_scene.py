@@ -147,3 +147,48 @@ def test_bvh_sah_beats_a_single_leaf():
     b = bvh.build(tri)
     assert b.sah_cost() < 0.2 * len(tri)
     assert b.depth() < 30
+
+
+def test_wide_bvh_holds_every_triangle_once_and_traverses_like_brute_force():
+    mesh = Mesh.concatenate([geometry.icosphere((0, 0, 0), 1.0, 2), geometry.box((2, 0, 0), (1, 2, 1))])
+    tri = mesh.triangles().astype(np.float64)
+    b = bvh.build(tri)
+    t = tri[b.order]
+    w = bvh.collapse4(b, t)
+    codes = w.nodes[:, 6].view(np.int32)
+    slots = []
+    for c in codes[codes < 0]:
+        c = -int(c) - 1
+        for p in w.packets[c >> 2:(c >> 2) + (c & 3)]:
+            e = p[3:9].reshape(2, 3, 4)
+            real = np.abs(e).sum(axis=(0, 1)) > 0  # padding lanes are all zero
+            slots += p[9].view(np.int32)[real].tolist()
+    assert sorted(slots) == list(range(len(tri)))
+
+    def closest(o, d):
+        inv = 1.0 / np.where(d == 0, 1e-30, d)
+        best, stack = np.inf, [0]
+        while stack:
+            n = stack.pop()
+            if n < 0:
+                c = -n - 1
+                for p in w.packets[c >> 2:(c >> 2) + (c & 3)]:
+                    v0, e1, e2 = p[0:3].T, p[3:6].T, p[6:9].T
+                    best = min(best, _brute_closest(np.stack([v0, v0 + e1, v0 + e2], 1).astype(np.float64), o, d))
+                continue
+            nd = w.nodes[n].astype(np.float64)
+            # near/far planes chosen by the direction's signs, as the kernel does (unused slots
+            # have inverted bounds and are entered by no ray)
+            lo, hi = nd[0:3].T, nd[3:6].T
+            near, far = np.where(inv >= 0, lo, hi), np.where(inv >= 0, hi, lo)
+            tn = np.maximum(((near - o) * inv).max(axis=1), 0)
+            tf = np.minimum(((far - o) * inv).min(axis=1), best)
+            stack += [int(c) for c, ok in zip(w.nodes[n, 6].view(np.int32), tn <= tf, strict=True) if ok]
+        return best
+
+    rng = np.random.default_rng(2)
+    for _ in range(60):
+        o = rng.uniform(-3, 4, 3)
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        assert closest(o, d) == pytest.approx(_brute_closest(tri, o, d))

@@ -76,8 +76,8 @@ class PathTracer:
         static = [i for i, o in enumerate(sc.objects) if o.is_static]
         groups = [_Group(static, True)] if static else []
         groups += [_Group([i], False) for i, o in enumerate(sc.objects) if not o.is_static]
-        nodes, tris, norms, info = [], [], [], []
-        node_off = tri_off = 0
+        nodes, packs, tris, norms, info = [], [], [], [], []
+        node_off = tri_off = pack_off = 0
         self._emissive = []  # (group index, object index, local triangle rows in group order)
         for gi, g in enumerate(groups):
             t_list, n_list, i_list = [], [], []
@@ -96,10 +96,17 @@ class PathTracer:
             t, n, inf = np.concatenate(t_list), np.concatenate(n_list), np.concatenate(i_list)
             b = bvh_mod.build(t)
             t, n, inf = t[b.order], n[b.order], inf[b.order]
-            packed = b.packed()
-            first = b.first.astype(np.int64) + np.where(b.count > 0, tri_off, node_off)
-            packed[:, 0, 3] = first.astype(np.int32).view(np.float32)
-            nodes.append(packed)
+            wide = bvh_mod.collapse4(b, t)
+            wn, pk = wide.nodes.copy(), wide.packets.copy()
+            codes = wn[:, 6].view(np.int32)
+            leaf = codes < 0
+            lc = -codes[leaf] - 1
+            codes[leaf] = -(1 + (((lc >> 2) + pack_off) << 2 | (lc & 3)))
+            codes[~leaf] += node_off
+            wn[:, 6] = codes.view(np.float32)
+            pk[:, 9] = (pk[:, 9].view(np.int32) + tri_off).view(np.float32)
+            nodes.append(wn)
+            packs.append(pk)
             g.root, g.lo, g.hi = node_off, b.lo[0].astype(np.float64), b.hi[0].astype(np.float64)
             tri4 = np.zeros((len(t), 3, 4), np.float32)
             tri4[:, 0, :3] = t[:, 0]
@@ -113,10 +120,12 @@ class PathTracer:
             emissive = np.flatnonzero([mats[mi].is_emissive for mi in inf[:, 0]])
             if len(emissive):
                 self._emissive.append((gi, tri_off + emissive, t[emissive]))
-            node_off += b.nodes
+            node_off += len(wide)
+            pack_off += len(pk)
             tri_off += len(t)
         self._groups = groups
         self._nodes = np.ascontiguousarray(np.concatenate(nodes).reshape(-1, 4))
+        self._packs = np.ascontiguousarray(np.concatenate(packs).reshape(-1, 4))
         self._tris = np.ascontiguousarray(np.concatenate(tris).reshape(-1, 4))
         self._tnorm = np.ascontiguousarray(np.concatenate(norms).reshape(-1, 4))
         self._tinfo = np.ascontiguousarray(np.concatenate(info))
@@ -186,6 +195,7 @@ class PathTracer:
         mf = cl.mem_flags
         ro = mf.READ_ONLY | mf.COPY_HOST_PTR
         self._b_nodes = cl.Buffer(ctx, ro, hostbuf=self._nodes)
+        self._b_packs = cl.Buffer(ctx, ro, hostbuf=self._packs)
         self._b_tris = cl.Buffer(ctx, ro, hostbuf=self._tris)
         self._b_tnorm = cl.Buffer(ctx, ro, hostbuf=self._tnorm)
         self._b_tinfo = cl.Buffer(ctx, ro, hostbuf=self._tinfo)
@@ -227,7 +237,7 @@ class PathTracer:
         inst, _, _, _, cam, _ = bufs
         sz, sh = self._sky()
         o = self._b_out
-        scene_args = (self._b_nodes, self._b_tris, self._b_tnorm, self._b_tinfo, self._b_mats, inst,
+        scene_args = (self._b_nodes, self._b_packs, self._b_tris, self._b_tnorm, self._b_tinfo, self._b_mats, inst,
                       np.int32(len(self._groups)))
         self._k_gbuf.set_args(*scene_args, cam, np.int32(self.width), np.int32(self.height), sz, sh,
                               o["depth"], o["normal"], o["albedo"], o["position"], o["emission"],
@@ -252,7 +262,7 @@ class PathTracer:
         accum = self._b_out["accum"]
         cl.enqueue_fill_buffer(q, accum, np.float32(0), 0, self.width * self.height * 12)
         cl.enqueue_fill_buffer(q, self._b_out["rays"], np.uint32(0), 0, self.width * self.height * 4)
-        scene_args = (self._b_nodes, self._b_tris, self._b_tnorm, self._b_tinfo, self._b_mats, inst,
+        scene_args = (self._b_nodes, self._b_packs, self._b_tris, self._b_tnorm, self._b_tinfo, self._b_mats, inst,
                       np.int32(len(self._groups)))
         for s0 in range(0, spp, CHUNK_SPP):
             ns = min(CHUNK_SPP, spp - s0)
@@ -279,6 +289,6 @@ class PathTracer:
         return Frame(color, g, index=int(frame_index))
 
     def describe(self) -> str:
-        return (f"{self.scene.name}: {self.n_triangles} triangles, {self.n_nodes} BVH nodes, "
+        return (f"{self.scene.name}: {self.n_triangles} triangles, {self.n_nodes} 4-wide BVH nodes, "
                 f"{len(self._groups)} instances, {self.n_lights} emitter triangles, "
                 f"{self.width}x{self.height}, depth {self.max_depth}")
