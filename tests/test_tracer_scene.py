@@ -192,3 +192,15 @@ def test_wide_bvh_holds_every_triangle_once_and_traverses_like_brute_force():
         d = rng.normal(size=3)
         d /= np.linalg.norm(d)
         assert closest(o, d) == pytest.approx(_brute_closest(tri, o, d))
+
+
+def test_load_mesh_with_trimesh(tmp_path):
+    import trimesh
+
+    path = tmp_path / "cube.obj"
+    trimesh.creation.box(extents=(1, 2, 3)).export(str(path))
+    m = geometry.load_mesh(path)
+    assert len(m) == 12 and m.normals is not None
+    np.testing.assert_allclose(m.vertices.max(axis=0) - m.vertices.min(axis=0), (1, 2, 3), atol=1e-6)
+    with pytest.raises(ValueError):
+        geometry.load_mesh(tmp_path / "missing.obj")

@@ -7,7 +7,17 @@
 Geometry is split into instances: every static object is baked into one world-space BVH, every
 animated object gets its own object-space BVH, so a frame only updates instance matrices and the
 (world-space) emitter list. The G-buffer comes from one ray through each pixel centre; colour
-samples are jittered inside the pixel.
+samples are jittered inside the pixel (so a reference is anti-aliased).
+
+Frame fields (DESIGN §3): ``depth`` is the distance along the camera axis (``inf`` on a miss);
+``normal`` the shading normal turned towards the camera ((0,0,0) on a miss); ``albedo`` the
+material's `Material.gbuffer_albedo` (0 on a miss); ``emission`` the first hit's emitted radiance,
+and on a miss the sky radiance (so ``color − emission`` is 0 there and remodulation restores the
+sky); ``object_id`` the 1-based index in ``scene.objects``; ``motion`` = previous − current pixel
+position of the surface point (its object-space point through the previous frame's transform and
+camera; sky pixels move with the camera's rotation only). A point behind the previous camera gets
+a motion that lands far off-screen (−1e4, −1e4), which reads as a disocclusion. The previous
+frame of frame ``n`` is ``n − 1`` of the scene's animation, also for the first frame rendered.
 """
 
 from __future__ import annotations
