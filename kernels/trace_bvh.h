@@ -84,14 +84,14 @@ inline bool bvh_traverse(__global const float4 *nodes, __global const float4 *pa
                 float ta[4] = {tn.x, tn.y, tn.z, tn.w};
                 int ca[4] = {ch.x, ch.y, ch.z, ch.w};
                 int ha[4] = {hit.x, hit.y, hit.z, hit.w};
-                /* insertion sort of the entered children by entry distance */
+                /* insertion sort of the entered children by entry distance (any order for any_hit) */
                 float st[4];
                 int sc[4];
                 int n = 0;
                 for (int k = 0; k < 4; ++k) {
                     if (!ha[k]) continue;
                     int j = n++;
-                    while (j > 0 && st[j - 1] > ta[k]) {
+                    while (!any_hit && j > 0 && st[j - 1] > ta[k]) {
                         st[j] = st[j - 1];
                         sc[j] = sc[j - 1];
                         --j;

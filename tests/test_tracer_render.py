@@ -43,6 +43,71 @@ def test_furnace_brighter_albedo_needs_more_bounces(tracer_cls):
     assert pt.render(1, spp=64).color.mean() == pytest.approx(expected, rel=0.015)
 
 
+def _disk(center, radius, segments=128):
+    from tracer.scene import Mesh
+
+    a = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    ring = np.stack([np.cos(a) * radius, np.zeros_like(a), np.sin(a) * radius], 1) + center
+    verts = np.concatenate([[center], ring])
+    i = np.arange(segments)
+    return Mesh(verts, np.stack([np.zeros(segments, int), 1 + i, 1 + (i + 1) % segments], 1))
+
+
+@pytest.mark.parametrize("radius", [0.3, 1.5])
+def test_direct_light_from_a_disk_matches_analytic_irradiance(tracer_cls, radius):
+    """Lambert floor under a disk light of radiance Le at height h: L = albedo·Le·R²/(h² + R²).
+    Checks next-event estimation, the BSDF-sampled hits and their MIS weights together."""
+    rho, le, h = 0.6, 5.0, 1.0
+    sc = Scene("disk", [
+        Object("floor", geometry.quad((-50, 0, -50), (0, 0, 100), (100, 0, 0)), Material((rho,) * 3)),
+        Object("light", _disk((0, h, 0), radius), Material((0, 0, 0), emission=(le,) * 3)),
+    ], {1: CameraKey((2.5, 0.4, 0.0), (0, 0, 0), 0.5)})
+    f = tracer_cls(sc, 16, 16, max_depth=1).render(1, spp=256)
+    assert (f.gbuffer.object_id == 1).all()
+    assert f.color.mean() == pytest.approx(rho * le * radius ** 2 / (h ** 2 + radius ** 2), rel=0.01)
+
+
+def _ggx_brdf(f0, alpha, n, wo, wi):
+    """Numpy twin of the metal BRDF: Schlick F · GGX D · separable Smith G / (4 cos_o cos_i)."""
+    a2 = alpha * alpha
+    h = wo + wi
+    h /= np.linalg.norm(h, axis=-1, keepdims=True)
+    co, ci, ch = wo @ n, wi @ n, h @ n
+    d = a2 / (np.pi * (ch * ch * (a2 - 1) + 1) ** 2)
+
+    def g1(c):
+        return 2 * c / (c + np.sqrt(a2 + (1 - a2) * c * c))
+
+    f = f0 + (1 - f0) * (1 - np.clip(np.einsum("ij,j->i", h, wo), 0, 1)) ** 5
+    return f * d * g1(co) * g1(ci) / (4 * co * ci)
+
+
+def test_glossy_reflection_of_a_disk_light_matches_quadrature(tracer_cls):
+    """Rough metal floor reflecting a disk light: the MIS estimate equals a numpy integral over the
+    light's area (checks the GGX sampling pdf against its evaluation)."""
+    f0, rough, le, radius, c = 0.9, 0.5, 4.0, 0.5, np.array([-0.8, 1.0, 0.0])
+    sc = Scene("glossy-disk", [
+        Object("floor", geometry.quad((-50, 0, -50), (0, 0, 100), (100, 0, 0)),
+               Material((f0,) * 3, "metal", roughness=rough)),
+        Object("light", _disk(tuple(c), radius), Material((0, 0, 0), emission=(le,) * 3)),
+    ], {1: CameraKey((1.5, 1.2, 0.0), (0, 0, 0), 0.5)})
+    f = tracer_cls(sc, 16, 16, max_depth=1).render(1, spp=256)
+    eye = np.array([1.5, 1.2, 0.0])
+    wo = eye / np.linalg.norm(eye)
+    r = (np.arange(200) + 0.5) / 200 * radius
+    ph = (np.arange(400) + 0.5) / 400 * 2 * np.pi
+    rr, pp = np.meshgrid(r, ph, indexing="ij")
+    pts = np.stack([c[0] + rr * np.cos(pp), np.full_like(rr, c[1]), c[2] + rr * np.sin(pp)], -1).reshape(-1, 3)
+    da = (rr * (radius / 200) * (2 * np.pi / 400)).reshape(-1)
+    dist = np.linalg.norm(pts, axis=1)
+    wi = pts / dist[:, None]
+    n = np.array([0.0, 1.0, 0.0])
+    fr = _ggx_brdf(f0, rough ** 2, n, wo, wi)
+    want = float((fr * le * wi[:, 1] * wi[:, 1] / dist ** 2 * da).sum())  # cos_i · cos_l dA / r²
+    assert want > 0.1
+    assert f.color.mean() == pytest.approx(want, rel=0.02)
+
+
 def _ggx_sphere_scene(roughness: float, kind: str = "metal") -> Scene:
     mat = Material((1.0, 1.0, 1.0), kind, roughness=roughness, specular=1.0)
     ball = Object("ball", geometry.icosphere((0, 0, 0), 1.0, 4), mat)
