@@ -71,7 +71,6 @@ class Denoiser:
         self._has_history = False
         self._had_ids = False
         self._last_var = None
-        self._last_index: int | None = None
         self.frames = 0
 
     # -- public API -------------------------------------------------------------------------------
@@ -82,14 +81,17 @@ class Denoiser:
     def reset(self) -> None:
         """Drop the temporal history: the next frame starts fresh (history length 0)."""
         self._has_history = False
-        self._last_index = None
 
     def history_length(self) -> np.ndarray:
         """(H,W) float32 history length of the last denoised frame (0 = disoccluded/sky)."""
+        if self.frames == 0:
+            return np.zeros((self.height, self.width), np.float32)
         return self._read_plane(self._mom[1 - self._cur], 2)
 
     def variance(self) -> np.ndarray:
         """(H,W) float32 luminance variance of the last frame after filtering (debug AOV)."""
+        if self.frames == 0:
+            return np.zeros((self.height, self.width), np.float32)
         if self._last_var is None:
             m = self._read_plane(self._mom[1 - self._cur], 0), self._read_plane(self._mom[1 - self._cur], 1)
             return np.maximum(m[1] - m[0] * m[0], 0).astype(np.float32)
@@ -179,7 +181,6 @@ class Denoiser:
         self._had_ids = has_ids
         self._has_history = True
         self._cur = prev
-        self._last_index = frame.index
         self.frames += 1
         return out
 

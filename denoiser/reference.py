@@ -342,9 +342,13 @@ class ReferenceDenoiser:
         self._has_history = False
 
     def history_length(self) -> np.ndarray:
+        if self._last_len is None:
+            return np.zeros((self.height, self.width), F)
         return self._last_len.copy()
 
     def variance(self) -> np.ndarray:
+        if self._mom is None:
+            return np.zeros((self.height, self.width), F)
         if self._last_var is None:
             return np.maximum(self._mom[..., 1] - self._mom[..., 0] ** 2, 0).astype(F)
         return self._last_var.copy()

@@ -26,13 +26,18 @@ class Harness:
         self.dev, self.W, self.H = device, width, height
         self.passes = Passes(device, width, height, settings or DenoiserSettings())
         self.cl = device.cl
+        self._alive = []  # PoCL may abort if an argument buffer is freed while its kernel runs
+
 
     def buf(self, arr=None, nbytes=None):
         mf = self.cl.mem_flags
         if arr is None:
-            return self.cl.Buffer(self.dev.context, mf.READ_WRITE, size=max(int(nbytes), 4))
-        a = np.ascontiguousarray(arr)
-        return self.cl.Buffer(self.dev.context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=a)
+            b = self.cl.Buffer(self.dev.context, mf.READ_WRITE, size=max(int(nbytes), 4))
+        else:
+            a = np.ascontiguousarray(arr)
+            b = self.cl.Buffer(self.dev.context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=a)
+        self._alive.append(b)
+        return b
 
     def planes(self, a):
         return self.buf(planar(a))
@@ -43,6 +48,7 @@ class Harness:
     def read_raw(self, buf, shape, dtype=np.float32):
         out = np.empty(shape, dtype)
         self.cl.enqueue_copy(self.dev.queue, out, buf, is_blocking=True)
+        self.dev.queue.finish()
         return out
 
     def read(self, buf, channels, dtype=np.float32):

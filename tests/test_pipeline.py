@@ -127,6 +127,7 @@ def test_sky_pixels_pass_through(make):
 def test_reset_drops_history(make):
     seq = synthetic.sequence(32, 24, 3)
     den = make(32, 24)
+    assert not den.history_length().any() and not den.variance().any()  # before any frame
     for f, _ in seq:
         den.denoise(f)
     assert den.history_length().max() >= 3
