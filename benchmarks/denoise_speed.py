@@ -2,6 +2,11 @@
 device, with Intel OIDN (pyoidn, balanced, colour + albedo + normal, HDR) on the same frames in the
 same run, ms per megapixel, and device memory per pixel. Prints a table, writes JSON.
 
+Besides wall time it reports the process's CPU time per frame (both run in this process on the CPU
+here: PoCL's and OIDN's threads): on a shared machine wall time depends on the others' load, CPU
+time much less, so "cpu ms / cores" estimates the unshared wall time and the CPU-time ratio to OIDN
+is the load-independent speed-up.
+
     python benchmarks/denoise_speed.py [--sizes 640x360,1280x720,1920x1080] [--frames 8] [--oidn-frames 2]
 """
 
@@ -10,6 +15,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -26,22 +32,25 @@ def bench_size(dev, w, h, frames, oidn_frames, settings):
     for f in seq[:2]:  # warm-up: builds, first-touch of buffers
         den.denoise(f)
     den.passes.events.clear()
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     for i in range(frames):
         den.denoise(seq[i % len(seq)])
     wall = (time.perf_counter() - t0) / frames * 1000
+    cpu = (time.process_time() - c0) / frames * 1000
     per_pass = collections.defaultdict(float)
     for name, ev in den.passes.events:
         per_pass[name] += (ev.profile.end - ev.profile.start) * 1e-6 / frames
     row = {"size": f"{w}x{h}", "megapixels": w * h / 1e6, "ms_per_frame": wall,
            "ms_per_megapixel": wall / (w * h / 1e6), "kernel_ms": dict(per_pass),
-           "bytes_per_pixel": den.memory_bytes() / (w * h), "oidn_ms_per_frame": None}
+           "cpu_ms_per_frame": cpu, "bytes_per_pixel": den.memory_bytes() / (w * h),
+           "oidn_ms_per_frame": None, "oidn_cpu_ms_per_frame": None}
     if oidn_frames and oidn_available():
         oidn_denoise(seq[0])  # warm-up
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         for i in range(oidn_frames):
             oidn_denoise(seq[i % len(seq)])
         row["oidn_ms_per_frame"] = (time.perf_counter() - t0) / oidn_frames * 1000
+        row["oidn_cpu_ms_per_frame"] = (time.process_time() - c0) / oidn_frames * 1000
     return row
 
 
@@ -64,15 +73,20 @@ def main(argv=None):
     passes = list(rows[0]["kernel_ms"])
     print(f"\ndevice: {dev.describe()}\nsettings: {settings.atrous_iterations} à-trous iterations, "
           f"outlier {settings.outlier_radius * 2 + 1}x{settings.outlier_radius * 2 + 1}\n")
-    head = "| size | " + " | ".join(passes) + " | total ms | ms/MP | B/px | OIDN ms | OIDN / SVGF |"
+    cores = os.cpu_count() or 1
+    print(f"kernel columns: OpenCL event time per frame (ms); {cores} cores")
+    head = ("| size | " + " | ".join(passes) + " | total ms | ms/MP | cpu ms | cpu/cores | B/px | OIDN ms "
+            "| OIDN cpu ms | OIDN/SVGF wall | OIDN/SVGF cpu |")
     print(head)
-    print("|" + "---|" * (len(passes) + 6))
+    print("|" + "---|" * (len(passes) + 10))
     for r in rows:
-        o = r["oidn_ms_per_frame"]
+        o, oc = r["oidn_ms_per_frame"], r["oidn_cpu_ms_per_frame"]
         cells = " | ".join(f"{r['kernel_ms'][p]:.1f}" for p in passes)
-        oidn = "- | -" if o is None else f"{o:.0f} | {o / r['ms_per_frame']:.1f}x"
+        oidn = "- | - | - | -" if o is None else (f"{o:.0f} | {oc:.0f} | {o / r['ms_per_frame']:.1f}x | "
+                                                   f"{oc / r['cpu_ms_per_frame']:.1f}x")
         print(f"| {r['size']} | {cells} | {r['ms_per_frame']:.1f} | {r['ms_per_megapixel']:.1f} | "
-              f"{r['bytes_per_pixel']:.0f} | {oidn} |")
+              f"{r['cpu_ms_per_frame']:.0f} | {r['cpu_ms_per_frame'] / cores:.0f} | {r['bytes_per_pixel']:.0f} "
+              f"| {oidn} |")
     mpx = [r["ms_per_megapixel"] for r in rows]
     print(f"\nms per megapixel spread: {min(mpx):.1f} .. {max(mpx):.1f} "
           f"({(max(mpx) / np.mean(mpx) - 1) * 100:+.0f}% / {(min(mpx) / np.mean(mpx) - 1) * 100:+.0f}% of the mean)")
