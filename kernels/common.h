@@ -159,6 +159,68 @@ inline intV load_row_int(const __global int *p, int x, int y, int W)
     return VLOAD(tmp);
 }
 
+/* Interleaved RGB (the host's (H,W,3) layout) <-> VW-wide planar vectors, for VW whole pixels at p.
+ * With VW = 16, six two-source shuffles (the index vectors only say which float goes where); other
+ * widths go through private arrays. */
+inline void load_rgb(const __global float *p, floatV *r, floatV *g, floatV *b)
+{
+#if VW == 1
+    *r = p[0];
+    *g = p[1];
+    *b = p[2];
+#elif VW == 16
+    const floatV A = VLOAD(p), B = VLOAD(p + 16), C = VLOAD(p + 32);
+    *r = shuffle2(shuffle2(A, B, (uint16)(0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 0, 0, 0, 0, 0)), C,
+                  (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 17, 20, 23, 26, 29));
+    *g = shuffle2(shuffle2(A, B, (uint16)(1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, 0, 0, 0, 0, 0)), C,
+                  (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21, 24, 27, 30));
+    *b = shuffle2(shuffle2(A, B, (uint16)(2, 5, 8, 11, 14, 17, 20, 23, 26, 29, 0, 0, 0, 0, 0, 0)), C,
+                  (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22, 25, 28, 31));
+#else
+    float x[VW], y[VW], z[VW];
+    for (int k = 0; k < VW; ++k) {
+        x[k] = p[3 * k];
+        y[k] = p[3 * k + 1];
+        z[k] = p[3 * k + 2];
+    }
+    *r = VLOAD(x);
+    *g = VLOAD(y);
+    *b = VLOAD(z);
+#endif
+}
+
+inline void store_rgb(__global float *p, floatV r, floatV g, floatV b)
+{
+#if VW == 1
+    p[0] = r;
+    p[1] = g;
+    p[2] = b;
+#elif VW == 16
+    VSTORE(shuffle2(shuffle2(r, g, (uint16)(0, 16, 0, 1, 17, 0, 2, 18, 0, 3, 19, 0, 4, 20, 0, 5)), b,
+                    (uint16)(0, 1, 16, 3, 4, 17, 6, 7, 18, 9, 10, 19, 12, 13, 20, 15)), p);
+    VSTORE(shuffle2(shuffle2(r, g, (uint16)(21, 0, 6, 22, 0, 7, 23, 0, 8, 24, 0, 9, 25, 0, 10, 26)), b,
+                    (uint16)(0, 21, 2, 3, 22, 5, 6, 23, 8, 9, 24, 11, 12, 25, 14, 15)), p + 16);
+    VSTORE(shuffle2(shuffle2(r, g, (uint16)(0, 11, 27, 0, 12, 28, 0, 13, 29, 0, 14, 30, 0, 15, 31, 0)), b,
+                    (uint16)(26, 1, 2, 27, 4, 5, 28, 7, 8, 29, 10, 11, 30, 13, 14, 31)), p + 32);
+#else
+    float x[VW], y[VW], z[VW];
+    VSTORE(r, x);
+    VSTORE(g, y);
+    VSTORE(b, z);
+    for (int k = 0; k < VW; ++k) {
+        p[3 * k] = x[k];
+        p[3 * k + 1] = y[k];
+        p[3 * k + 2] = z[k];
+    }
+#endif
+}
+
+#if VW == 1
+#define VSTORE_HALF(v, p) vstore_half((v), 0, (p))
+#else
+#define VSTORE_HALF(v, p) CAT(vstore_half, VW)((v), 0, (p))
+#endif
+
 /* Store the lanes of v that fall inside the row. */
 inline void store_row(__global float *p, int x, int y, int W, floatV v)
 {
