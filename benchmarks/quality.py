@@ -106,8 +106,8 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
         obj_names = {i + 1: (o.name, o.material.kind) for i, o in enumerate(scene_lib.get(seq["scene"]).objects)}
     except KeyError:
         obj_names = {}
-    region = {m: {"fresh": [], "history": []} for m in ("svgf", "oidn")}
-    per_object: dict[str, dict[int, list[float]]] = {"svgf": {}, "oidn": {}}
+    region = {m: {"fresh": [], "history": []} for m, _ in ms}
+    per_object: dict[str, dict[int, list[float]]] = {m: {} for m, _ in ms}
     fresh_share = []
     t_seq = time.perf_counter()
     for k, f in enumerate(frames):
@@ -138,9 +138,7 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
             fresh = hit & (hist < FRESH_HISTORY)
             fresh_share.append(float(fresh.sum() / max(1, hit.sum())))
             ids = frame.gbuffer.object_id
-            for name in ("svgf", "oidn"):
-                if name not in outs:
-                    continue
+            for name in outs:
                 err = _tm_sqerr(outs[name], ref)
                 for key, mask in (("fresh", fresh), ("history", hit & ~fresh)):
                     region[name][key].append((float(err[mask].sum()), int(mask.sum())))
@@ -179,11 +177,11 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
         analysis["frames_oidn_better_psnr"] = [a["frame"] for a, b in zip(sv, oi, strict=True) if b["psnr"] > a["psnr"]]
         analysis["frames_oidn_better_flip"] = [a["frame"] for a, b in zip(sv, oi, strict=True)
                                                if a["flip"] is not None and b["flip"] < a["flip"]]
-        for oid in sorted(per_object["svgf"]):
-            name, kind = obj_names.get(oid, (f"id {oid}", "?"))
-            analysis["psnr_by_object"][name] = {
-                "material": kind, "svgf": pooled(per_object["svgf"][oid]), "oidn": pooled(per_object["oidn"][oid]),
-                "pixel_share": sum(p[1] for p in per_object["svgf"][oid]) / (n_scored * w * h)}
+    for oid in sorted(per_object["svgf"]):
+        name, kind = obj_names.get(oid, (f"id {oid}", "?"))
+        analysis["psnr_by_object"][name] = {
+            "material": kind, **{m: pooled(per_object[m][oid]) for m in per_object},
+            "pixel_share": sum(p[1] for p in per_object["svgf"][oid]) / (n_scored * w * h)}
     return {"scene": seq["scene"], "reference_spp": seq["reference_spp"], "frames": frames, "scored": scored,
             "flip_frames": sorted(flip_frames), "mean": mean, "per_frame": rows, "analysis": analysis,
             "mean_motion_px": seq.get("mean_motion_px"), "sheet": str(sheet) if sheet and sheet_rows else None}
@@ -255,6 +253,15 @@ def markdown(result: dict) -> str:
                          f"{100 * a['fresh_pixel_share']:.1f}% of hits; PSNR there SVGF {_f(reg['svgf']['fresh'])} "
                          f"vs OIDN {_f(reg['oidn']['fresh'])} dB; elsewhere {_f(reg['svgf']['history'])} vs "
                          f"{_f(reg['oidn']['history'])} dB")
+            cols = [c for c in ("noisy", "temporal only", "spatial only", "svgf", "svgf, history clamping on",
+                                "svgf, history clamping off", "svgf, 4 iterations", "svgf, 5 iterations", "oidn")
+                    if c in s["mean"]]
+            lines += ["", "PSNR dB by object (hit pixels of that object id, pooled over the scored frames):", "",
+                      "| object (material, share) | " + " | ".join(cols) + " |", "|---" * (1 + len(cols)) + "|"]
+            for k, v in a["psnr_by_object"].items():
+                lines.append(f"| {k} ({v['material']}, {100 * v['pixel_share']:.0f}%) | "
+                             + " | ".join(_f(v.get(c)) for c in cols) + " |")
+            lines.append("")
             worse = [(k, v) for k, v in a["psnr_by_object"].items()
                      if v["svgf"] is not None and v["oidn"] is not None and v["oidn"] > v["svgf"]]
             if worse:

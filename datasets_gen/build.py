@@ -45,7 +45,8 @@ def load_manifest(name: str, root=None) -> dict | None:
 
 
 def tracer_fingerprint() -> str:
-    """sha1 of the tracer's sources (Python + kernels): frames on disk from another version may differ."""
+    """sha1 of the tracer's sources (Python + kernels), recorded per sequence in the manifest: frames
+    rendered by another version are statistically alike but not the same pixels."""
     import hashlib
 
     import kernels
@@ -100,13 +101,9 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
         progress = sys.stderr.isatty()
     dev = None
     fp = tracer_fingerprint()
-    if old.get("tracer_fingerprint") not in (None, fp) and echo:
-        echo(f"warning: {ds.name}: frames on disk were rendered by another version of the tracer "
-             f"({old['tracer_fingerprint']}, now {fp}); delete {out} to render them again")
     manifest = {
         "version": MANIFEST_VERSION, "name": ds.name, "description": ds.description, "width": ds.width,
         "height": ds.height, "frames": list(ds.frames), "spp": ds.spp, "warmup": ds.warmup, "notes": ds.notes,
-        "tracer_fingerprint": old.get("tracer_fingerprint", fp) if old.get("sequences") else fp,
         "layout": {"noisy": "SCENE/noisy/frame_####.exr", "reference": "SCENE/reference/frame_####.exr"},
         "sequences": [],
     }
@@ -123,6 +120,7 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
             "spp": ds.spp, "reference_spp": seq.reference_spp,
             "noisy": f"{seq.scene}/noisy/frame_####.exr", "reference": f"{seq.scene}/reference/frame_####.exr",
             "frames_done": 0, "complete": False,
+            "tracer_fingerprint": prev.get("tracer_fingerprint", "unknown" if prev.get("frames_done") else fp),
             "render_seconds": dict(prev.get("render_seconds") or {"noisy": 0.0, "reference": 0.0}),
             "per_frame": {int(k): v for k, v in (prev.get("per_frame") or {}).items()},
         }
@@ -135,6 +133,14 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
         todo = [f for f in ds.frames if not (_path(out, entry["noisy"], f).exists()
                                               and _path(out, entry["reference"], f).exists())]
         if todo:
+            if entry["tracer_fingerprint"] != fp and len(todo) < len(ds.frames):
+                if echo:
+                    echo(f"warning: {ds.name}/{seq.scene}: frames on disk were rendered by another version of the "
+                         f"tracer ({entry['tracer_fingerprint']}, now {fp}); the sequence mixes both (delete "
+                         f"{out / seq.scene} to render it again)")
+                entry["tracer_fingerprint"] = f"{entry['tracer_fingerprint']}+{fp}"
+            elif not _path(out, entry["noisy"], ds.frames[0]).exists() and len(todo) == len(ds.frames):
+                entry["tracer_fingerprint"] = fp
             if dev is None:
                 dev = device if isinstance(device, Device) else (Device.select(device) if device
                                                                   else Device.default())

@@ -55,8 +55,9 @@ _add(Dataset(
     "bench-small", "the quality scoreboard's sequences (about an hour on 2 CPU cores)", 320, 180,
     tuple(range(1, 33)),
     (Sequence("cornell-moving", 512), Sequence("room", 256), Sequence("fence", 512)),
-    notes="room's reference is 256 spp, not 512: at ~100 ms per sample per frame on a 2-core CPU, 512 spp "
-          "would take ~28 min for room alone; its reference noise caps the PSNR any method can reach there"))
+    notes="room's reference is 256 spp, not the 512 of the issue, so that the whole dataset renders in about an "
+          "hour on a shared 2-core CPU (room cost ~100 ms per sample per 320x180 frame with the binary BVH); its "
+          "reference noise caps the PSNR any method can reach against it"))
 _add(Dataset("bench-720p", "720p sequences (hours on a CPU: run in the background or on a GPU)", 1280, 720,
              tuple(range(1, 17)), (Sequence("cornell-moving", 256), Sequence("room", 256),
                                    Sequence("fence", 256))))
