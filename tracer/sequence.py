@@ -9,19 +9,14 @@ from pathlib import Path
 
 
 def parse_frames(spec: str) -> list[int]:
-    """``"1-24"``, ``"5"``, ``"1-10,20,30-32"`` or ``"1-24:2"`` (step) -> frame numbers."""
-    out: list[int] = []
-    for part in spec.replace(" ", "").split(","):
-        m = re.fullmatch(r"(-?\d+)(?:-(-?\d+)(?::(\d+))?)?", part)
-        if not m:
-            raise ValueError(f"frames: expected e.g. 1-24, 5 or 1-10,20; got {spec!r}")
-        a = int(m.group(1))
-        b = int(m.group(2)) if m.group(2) is not None else a
-        step = int(m.group(3) or 1)
-        if b < a or step < 1:
-            raise ValueError(f"frames: empty range {part!r}")
-        out.extend(range(a, b + 1, step))
-    return out
+    """``"1-24"``, ``"5"``, ``"1-10,20,30-32"`` or ``"1-24:2"`` (step) -> frame numbers (the same
+    syntax as ``svgf denoise --frames``: `denoiser.sequence.parse_frames`)."""
+    from denoiser.sequence import parse_frames as parse
+
+    frames = parse(spec)
+    if not frames:
+        raise ValueError(f"frames: expected e.g. 1-24, 5 or 1-10,20; got {spec!r}")
+    return frames
 
 
 def parse_size(spec: str) -> tuple[int, int]:
