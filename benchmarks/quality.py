@@ -107,6 +107,8 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
     except KeyError:
         obj_names = {}
     region = {m: {"fresh": [], "history": []} for m, _ in ms}
+    static_from = _static_from(seq["scene"])  # frames from here on repeat the last key: a still image
+    ref_flicker = []  # mean |tm(r_t) - tm(r_t-1)| on still frames: the temporal error of a perfect output
     per_object: dict[str, dict[int, list[float]]] = {m: {} for m, _ in ms}
     fresh_share = []
     t_seq = time.perf_counter()
@@ -153,6 +155,8 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
                 r = rows["svgf"][-1]
                 sheet_rows.append((f"{seq['scene']} frame {f}: SVGF PSNR {r['psnr']:.2f} dB, FLIP {r['flip']:.4f}",
                                    cols))
+        if k >= warmup and static_from is not None and f > static_from and "noisy" in prev:
+            ref_flicker.append(float(np.mean(np.abs(tonemap(ref) - tonemap(prev["noisy"][1])))))
         for name in outs:
             prev[name] = (outs[name], ref)
         echo(f"  {seq['scene']} frame {f} ({k + 1}/{len(frames)}){' [warm-up]' if k < warmup else ''}: "
@@ -168,7 +172,14 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
         s, n = sum(p[0] for p in pairs), sum(p[1] for p in pairs)
         return _psnr_of(s / n) if n else None
 
+    still = [f for f in scored if static_from is not None and f > static_from]
     analysis = {"fresh_pixel_share": float(np.mean(fresh_share)) if fresh_share else None,
+                "still_frames": still,
+                "reference_flicker_still": float(np.mean(ref_flicker)) if ref_flicker else None,
+                "temporal_still": {n: _finite_mean([r["temporal"] for r in rs if r["frame"] in still])
+                                   for n, rs in rows.items()} if still else {},
+                "temporal_moving": {n: _finite_mean([r["temporal"] for r in rs if r["frame"] not in still])
+                                    for n, rs in rows.items()},
                 "psnr_by_region": {m: {k: pooled(v) for k, v in reg.items()} for m, reg in region.items()
                                    if reg["history"]},
                 "psnr_by_object": {}}
@@ -185,6 +196,18 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
     return {"scene": seq["scene"], "reference_spp": seq["reference_spp"], "frames": frames, "scored": scored,
             "flip_frames": sorted(flip_frames), "mean": mean, "per_frame": rows, "analysis": analysis,
             "mean_motion_px": seq.get("mean_motion_px"), "sheet": str(sheet) if sheet and sheet_rows else None}
+
+
+def _static_from(scene: str) -> int | None:
+    """The last animation key of a built-in scene (camera and objects): later frames are the same image."""
+    from tracer import scenes as scene_lib
+
+    try:
+        sc = scene_lib.get(scene)
+    except KeyError:
+        return None
+    keys = list(sc.camera) + [k for o in sc.objects for k in (o.keys or {})]
+    return max(keys) if keys else None
 
 
 def _metrics_no_flip(test, ref, prev) -> dict:
@@ -244,6 +267,14 @@ def markdown(result: dict) -> str:
         lines.append("")
         lines += [f"- {t}" for t in targets(s)]
         a = s["analysis"]
+        if a.get("still_frames"):
+            ts, tm_ = a["temporal_still"], a["temporal_moving"]
+            still = f"{a['still_frames'][0]}-{a['still_frames'][-1]}"
+            lines.append(f"- temporal error, moving frames / still frames {still} (the animation has ended): "
+                         + "; ".join(
+                             f"{n} {_f(tm_[n], 4)} / {_f(ts[n], 4)}" for n in ("noisy", "svgf", "oidn") if n in ts)
+                         + f". A perfect output would score {_f(a['reference_flicker_still'], 4)} on the still frames: "
+                           "the reference's own frame-to-frame noise")
         if "frames_oidn_better_psnr" in a:
             lines.append(f"- frames where OIDN beats SVGF: PSNR {len(a['frames_oidn_better_psnr'])}/{len(s['scored'])} "
                          f"{a['frames_oidn_better_psnr']}, FLIP {len(a['frames_oidn_better_flip'])}/"

@@ -104,6 +104,7 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
     manifest = {
         "version": MANIFEST_VERSION, "name": ds.name, "description": ds.description, "width": ds.width,
         "height": ds.height, "frames": list(ds.frames), "spp": ds.spp, "warmup": ds.warmup, "notes": ds.notes,
+        "device": old.get("device"),
         "layout": {"noisy": "SCENE/noisy/frame_####.exr", "reference": "SCENE/reference/frame_####.exr"},
         "sequences": [],
     }
