@@ -208,7 +208,8 @@ def temporal_accumulate(illum, motion, depth, normal, ids, prev_depth, prev_norm
         mu = mu / cnt
         sigma = np.sqrt(np.maximum(mu2 / cnt - mu * mu, F(0)))
         k = F(s.clamp_k)
-        hcol = np.where(acc[..., None], _rgb(np.clip(_ycocg(hcol), mu - k * sigma, mu + k * sigma)), hcol)
+        lit = acc & (mu[..., 0] > 0)  # a black window says nothing about the history: keep it
+        hcol = np.where(lit[..., None], _rgb(np.clip(_ycocg(hcol), mu - k * sigma, mu + k * sigma)), hcol)
     a = np.maximum(F(s.alpha), F(1) / (hlen + F(1)))
     am = np.maximum(F(s.alpha_moments), F(1) / (hlen + F(1)))
     col = np.where(acc[..., None], hcol + a[..., None] * (illum - hcol), col)

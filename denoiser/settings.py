@@ -27,8 +27,8 @@ class DenoiserSettings:
     demodulate: bool = field(default=True, metadata={"doc": "Divide out albedo before filtering and multiply it "
                                                             "back after (needs an albedo buffer)."})
     outlier_removal: bool = field(default=True, metadata={"doc": "Clamp fireflies before they enter history."})
-    clamp_history: bool = field(default=False, metadata={"doc": "Clamp reprojected colour history to the current "
-                                                                "frame's YCoCg neighbourhood (mu +- k sigma)."})
+    clamp_history: bool = field(default=True, metadata={"doc": "Clamp reprojected colour history to the current "
+                                                               "frame's YCoCg neighbourhood (mu +- k sigma)."})
 
     # --- temporal accumulation -------------------------------------------------------------------
     alpha: float = _f(0.2, 0.01, 1.0, "Colour blend factor: new = lerp(history, current, max(alpha, 1/(n+1))).")
@@ -59,7 +59,7 @@ class DenoiserSettings:
     variance_radius: int = _f(3, 1, 5, "Radius of the spatial variance estimate (3 = 7x7).")
 
     # --- à-trous edge-stopping ------------------------------------------------------------------
-    atrous_iterations: int = _f(5, 0, 8, "À-trous iterations (steps 1, 2, 4, ...).")
+    atrous_iterations: int = _f(4, 0, 8, "À-trous iterations (steps 1, 2, 4, ...).")
     feedback_tap: int = _f(-1, -1, 7, "Output of this iteration becomes the next frame's colour history; "
                            "-1 = the unfiltered accumulated colour (measured best: the filter's bias towards the "
                            "dark samples of 1-spp noise accumulates when fed back).")

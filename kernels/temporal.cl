@@ -10,7 +10,8 @@
  *
  * Accumulation: alpha_eff = max(alpha, 1/(n+1)) on colour and (alpha_moments) on the first and
  * second luminance moments; the new history length is min(n+1, cap). Optionally the history
- * colour is first clamped to mu +- k sigma (YCoCg) of the current (2r+1)^2 neighbourhood.
+ * colour is first clamped to mu +- k sigma (YCoCg) of the current (2r+1)^2 neighbourhood, except
+ * where that neighbourhood is black (mean luma 0: 1-spp windows often are), which says nothing.
  *
  * Buffers (planar, n = W*H per plane): illum 3 planes; motion interleaved (x, y) per pixel;
  * prev_color 3 planes; prev_moments / moments: m1, m2, length planes; normals planar half. */
@@ -134,7 +135,8 @@ inline void temporal_pixel(const int x, const int y, TEMPORAL_ARGS)
                     }
                 mu /= cnt;
                 const float3 sigma = sqrt(fmax(mu2 / cnt - mu * mu, (float3)(0.0f)));
-                hc = ycocg_to_rgb(clamp(rgb_to_ycocg(hc), mu - clamp_k * sigma, mu + clamp_k * sigma));
+                if (mu.x > 0.0f) /* a black window says nothing about the history: keep it */
+                    hc = ycocg_to_rgb(clamp(rgb_to_ycocg(hc), mu - clamp_k * sigma, mu + clamp_k * sigma));
             }
             const float a = fmax(alpha, 1.0f / (hl + 1.0f));
             const float am = fmax(alpha_moments, 1.0f / (hl + 1.0f));
@@ -279,9 +281,10 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
         const floatV y_ = clamp(ycocg_y(pr, pg, pb), s0 - d0, s0 + d0);
         const floatV co = clamp(ycocg_co(pr, pg, pb), s1 - d1, s1 + d1);
         const floatV cg_ = clamp(ycocg_cg(pr, pg, pb), s2 - d2, s2 + d2);
-        pr = y_ + co - cg_;
-        pg = y_ + cg_;
-        pb = y_ - co - cg_;
+        const intV lit = s0 > 0.0f; /* a black window says nothing about the history: keep it */
+        pr = select(pr, y_ + co - cg_, lit);
+        pg = select(pg, y_ + cg_, lit);
+        pb = select(pb, y_ - co - cg_, lit);
     }
     const floatV l = luminance_v(cr, cg, cb);
     const floatV a = fmax(alpha, 1.0f / (plen + 1.0f)), am = fmax(alpha_moments, 1.0f / (plen + 1.0f));

@@ -61,9 +61,12 @@ def test_static_noisy_sequence_converges_and_beats_both_baselines(make):
 
 
 def test_moving_object_keeps_edges_and_resets_disoccluded_history(make):
+    """History clamping is off here: on this synthetic noise (75% of samples are 0) clamping to the
+    raw 3x3 neighbourhood darkens the image to ~0.72x (measured), a brightness effect this test of
+    edges and disocclusions is not about. On the tracer's renders clamping costs ~1% brightness."""
     w, h, speed = 96, 64, 3.0
     seq = synthetic.sequence(w, h, 6, speed=speed, seed=5)
-    den = make(w, h)
+    den = make(w, h, DenoiserSettings(clamp_history=False))
     for f, _ in seq:
         out = den.denoise(f)
     f, clean = seq[-1]
@@ -86,15 +89,23 @@ def test_moving_object_keeps_edges_and_resets_disoccluded_history(make):
     red = out[..., 0] / np.maximum(out[..., 1], 1e-3)
     red_clean = clean[..., 0] / np.maximum(clean[..., 1], 1e-3)
     assert np.mean(np.abs(red - red_clean)[uncovered]) < 0.5
-    # edges stay sharp: across the box's left edge, the output steps like the clean image
-    row = int(0.5 * h)
-    xs = np.nonzero(ids[row] == 3)[0]
-    x0 = xs[0]
-    lum = out[row].sum(-1)
-    lum_clean = clean[row].sum(-1)
-    step_out = abs(lum[x0 + 1] - lum[x0 - 2])
-    step_clean = abs(lum_clean[x0 + 1] - lum_clean[x0 - 2])
-    assert step_out > 0.6 * step_clean
+    # edges stay sharp: averaged over the box's rows, at both edges the step from background to box
+    # is at least 75% done one pixel inside the box and at most 25% two pixels outside it, against
+    # the output's own levels on either side
+    rows = np.nonzero((ids == 3).any(axis=1))[0][2:-2]
+    cols = np.nonzero(ids[rows[0]] == 3)[0]
+    lum = out[rows].sum(-1).mean(0)
+    clean_lum = clean[rows].sum(-1).mean(0)
+    for edge, inward in ((cols[0], 1), (cols[-1], -1)):
+        outside = lum[edge - inward * np.arange(4, 8)].mean()
+        inside = lum[edge + inward * np.arange(2, 6)].mean()
+        step = inside - outside
+        # across 3 pixels the output steps at least 60% as much as the clean image (a filter that
+        # blurs across the edge gets 0-10% here)
+        assert abs(lum[edge + inward] - lum[edge - 2 * inward]) > 0.6 * abs(
+            clean_lum[edge + inward] - clean_lum[edge - 2 * inward])
+        assert (lum[edge + inward] - outside) / step > 0.75
+        assert (lum[edge - 2 * inward] - outside) / step < 0.25
 
 
 def test_nan_and_inf_never_reach_output_or_history(make):

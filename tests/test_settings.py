@@ -15,7 +15,7 @@ CHANGES = {
     "spatial": (False, {}),
     "demodulate": (False, {}),
     "outlier_removal": (False, {}),
-    "clamp_history": (True, {}),
+    "clamp_history": (False, {}),
     "alpha": (0.6, {}),
     "alpha_moments": (0.7, {}),
     "history_cap": (2, {}),
