@@ -228,13 +228,15 @@ def _f(v, nd=2):
 def targets(res: dict) -> list[str]:
     """The issue's targets: SVGF beats temporal-only and spatial-only on PSNR and FLIP; temporal <= 0.5x OIDN's."""
     m = res["mean"]
-    s = m["svgf"]
+    s = m.get("svgf")
     out = []
     for base in ("temporal only", "spatial only"):
+        if base not in m or "svgf" not in m:
+            continue
         ok = s["psnr"] > m[base]["psnr"] and s["flip"] < m[base]["flip"]
         out.append(f"SVGF beats {base} on PSNR and FLIP: {'yes' if ok else 'NO'} "
                    f"({_f(s['psnr'])} vs {_f(m[base]['psnr'])} dB, {_f(s['flip'], 4)} vs {_f(m[base]['flip'], 4)})")
-    if "oidn" in m and m["oidn"]["temporal"]:
+    if s and "oidn" in m and m["oidn"]["temporal"]:
         r = s["temporal"] / m["oidn"]["temporal"]
         out.append(f"SVGF temporal error <= 0.5x OIDN's: {'yes' if r <= 0.5 else 'NO'} ({r:.2f}x: "
                    f"{_f(s['temporal'], 4)} vs {_f(m['oidn']['temporal'], 4)})")
@@ -303,6 +305,21 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _git_describe() -> str | None:
+    """The commit the numbers were measured at (``+dirty`` with uncommitted changes), if in a git checkout."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
+                              timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("+dirty" if dirty else "")
+
+
 def run(dataset: str = "bench-small", root=None, out="benchmarks/results", scenes=None, device=None,
         flip_every: int = 4, oidn: bool | None = None, sheets: bool = True, echo=print) -> dict:
     ds = get(dataset)
@@ -318,7 +335,7 @@ def run(dataset: str = "bench-small", root=None, out="benchmarks/results", scene
     out.mkdir(parents=True, exist_ok=True)
     result = {"benchmark": "quality", "dataset": dataset, "width": manifest["width"], "height": manifest["height"],
               "warmup": manifest.get("warmup", ds.warmup), "flip_every": flip_every, "device": dev.describe(),
-              "host": platform.node(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+              "host": platform.node(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "git": _git_describe(),
               "settings_default": DenoiserSettings().to_dict(),
               "methods": {n: (s.to_dict() if isinstance(s, DenoiserSettings) else s) for n, s in methods(use_oidn)},
               "sequences": []}

@@ -96,10 +96,10 @@ def test_scoreboard_on_ci_tiny_end_to_end(ci_tiny, tmp_path, cl_device):
     (s,) = res["sequences"]
     labels = [n for n, _ in q.methods(oidn=q.oidn_available())]
     assert list(s["mean"]) == labels
-    assert {"noisy", "temporal only", "spatial only", "svgf", "svgf, 4 iterations", "svgf, feedback tap 0",
-            "svgf, feedback tap 1"} <= set(labels)
-    assert any("outlier" in n for n in labels) and any("clamping" in n for n in labels)
-    assert any("demodulation" in n for n in labels)
+    assert {"noisy", "temporal only", "spatial only", "svgf"} <= set(labels)
+    for word in ("outlier", "clamping", "demodulation", "iterations"):  # labels follow the current defaults
+        assert sum(word in n for n in labels) == 1, word
+    assert sum("feedback tap" in n for n in labels) == 2
     assert s["scored"] == list(range(5, 9))  # 4 warm-up frames
     for name, m in s["mean"].items():
         for k in ("psnr", "ssim", "flip", "relmse", "temporal"):
@@ -107,7 +107,9 @@ def test_scoreboard_on_ci_tiny_end_to_end(ci_tiny, tmp_path, cl_device):
     mean = s["mean"]
     assert mean["svgf"]["psnr"] > mean["noisy"]["psnr"] + 3  # denoising helps, even at 64x64
     assert mean["svgf"]["temporal"] < mean["noisy"]["temporal"]
-    assert mean["svgf, feedback tap 0"]["psnr"] != mean["svgf"]["psnr"]  # ablations reach the denoiser
+    for name in labels[4:]:  # every ablation reaches the denoiser
+        if name != "oidn":
+            assert s["per_frame"][name] != s["per_frame"]["svgf"], name
     md = (tmp_path / "quality_ci-tiny.md").read_text()
     assert "| svgf |" in md and "SVGF beats temporal only" in md
     js = json.loads((tmp_path / "quality_ci-tiny.json").read_text())
