@@ -8,6 +8,7 @@ per frame (pyoidn, quality high, albedo + normal), when installed.
 
     python benchmarks/quality.py                          # bench-small, build it first: svgf datasets build bench-small
     python benchmarks/quality.py --dataset ci-tiny --root /tmp/ds --out /tmp/q
+    python benchmarks/quality.py --extra clamp_k=2.5 --extra clamp_k=4 --no-oidn   # more SVGF variants
 
 Writes to --out (default benchmarks/results/): ``quality_<dataset>.md`` (the tables printed),
 ``quality_<dataset>.json`` (every number, per frame too) and ``quality_<dataset>_<scene>.png``
@@ -44,6 +45,24 @@ FRESH_HISTORY = 4  # pixels with fewer frames of history than this count as "rec
 SHEET_METHODS = ("noisy", "temporal only", "spatial only", "svgf", "oidn")
 
 
+EXTRA: list[str] = []  # --extra FIELD=VALUE[,FIELD=VALUE]: more SVGF variants, e.g. clamp_k=2.5
+
+
+def parse_extra(spec: str) -> dict:
+    """``"clamp_k=2.5,atrous_iterations=5"`` -> changes to the default settings (typed like the field)."""
+    d = DenoiserSettings()
+    out = {}
+    for part in spec.split(","):
+        k, _, v = part.partition("=")
+        k = k.strip().replace("-", "_")
+        if not hasattr(d, k):
+            raise ValueError(f"--extra {spec!r}: {k!r} is not a DenoiserSettings field")
+        cur = getattr(d, k)
+        out[k] = v.strip().lower() in ("1", "true", "on", "yes") if isinstance(cur, bool) else type(cur)(v)
+    d.replace(**out)  # validates ranges
+    return out
+
+
 def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
     """(label, settings or "noisy"/"oidn"). Ablation labels follow the current defaults."""
     d = DenoiserSettings()
@@ -63,6 +82,8 @@ def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
     for tap in (-1, 0, 1):
         if tap != d.feedback_tap:
             out.append((f"svgf, feedback tap {tap}", d.replace(feedback_tap=tap)))
+    for spec in EXTRA:
+        out.append((f"svgf, {spec}", d.replace(**parse_extra(spec))))
     if oidn:
         out.append(("oidn", "oidn"))
     return out
@@ -365,12 +386,17 @@ def main(argv=None) -> int:
     ap.add_argument("--scenes", default=None, help="Comma-separated subset of the dataset's scenes.")
     ap.add_argument("--device", default=None)
     ap.add_argument("--flip-every", type=int, default=4, help="FLIP on every Nth scored frame (and the last).")
+    ap.add_argument("--extra", action="append", default=[], metavar="FIELD=VALUE[,..]",
+                    help="Another SVGF variant to score (repeatable), e.g. --extra clamp_k=2.5")
     ap.add_argument("--no-oidn", action="store_true")
     ap.add_argument("--no-sheets", action="store_true")
     ap.add_argument("-q", "--quiet", action="store_true", help="Only the final tables.")
     a = ap.parse_args(argv)
     log = (lambda s: None) if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     try:
+        for spec in a.extra:
+            parse_extra(spec)
+        EXTRA[:] = a.extra
         res = run(a.dataset, a.root, a.out, a.scenes.split(",") if a.scenes else None, a.device, a.flip_every,
                   False if a.no_oidn else None, not a.no_sheets, echo=log)
     except (FileNotFoundError, ValueError, KeyError) as exc:
