@@ -13,8 +13,7 @@ OIDN when pyoidn is installed) and writes to OUTPUT:
 
 The reference has `reference_spp` samples (64 by default, to stay within ~2 minutes on 2 CPU cores): it
 is itself a little noisy, which caps the PSNR any method can reach against it. FLIP (the slow metric,
-~1.5 CPU-s per 320x180 frame) is computed on the two frames of the sheet. References
-of the first warm-up frames are not rendered (nothing scores them): reference/ starts at frame 4.
+~1.5 CPU-s per 320x180 frame) is computed on the two frames of the sheet.
 """
 
 from __future__ import annotations
@@ -66,7 +65,7 @@ def run_demo(output="demo", width: int = 320, height: int = 180, frames: int = 1
         t0 = time.perf_counter()
         frame = pt.render(i, spp=1)
         t1 = time.perf_counter()
-        ref = ref_pt.render(i, spp=reference_spp).color if i >= WARMUP else None
+        ref = ref_pt.render(i, spp=reference_spp).color
         t2 = time.perf_counter()
         outs = {"noisy": frame.color, "svgf": den.denoise(frame)}
         t3 = time.perf_counter()
@@ -95,11 +94,9 @@ def run_demo(output="demo", width: int = 320, height: int = 180, frames: int = 1
         write_canonical(out / "noisy" / f"frame_{i:04d}.exr", frame)
         for name in names[1:]:
             write_image(out / name / f"frame_{i:04d}.exr", outs[name])
-        if ref is not None:
-            write_image(out / "reference" / f"frame_{i:04d}.exr", ref)
+        write_image(out / "reference" / f"frame_{i:04d}.exr", ref)
         for name, img in [*outs.items(), ("reference", ref)]:
-            if img is not None:
-                write_png(out / name / f"frame_{i:04d}.png", img)
+            write_png(out / name / f"frame_{i:04d}.png", img)
         if i in sheet_frames:
             r = rows["svgf"][-1]
             sheet_rows.append((f"frame {i}: SVGF PSNR {r['psnr']:.2f} dB" + (
