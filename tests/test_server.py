@@ -45,6 +45,20 @@ def _err(r, status, kind):
 
 
 # --- service endpoints ----------------------------------------------------------------------------
+def _slow_decode(monkeypatch, index: int, seconds: float) -> None:
+    """Make decoding frame `index` take `seconds` longer, so requests overlap in a known way."""
+    import server.routes as routes
+
+    real = routes.decode_frame
+
+    def slow(data, i, **kw):
+        if i == index:
+            time.sleep(seconds)
+        return real(data, i, **kw)
+
+    monkeypatch.setattr(routes, "decode_frame", slow)
+
+
 def test_healthz_readyz_and_warmup():
     eng = FakeEngine()
     with TestClient(create_app(ServerConfig(warmup=True), engine=eng)) as c:
@@ -540,16 +554,7 @@ def test_requests_of_a_session_run_in_arrival_order(monkeypatch):
     (which would make frame 0 a 409). A failing request passes its turn on."""
     import threading
 
-    import server.routes as routes
-
-    real = routes.decode_frame
-
-    def slow(data, index, **kw):
-        if index == 0:
-            time.sleep(0.3)
-        return real(data, index, **kw)
-
-    monkeypatch.setattr(routes, "decode_frame", slow)
+    _slow_decode(monkeypatch, index=0, seconds=0.3)
     with _client() as c:
         sid = _session(c)
         res = {}
@@ -576,16 +581,7 @@ def test_requests_of_a_session_run_in_arrival_order(monkeypatch):
 def test_pipelined_frames_arriving_out_of_order_run_in_index_order(monkeypatch):
     import threading
 
-    import server.routes as routes
-
-    real = routes.decode_frame
-
-    def slow(data, index, **kw):
-        if index == 0:
-            time.sleep(0.4)
-        return real(data, index, **kw)
-
-    monkeypatch.setattr(routes, "decode_frame", slow)
+    _slow_decode(monkeypatch, index=0, seconds=0.4)
     with _client() as c:
         sid = _session(c)
         res = {}
