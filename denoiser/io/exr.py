@@ -3,6 +3,9 @@
 Multi-part files are merged: a part's channels keep their names, prefixed with the part's name
 (``<part>.<channel>``) when they do not already carry it, so Blender's multi-part multilayer files and
 single-part ones look the same to :mod:`denoiser.io.layout`.
+
+The header is read and checked first (:mod:`denoiser.io.header`): a data window the file cannot hold,
+or channels whose decoded size exceeds `max_decoded_bytes`, is refused before any pixel is decoded.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import numpy as np
 import OpenEXR
 
 from denoiser.io.canonical import FrameFormatError
+from denoiser.io.header import MAX_DECODED_BYTES, check_decode_budget
 
 _MAGIC = b"\x76\x2f\x31\x01"
 
@@ -33,11 +37,13 @@ def _check_magic(head: bytes, name: str) -> None:
         raise FrameFormatError(f"{name}: not an EXR file (bad magic number {head[:4]!r})")
 
 
-def read_exr(src) -> dict[str, np.ndarray]:
+def read_exr(src, max_decoded_bytes: int | None = MAX_DECODED_BYTES) -> dict[str, np.ndarray]:
     """Every channel of the EXR `src` (path or bytes) as a 2-D array (float16/float32/uint32).
 
-    Raises FrameFormatError naming the file: missing, not an EXR, truncated or corrupt, channels of
-    different resolutions (sub-sampled channels are not supported).
+    Raises FrameFormatError naming the file: missing, not an EXR, truncated or corrupt (a header that
+    does not fit the file is found before decoding), channels of different resolutions (sub-sampled
+    channels are not supported); DecodeBudgetError (a FrameFormatError) if its channels would take more
+    than `max_decoded_bytes` decoded (default 4 GiB, None: no limit), checked from the header alone.
     """
     name = describe_source(src)
     if isinstance(src, (bytes, bytearray, memoryview)):
@@ -56,6 +62,7 @@ def read_exr(src) -> dict[str, np.ndarray]:
         except OSError as exc:
             raise FrameFormatError(f"{name}: cannot be read ({exc.strerror or exc})") from exc
         opener = str(path)
+    check_decode_budget(src, max_decoded_bytes, name)
     try:
         with OpenEXR.File(opener, separate_channels=True) as f:
             parts = f.parts

@@ -18,6 +18,7 @@ import numpy as np
 from denoiser.frame import Frame
 from denoiser.io.canonical import FrameFormatError
 from denoiser.io.exr import describe_source, read_exr
+from denoiser.io.header import MAX_DECODED_BYTES
 from denoiser.io.layout import (
     FIELDS,
     REQUIRED,
@@ -35,22 +36,26 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 """Per-AOV files in these formats are read with Pillow (colour, albedo, emission: sRGB; normal: n*0.5+0.5)."""
 
 
-def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None) -> Frame:
+def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None,
+               max_decoded_bytes: int | None = MAX_DECODED_BYTES) -> Frame:
     """A `Frame` from an EXR path or its bytes, canonical or Blender layout (auto-detected).
 
     `mapping` (dict or ``"field=chan,chan"`` strings, see :mod:`denoiser.io.layout`) overrides fields.
     Logs one INFO line (logger ``svgf.io``) naming the channels used per field (with `log_key`, only
     when it differs from the last one under that key: sequences). Raises FrameFormatError naming the
-    file and what was wrong.
+    file and what was wrong; the header is checked first, and a file whose channels would take more
+    than `max_decoded_bytes` decoded (default 4 GiB; None: no limit) is refused before decoding
+    (DecodeBudgetError).
     """
     name = describe_source(src)
-    ch = read_exr(src)
+    ch = read_exr(src, max_decoded_bytes)
     plan = plan_frame(ch, _mapping(mapping, name), source=name)
     log_plan(plan, name, key=log_key)
     return assemble(extract(ch, plan.fields, blender=plan.layout.startswith("blender")), index, name)
 
 
-def read_color(src, mapping=None, *, final: bool = False, log_key: str | None = None) -> np.ndarray:
+def read_color(src, mapping=None, *, final: bool = False, log_key: str | None = None,
+               max_decoded_bytes: int | None = MAX_DECODED_BYTES) -> np.ndarray:
     """Only the colour (H,W,3) float32 of an EXR (canonical ``R G B``, Blender ``Combined``...) or PNG.
 
     Blender files: ``Noisy Image`` (the raw render when Blender's denoiser was on) is preferred to
@@ -59,7 +64,7 @@ def read_color(src, mapping=None, *, final: bool = False, log_key: str | None = 
     name = describe_source(src)
     if not isinstance(src, (bytes, bytearray, memoryview)) and Path(src).suffix.lower() in IMAGE_SUFFIXES:
         return _read_image(src, "color")
-    ch = read_exr(src)
+    ch = read_exr(src, max_decoded_bytes)
     plan = plan_frame(ch, _mapping(mapping, name), source=name, required=("color",), final=final)
     log_plan(plan, name, key=log_key)
     c = extract(ch, {"color": plan.fields["color"]})["color"]
@@ -67,12 +72,13 @@ def read_color(src, mapping=None, *, final: bool = False, log_key: str | None = 
 
 
 def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None, *,
-                   log_key: str | None = None) -> Frame:
+                   log_key: str | None = None, max_decoded_bytes: int | None = MAX_DECODED_BYTES) -> Frame:
     """A `Frame` from one file per field (``{"color": path, "normal": path, ...}``).
 
     A source may also be the key ``"frame"``: a full frame file (canonical or Blender) that the other
     files add to or override. EXR files may use canonical, Blender or plain (``R G B``, ``X Y Z``, one
     channel) names; PNG/JPEG/TIFF work for colour, albedo, emission (sRGB) and normal (n * 0.5 + 0.5).
+    `max_decoded_bytes` limits each EXR, as in :func:`read_frame`.
     """
     unknown = set(sources) - set(FIELDS) - {"frame"}
     if unknown:
@@ -84,7 +90,7 @@ def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None, 
     base = sources.get("frame")
     if base is not None:
         bname = describe_source(base)
-        ch = read_exr(base)
+        ch = read_exr(base, max_decoded_bytes)
         want = tuple(f for f in REQUIRED if f not in sources)
         plan = plan_frame(ch, {k: v for k, v in maps.items() if k not in sources}, bname, required=want)
         arrays.update(extract(ch, plan.fields, blender=plan.layout.startswith("blender")))
@@ -100,7 +106,7 @@ def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None, 
             arrays[f] = _read_image(src, f)
             used[f] = (ChannelRef(f"{name}:image"),)
             continue
-        ch = read_exr(src)
+        ch = read_exr(src, max_decoded_bytes)
         refs = plan_field(ch, f, maps.get(f), source=name)
         arrays.update(extract(ch, {f: refs}, blender=True))  # an all-zero id file: no id test
         used[f] = tuple(ChannelRef(f"{name}:{r.name}", r.sign) for r in refs)
