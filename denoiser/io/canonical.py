@@ -2,7 +2,8 @@
 
 ``R G B`` noisy colour · ``albedo.R/G/B`` · ``N.X/Y/Z`` · ``Z`` depth · ``P.X/Y/Z`` ·
 ``motion.X/Y`` (pixels, previous − current) · ``id`` (UINT) · ``emission.R/G/B``.
-Misses are written as depth ``inf``.
+Misses are written as depth ``inf``. Half outputs are clamped to the half range (±65504, NaN -> 0)
+and the writers return how many values that changed.
 """
 
 from __future__ import annotations
@@ -37,8 +38,36 @@ CANONICAL = {
 }
 
 
+HALF_MAX = 65504.0
+"""The largest finite half float: half outputs are clamped to ±HALF_MAX (a larger value would be inf)."""
+
+
 class FrameFormatError(ValueError):
     """A file that is not a readable frame: names the file and what was wrong."""
+
+
+def to_half(a: np.ndarray) -> tuple[np.ndarray, int]:
+    """`a` as float16, clamped to ±HALF_MAX with NaN set to 0, and how many values that changed."""
+    a = np.asarray(a, dtype=np.float32)
+    ok = np.abs(a) <= HALF_MAX  # False for NaN and ±inf too
+    bad = a.size - int(np.count_nonzero(ok))
+    if bad:
+        a = np.where(ok, a, np.where(np.isnan(a), 0.0, np.copysign(HALF_MAX, a))).astype(np.float32)
+    return a.astype(np.float16), bad
+
+
+def part_path(path: str | os.PathLike) -> Path:
+    """The temporary file an output is written to before it is renamed into place."""
+    path = Path(path)
+    return path.with_name(path.name + ".part")
+
+
+def remove_part(path: str | os.PathLike) -> None:
+    """Remove `path`'s temporary ``.part`` file if one is there."""
+    try:
+        part_path(path).unlink()
+    except (FileNotFoundError, NotADirectoryError):
+        pass
 
 
 def _write(path: str | os.PathLike, channels: dict[str, np.ndarray], compression: str) -> None:
@@ -47,22 +76,33 @@ def _write(path: str | os.PathLike, channels: dict[str, np.ndarray], compression
     header = {"compression": COMPRESSIONS[compression], "type": OpenEXR.scanlineimage}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    with OpenEXR.File(header, {k: np.ascontiguousarray(v) for k, v in channels.items()}) as f:
-        f.write(str(tmp))
-    os.replace(tmp, path)  # a reader never sees a half-written file
+    tmp = part_path(path)
+    try:
+        with OpenEXR.File(header, {k: np.ascontiguousarray(v) for k, v in channels.items()}) as f:
+            f.write(str(tmp))
+        os.replace(tmp, path)  # a reader never sees a half-written file
+    except BaseException:  # disk full, interrupted...: no half-written .part is left behind
+        remove_part(path)
+        raise
 
 
-def write_canonical(path, frame: Frame, half: bool = False, compression: str = "zip") -> None:
-    """Write `frame` in the canonical layout (float32 unless `half`; depth and motion stay float)."""
+def write_canonical(path, frame: Frame, half: bool = False, compression: str = "zip") -> int:
+    """Write `frame` in the canonical layout (float32 unless `half`; depth and motion stay float).
+
+    Returns how many values were clamped to the half range (±65504, NaN -> 0): 0 unless `half`.
+    """
     g = frame.gbuffer
-    fdt = np.float16 if half else np.float32
     ch: dict[str, np.ndarray] = {}
+    clamped = 0
     for name, arr in (("color", frame.color), ("albedo", g.albedo), ("normal", g.normal),
                       ("position", g.position), ("emission", g.emission)):
         if arr is not None:
             for i, c in enumerate(CANONICAL[name]):
-                ch[c] = arr[..., i].astype(fdt)
+                if half:
+                    ch[c], n = to_half(arr[..., i])
+                    clamped += n
+                else:
+                    ch[c] = arr[..., i].astype(np.float32)
     ch["Z"] = g.depth.astype(np.float32)
     if g.motion is not None:
         ch["motion.X"] = g.motion[..., 0].astype(np.float32)
@@ -70,16 +110,34 @@ def write_canonical(path, frame: Frame, half: bool = False, compression: str = "
     if g.object_id is not None:
         ch["id"] = g.object_id.astype(np.uint32)
     _write(path, ch, compression)
+    return clamped
+
+
+def image_channels(rgb: np.ndarray, aovs: dict[str, np.ndarray] | None = None,
+                   half: bool = True) -> tuple[dict[str, np.ndarray], int]:
+    """The channels of a denoised image (``R G B`` + ``<aov>.Y``) and how many values were clamped to
+    the half range (0 unless `half`)."""
+    planes = {c: rgb[..., i] for i, c in enumerate("RGB")}
+    planes.update({f"{name}.Y": a for name, a in (aovs or {}).items()})
+    ch, clamped = {}, 0
+    for c, a in planes.items():
+        if half:
+            ch[c], n = to_half(a)
+            clamped += n
+        else:
+            ch[c] = np.ascontiguousarray(a, dtype=np.float32)
+    return ch, clamped
 
 
 def write_image(path, rgb: np.ndarray, aovs: dict[str, np.ndarray] | None = None, half: bool = True,
-                compression: str = "zip") -> None:
-    """Write a denoised image: ``R G B`` plus single-channel AOVs as ``<name>.Y`` (e.g. variance.Y)."""
-    fdt = np.float16 if half else np.float32
-    ch = {c: rgb[..., i].astype(fdt) for i, c in enumerate("RGB")}
-    for name, a in (aovs or {}).items():
-        ch[f"{name}.Y"] = np.asarray(a, dtype=np.float32).astype(fdt)
+                compression: str = "zip") -> int:
+    """Write a denoised image: ``R G B`` plus single-channel AOVs as ``<name>.Y`` (e.g. variance.Y).
+
+    Half (the default) clamps to ±65504 and sets NaN to 0; returns how many values that changed.
+    """
+    ch, clamped = image_channels(rgb, aovs, half)
     _write(path, ch, compression)
+    return clamped
 
 
 def read_channels(path) -> dict[str, np.ndarray]:

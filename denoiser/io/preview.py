@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +16,17 @@ def tonemap(rgb: np.ndarray, exposure: float = 1.0) -> np.ndarray:
 
 
 def write_png(path, rgb: np.ndarray, exposure: float = 1.0) -> None:
-    """Write a tonemapped PNG preview of the linear image `rgb`."""
+    """Write a tonemapped PNG preview of the linear image `rgb` (via ``<path>.part``, renamed when complete)."""
     from PIL import Image
 
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    from denoiser.io.canonical import part_path, remove_part
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     img = (np.clip(tonemap(rgb, exposure), 0, 1) * 255.0 + 0.5).astype(np.uint8)
-    Image.fromarray(img).save(str(path))
+    try:
+        Image.fromarray(img).save(str(part_path(path)), format="PNG")
+        os.replace(part_path(path), path)
+    except BaseException:
+        remove_part(path)
+        raise
