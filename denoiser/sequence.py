@@ -8,6 +8,10 @@ numbers counts as a missing frame.
 The loop streams: one frame is denoised while a reader thread reads the next (never more than the
 current frame and the next one in memory) and a writer thread writes the previous result;
 ``io_threads=N`` reads N frames ahead (and writes N behind) in parallel, for fast GPU denoisers.
+
+Outputs are written to ``<name>.part`` and renamed when complete; after the run, also after any error,
+no ``.part`` of the job's outputs is left. Half outputs are clamped to ±65504 (a warning per frame says
+how many values were, and the summary the total).
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from denoiser.io.canonical import COMPRESSIONS, FrameFormatError, write_image
+from denoiser.io.canonical import COMPRESSIONS, FrameFormatError, remove_part, write_image
+from denoiser.io.header import MAX_DECODED_BYTES
 from denoiser.io.preview import write_png
 from denoiser.io.reader import read_aov_frame, read_frame
 
@@ -205,6 +210,27 @@ def output_paths(output: str, items: list[tuple[int, dict[str, Path]]], suffix: 
     return out
 
 
+def check_output_dirs(outputs: Iterable[Path], output: str) -> None:
+    """Every output can be written: its folder is a folder (or can be made, under a writable one) and the
+    output is not itself a folder. SequenceError names the path and the -o value."""
+    seen: set[Path] = set()
+    for p in outputs:
+        if p.is_dir():
+            raise SequenceError(f"{p}: is a folder, expected an output file path (-o {output}; a folder, a "
+                                "pattern out/frame_####.exr or one .exr file)")
+        if p.parent in seen:
+            continue
+        seen.add(p.parent)
+        anc = p.parent
+        while not os.path.lexists(anc) and anc.parent != anc:
+            anc = anc.parent
+        if os.path.lexists(anc) and not anc.is_dir():
+            raise SequenceError(f"{anc}: is a file, expected a folder to write the outputs in (-o {output})")
+        if anc.is_dir() and not os.access(anc, os.W_OK | os.X_OK):
+            raise SequenceError(f"{anc}: folder is not writable, expected one the outputs can be written in "
+                                f"(-o {output})")
+
+
 def check_outputs(outputs: Iterable[Path], inputs: Iterable[Path], force: bool) -> None:
     """Never overwrite an input; an existing output needs `force`."""
     ins = {os.path.realpath(p) for p in inputs}
@@ -236,6 +262,7 @@ class DenoiseSummary:
     skipped: list[str] = field(default_factory=list)
     resets: list[int] = field(default_factory=list)
     sanitized: int = 0
+    clamped: int = 0  # output values clamped to the half range (half outputs)
     outputs: list[str] = field(default_factory=list)
 
     @property
@@ -259,6 +286,8 @@ class DenoiseSummary:
             extra += f"; skipped {len(self.skipped)} missing"
         if self.sanitized:
             extra += f"; {self.sanitized} non-finite values replaced"
+        if self.clamped:
+            extra += f"; {self.clamped} output values clamped to the half range (±65504; --float keeps them)"
         return (f"denoised {self.frames} frames ({self.width}x{self.height}) in {self.wall_s:.2f} s "
                 f"(setup {self.setup_s:.2f} s), {self.fps:.2f} fps: denoise {self.denoise_s:.2f} s, "
                 f"read {self.read_s:.2f} s, "
@@ -278,13 +307,16 @@ class DenoiseJob:
     mapping: object = None
     reset_at: set[int] = field(default_factory=set)
     skipped: list[Path] = field(default_factory=list)
+    max_decoded_bytes: int | None = MAX_DECODED_BYTES  # per input EXR, checked from its header
 
 
 def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = None,
                  aovs: str | Iterable[str] = (), preview: str | None = None, half: bool = True,
                  compression: str = "zip", mapping=None, reset_at=None, force: bool = False,
-                 skip_missing: bool = False) -> DenoiseJob:
-    """Resolve inputs and outputs and check them all before any work starts (SequenceError if bad)."""
+                 skip_missing: bool = False, max_decoded_bytes: int | None = MAX_DECODED_BYTES) -> DenoiseJob:
+    """Resolve inputs and outputs and check them all before any work starts (SequenceError if bad).
+
+    `max_decoded_bytes` limits each input EXR's decoded size (from its header, before decoding)."""
     if isinstance(aovs, str):
         aovs = [a.strip() for a in aovs.split(",") if a.strip()]
     bad = [a for a in aovs if a not in AOVS]
@@ -298,18 +330,22 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
     outs = output_paths(output, items)
     previews = [p.with_suffix(".png") for p in outs] if preview else None
     all_inputs = [p for _, paths in items for p in paths.values()]
+    check_output_dirs(outs + (previews or []), output)
     check_outputs(outs + (previews or []), all_inputs, force)
     return DenoiseJob(items, outs, previews, tuple(aovs), half, compression, mapping,
-                      parse_index_list(reset_at), skipped)
+                      parse_index_list(reset_at), skipped, max_decoded_bytes)
 
 
 _END = object()
 
 
-def _read_item(index: int, paths: dict[str, Path], mapping, log_key: str | None = None):
+def _read_item(index: int, paths: dict[str, Path], mapping, log_key: str | None = None,
+               max_decoded_bytes: int | None = MAX_DECODED_BYTES):
     if set(paths) == {"frame"}:
-        return read_frame(paths["frame"], index=index, mapping=mapping, log_key=log_key)
-    return read_aov_frame(paths, index=index, mapping=mapping, log_key=log_key)
+        return read_frame(paths["frame"], index=index, mapping=mapping, log_key=log_key,
+                          max_decoded_bytes=max_decoded_bytes)
+    return read_aov_frame(paths, index=index, mapping=mapping, log_key=log_key,
+                          max_decoded_bytes=max_decoded_bytes)
 
 
 def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], progress: bool = False,
@@ -351,7 +387,7 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
             i, paths = job.items[k]
             t = time.perf_counter()
             try:
-                fr = _read_item(i, paths, job.mapping, log_key)
+                fr = _read_item(i, paths, job.mapping, log_key, job.max_decoded_bytes)
             except BaseException as exc:  # handed to the main thread, which raises it in frame order
                 fr = exc
             with cond:
@@ -370,14 +406,25 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
                 continue
             out, rgb, aovs, prev = item
             t = time.perf_counter()
+            clamped = 0
+            target = out
             try:
-                write_image(out, rgb, aovs, half=job.half, compression=job.compression)
+                clamped = write_image(out, rgb, aovs, half=job.half, compression=job.compression)
                 if prev is not None:
+                    target = prev
                     write_png(prev, rgb)
+            except OSError as exc:  # disk full, permissions...: an error naming the file, not a traceback
+                err = SequenceError(f"{target}: cannot be written ({exc.strerror or exc})")
+                err.__cause__ = exc
+                write_err.append(err)
             except BaseException as exc:
                 write_err.append(exc)
+            if clamped:
+                log.warning("%s: %d values outside the half-float range clamped to ±65504 (NaN -> 0; "
+                            "--float keeps them)", out, clamped)
             with lock:
                 times["write"] += time.perf_counter() - t
+                summ.clamped += clamped
 
     readers = [threading.Thread(target=reader, name=f"svgf-reader-{j}", daemon=True)
                for j in range(io_threads)]
@@ -453,6 +500,8 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
         for th in writers:
             th.join()
         summ.wait_write_s += time.perf_counter() - t
+        for p in job.outputs + (job.previews or []):  # complete outputs were renamed: any .part is a leftover
+            remove_part(p)
         if bar is not None:
             bar.close()
     if write_err:
@@ -490,5 +539,5 @@ def make_denoiser_factory(settings=None, device: str | None = None, reference: b
 
 
 __all__ = ["FramePattern", "SequenceError", "FrameFormatError", "parse_frames", "resolve", "output_paths",
-           "check_outputs", "plan_denoise", "run_denoise", "DenoiseJob", "DenoiseSummary",
+           "check_outputs", "check_output_dirs", "plan_denoise", "run_denoise", "DenoiseJob", "DenoiseSummary",
            "make_denoiser_factory"]

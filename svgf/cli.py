@@ -215,6 +215,35 @@ def _settings_from(kw: dict):
         raise click.UsageError(f"denoiser settings: {exc}") from exc
 
 
+_MAX_DECODED_MIB = 4096  # denoiser.io.header.MAX_DECODED_BYTES
+
+
+def _decode_budget(max_decoded_mb: float | None) -> tuple[int, tuple[str, str]]:
+    """The decoded-size limit per input EXR in bytes (--max-decoded-mb, else SVGF_MAX_DECODED_BYTES, else
+    the default), and for the error message where it came from and how to raise it."""
+    import os
+
+    from denoiser.io.header import MAX_DECODED_BYTES
+
+    if max_decoded_mb is not None:
+        if not max_decoded_mb > 0:
+            raise click.BadParameter(f"expected a size in MiB > 0, got {max_decoded_mb:g}",
+                                     param_hint="--max-decoded-mb")
+        return int(max_decoded_mb * 2**20), ("--max-decoded-mb", "raise --max-decoded-mb if the file is right")
+    env = os.environ.get("SVGF_MAX_DECODED_BYTES", "").strip()
+    if env:
+        try:
+            value = int(float(env))
+        except ValueError:
+            value = 0
+        if value <= 0:
+            raise click.UsageError(f"SVGF_MAX_DECODED_BYTES: expected a size in bytes > 0, got {env!r}")
+        return value, ("SVGF_MAX_DECODED_BYTES", "raise SVGF_MAX_DECODED_BYTES or pass --max-decoded-mb if "
+                       "the file is right")
+    return MAX_DECODED_BYTES, ("--max-decoded-mb default", "pass --max-decoded-mb (or set "
+                               "SVGF_MAX_DECODED_BYTES) to raise it if the file is right")
+
+
 def _aov_options(f):
     for name in reversed(_AOV_FIELDS):
         f = click.option(f"--{name.replace('_', '-')}", f"aov_{name}", default=None, metavar="PATTERN",
@@ -245,20 +274,26 @@ def _aov_options(f):
 @click.option("--skip-missing", is_flag=True, help="Go on past missing frames (history resets after a gap).")
 @click.option("--io-threads", default=1, show_default=True, help="Frames read ahead (and written behind) in "
               "parallel; each holds one frame in memory. Raise it when decoding is slower than denoising.")
+@click.option("--max-decoded-mb", type=float, default=None, metavar="MIB", help="Refuse an input EXR whose "
+              "channels would take more than this decoded (read from its header, before decoding) "
+              f"[SVGF_MAX_DECODED_BYTES in bytes; {_MAX_DECODED_MIB} MiB].")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar, mapping line or summary.")
 @_settings_options
 def denoise(input, output, frames, mapping, device, reference, aov, preview, reset_at, use_float, compression,
-            force, skip_missing, io_threads, quiet, **kw) -> None:
+            force, skip_missing, io_threads, max_decoded_mb, quiet, **kw) -> None:
     """Denoise an EXR sequence (canonical, Blender Cycles multilayer, or one file per AOV) to OUTPUT.
 
     INPUT: frame_####.exr, frame_%04d.exr or one file. Streams: the next frame is read while the current
-    one is denoised. Exit 2 on bad input (missing/truncated file, missing channel, resolution change).
+    one is denoised. Exit 2 on bad input (missing/truncated file, missing channel, resolution change,
+    an output that cannot be written). Half outputs are clamped to ±65504 (a warning says how many values).
     """
     import logging as _logging
 
     from denoiser.io.canonical import FrameFormatError
+    from denoiser.io.header import DecodeBudgetError
     from denoiser.sequence import SequenceError, make_denoiser_factory, plan_denoise, run_denoise
 
+    budget, budget_hint = _decode_budget(max_decoded_mb)
     settings = _settings_from(kw)
     inputs = {f: kw[f"aov_{f}"] for f in _AOV_FIELDS if kw.get(f"aov_{f}")}
     if input:
@@ -270,15 +305,19 @@ def denoise(input, output, frames, mapping, device, reference, aov, preview, res
     try:
         job = plan_denoise(inputs, output, frames=frames, aovs=aov, preview=preview, half=not use_float,
                            compression=compression, mapping=list(mapping) or None, reset_at=reset_at,
-                           force=force, skip_missing=skip_missing)
+                           force=force, skip_missing=skip_missing, max_decoded_bytes=budget)
         for p in job.skipped:
             click.echo(f"warning: {p}: missing, skipped", err=True)
         make = make_denoiser_factory(settings, device=device, reference=reference)
         summary = run_denoise(job, make, progress=not quiet and sys.stderr.isatty(), io_threads=io_threads)
+    except DecodeBudgetError as exc:
+        raise InputError(f"{exc.explain(budget_hint[0])}; {budget_hint[1]}") from exc
     except (FrameFormatError, SequenceError) as exc:
         raise InputError(str(exc)) from exc
     except RuntimeError as exc:  # no OpenCL platform, device build failure
         raise InputError(str(exc)) from exc
+    except OSError as exc:  # a file that cannot be read or written, named by the error
+        raise InputError(f"{exc.filename or 'I/O'}: {exc.strerror or exc}") from exc
     if not quiet:
         click.echo(summary.line())
 

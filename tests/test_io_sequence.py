@@ -143,8 +143,8 @@ def test_reader_holds_at_most_io_threads_frames_ahead(tmp_path, monkeypatch, io_
 
     lock = threading.Lock()
 
-    def counting(i, paths, mapping, log_key=None):
-        fr = real(i, paths, mapping, log_key)
+    def counting(i, paths, mapping, log_key=None, *more):
+        fr = real(i, paths, mapping, log_key, *more)
         with lock:
             state["read"] += 1
             state["max_ahead"] = max(state["max_ahead"], state["read"] - state["done"])
