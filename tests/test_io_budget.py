@@ -105,6 +105,18 @@ def test_every_compression_header_passes_and_counts_its_chunks(compression):
     assert read_exr(data)["R"].shape == (70, 20)
 
 
+@pytest.mark.parametrize("length", [65000, 65400, 65530, 300000])
+def test_headers_longer_than_the_first_read_parse(length):
+    """A long attribute (a comment) puts names across the first 64 KiB read: still one clean parse."""
+    a = np.zeros((5, 4), np.float32)
+    buf = io.BytesIO()
+    with _REAL_FILE({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+                     "comment": "x" * length}, {"R": a}) as f:
+        f.write(buf)
+    h = read_header(buf.getvalue())
+    assert h.header_end > length and h.decoded_bytes == 5 * 4 * 4
+
+
 # --- the budget -----------------------------------------------------------------------------------------
 def test_bomb_is_refused_from_its_header(no_decode):
     """27 float channels of 4096x4096 in a ~2 MB ZIP file: 1.69 GiB decoded, refused without decoding."""

@@ -172,11 +172,12 @@ class _Source:
 
 
 class _NeedMore(Exception):
-    """The header goes on past the bytes read so far: at least `need` bytes are needed."""
+    """The header goes on past the bytes read so far: `need` bytes are needed (at most that many unless
+    `exact`: a name whose end is not in sight)."""
 
-    def __init__(self, need: int):
+    def __init__(self, need: int, exact: bool = True):
         super().__init__(need)
-        self.need = need
+        self.need, self.exact = need, exact
 
 
 class _Corrupt(Exception):
@@ -199,7 +200,7 @@ class _Cursor:
         if end < 0:
             if len(self.buf) - self.pos > _MAX_NAME:
                 raise _Corrupt(f"a name longer than {_MAX_NAME} bytes at byte {self.pos}")
-            raise _NeedMore(self.pos + _MAX_NAME + 1)
+            raise _NeedMore(self.pos + _MAX_NAME + 1, exact=False)
         out = self.buf[self.pos:end]
         self.pos = end + 1
         return out
@@ -324,10 +325,10 @@ def read_header(src, name: str | None = None) -> ExrHeader:
                 raw, end = _parse_headers(buf, name)
                 break
             except _NeedMore as more:
-                if len(buf) >= source.size or more.need > source.size:
+                if len(buf) >= source.size or (more.exact and more.need > source.size):
                     raise FrameFormatError(f"{name}: truncated or corrupt EXR file (its header needs at "
                                            f"least {more.need} bytes, the file has {source.size})") from None
-                n = max(n * 4, more.need)
+                n = min(max(n * 4, more.need), source.size)
             except _Corrupt as exc:
                 raise FrameFormatError(f"{name}: corrupt EXR header ({exc})") from None
         parts = tuple(_part(h, i, name) for i, h in enumerate(raw))
