@@ -20,9 +20,27 @@ import re
 import threading
 from dataclasses import dataclass
 
+import numpy as np
+
 import kernels
 
 log = logging.getLogger("svgf.device")
+
+LOCAL_SIZES: dict[str, dict[int, tuple[int, ...]]] = {
+    "CPU": {1: (64,), 2: (2, 32)},
+    "GPU": {1: (128,), 2: (16, 8)},
+    "OTHER": {1: (64,), 2: (2, 32)},
+}
+"""Work-group shape of every kernel launch, by device kind and grid dimensions; SVGF_LOCAL_SIZE
+(``64`` or ``8x8``; both may be given, ``64,8x8``) overrides it, capped at the device's maximum.
+
+Launches never leave the local size to the runtime: PoCL's CPU device then picks the largest
+work-group that divides the grid (up to 4096 work-items) and its work-group function crashed
+(segfault, exit 139) in ``temporal_accumulate`` at 256x256, 512x512, 1024x1024, 4096x4096 on PoCL
+3.0 and 3.1, while any group up to 2048 work-items ran. On CPUs a work-item is VW = 16 pixels, so
+8x8 work-items are 1024 pixels (720p: ~900 groups for 2 threads); on GPUs 16x8 one-pixel work-items
+(128, a multiple of NVIDIA's 32 and AMD's 64 lanes). The global size is rounded up to a multiple of
+the local size; every kernel returns early for work-items past the image."""
 
 INSTALL_HINT = (
     "no OpenCL platform found. Install a CPU runtime with "
@@ -150,6 +168,8 @@ class Device:
         if str(vw) not in ("1", "4", "8", "16"):
             raise ValueError(f"vector width (SVGF_VECTOR_WIDTH): expected 1, 4, 8 or 16, got {vw!r}")
         self.vector_width = int(vw)
+        self.local_sizes = _local_sizes(info.kind, os.environ.get("SVGF_LOCAL_SIZE"),
+                                        int(self.device.max_work_group_size))
         log.info("OpenCL device %s: %s / %s (%s, %s, %d compute units, vector width %d)", info.spec,
                  info.platform, info.name, info.kind, info.version, info.compute_units, self.vector_width)
 
@@ -189,5 +209,40 @@ class Device:
                 self._programs[key] = prog
             return prog
 
+    def launch_shape(self, grid: tuple[int, ...]) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """(global, local) work sizes for a kernel over `grid` work-items (see :data:`LOCAL_SIZES`)."""
+        local = self.local_sizes[len(grid)]
+        return tuple(-(-max(int(g), 1) // l) * l for g, l in zip(grid, local, strict=True)), local
+
+    def enqueue(self, kernel, grid: tuple[int, ...], *args):
+        """Launch `kernel` over `grid` work-items with this device's explicit local size; returns the event.
+        `args` set the kernel's arguments first (none: they were set with ``set_args``)."""
+        glob, local = self.launch_shape(grid)
+        if args:
+            kernel.set_args(*args)
+        return self.cl.enqueue_nd_range_kernel(self.queue, kernel, glob, local)
+
     def __repr__(self) -> str:
         return f"Device({self.describe()})"
+
+
+def _local_sizes(kind: str, override: str | None, max_items: int) -> dict[int, tuple[int, ...]]:
+    """The work-group shapes for a device of `kind`: :data:`LOCAL_SIZES`, then SVGF_LOCAL_SIZE."""
+    sizes = dict(LOCAL_SIZES.get(kind, LOCAL_SIZES["OTHER"]))
+    for part in (override or "").replace(" ", "").split(","):
+        if not part:
+            continue
+        try:
+            shape = tuple(int(v) for v in part.lower().split("x"))
+        except ValueError:
+            shape = ()
+        if not 1 <= len(shape) <= 2 or min(shape) < 1:
+            raise ValueError(f"local size (SVGF_LOCAL_SIZE): expected e.g. 64 or 8x8, got {part!r}")
+        sizes[len(shape)] = shape
+    for dims, shape in sizes.items():  # a device with smaller work-groups: shrink the first axis
+        while int(np.prod(shape)) > max_items and shape[0] > 1:
+            shape = (shape[0] // 2, *shape[1:])
+        while int(np.prod(shape)) > max_items:
+            shape = (shape[0], *(max(1, v // 2) for v in shape[1:]))
+        sizes[dims] = shape
+    return sizes

@@ -65,7 +65,7 @@ class Passes:
         self.sigma_normal = int(settings.sigma_normal)
 
     def _run(self, k, grid, *args):
-        ev = k(self.queue, grid, None, *args)
+        ev = self.device.enqueue(k, grid, *args)
         if self.events is not None:
             self.events.append((k.function_name, ev))
 
@@ -91,7 +91,7 @@ class Passes:
     def temporal_accumulate(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
                             prev_color, prev_moments, out_color, moments, has_history: bool,
                             s: DenoiserSettings):
-        self._run(self._temporal, self.grid_2d, illum, motion, depth, normal, ids, prev_depth, prev_normal,
+        self._run(self._temporal, self.grid_v, illum, motion, depth, normal, ids, prev_depth, prev_normal,
                   prev_ids, prev_color, prev_moments, out_color, moments, self.W, self.H, int(has_history),
                   int(motion is not None), int(ids is not None and prev_ids is not None), s.alpha,
                   s.alpha_moments, float(s.history_cap), s.reproj_depth_tolerance, s.reproj_depth_relative,

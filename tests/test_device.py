@@ -52,3 +52,19 @@ def test_missing_kernel_source_lists_what_exists():
 
     with pytest.raises(FileNotFoundError, match="atrous.cl"):
         kernels.source("nope.cl")
+
+
+def test_local_sizes_are_explicit_capped_and_overridable():
+    from denoiser.device import LOCAL_SIZES, _local_sizes
+
+    assert _local_sizes("CPU", None, 4096) == LOCAL_SIZES["CPU"]
+    assert _local_sizes("GPU", "32x4", 1024)[2] == (32, 4)
+    assert _local_sizes("GPU", "32x4", 1024)[1] == LOCAL_SIZES["GPU"][1]
+    assert _local_sizes("CPU", "256, 16x16", 64) == {1: (64,), 2: (4, 16)}  # capped at the device's maximum
+    with pytest.raises(ValueError, match="SVGF_LOCAL_SIZE"):
+        _local_sizes("CPU", "8x", 4096)
+
+
+def test_launch_shape_rounds_the_grid_up(cl_device):
+    glob, local = cl_device.launch_shape((81, 45))
+    assert all(g % lo == 0 and g >= n and g - n < lo for g, lo, n in zip(glob, local, (81, 45), strict=True))

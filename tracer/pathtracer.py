@@ -252,7 +252,7 @@ class PathTracer:
         self._k_gbuf.set_args(*scene_args, cam, np.int32(self.width), np.int32(self.height), sz, sh,
                               o["depth"], o["normal"], o["albedo"], o["position"], o["emission"],
                               o["object_id"], o["motion"])
-        cl.enqueue_nd_range_kernel(q, self._k_gbuf, (self.width, self.height), None)
+        self.device.enqueue(self._k_gbuf, (self.width, self.height))
         n = self.width * self.height
         host = {"depth": np.empty(n, np.float32), "normal": np.empty((n, 3), np.float32),
                 "albedo": np.empty((n, 3), np.float32), "position": np.empty((n, 3), np.float32),
@@ -281,7 +281,7 @@ class PathTracer:
                                   np.uint32(self.seed), np.uint32(frame_index & 0xFFFFFFFF), np.int32(s0),
                                   np.int32(ns), np.int32(self.max_depth), np.int32(self.rr_depth), accum,
                                   self._b_out["rays"])
-            cl.enqueue_nd_range_kernel(q, self._k_path, (self.width, self.height), None)
+            self.device.enqueue(self._k_path, (self.width, self.height))
         out = np.empty((self.height, self.width, 3), np.float32)
         cl.enqueue_copy(q, out, accum)
         rays = np.empty(self.width * self.height, np.uint32)
