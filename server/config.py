@@ -48,6 +48,35 @@ class ServerConfig:
     unready_after_errors: int = _env("SVGF_UNREADY_AFTER_ERRORS", "Consecutive OpenCL errors (any session, "
                                      "no success between) after which /readyz turns 503 so an orchestrator "
                                      "restarts the process (a lost device context does not come back).", 5)
+    max_json_bytes: int = _env("SVGF_MAX_JSON_BYTES", "Largest JSON (or other non-frame) request body, e.g. "
+                               "POST /v1/sessions (413 above; checked before the body is parsed).", 2**20)
+    body_chunk_timeout_s: float = _env("SVGF_BODY_CHUNK_TIMEOUT", "Seconds a request body may go without "
+                                       "sending data (408 above).", 10.0)
+    body_timeout_s: float = _env("SVGF_BODY_TIMEOUT", "Seconds a whole request body may take to arrive "
+                                 "(408 above): with max_body_bytes this sets the slowest accepted upload.", 120.0)
+    header_timeout_s: float = _env("SVGF_HEADER_TIMEOUT", "Seconds a connection may take to send a request's "
+                                   "headers (from its first byte, or from the connection's opening); then it "
+                                   "is closed (svgf serve only).", 10.0)
+    keep_alive_s: float = _env("SVGF_KEEP_ALIVE", "Seconds an idle keep-alive connection stays open between "
+                               "requests (svgf serve only).", 5.0)
+    max_connections: int = _env("SVGF_MAX_CONNECTIONS", "Most open connections plus running requests; uvicorn "
+                                "answers 503 above (svgf serve only).", 512)
+    max_header_bytes: int = _env("SVGF_MAX_HEADER_BYTES", "Largest request line plus headers; the connection "
+                                 "gets 400 above (svgf serve only).", 16384)
+    max_denoise_concurrency: int = _env("SVGF_MAX_DENOISE_CONCURRENCY", "Most /v1/denoise requests in "
+                                        "progress at once (429 with Retry-After above).", 4)
+    allowed_sigma_normal: tuple[int, ...] = _env("SVGF_ALLOWED_SIGMA_NORMAL", "sigma_normal values a request "
+                                                 "may ask for, comma-separated (422 otherwise): each distinct "
+                                                 "value compiles its own kernels. The default settings' value "
+                                                 "is always allowed.", (16, 32, 64, 128, 256))
+    max_queued_frames: int = _env("SVGF_MAX_QUEUED_FRAMES", "Most requests of one session in flight at once "
+                                  "(running or waiting their turn; 429 above).", 16)
+    reorder_wait_s: float = _env("SVGF_REORDER_WAIT", "Seconds a frame whose frame_index is ahead of the "
+                                 "session's next expected one waits (from its arrival) for the frames before "
+                                 "it; then it runs and a late earlier frame gets 409.", 2.0)
+    drain_timeout_s: float = _env("SVGF_DRAIN_TIMEOUT", "On SIGTERM/SIGINT: /readyz answers 503 at once and "
+                                  "requests in flight are served for at most this many seconds before the "
+                                  "server stops (svgf serve only).", 30.0)
     log_level: str = _env("SVGF_LOG_LEVEL", "uvicorn/log level.", "info")
 
     def __post_init__(self):
@@ -55,22 +84,33 @@ class ServerConfig:
             object.__setattr__(self, "settings", DenoiserSettings())
         elif isinstance(self.settings, Mapping):
             object.__setattr__(self, "settings", DenoiserSettings.from_dict(dict(self.settings)))
-        for name in ("port", "max_body_bytes", "max_sessions", "max_width", "max_height", "workers",
-                     "unready_after_errors"):
+        for name in _INTS:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "port" else 1):
                 raise ValueError(f"{name} ({ENV[name]}): expected a positive integer, got {v!r}")
+        for name in _FLOATS:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or v != v:
+                raise ValueError(f"{name} ({ENV[name]}): expected > 0 seconds, got {v!r}")
+        choices = self.allowed_sigma_normal
+        if isinstance(choices, (int, str)) or not all(isinstance(v, int) and not isinstance(v, bool)
+                                                      and 0 <= v <= 1024 for v in choices) or not choices:
+            raise ValueError(f"allowed_sigma_normal (SVGF_ALLOWED_SIGMA_NORMAL): expected integers in "
+                             f"[0; 1024], got {choices!r}")
+        object.__setattr__(self, "allowed_sigma_normal", tuple(sorted(set(choices))))
         if self.output_compression not in COMPRESSIONS:
             raise ValueError(f"output_compression (SVGF_OUTPUT_COMPRESSION): {self.output_compression!r} "
                              f"is not one of {', '.join(COMPRESSIONS)}")
-        if not self.session_ttl_s > 0:
-            raise ValueError(f"session_ttl_s (SVGF_SESSION_TTL): expected > 0 seconds, "
-                             f"got {self.session_ttl_s!r}")
 
     @property
     def tokens(self) -> tuple[str, ...]:
         """Accepted bearer tokens (empty: authentication off)."""
         return tuple(t.strip() for t in (self.api_token or "").split(",") if t.strip())
+
+    @property
+    def sigma_normal_choices(self) -> tuple[int, ...]:
+        """sigma_normal values a request may use: `allowed_sigma_normal` plus the default settings' value."""
+        return tuple(sorted({*self.allowed_sigma_normal, self.settings.sigma_normal}))
 
     def replace(self, **changes) -> ServerConfig:
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
@@ -95,6 +135,8 @@ class ServerConfig:
 
 
 ENV = {f.name: f.metadata["env"] for f in fields(ServerConfig)}
+_INTS = tuple(f.name for f in fields(ServerConfig) if f.type == "int")
+_FLOATS = tuple(f.name for f in fields(ServerConfig) if f.type == "float")
 
 
 def _parse(f, raw: str):
@@ -102,11 +144,12 @@ def _parse(f, raw: str):
     try:
         if f.name == "settings":
             return DenoiserSettings.from_dict(json.loads(raw))
-        if f.name in ("port", "max_body_bytes", "max_sessions", "max_width", "max_height", "workers",
-                      "unready_after_errors"):
+        if f.name in _INTS:
             return int(raw)
-        if f.name == "session_ttl_s":
+        if f.name in _FLOATS:
             return float(raw)
+        if f.name == "allowed_sigma_normal":
+            return tuple(int(v) for v in raw.split(",") if v.strip())
         if f.name == "warmup":
             low = raw.strip().lower()
             if low not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
