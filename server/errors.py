@@ -27,11 +27,17 @@ class ApiError(Exception):
         self.headers = headers or {}
 
 
-def _respond(request: Request, status: int, error: str, detail: str, headers=None) -> JSONResponse:
-    metrics = getattr(request.app.state, "metrics", None)
+def response(state, status: int, error: str, detail: str, headers=None) -> JSONResponse:
+    """The JSON error response, counted in `state.metrics` (also used by the ASGI middleware, which
+    answers before a route, and so before these handlers, runs)."""
+    metrics = getattr(state, "metrics", None)
     if metrics is not None:
         metrics.error(error)
     return JSONResponse({"error": error, "detail": detail}, status_code=status, headers=headers)
+
+
+def _respond(request: Request, status: int, error: str, detail: str, headers=None) -> JSONResponse:
+    return response(request.app.state, status, error, detail, headers)
 
 
 def _loc(loc) -> str:
@@ -39,7 +45,8 @@ def _loc(loc) -> str:
     return ".".join(parts) or "body"
 
 
-_HTTP_KINDS = {404: "not_found", 405: "method_not_allowed", 401: "unauthorized", 413: "body_too_large"}
+_HTTP_KINDS = {404: "not_found", 405: "method_not_allowed", 401: "unauthorized", 408: "body_timeout",
+               413: "body_too_large"}
 
 
 def install(app: FastAPI) -> None:

@@ -2,7 +2,8 @@
 
 ``svgf_frames_total{endpoint}``, ``svgf_frame_seconds`` (histogram, per endpoint), ``svgf_sessions``
 (gauge), ``svgf_sessions_created_total``, ``svgf_sessions_evicted_total``, ``svgf_session_device_bytes``
-(gauge), ``svgf_errors_total{kind}`` (every JSON error by its ``error`` kind).
+(gauge), ``svgf_requests_in_flight`` (gauge, /v1), ``svgf_errors_total{kind}`` (every JSON error by its
+``error`` kind).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def _esc(v: str) -> str:
 
 
 class Metrics:
-    """Thread-safe counters; `render(sessions, device_bytes)` gives the text for ``/metrics``."""
+    """Thread-safe counters; `render(sessions, device_bytes, in_flight)` gives the text for ``/metrics``."""
 
     def __init__(self):
         self._lock = threading.Lock()
@@ -57,7 +58,7 @@ class Metrics:
         with self._lock:
             self.evicted += n
 
-    def render(self, sessions: int, device_bytes: int) -> str:
+    def render(self, sessions: int, device_bytes: int, in_flight: int = 0) -> str:
         out: list[str] = []
 
         def head(name, kind, doc):
@@ -87,6 +88,8 @@ class Metrics:
             out.append(f"svgf_sessions_evicted_total {self.evicted}")
             head("svgf_session_device_bytes", "gauge", "Device memory held by live sessions' histories.")
             out.append(f"svgf_session_device_bytes {device_bytes}")
+            head("svgf_requests_in_flight", "gauge", "/v1 requests being handled (waiting, reading or running).")
+            out.append(f"svgf_requests_in_flight {in_flight}")
             head("svgf_errors_total", "counter", "Error responses, by error kind.")
             for kind in sorted(self.errors):
                 out.append(f'svgf_errors_total{{kind="{_esc(kind)}"}} {self.errors[kind]}')

@@ -1,17 +1,21 @@
 """The endpoints: ``/healthz``, ``/readyz``, ``/metrics`` and the ``/v1`` API.
 
-Frame bodies are read chunk by chunk and refused (413) as soon as they pass ``max_body_bytes``;
-decoding, denoising and encoding run in the worker pool; a session's requests run one at a time
-in order (`server.sessions.Turns`), decoding overlapping the previous frame.
+Authentication and the JSON body limit are checked before a route runs (`server.middleware.Guard`).
+Frame bodies are read chunk by chunk, timed (408) and refused (413) as soon as they pass
+``max_body_bytes``; decoding, denoising and encoding run in the worker pool; a session's requests
+run one at a time in frame_index order (`server.sessions.Turns`), decoding overlapping the previous
+frame. A lost worker process (`server.engine.WorkerLost`) is a 503 with Retry-After that resets the
+session's history (``X-History-Reset: true``).
 """
 
 from __future__ import annotations
 
 import asyncio
-import hashlib
-import hmac
+import contextvars
+import functools
 import json
 import logging
+import math
 import time
 
 import numpy as np
@@ -22,8 +26,9 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from denoiser.io import COMPRESSIONS
 from denoiser.settings import DenoiserSettings
 from server.codec import decode_frame, encode_image
-from server.engine import dummy_frame, is_device_error
+from server.engine import WorkerLost, dummy_frame, is_device_error
 from server.errors import ApiError
+from server.middleware import check_token, read_limited, request_id
 from server.schemas import DeviceOut, ErrorOut, HealthOut, ReadyOut, SessionCreate, SessionOut
 from server.sessions import Session
 
@@ -52,20 +57,22 @@ _bearer = HTTPBearer(auto_error=False, description="SVGF_API_TOKEN, when the ser
 
 # --- helpers --------------------------------------------------------------------------------------
 async def owner(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> str:
-    """Digest of the caller's token ("" when authentication is off); 401 if it is missing or wrong."""
-    tokens = request.app.state.config.tokens
-    if not tokens:
-        return ""
-    given = creds.credentials.encode() if creds is not None else b""
-    if not given or not any(hmac.compare_digest(given, t.encode()) for t in tokens):
-        what = "missing" if not given else "not accepted"
-        raise ApiError(401, "unauthorized", f"Authorization: Bearer token {what} (the server requires "
-                       "SVGF_API_TOKEN)", {"WWW-Authenticate": "Bearer"})
-    return hashlib.sha256(given).hexdigest()
+    """Digest of the caller's token ("" when authentication is off); 401 if it is missing or wrong.
+    `Guard` has checked it already, before the body was read; this declares it in the OpenAPI schema."""
+    checked = getattr(request.state, "owner", None)
+    if checked is not None:
+        return checked
+    return check_token(request.headers.get("authorization"), request.app.state.config.tokens)
+
+
+def _submit(request: Request, fn, *args) -> asyncio.Future:
+    """`fn(*args)` in the worker pool, with this request's context (its id in log lines)."""
+    ctx = contextvars.copy_context()
+    return asyncio.get_running_loop().run_in_executor(request.app.state.pool, functools.partial(ctx.run, fn, *args))
 
 
 async def _run(request: Request, fn, *args):
-    return await asyncio.get_running_loop().run_in_executor(request.app.state.pool, fn, *args)
+    return await _submit(request, fn, *args)
 
 
 async def _in_order(request: Request, s: Session, work, prepare=None, index=None, barrier=True):
@@ -75,7 +82,6 @@ async def _in_order(request: Request, s: Session, work, prepare=None, index=None
     session. A request that fails or is abandoned (client gone) still passes its turn on, and only
     once its worker, if started, is done: frames of one session never run concurrently.
     """
-    loop = asyncio.get_running_loop()
     turn = s.turns.enter(index, barrier)
     s.busy += 1
     started = False
@@ -89,7 +95,7 @@ async def _in_order(request: Request, s: Session, work, prepare=None, index=None
         arg = await prepare() if prepare is not None else None
         if not turn.done():
             await asyncio.wait([turn])  # (unlike `await turn`, a cancellation here leaves it alone)
-        fut = loop.run_in_executor(request.app.state.pool, work, arg)
+        fut = _submit(request, work, arg)
         started = True
 
         def done(f):
@@ -109,7 +115,8 @@ async def _in_order(request: Request, s: Session, work, prepare=None, index=None
 
 async def read_body(request: Request, limit: int) -> bytes:
     """The body, refused with 413 once it passes `limit` bytes (Content-Length first, then while
-    streaming: an oversized body is never read to its end)."""
+    streaming: an oversized body is never read to its end), 408 when it pauses longer than
+    ``body_chunk_timeout_s`` or takes longer than ``body_timeout_s`` in all."""
     ctype = request.headers.get("content-type")
     if ctype is not None and ctype.split(";")[0].strip().lower() not in EXR_TYPES:
         raise ApiError(415, "unsupported_media_type", f"Content-Type: {ctype!r}; send the EXR as one of "
@@ -123,14 +130,11 @@ async def read_body(request: Request, limit: int) -> bytes:
                 raise too_big
         except ValueError as exc:
             raise ApiError(400, "bad_request", f"Content-Length: {declared!r} is not an integer") from exc
-    buf = bytearray()
-    async for chunk in request.stream():
-        buf += chunk
-        if len(buf) > limit:
-            raise too_big
+    cfg = request.app.state.config
+    buf = await read_limited(request.receive, limit, too_big, cfg.body_chunk_timeout_s, cfg.body_timeout_s)
     if not buf:
         raise ApiError(400, "empty_body", "body: empty; send one EXR frame")
-    return bytes(buf)
+    return buf
 
 
 def _parse_aov(aov: str | None) -> tuple[str, ...]:
@@ -149,11 +153,19 @@ def _compression(name: str | None, cfg) -> str:
     return name
 
 
-def _settings(base: DenoiserSettings, changes: dict, where: str) -> DenoiserSettings:
+def _settings(cfg, changes: dict, where: str) -> DenoiserSettings:
+    """The server's default settings with `changes`; 422 for a bad field, and for a build constant
+    (sigma_normal) outside the allowed set: each distinct value compiles and keeps its own kernels."""
     try:
-        return base.replace(**changes)
+        s = cfg.settings.replace(**changes)
     except ValueError as exc:
         raise ApiError(422, "invalid_settings", f"{where}.{exc}") from exc
+    choices = cfg.sigma_normal_choices
+    if s.sigma_normal not in choices:
+        raise ApiError(422, "invalid_settings", f"{where}.sigma_normal: {s.sigma_normal} is not one of this "
+                       f"server's {', '.join(map(str, choices))} (allowed_sigma_normal, SVGF_ALLOWED_SIGMA_NORMAL; "
+                       "each value compiles its own kernels)")
+    return s
 
 
 def _session_out(s: Session, ttl: float) -> SessionOut:
@@ -165,6 +177,10 @@ def _session_out(s: Session, ttl: float) -> SessionOut:
 
 
 def _denoise_error(exc: Exception, what: str, state=None) -> ApiError:
+    if isinstance(exc, WorkerLost):
+        return ApiError(503, "worker_lost", f"the worker process that runs OpenCL was lost while {what} ({exc}); "
+                        "it restarts: retry after Retry-After seconds",
+                        {"Retry-After": str(max(1, math.ceil(exc.retry_after_s)))})
     if is_device_error(exc):
         if state is not None:
             state.device_error_streak += 1
@@ -200,6 +216,9 @@ async def healthz() -> HealthOut:
 async def readyz(request: Request):
     """Readiness: device open and kernels compiled (503 with the reason until then)."""
     st = request.app.state
+    if st.draining:
+        raise ApiError(503, "draining", "shutting down: requests in flight finish, new ones belong elsewhere",
+                       {"Retry-After": "1"})
     if not getattr(st, "ready", False):
         raise ApiError(503, "not_ready", getattr(st, "not_ready", "") or "starting", {"Retry-After": "1"})
     if st.device_error_streak >= st.config.unready_after_errors:
@@ -213,7 +232,7 @@ async def readyz(request: Request):
 async def metrics(request: Request) -> PlainTextResponse:
     """Prometheus text format: frames, latency histogram, sessions, errors by kind."""
     st = request.app.state
-    text = st.metrics.render(len(st.store), st.store.device_bytes())
+    text = st.metrics.render(len(st.store), st.store.device_bytes(), st.in_flight)
     return PlainTextResponse(text, media_type="text/plain; version=0.0.4; charset=utf-8")
 
 
@@ -240,12 +259,15 @@ async def create_session(body: SessionCreate, request: Request, response: Respon
     """
     st = request.app.state
     cfg = st.config
+    if st.draining:
+        raise ApiError(503, "draining", "shutting down: create the session on another instance",
+                       {"Retry-After": "1"})
     for name, v, lim in (("width", body.width, cfg.max_width), ("height", body.height, cfg.max_height)):
         if v > lim:
             raise ApiError(422, "limit_exceeded", f"{name}: {v} exceeds the server's max_{name}={lim} "
                            f"(SVGF_MAX_{name.upper()})")
     changes = body.settings.model_dump(exclude_none=True) if body.settings is not None else {}
-    settings = _settings(cfg.settings, changes, "settings")
+    settings = _settings(cfg, changes, "settings")
     st.store.reserve()
 
     def build():
@@ -293,6 +315,7 @@ async def reset_session(session_id: str, request: Request, who: str = Depends(ow
     def work(_):
         _check_open(s)
         _reset(s)
+        s.expect = None  # a cut: the next frame may have any index, and does not wait for earlier ones
 
     await _in_order(request, s, work)
     return _session_out(s, st.config.session_ttl_s)
@@ -319,7 +342,9 @@ def _reset(s: Session) -> None:
 async def post_frame(
     session_id: str, request: Request, who: str = Depends(owner),
     frame_index: int | None = Query(None, ge=0, le=2**53, description="Must exceed the last frame's "
-                                    "index (409 otherwise). Default: last + 1."),
+                                    "index (409 otherwise). Default: last + 1. A frame ahead of the next "
+                                    "expected index (0 for a new session) waits up to reorder_wait_s "
+                                    "(SVGF_REORDER_WAIT) for the frames before it."),
     reset: bool = Query(False, description="Drop the history first (a cut); any frame_index is accepted."),
     as_float: bool = Query(False, alias="float", description="Write float32 instead of half."),
     aov: str | None = Query(None, description="Extra outputs, comma-separated: variance, history."),
@@ -329,14 +354,19 @@ async def post_frame(
 
     Headers: ``X-Frame-Index``; ``X-Elapsed-Ms`` (server time after the body arrived: decode, wait for
     the session's previous frame, denoise, encode); ``X-Denoise-Ms`` (the denoiser alone);
-    ``X-History-Mean`` (mean history length in frames: 1 after a reset or cut). After a 503 the
-    session's history is reset (as by /reset) and the frame may be resent.
+    ``X-History-Mean`` (mean history length in frames: 1 after a reset or cut). After a 503 or 500 the
+    session's history is reset (as by /reset; the response has ``X-History-Reset: true``) and the frame
+    may be resent: later frames already sent wait for it as for any missing frame.
     """
     st = request.app.state
     cfg = st.config
     s = st.store.get(session_id, who)
     aovs = _parse_aov(aov)
     comp = _compression(compression, cfg)
+    if s.busy >= cfg.max_queued_frames:
+        raise ApiError(429, "too_many_queued", f"session {s.id[:8]}…: {s.busy} requests already in flight "
+                       f"(max_queued_frames={cfg.max_queued_frames}, SVGF_MAX_QUEUED_FRAMES); wait for an answer "
+                       "before sending more", {"Retry-After": "1"})
     t0 = 0.0
 
     async def prepare():  # overlaps the session's previous frame
@@ -356,23 +386,31 @@ async def post_frame(
             raise ApiError(409, "frame_out_of_order", f"frame_index: {idx} is not after this session's "
                            f"last frame {s.last_index}; send >= {s.last_index + 1}, or reset=true "
                            "for a new sequence")
-        if s.denoiser is None:
-            s.denoiser = st.engine.denoiser(s.width, s.height, s.settings)
         t1 = time.perf_counter()
         try:
+            if s.denoiser is None:
+                s.denoiser = st.engine.denoiser(s.width, s.height, s.settings)
             out = s.denoiser.denoise(frame)
             extra, hist_mean = _outputs(s.denoiser, out, aovs)
         except Exception as exc:
-            s.device_errors += is_device_error(exc)
-            _reset(s)
+            if isinstance(exc, WorkerLost):  # its history died with the worker: a new denoiser next frame
+                s.denoiser = None
+                s.resets += 1
+                s.last_index = None
+            else:
+                s.device_errors += is_device_error(exc)
+                _reset(s)
             err = _denoise_error(exc, f"denoising frame {idx}", st)
-            log.warning("session %s…: frame %d failed (%s: %s); history reset", s.id[:6], idx,
-                        type(exc).__name__, exc)
+            log.warning("event=frame_failed request_id=%s session=%s frame_index=%d error=%s exception=%s "
+                        "history=reset detail=%r", request_id.get(), s.id[:8], idx, err.error,
+                        type(exc).__name__, str(exc))
             err.detail += "; this session's history was reset (as by /reset): resend the frame"
+            err.headers["X-History-Reset"] = "true"
             raise err from exc
         t_den = time.perf_counter() - t1
         st.device_error_streak = 0
         s.last_index = idx
+        s.expect = idx + 1
         s.frames += 1
         return out, extra, idx, t_den, hist_mean
 
@@ -409,9 +447,16 @@ async def denoise_one(
             raise ApiError(422, "invalid_settings",
                            "settings: expected a JSON object of DenoiserSettings fields")
     changes.update(temporal=False, spatial=True)
-    s_eff = _settings(cfg.settings, changes, "settings")
-    data = await read_body(request, cfg.max_body_bytes)
-    t0 = time.perf_counter()
+    s_eff = _settings(cfg, changes, "settings")
+    if st.denoise_running >= cfg.max_denoise_concurrency:
+        raise ApiError(429, "too_many_requests", f"/v1/denoise: {st.denoise_running} requests in progress "
+                       f"(max_denoise_concurrency={cfg.max_denoise_concurrency}, SVGF_MAX_DENOISE_CONCURRENCY); "
+                       "retry after Retry-After seconds, or use a session", {"Retry-After": "1"})
+    st.denoise_running += 1  # until the pool is done with it, even if the client goes away
+    handed_over = False
+
+    def release(_=None):
+        st.denoise_running -= 1
 
     def work():
         frame = decode_frame(data, 0, max_size=(cfg.max_width, cfg.max_height))
@@ -426,7 +471,16 @@ async def denoise_one(
         st.device_error_streak = 0
         return encode_image(out, extra, half=not as_float, compression=comp), t_den, hist_mean
 
-    body, t_den, hist_mean = await _run(request, work)
+    try:
+        data = await read_body(request, cfg.max_body_bytes)
+        t0 = time.perf_counter()
+        fut = _submit(request, work)
+        handed_over = True
+        fut.add_done_callback(release)
+        body, t_den, hist_mean = await asyncio.shield(fut)
+    finally:
+        if not handed_over:
+            release()
     resp = _frame_response(body, 0, t0, t_den, hist_mean)
     st.metrics.frame("stateless", time.perf_counter() - t0)
     return resp

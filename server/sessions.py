@@ -1,7 +1,8 @@
 """Temporal sessions: one `Denoiser` (its history on the device) per stream, with limits.
 
 The store is touched from the event loop only; a session's frames run in the worker pool one at
-a time (`Turns`; a turn is passed on only when the worker has finished, even if the client went away).
+a time, in frame_index order (`Turns`: a frame that arrives early waits, bounded, for the earlier
+ones; a turn is passed on only when the worker has finished, even if the client went away).
 Ids are ``secrets.token_urlsafe(24)`` (192 bits) and bound to a digest of the token that made them:
 another token gets 404, exactly as for an id that does not exist.
 """
@@ -14,6 +15,7 @@ import hmac
 import math
 import secrets
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from denoiser.settings import DenoiserSettings
@@ -23,28 +25,34 @@ from server.errors import ApiError
 class Turns:
     """Which request of a session runs next: one at a time, in arrival order, except that frames with
     an explicit ``frame_index`` that wait together run in index order. A pipelining client (frame
-    i+1 sent before frame i's answer, on another connection) may have i+1 arrive first; it then
-    still runs after i whenever i arrives before i's turn comes, instead of making i a 409.
-    Requests without an index, with ``reset=true`` and ``/reset`` are barriers: strictly in arrival
-    order relative to everything else.
+    i+1 sent before frame i's answer, on another connection) may have i+1 arrive first: when
+    `expect` (the session's next expected index, or None for "any") says i+1 is ahead, i+1 waits
+    up to `wait_s` seconds from its arrival for the frames before it (which then run first), and
+    after that runs anyway. Requests without an index, with ``reset=true`` and ``/reset`` are
+    barriers: strictly in arrival order relative to everything else.
     """
 
-    def __init__(self):
+    def __init__(self, expect: Callable[[], int | None] | None = None, wait_s: float = 0.0):
         self._heap: list = []
         self._seq = 0
         self._epoch = 0
+        self._expect = expect
+        self._wait_s = wait_s
+        self._timer: asyncio.TimerHandle | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self.running = False
 
     def enter(self, index: int | None, barrier: bool = False) -> asyncio.Future:
         """Queue a request; the returned future completes when it is this request's turn."""
+        self._loop = loop = asyncio.get_running_loop()
         self._seq += 1
         if barrier or index is None:
             self._epoch += 1
             key = (self._epoch, -1, self._seq)  # after everything before it, before everything after
         else:
             key = (self._epoch, index, self._seq)
-        fut = asyncio.get_running_loop().create_future()
-        heapq.heappush(self._heap, (key, id(fut), fut))
+        fut = loop.create_future()
+        heapq.heappush(self._heap, (key, loop.time() + self._wait_s, fut))  # keys are unique: fut never compared
         self._grant()
         return fut
 
@@ -53,12 +61,28 @@ class Turns:
         self.running = False
         self._grant()
 
+    def waiting(self) -> int:
+        """Requests queued and not yet granted."""
+        return sum(not f.done() for *_, f in self._heap)
+
     def _grant(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
         while not self.running and self._heap:
-            *_, fut = heapq.heappop(self._heap)
-            if not fut.done():
-                self.running = True
-                fut.set_result(None)
+            key, deadline, fut = self._heap[0]
+            if fut.done():  # (defensive: the routes never cancel a turn)
+                heapq.heappop(self._heap)
+                continue
+            want = self._expect() if self._expect is not None and key[1] >= 0 else None
+            if want is not None and key[1] > want:  # ahead: wait for the frames before it, up to its deadline
+                delay = deadline - self._loop.time()
+                if delay > 0:
+                    self._timer = self._loop.call_later(delay, self._grant)
+                    return
+            heapq.heappop(self._heap)
+            self.running = True
+            fut.set_result(None)
 
 
 @dataclass
@@ -73,6 +97,7 @@ class Session:
     last_used: float = field(default_factory=time.monotonic)
     frames: int = 0
     last_index: int | None = None
+    expect: int | None = 0  # frame_index the next frame should have (None: any, after /reset); see Turns
     resets: int = 0
     device_errors: int = 0
     busy: int = 0
@@ -90,9 +115,10 @@ class Session:
 
 
 class SessionStore:
-    def __init__(self, max_sessions: int, ttl_s: float):
+    def __init__(self, max_sessions: int, ttl_s: float, reorder_wait_s: float = 0.0):
         self.max_sessions = max_sessions
         self.ttl_s = ttl_s
+        self.reorder_wait_s = reorder_wait_s
         self._sessions: dict[str, Session] = {}
         self._pending = 0
 
@@ -127,6 +153,7 @@ class SessionStore:
         """Register a session (call `reserve` before building its denoiser, `release` after)."""
         sid = secrets.token_urlsafe(24)
         s = Session(sid, owner, width, height, settings, denoiser)
+        s.turns = Turns(lambda: s.expect, self.reorder_wait_s)
         self._sessions[sid] = s
         return s
 
