@@ -1,5 +1,6 @@
 """Helpers shared by the tests/test_server*.py files (no tests here): synthetic frames as EXR bytes,
-a numpy stand-in for the OpenCL engine, a free loopback port, a `svgf serve` subprocess."""
+a numpy stand-in for the OpenCL engine, a free loopback port, a `svgf serve` subprocess, and the same
+server (`server.serve.run`) on the numpy engine in a subprocess (``python tests/test_server_support.py``)."""
 
 from __future__ import annotations
 
@@ -137,13 +138,10 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def serve(*args: str, env: dict | None = None, timeout: float = 120.0):
-    """Run ``python -m svgf serve`` on a free loopback port; yields the base URL once /readyz is 200."""
+def _spawn(cmd: list[str], port: int, env: dict | None, timeout: float, what: str):
     import httpx
 
-    port = free_port()
     full_env = {**os.environ, **(env or {})}
-    cmd = [sys.executable, "-m", "svgf", "serve", "--host", "127.0.0.1", "--port", str(port), *args]
     log = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe: a chatty server never blocks
     proc = subprocess.Popen(cmd, cwd=ROOT, env=full_env, stdout=log, stderr=subprocess.STDOUT, text=True)
     url = f"http://127.0.0.1:{port}"
@@ -152,21 +150,70 @@ def serve(*args: str, env: dict | None = None, timeout: float = 120.0):
         while True:
             if proc.poll() is not None:
                 log.seek(0)
-                raise RuntimeError(f"svgf serve exited with {proc.returncode}:\n{log.read()}")
+                raise RuntimeError(f"{what} exited with {proc.returncode}:\n{log.read()}")
             try:
                 if httpx.get(url + "/readyz", timeout=2).status_code == 200:
                     break
             except httpx.HTTPError:
                 pass
             if time.monotonic() > deadline:
-                raise RuntimeError(f"svgf serve not ready after {timeout}s")
+                raise RuntimeError(f"{what} not ready after {timeout}s")
             time.sleep(0.2)
-        yield url
+        yield url, proc, log
     finally:
-        proc.terminate()
+        if proc.poll() is None:
+            proc.terminate()
         try:
             proc.wait(timeout=15)
         except subprocess.TimeoutExpired:  # pragma: no cover
             proc.kill()
             proc.wait()
         log.close()
+
+
+@contextlib.contextmanager
+def serve(*args: str, env: dict | None = None, timeout: float = 120.0):
+    """Run ``python -m svgf serve`` on a free loopback port; yields the base URL once /readyz is 200."""
+    port = free_port()
+    cmd = [sys.executable, "-m", "svgf", "serve", "--host", "127.0.0.1", "--port", str(port), *args]
+    with _spawn(cmd, port, env, timeout, "svgf serve") as (url, _proc, _log):
+        yield url
+
+
+@contextlib.contextmanager
+def serve_fake(env: dict | None = None, timeout: float = 60.0):
+    """`server.serve.run` (uvicorn, its limits and its drain) on `GateEngine` in a subprocess on a free
+    loopback port; ``SVGF_*`` settings come from `env`. Yields (url, Popen, log file) once /readyz is 200."""
+    port = free_port()
+    env = {"SVGF_HOST": "127.0.0.1", "SVGF_PORT": str(port), "SVGF_WARMUP": "0", **(env or {})}
+    with _spawn([sys.executable, str(Path(__file__).resolve())], port, env, timeout, "fake server") as got:
+        yield got
+
+
+class GateDenoiser(FakeDenoiser):
+    """With ``SVGF_TEST_GATE=<dir>``: each denoise() creates ``<dir>/entered`` and then waits (30 s at
+    most) until ``<dir>/release`` exists, so a test can hold a frame in flight across processes."""
+
+    def denoise(self, frame):
+        gate = os.environ.get("SVGF_TEST_GATE")
+        if gate:
+            Path(gate, "entered").touch()
+            deadline = time.monotonic() + 30
+            while not Path(gate, "release").exists() and time.monotonic() < deadline:
+                time.sleep(0.02)
+        return super().denoise(frame)
+
+
+class GateEngine(FakeEngine):
+    def denoiser(self, width, height, settings):
+        return GateDenoiser(width, height, settings)
+
+
+if __name__ == "__main__":  # serve_fake's server process
+    import logging
+
+    from server.config import ServerConfig
+    from server.serve import run
+
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
+    run(ServerConfig.from_env(), access_log=False, engine=GateEngine())
