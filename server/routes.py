@@ -315,7 +315,7 @@ async def reset_session(session_id: str, request: Request, who: str = Depends(ow
     def work(_):
         _check_open(s)
         _reset(s)
-        s.expect = None  # a cut: the next frame may have any index, and does not wait for earlier ones
+        s.cut()
 
     await _in_order(request, s, work)
     return _session_out(s, st.config.session_ttl_s)
@@ -356,7 +356,7 @@ async def post_frame(
     the session's previous frame, denoise, encode); ``X-Denoise-Ms`` (the denoiser alone);
     ``X-History-Mean`` (mean history length in frames: 1 after a reset or cut). After a 503 or 500 the
     session's history is reset (as by /reset; the response has ``X-History-Reset: true``) and the frame
-    may be resent: later frames already sent wait for it as for any missing frame.
+    may be resent. A frame that failed is not waited for: frames already sent after it run without it.
     """
     st = request.app.state
     cfg = st.config
@@ -371,11 +371,16 @@ async def post_frame(
 
     async def prepare():  # overlaps the session's previous frame
         nonlocal t0
-        data = await read_body(request, cfg.max_body_bytes)
-        t0 = time.perf_counter()
-        label = frame_index if frame_index is not None else 0
-        return await _run(request, lambda: decode_frame(data, label, max_size=(cfg.max_width, cfg.max_height),
-                                                        expect=(s.width, s.height)))
+        try:
+            data = await read_body(request, cfg.max_body_bytes)
+            t0 = time.perf_counter()
+            label = frame_index if frame_index is not None else 0
+            return await _run(request, lambda: decode_frame(data, label, max_size=(cfg.max_width, cfg.max_height),
+                                                            expect=(s.width, s.height)))
+        except BaseException:  # (client gone included) frames after it must not wait for it
+            if frame_index is not None:
+                s.give_up(frame_index)
+            raise
 
     def work(frame):
         _check_open(s)
@@ -404,13 +409,15 @@ async def post_frame(
             log.warning("event=frame_failed request_id=%s session=%s frame_index=%d error=%s exception=%s "
                         "history=reset detail=%r", request_id.get(), s.id[:8], idx, err.error,
                         type(exc).__name__, str(exc))
-            err.detail += "; this session's history was reset (as by /reset): resend the frame"
+            err.detail += ("; this session's history was reset (as by /reset): resend the frame (with reset=true "
+                           "if a later frame of this session has run since)")
             err.headers["X-History-Reset"] = "true"
+            s.give_up(idx)  # (before the turn passes on) frames already queued behind it go on
             raise err from exc
         t_den = time.perf_counter() - t1
         st.device_error_streak = 0
         s.last_index = idx
-        s.expect = idx + 1
+        s.ran(idx)
         s.frames += 1
         return out, extra, idx, t_den, hist_mean
 

@@ -98,11 +98,37 @@ class Session:
     frames: int = 0
     last_index: int | None = None
     expect: int | None = 0  # frame_index the next frame should have (None: any, after /reset); see Turns
+    skipped: set[int] = field(default_factory=set, repr=False)  # failed indices >= expect: not waited for
     resets: int = 0
     device_errors: int = 0
     busy: int = 0
     closed: bool = False
     turns: Turns = field(default_factory=lambda: Turns(), repr=False)
+
+    def next_expected(self) -> int | None:
+        """The index an early frame waits for (`Turns`): `expect`, past indices that failed."""
+        e = self.expect
+        if e is None:
+            return None
+        while e in self.skipped:
+            e += 1
+        return e
+
+    def ran(self, index: int) -> None:
+        """Frame `index` was denoised: the next one expected is index + 1."""
+        self.expect = index + 1
+        self.skipped = {i for i in self.skipped if i > index}
+
+    def give_up(self, index: int) -> None:
+        """Frame `index` failed (bad body, error, client gone): later frames do not wait for it (a
+        resend is still accepted while no later frame has run)."""
+        if self.expect is not None and index >= self.expect and len(self.skipped) < 1024:
+            self.skipped.add(index)
+
+    def cut(self) -> None:
+        """History dropped by /reset: the next frame may have any index and waits for none."""
+        self.expect = None
+        self.skipped.clear()
 
     def touch(self) -> None:
         self.last_used = time.monotonic()
@@ -153,7 +179,7 @@ class SessionStore:
         """Register a session (call `reserve` before building its denoiser, `release` after)."""
         sid = secrets.token_urlsafe(24)
         s = Session(sid, owner, width, height, settings, denoiser)
-        s.turns = Turns(lambda: s.expect, self.reorder_wait_s)
+        s.turns = Turns(s.next_expected, self.reorder_wait_s)
         self._sessions[sid] = s
         return s
 

@@ -236,6 +236,25 @@ def test_early_frame_runs_after_the_wait_and_409_only_for_repeats_or_passed_indi
     assert sorted(r.status_code for r in twins) == [200, 409]  # a true repeat
 
 
+def test_frames_after_a_failed_frame_do_not_wait_for_it():
+    """A bad body (or a failed denoise) at index i: i + 1 runs without waiting for i to come back."""
+    async def scenario():
+        async with _asgi(ServerConfig(warmup=False, reorder_wait_s=60)) as (app, c):
+            sid = (await c.post("/v1/sessions", json={"width": W, "height": H})).json()["id"]
+            url = f"/v1/sessions/{sid}/frames"
+            out = [await c.post(url, params={"frame_index": 0}, content=frame_bytes(W, H), headers=EXR),
+                   await c.post(url, params={"frame_index": 1}, content=b"not an exr", headers=EXR)]
+            out.append(await asyncio.wait_for(c.post(url, params={"frame_index": 2}, content=frame_bytes(W, H),
+                                                     headers=EXR), 20))
+            FakeDenoiser.fail_next = [WorkerLost("worker 1 exited with SIGSEGV")]
+            out.append(await c.post(url, params={"frame_index": 3}, content=frame_bytes(W, H), headers=EXR))
+            out.append(await asyncio.wait_for(c.post(url, params={"frame_index": 4}, content=frame_bytes(W, H),
+                                                     headers=EXR), 20))
+            return out
+
+    assert [r.status_code for r in asyncio.run(scenario())] == [200, 400, 200, 503, 200]
+
+
 def test_frames_after_a_cut_do_not_wait():
     """After /reset (or reset=true) the next index is free: a frame ahead of nothing runs at once."""
     async def scenario():
