@@ -249,7 +249,7 @@ async def devices(request: Request, _owner: str = Depends(owner)) -> list[Device
                       selected=info is not None and r.spec == info.spec) for r in rows]
 
 
-@v1.post("/sessions", status_code=201, response_model=SessionOut, responses=_err(429, 503), tags=["sessions"])
+@v1.post("/sessions", status_code=201, response_model=SessionOut, responses=_err(408, 413, 429, 503), tags=["sessions"])
 async def create_session(body: SessionCreate, request: Request, response: Response,
                          who: str = Depends(owner)) -> SessionOut:
     """Start a temporal session (one stream): its history lives on the device until DELETE or TTL.
@@ -338,7 +338,7 @@ def _reset(s: Session) -> None:
 
 
 @v1.post("/sessions/{session_id}/frames", response_class=Response, openapi_extra=EXR_BODY,
-         responses={200: EXR_OUT, **_err(400, 404, 409, 413, 415, 503)}, tags=["sessions"])
+         responses={200: EXR_OUT, **_err(400, 404, 408, 409, 413, 415, 429, 503)}, tags=["sessions"])
 async def post_frame(
     session_id: str, request: Request, who: str = Depends(owner),
     frame_index: int | None = Query(None, ge=0, le=2**53, description="Must exceed the last frame's "
@@ -431,7 +431,7 @@ async def post_frame(
 
 
 @v1.post("/denoise", response_class=Response, openapi_extra=EXR_BODY,
-         responses={200: EXR_OUT, **_err(400, 413, 415, 503)}, tags=["stateless"])
+         responses={200: EXR_OUT, **_err(400, 408, 413, 415, 429, 503)}, tags=["stateless"])
 async def denoise_one(
     request: Request, who: str = Depends(owner),
     settings: str | None = Query(None, description="JSON object of DenoiserSettings fields to override."),
