@@ -2,8 +2,9 @@
 
 Arrays are numpy, row-major ``(H, W, C)``, row 0 at the top, x right, y down; pixel centres at
 ``(x + 0.5, y + 0.5)``. Construction validates shapes and dtypes (``ValueError`` naming the field)
-and sanitizes non-finite values: they never reach the denoiser's history. What was replaced is
-counted in ``frame.stats``.
+and sanitizes values: non-finite ones are replaced, finite ones past the documented ceilings below
+(colour 1e8, emission 65504, motion 1e6 pixels, normals longer than unit) are clamped, so no NaN or
+inf can reach the denoiser's history from any field. What was replaced is counted in ``frame.stats``.
 """
 
 from __future__ import annotations
@@ -14,6 +15,21 @@ import numpy as np
 
 MISS_DEPTH = 1e9
 """Depth at or above this (or ``inf``) marks a pixel whose primary ray missed (sky)."""
+
+VALUE_CEILING = 1e8
+"""Largest magnitude accepted in colour and position (a 1-spp firefly of a real renderer
+is far below it). Larger finite values are clamped to it and counted like NaN: a colour of 1e36 is
+finite, but its squared luminance (the second moment) overflows to inf and turned thousands of output
+values NaN for every later frame. With the ceiling, the largest demodulated value squared (1e8 over the
+smallest albedo_epsilon, 1e-6, squared: 1e28) stays far inside float32."""
+
+EMISSION_CEILING = 65504.0
+"""Largest emission: the device stores emission as half floats, whose largest finite value this is
+(3e38 would become inf there and in the output). An emitter that bright is white in any view."""
+
+MOTION_CEILING = 1e6
+"""Largest motion-vector component in pixels; larger ones are clamped (a disocclusion either way)
+and counted, so no pixel coordinate computed from them overflows an int in a kernel."""
 
 _FLOAT3 = ("albedo", "normal", "position", "emission")
 
@@ -35,6 +51,39 @@ def _sanitize(arr: np.ndarray, bad: np.ndarray, value: float) -> tuple[np.ndarra
     out = arr.copy()
     out[bad] = value
     return out, n
+
+
+def _bounded(arr: np.ndarray, lo: float, hi: float, clamp_low: bool = False) -> tuple[np.ndarray, int]:
+    """`arr` with NaN and inf set to 0, values above `hi` set to `hi` and values below `lo` set to 0
+    (to `lo` with `clamp_low`), and how many were replaced. Two reductions when nothing is wrong (NaN
+    fails both comparisons)."""
+    if arr.size == 0 or (arr.min() >= lo and arr.max() <= hi):
+        return arr, 0
+    finite = np.isfinite(arr)
+    low, high = finite & (arr < lo), finite & (arr > hi)
+    out, n = _sanitize(arr, ~finite | (low if not clamp_low else False), 0.0)
+    m = int(np.count_nonzero(high)) + (int(np.count_nonzero(low)) if clamp_low else 0)
+    if m:
+        out = out.copy() if out is arr else out
+        out[high] = hi
+        if clamp_low:
+            out[low] = lo
+    return out, n + m
+
+
+def _unit_normals(n: np.ndarray) -> tuple[np.ndarray, int]:
+    """Normals with non-finite components zeroed (a miss) and those longer than unit rescaled to unit
+    length (a normal of 1e30 would become inf in the device's half storage), and how many pixels changed."""
+    if n.size == 0 or (n.min() >= -1.001 and n.max() <= 1.001):
+        return n, 0
+    finite = np.isfinite(n).all(axis=-1)
+    big = finite & (np.abs(n).max(axis=-1) > 1.001)
+    out = np.where(finite[..., None], n, np.float32(0.0)).astype(np.float32)
+    if big.any():
+        v = out[big].astype(np.float64)
+        v /= np.abs(v).max(axis=-1, keepdims=True)  # no overflow when squaring below
+        out[big] = (v / np.linalg.norm(v, axis=-1, keepdims=True)).astype(np.float32)
+    return out, int(np.count_nonzero(~finite | big))
 
 
 @dataclass(frozen=True)
@@ -70,14 +119,16 @@ class GBuffer:
         if n:
             stats["depth"] = n
         object.__setattr__(self, "depth", d)
+        bounds = {"albedo": (0.0, np.inf), "emission": (0.0, EMISSION_CEILING),
+                  "position": (-VALUE_CEILING, VALUE_CEILING), "motion": (-MOTION_CEILING, MOTION_CEILING)}
         for name in ("normal", "albedo", "position", "motion", "emission"):
             a = getattr(self, name)
             if a is None:
                 continue
-            bad = ~np.isfinite(a)
-            if name in ("albedo", "emission"):
-                bad |= a < 0
-            a, n = _sanitize(a, bad, 0.0)
+            if name == "normal":
+                a, n = _unit_normals(a)
+            else:
+                a, n = _bounded(a, *bounds[name], clamp_low=name in ("position", "motion"))
             if name == "albedo" and a.max(initial=0.0) > 1.0:
                 a = np.minimum(a, np.float32(1.0))
             if n:
@@ -124,7 +175,7 @@ class Frame:
     """One noisy frame: ``color`` (H,W,3) float32 linear HDR radiance, its `GBuffer`, its index.
 
     ``stats`` counts the values replaced on construction, per field (``{"color": 3, ...}``): NaN,
-    inf and negative colour become 0.
+    inf and negative colour become 0, colour above :data:`VALUE_CEILING` becomes the ceiling.
     """
 
     color: np.ndarray
@@ -136,8 +187,7 @@ class Frame:
         self.validate()
         stats = dict(self.gbuffer.stats)
         stats.update(self.stats)
-        c = self.color
-        c, n = _sanitize(c, ~np.isfinite(c) | (c < 0), 0.0)
+        c, n = _bounded(self.color, 0.0, VALUE_CEILING)
         if n:
             stats["color"] = n
         object.__setattr__(self, "color", c)

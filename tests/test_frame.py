@@ -60,3 +60,25 @@ def test_sanitizing_counts_and_does_not_touch_the_input():
     assert np.isnan(c[0, 0, 0])  # the caller's array is left alone
     assert f.gbuffer.miss_mask().sum() == 3
     assert f.gbuffer.albedo.max() == 1.0
+
+
+def test_values_past_the_ceilings_are_clamped_and_counted():
+    from denoiser.frame import EMISSION_CEILING, MOTION_CEILING, VALUE_CEILING
+
+    c = np.ones((4, 6, 3), F)
+    c[0, 0] = 1e36  # finite, but its square overflows float32
+    e = np.zeros((4, 6, 3), F)
+    e[1, 1, 0] = 3e38
+    n = np.zeros((4, 6, 3), F)
+    n[..., 2] = 1
+    n[2, 2] = (1e30, 0, 1e30)
+    n[2, 3] = (np.nan, 0, 1)
+    m = np.zeros((4, 6, 2), F)
+    m[3, 3] = (-1e30, 5)
+    f = Frame(c, gb(emission=e, normal=n, motion=m))
+    assert f.stats == {"color": 3, "emission": 1, "normal": 2, "motion": 1}
+    assert f.color.max() == F(VALUE_CEILING) and f.gbuffer.emission.max() == F(EMISSION_CEILING)
+    np.testing.assert_allclose(f.gbuffer.normal[2, 2], (2 ** -0.5, 0, 2 ** -0.5), rtol=1e-6)
+    assert (f.gbuffer.normal[2, 3] == 0).all()  # not a direction: a miss
+    assert f.gbuffer.motion[3, 3, 0] == -F(MOTION_CEILING) and f.gbuffer.motion[3, 3, 1] == 5
+    assert c[0, 0, 0] == F(1e36) and n[2, 2, 0] == F(1e30)  # the caller's arrays are left alone

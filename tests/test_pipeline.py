@@ -126,6 +126,34 @@ def test_nan_and_inf_never_reach_output_or_history(make):
         assert np.isfinite(den.history_length()).all() and np.isfinite(den.variance()).all()
 
 
+@pytest.mark.parametrize("field, value", [("color", 1e36), ("color", 3e38), ("emission", 3e38), ("normal", 1e30),
+                                          ("albedo", 1e30), ("motion", 1e30), ("depth", 1e-30)])
+def test_one_frame_of_huge_finite_values_poisons_nothing(make, field, value):
+    """Finite but huge inputs in one frame (not NaN, so not replaced as such; 1e36 colour used to turn
+    thousands of outputs NaN for every later frame): every output, variance and history value of that
+    frame and of the frames after it stays finite. Depth 1e-30 is a valid (tiny) depth, not an error."""
+    w, h = 48, 32
+    den = make(w, h)
+    for i, (f, _) in enumerate(synthetic.sequence(w, h, 6, seed=2)):
+        g = f.gbuffer
+        kw = {k: getattr(g, k) for k in ("normal", "depth", "albedo", "object_id", "motion")}
+        kw["emission"] = np.zeros((h, w, 3), F)
+        c = f.color
+        if i == 2:
+            a = (c if field == "color" else kw[field]).copy()
+            a[5:12, 6:30] = value
+            if field == "color":
+                c = a
+            else:
+                kw[field] = a
+        frame = Frame(c, GBuffer(**kw), index=f.index)
+        if i == 2 and field not in ("depth", "albedo"):  # albedo above 1 is clamped to 1, depth 1e-30 is valid
+            assert frame.stats[field] > 0  # clamped values are counted like NaN
+        out = den.denoise(frame)
+        assert np.isfinite(out).all(), f"frame {i}: {np.count_nonzero(~np.isfinite(out))} non-finite outputs"
+        assert np.isfinite(den.variance()).all() and np.isfinite(den.history_length()).all()
+
+
 def test_sky_pixels_pass_through(make):
     f, _ = synthetic.scene(48, 32, 0)
     den = make(48, 32)
