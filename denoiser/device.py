@@ -14,6 +14,7 @@ The chosen device is logged at INFO level and reported by :meth:`Device.describe
 
 from __future__ import annotations
 
+import collections
 import logging
 import os
 import re
@@ -25,6 +26,11 @@ import numpy as np
 import kernels
 
 log = logging.getLogger("svgf.device")
+
+PROGRAM_CACHE_SIZE = 32
+"""Built programs kept per device, least recently used evicted first. One denoiser configuration
+uses 7 (the filter programs once per sigma_normal value, a build constant), the tracer 1; each costs
+~1.5 s to build and ~15 MiB, so a client sweeping a build constant cannot grow a process without bound."""
 
 LOCAL_SIZES: dict[str, dict[int, tuple[int, ...]]] = {
     "CPU": {1: (64,), 2: (2, 32)},
@@ -157,7 +163,7 @@ class Device:
         props = cl.command_queue_properties.PROFILING_ENABLE if profiling else 0
         self.queue = cl.CommandQueue(self.context, self.device, properties=props)
         self.profiling = profiling
-        self._programs: dict[tuple[str, tuple[str, ...]], object] = {}
+        self._programs: collections.OrderedDict[tuple[str, tuple[str, ...]], object] = collections.OrderedDict()
         self._lock = threading.Lock()
         # Pixels per work-item in the vectorised kernels: explicit float16 on CPUs (PoCL does not
         # vectorise the tap loops by itself), one pixel per work-item on GPUs. SVGF_VECTOR_WIDTH
@@ -200,13 +206,17 @@ class Device:
         key = (name, tuple(opts))
         with self._lock:
             prog = self._programs.get(key)
-            if prog is None:
-                src = kernels.source(name)
-                try:
-                    prog = self.cl.Program(self.context, src).build(options=opts)
-                except self.cl.RuntimeError as exc:
-                    raise RuntimeError(f"OpenCL build of {name} failed on {self.describe()}: {exc}") from exc
-                self._programs[key] = prog
+            if prog is not None:
+                self._programs.move_to_end(key)
+                return prog
+            src = kernels.source(name)
+            try:
+                prog = self.cl.Program(self.context, src).build(options=opts)
+            except self.cl.RuntimeError as exc:
+                raise RuntimeError(f"OpenCL build of {name} failed on {self.describe()}: {exc}") from exc
+            self._programs[key] = prog
+            while len(self._programs) > PROGRAM_CACHE_SIZE:  # kernels made from an evicted program keep it alive
+                self._programs.popitem(last=False)
             return prog
 
     def launch_shape(self, grid: tuple[int, ...]) -> tuple[tuple[int, ...], tuple[int, ...]]:

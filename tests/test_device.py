@@ -68,3 +68,19 @@ def test_local_sizes_are_explicit_capped_and_overridable():
 def test_launch_shape_rounds_the_grid_up(cl_device):
     glob, local = cl_device.launch_shape((81, 45))
     assert all(g % lo == 0 and g >= n and g - n < lo for g, lo, n in zip(glob, local, (81, 45), strict=True))
+
+
+def test_program_cache_is_bounded_lru(cl_device, monkeypatch):
+    import denoiser.device as device_mod
+    from denoiser.passes import build_defines
+
+    monkeypatch.setattr(device_mod, "PROGRAM_CACHE_SIZE", 2)
+    dev = device_mod.Device(cl_device.info)  # its own cache
+    d = build_defines()
+    a = dev.program("pack.cl", {**d, "SWEEP": 1})
+    b = dev.program("pack.cl", {**d, "SWEEP": 2})
+    assert dev.program("pack.cl", {**d, "SWEEP": 1}) is a  # a hit refreshes it
+    dev.program("pack.cl", {**d, "SWEEP": 3})  # evicts 2, the least recently used
+    assert len(dev._programs) == 2
+    assert dev.program("pack.cl", {**d, "SWEEP": 1}) is a
+    assert dev.program("pack.cl", {**d, "SWEEP": 2}) is not b  # rebuilt
