@@ -77,6 +77,17 @@ class ServerConfig:
     drain_timeout_s: float = _env("SVGF_DRAIN_TIMEOUT", "On SIGTERM/SIGINT: /readyz answers 503 at once and "
                                   "requests in flight are served for at most this many seconds before the "
                                   "server stops (svgf serve only).", 30.0)
+    isolate: bool = _env("SVGF_ISOLATE", "Run the OpenCL work (every session's denoiser and history) in a "
+                         "supervised worker process: a native crash or a stuck kernel then costs the sessions "
+                         "their history (503 + Retry-After, X-History-Reset) and a worker restart, not the "
+                         "server (svgf serve only).", True)
+    frame_deadline_s: float = _env("SVGF_FRAME_DEADLINE", "Seconds one call into the OpenCL worker (a frame, a "
+                                   "session's allocation) may take before the worker is killed as stuck and "
+                                   "restarted (with isolate on).", 60.0)
+    max_decoded_bytes: int = _env("SVGF_MAX_DECODED_BYTES", "Largest decoded size of a frame body, from its "
+                                  "EXR header before any pixel is decoded (channels x pixels x bytes, over "
+                                  "every part; 422 above). 0: max_width x max_height x 76 bytes, a full "
+                                  "canonical float frame at the largest size.", 0)
     log_level: str = _env("SVGF_LOG_LEVEL", "uvicorn/log level.", "info")
 
     def __post_init__(self):
@@ -86,7 +97,7 @@ class ServerConfig:
             object.__setattr__(self, "settings", DenoiserSettings.from_dict(dict(self.settings)))
         for name in _INTS:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "port" else 1):
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name in ("port", "max_decoded_bytes") else 1):
                 raise ValueError(f"{name} ({ENV[name]}): expected a positive integer, got {v!r}")
         for name in _FLOATS:
             v = getattr(self, name)
@@ -150,7 +161,7 @@ def _parse(f, raw: str):
             return float(raw)
         if f.name == "allowed_sigma_normal":
             return tuple(int(v) for v in raw.split(",") if v.strip())
-        if f.name == "warmup":
+        if f.name in ("warmup", "isolate"):
             low = raw.strip().lower()
             if low not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
                 raise ValueError("expected true/false")

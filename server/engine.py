@@ -16,6 +16,16 @@ from denoiser.settings import DenoiserSettings
 log = logging.getLogger("svgf.server")
 
 
+class WorkerLost(RuntimeError):
+    """The process that runs this device's OpenCL work died (a native crash) or was killed after a
+    kernel ran past its deadline. Every session on it lost its history; the worker restarts, so the
+    request may be retried (the front end answers 503 with Retry-After and says the history was reset)."""
+
+    def __init__(self, message: str, retry_after_s: float = 1.0):
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
+
+
 def is_device_error(exc: BaseException) -> bool:
     """True for OpenCL failures (pyopencl.Error and its MemoryError/LogicError/RuntimeError)."""
     try:

@@ -199,10 +199,12 @@ def _outputs(den, out: np.ndarray, aovs: tuple[str, ...]) -> tuple[dict, float]:
     return extra, float(hist.mean()) if hist.size else 0.0
 
 
-def _frame_response(body: bytes, idx: int, t0: float, t_denoise: float, hist_mean: float) -> Response:
+def _frame_response(body: bytes, idx: int, t0: float, t_denoise: float, hist_mean: float, enc: dict) -> Response:
+    """The EXR answer; ``X-Clamped-Values``: output values outside the half range written as ±65504 (NaN as 0)."""
     return Response(body, media_type="image/x-exr", headers={
         "X-Frame-Index": str(idx), "X-Elapsed-Ms": f"{(time.perf_counter() - t0) * 1e3:.2f}",
-        "X-Denoise-Ms": f"{t_denoise * 1e3:.2f}", "X-History-Mean": f"{hist_mean:.3f}"})
+        "X-Denoise-Ms": f"{t_denoise * 1e3:.2f}", "X-History-Mean": f"{hist_mean:.3f}",
+        "X-Clamped-Values": str(int(enc.get("clamped", 0)))})
 
 
 # --- service endpoints ----------------------------------------------------------------------------
@@ -221,6 +223,9 @@ async def readyz(request: Request):
                        {"Retry-After": "1"})
     if not getattr(st, "ready", False):
         raise ApiError(503, "not_ready", getattr(st, "not_ready", "") or "starting", {"Retry-After": "1"})
+    worker_ok, why = st.engine.status() if hasattr(st.engine, "status") else (True, "")
+    if not worker_ok:
+        raise ApiError(503, "worker_restarting", why, {"Retry-After": "1"})
     if st.device_error_streak >= st.config.unready_after_errors:
         raise ApiError(503, "device_failing", f"{st.device_error_streak} consecutive OpenCL errors "
                        f"(unready_after_errors={st.config.unready_after_errors}, SVGF_UNREADY_AFTER_ERRORS); "
@@ -376,7 +381,8 @@ async def post_frame(
             t0 = time.perf_counter()
             label = frame_index if frame_index is not None else 0
             return await _run(request, lambda: decode_frame(data, label, max_size=(cfg.max_width, cfg.max_height),
-                                                            expect=(s.width, s.height)))
+                                                            expect=(s.width, s.height),
+                                                            max_decoded_bytes=cfg.max_decoded_bytes or None))
         except BaseException:  # (client gone included) frames after it must not wait for it
             if frame_index is not None:
                 s.give_up(frame_index)
@@ -424,8 +430,9 @@ async def post_frame(
     out, extra, idx, t_den, hist_mean = await _in_order(request, s, work, prepare, index=frame_index,
                                                         barrier=reset or frame_index is None)
     # encoding runs after the session's turn is passed on: it overlaps the next frame's denoising
-    body = await _run(request, lambda: encode_image(out, extra, half=not as_float, compression=comp))
-    resp = _frame_response(body, idx, t0, t_den, hist_mean)
+    enc: dict = {}
+    body = await _run(request, lambda: encode_image(out, extra, half=not as_float, compression=comp, stats=enc))
+    resp = _frame_response(body, idx, t0, t_den, hist_mean, enc)
     st.metrics.frame("session", time.perf_counter() - t0)
     return resp
 
@@ -466,7 +473,8 @@ async def denoise_one(
         st.denoise_running -= 1
 
     def work():
-        frame = decode_frame(data, 0, max_size=(cfg.max_width, cfg.max_height))
+        frame = decode_frame(data, 0, max_size=(cfg.max_width, cfg.max_height),
+                             max_decoded_bytes=cfg.max_decoded_bytes or None)
         t1 = time.perf_counter()
         try:
             den = st.engine.denoiser(frame.width, frame.height, s_eff)
@@ -476,7 +484,9 @@ async def denoise_one(
             raise _denoise_error(exc, "denoising a stateless frame", st) from exc
         t_den = time.perf_counter() - t1
         st.device_error_streak = 0
-        return encode_image(out, extra, half=not as_float, compression=comp), t_den, hist_mean
+        enc: dict = {}
+        body = encode_image(out, extra, half=not as_float, compression=comp, stats=enc)
+        return body, t_den, hist_mean, enc
 
     try:
         data = await read_body(request, cfg.max_body_bytes)
@@ -484,11 +494,11 @@ async def denoise_one(
         fut = _submit(request, work)
         handed_over = True
         fut.add_done_callback(release)
-        body, t_den, hist_mean = await asyncio.shield(fut)
+        body, t_den, hist_mean, enc = await asyncio.shield(fut)
     finally:
         if not handed_over:
             release()
-    resp = _frame_response(body, 0, t0, t_den, hist_mean)
+    resp = _frame_response(body, 0, t0, t_den, hist_mean, enc)
     st.metrics.frame("stateless", time.perf_counter() - t0)
     return resp
 

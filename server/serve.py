@@ -119,13 +119,22 @@ def run(config: ServerConfig, access_log: bool = True, engine=None) -> None:
 
     if config.log_level.lower() in ("info", "debug", "trace"):
         logging.getLogger("svgf.server").setLevel(logging.INFO)  # start-up line, evictions, device errors
-    if engine is None:
+    own = engine is None
+    if own and config.isolate:  # the device in a supervised worker process (a crash costs history, not the server)
+        from server.worker import WorkerEngine
+
+        engine = WorkerEngine(config.device, threads=config.workers, deadline_s=config.frame_deadline_s)
+    elif own:
         engine = Engine.open(config.device)  # ValueError/RuntimeError naming the spec and the devices
     if config.host not in ("127.0.0.1", "localhost", "::1"):
         log.warning("binding %s: the service is reachable from other machines (auth %s, no TLS)",
                     config.host, "on" if config.tokens else "OFF")
     app = create_app(config, engine=engine)
     server = draining_server(uvicorn_config(app, config, access_log), app.state, config.drain_timeout_s)
-    server.run()
+    try:
+        server.run()
+    finally:
+        if own and hasattr(engine, "close"):
+            engine.close()
     if not server.started:  # uvicorn logged why (e.g. the port is taken)
         raise SystemExit(3)
