@@ -26,8 +26,15 @@ class WorkerLost(RuntimeError):
         self.retry_after_s = retry_after_s
 
 
+class RemoteDeviceError(RuntimeError):
+    """An OpenCL error raised in the worker process (``server.worker``), carried to the front end."""
+
+
 def is_device_error(exc: BaseException) -> bool:
-    """True for OpenCL failures (pyopencl.Error and its MemoryError/LogicError/RuntimeError)."""
+    """True for OpenCL failures (pyopencl.Error and its MemoryError/LogicError/RuntimeError, here or
+    in the worker process)."""
+    if isinstance(exc, RemoteDeviceError):
+        return True
     try:
         import pyopencl as cl
     except ImportError:  # pragma: no cover

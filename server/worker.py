@@ -39,7 +39,7 @@ from concurrent.futures import TimeoutError as FutureTimeout
 import numpy as np
 
 from denoiser.settings import DenoiserSettings
-from server.engine import WorkerLost
+from server.engine import RemoteDeviceError, WorkerLost
 
 log = logging.getLogger("svgf.server")
 
@@ -49,10 +49,6 @@ INPUTS = (("color", 3, np.float32), ("normal", 3, np.float32), ("depth", 1, np.f
           ("object_id", 1, np.uint32))
 OUTPUTS = (("out", 3, np.float32), ("history", 1, np.float32))
 GBUFFER_FIELDS = ("normal", "depth", "albedo", "emission", "motion", "object_id")
-
-
-class RemoteDeviceError(RuntimeError):
-    """An OpenCL error raised in the worker process (the front end treats it as a device error)."""
 
 
 def block_layout(width: int, height: int) -> tuple[dict[str, tuple[int, tuple[int, ...], type]], int]:

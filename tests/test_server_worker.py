@@ -156,3 +156,15 @@ def test_a_bad_device_spec_fails_at_start():
 
     with pytest.raises(ValueError, match="matches no device"):
         WorkerEngine("no-such-device-anywhere", threads=1)
+
+
+def test_an_opencl_error_in_the_worker_is_a_device_error(engine):
+    from server.engine import RemoteDeviceError, is_device_error
+
+    with pytest.raises(RemoteDeviceError) as err:  # buffers far past the device's largest allocation
+        engine.denoiser(60000, 60000, DenoiserSettings())
+    assert is_device_error(err.value)
+    with pytest.raises(RuntimeError) as other:  # not every failure in the worker is the device's
+        engine._call("variance", "no-such-session")
+    assert not is_device_error(other.value) and "KeyError" in str(other.value)
+    assert engine.status()[0]  # neither cost the worker
