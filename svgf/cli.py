@@ -148,14 +148,20 @@ def datasets_build(name: str, root: str | None, scenes: str | None, device: str 
 @click.option("--warmup/--no-warmup", default=None, help="Compile kernels at start-up [SVGF_WARMUP; on].")
 @click.option("--output-compression", default=None, help="EXR compression of responses unless a request "
               "asks (?compression=) [SVGF_OUTPUT_COMPRESSION; zip]: zip, none, rle, zips, piz, dwaa.")
+@click.option("--isolate/--no-isolate", default=None, help="OpenCL work in a supervised worker process: a "
+              "native crash or stuck kernel costs the sessions their history (503 + Retry-After), not the "
+              "server [SVGF_ISOLATE; on].")
+@click.option("--frame-deadline", type=float, default=None, help="Seconds a frame may take in the worker "
+              "before it is killed as stuck and restarted [SVGF_FRAME_DEADLINE; 60].")
 @click.option("--log-level", default=None, help="uvicorn log level [SVGF_LOG_LEVEL; info].")
 @click.option("--access-log/--no-access-log", default=True, show_default=True, help="Log every request.")
 def serve(host, port, device, max_sessions, session_ttl, max_body_mb, max_width, max_height, workers,
-          settings_json, warmup, output_compression, log_level, access_log) -> None:
+          settings_json, warmup, output_compression, isolate, frame_deadline, log_level, access_log) -> None:
     """Run the HTTP denoise service (FastAPI + uvicorn; API under /v1, docs at /docs).
 
-    Flags override SVGF_* environment variables. The bearer token is read from SVGF_API_TOKEN only
-    (never a flag: it would show in ps).
+    Flags override SVGF_* environment variables; every other limit (timeouts, body sizes, ordering,
+    concurrency) is an SVGF_* variable listed in the README. The bearer token is read from
+    SVGF_API_TOKEN only (never a flag: it would show in ps).
     """
     import json
     from pathlib import Path
@@ -175,7 +181,8 @@ def serve(host, port, device, max_sessions, session_ttl, max_body_mb, max_width,
             host=host, port=port, device=device, max_sessions=max_sessions, session_ttl_s=session_ttl,
             max_body_bytes=None if max_body_mb is None else int(max_body_mb * 2**20), max_width=max_width,
             max_height=max_height, workers=workers, settings=settings, warmup=warmup,
-            output_compression=output_compression, log_level=log_level)
+            output_compression=output_compression, isolate=isolate, frame_deadline_s=frame_deadline,
+            log_level=log_level)
     except ValueError as exc:  # a bad flag or SVGF_* value: usage error (exit 1)
         raise click.UsageError(str(exc)) from exc
     try:
