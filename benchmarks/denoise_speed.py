@@ -22,8 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from denoiser import Denoiser, DenoiserSettings, Device, synthetic
-from denoiser.baselines import oidn_available, oidn_denoise
+from datasets_gen import synthetic
+from denoiser import Denoiser, DenoiserSettings, Device
+from svgf.jobs.args import parse_size
+from svgf.jobs.baselines import oidn_available, oidn_denoise
 
 
 def bench_size(dev, w, h, frames, oidn_frames, settings):
@@ -66,7 +68,7 @@ def main(argv=None):
     settings = DenoiserSettings()
     rows = []
     for size in a.sizes.split(","):
-        w, h = (int(v) for v in size.lower().split("x"))
+        w, h = parse_size(size)
         rows.append(bench_size(dev, w, h, a.frames, a.oidn_frames, settings))
         r = rows[-1]
         print(f"{r['size']}: {r['ms_per_frame']:.1f} ms/frame", flush=True)

@@ -7,7 +7,7 @@ then measures, on one warm Denoiser (kernels compiled before timing):
 
 * **denoiser alone**: `Denoiser.denoise` on the frames already in memory;
 * **serial**: read -> denoise -> write, one after the other (no overlap), per-step times;
-* **streamed**: `denoiser.sequence.run_denoise`, the `svgf denoise` loop (reader thread one frame ahead,
+* **streamed**: `svgf.jobs.denoise.run_denoise`, the `svgf denoise` loop (reader thread one frame ahead,
   writer thread one behind), half-float ZIP output.
 
 With an OpenCL *CPU* device the denoiser already keeps every core busy, so EXR decoding cannot be
@@ -70,11 +70,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(RESULTS / "io_overhead.json"))
     args = ap.parse_args(argv)
 
+    from datasets_gen.synthetic import scene
     from denoiser.io import read_frame, write_canonical, write_image
-    from denoiser.sequence import plan_denoise, run_denoise
-    from denoiser.synthetic import scene
+    from svgf.jobs.args import parse_size
+    from svgf.jobs.denoise import plan_denoise, run_denoise
 
-    w, h = (int(v) for v in args.size.lower().split("x"))
+    w, h = parse_size(args.size)
     n = args.frames
     root = Path(args.dir) if args.dir else Path(tempfile.mkdtemp(prefix="svgf_io_"))
     src, dst = root / "in", root / "out"

@@ -32,15 +32,15 @@ import numpy as np
 
 from datasets_gen import dataset_dir, get, load_manifest
 from denoiser import metrics
-from denoiser.baselines import oidn_available, oidn_denoise
-from denoiser.compare import _finite_mean, to_json
 from denoiser.device import Device
 from denoiser.io import read_canonical, tonemap
-from denoiser.io.sheet import tile, write_sheet
+from denoiser.io.pattern import frame_path
 from denoiser.pipeline import Denoiser
 from denoiser.settings import DenoiserSettings
+from svgf.jobs.baselines import oidn_available, oidn_denoise
+from svgf.jobs.compare import METRICS, finite_mean, to_json
+from svgf.jobs.sheet import tile, write_sheet
 
-METRICS = ("psnr", "ssim", "flip", "relmse", "temporal")
 FRESH_HISTORY = 4  # pixels with fewer frames of history than this count as "recently disoccluded"
 SHEET_METHODS = ("noisy", "temporal only", "spatial only", "svgf", "oidn")
 
@@ -104,7 +104,6 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
                    sheet: Path | None = None, echo=print) -> dict:
     """Run every method over one sequence of a built dataset; returns means, per-frame rows, analysis."""
     from tracer import scenes as scene_lib
-    from tracer.sequence import frame_path
 
     w, h = manifest["width"], manifest["height"]
     frames = [f for f in manifest["frames"]
@@ -185,7 +184,7 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
     if sheet is not None and sheet_rows:
         write_sheet(sheet, sheet_rows, [n for n in SHEET_METHODS if n in rows] + ["reference", "SVGF FLIP"])
     n_scored = len(scored)
-    mean = {name: {**{mt: _finite_mean([r[mt] for r in rs]) for mt in METRICS},
+    mean = {name: {**{mt: finite_mean([r[mt] for r in rs]) for mt in METRICS},
                    "ms_per_frame": None if name == "noisy" else secs[name] / n_scored * 1000}
             for name, rs in rows.items()}
 
@@ -197,9 +196,9 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
     analysis = {"fresh_pixel_share": float(np.mean(fresh_share)) if fresh_share else None,
                 "still_frames": still,
                 "reference_flicker_still": float(np.mean(ref_flicker)) if ref_flicker else None,
-                "temporal_still": {n: _finite_mean([r["temporal"] for r in rs if r["frame"] in still])
+                "temporal_still": {n: finite_mean([r["temporal"] for r in rs if r["frame"] in still])
                                    for n, rs in rows.items()} if still else {},
-                "temporal_moving": {n: _finite_mean([r["temporal"] for r in rs if r["frame"] not in still])
+                "temporal_moving": {n: finite_mean([r["temporal"] for r in rs if r["frame"] not in still])
                                     for n, rs in rows.items()},
                 "psnr_by_region": {m: {k: pooled(v) for k, v in reg.items()} for m, reg in region.items()
                                    if reg["history"]},

@@ -139,13 +139,14 @@ def main(argv=None) -> int:
 
     import httpx
 
+    from datasets_gen.synthetic import scene
     from denoiser import Denoiser
     from denoiser.device import Device
     from denoiser.io import write_canonical
-    from denoiser.synthetic import scene
     from server.codec import decode_frame, encode_image
+    from svgf.jobs.args import parse_size
 
-    w, h = (int(v) for v in args.size.lower().split("x"))
+    w, h = parse_size(args.size)
     counts = [int(n) for n in args.sessions.split(",")]
     frames = [scene(w, h, t, speed=1.0)[0] for t in range(8)]
     codecs = args.codecs.split(",")

@@ -39,9 +39,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from denoiser.device import Device
+    from svgf.jobs.args import parse_size
     from tracer import PathTracer, scenes
 
-    w, h = (int(v) for v in args.size.lower().split("x"))
+    w, h = parse_size(args.size)
     ncpu = os.cpu_count() or 1
     dev = Device.select(args.device) if args.device else Device.default()
     rows = []

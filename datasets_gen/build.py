@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from datasets_gen.registry import Dataset, get
+from denoiser.io.pattern import frame_path
 
-REFERENCE_SEED_XOR = 0x5EED5EED  # as tracer.sequence.render_sequence: reference noise independent of the input
 MANIFEST_VERSION = 1
 
 
@@ -84,6 +84,7 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
     `device`: a `denoiser.device.Device`, a spec string or None (default device)."""
     from denoiser.device import Device
     from denoiser.io import read_canonical, write_canonical
+    from tracer import reference_seed
     from tracer import scenes as scene_lib
     from tracer.pathtracer import PathTracer
 
@@ -117,7 +118,7 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
                     _path(out, prev.get(key, f"{seq.scene}/{key}/frame_####.exr"), f).unlink(missing_ok=True)
             prev = {}
         entry = {
-            "scene": seq.scene, "seed": seq.seed, "reference_seed": seq.seed ^ REFERENCE_SEED_XOR,
+            "scene": seq.scene, "seed": seq.seed, "reference_seed": reference_seed(seq.seed),
             "spp": ds.spp, "reference_spp": seq.reference_spp,
             "noisy": f"{seq.scene}/noisy/frame_####.exr", "reference": f"{seq.scene}/reference/frame_####.exr",
             "frames_done": 0, "complete": False,
@@ -148,7 +149,7 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
                 manifest["device"] = dev.describe()
             sc = scene_lib.get(seq.scene)
             pt = PathTracer(sc, ds.width, ds.height, seed=seq.seed, device=dev)
-            ref = PathTracer(sc, ds.width, ds.height, seed=seq.seed ^ REFERENCE_SEED_XOR, device=dev)
+            ref = PathTracer(sc, ds.width, ds.height, seed=reference_seed(seq.seed), device=dev)
             entry["tracer"] = pt.describe()
             if echo:
                 done = len(ds.frames) - len(todo)
@@ -181,8 +182,6 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
 
 
 def _path(out: Path, pattern: str, frame: int) -> Path:
-    from tracer.sequence import frame_path
-
     return out / frame_path(pattern, frame)
 
 

@@ -17,6 +17,24 @@ class InputError(click.ClickException):
     exit_code = 2
 
 
+def _split_field(message: str) -> tuple[str | None, str]:
+    """``"frames: '5-1' is an empty range"`` -> ("frames", "'5-1' is an empty range"); (None, message) when
+    it does not start with an argument name."""
+    field, sep, rest = message.partition(": ")
+    return (field, rest) if sep and field.isidentifier() else (None, message)
+
+
+def _flagged(exc: Exception, flags: dict[str, str]) -> str:
+    """A job's or the library's error message (it names the argument: ``frames: ...``) as this command's
+    user knows it (``--frames: ...``)."""
+    field, rest = _split_field(str(exc))
+    return f"{flags[field]}: {rest}" if field in flags else str(exc)
+
+
+def _bad_parameter(exc: Exception, flag: str) -> click.BadParameter:
+    return click.BadParameter(_split_field(str(exc))[1], param_hint=flag)
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("-v", "--verbose", is_flag=True, help="Log at INFO level (device choice, channel mapping...).")
 def cli(verbose: bool) -> None:
@@ -57,13 +75,14 @@ def devices() -> None:
 @click.option("--reference-spp", type=int, default=64, show_default=True, help="Samples per pixel of the references.")
 def demo(output: str, device: str | None, frames: int, size: str, scene: str, reference_spp: int) -> None:
     """Path-trace a built-in scene (1 spp + references), denoise it, write EXRs, PNGs, a sheet and metrics."""
-    from datasets_gen.demo import run_demo
+    from svgf.jobs.args import parse_size
+    from svgf.jobs.demo import run_demo
     from tracer import scenes
 
     try:
-        w, h = (int(v) for v in size.lower().split("x"))
+        w, h = parse_size(size)
     except ValueError as exc:
-        raise click.BadParameter(f"expected WxH like 320x180, got {size!r}", param_hint="--size") from exc
+        raise _bad_parameter(exc, "--size") from exc
     if scene not in scenes.names():
         raise click.BadParameter(f"unknown scene {scene!r}; have: {', '.join(scenes.names())}", param_hint="--scene")
     if frames <= 4 or reference_spp < 1:
@@ -191,9 +210,15 @@ def serve(host, port, device, max_sessions, session_ttl, max_body_mb, max_width,
         raise InputError(str(exc)) from exc
 
 
-# --- denoise / compare (EXR sequences; logic in denoiser.sequence and denoiser.compare) -----------
+# --- denoise / compare (EXR sequences; logic in svgf.jobs.denoise and svgf.jobs.compare) ---------
 _AOV_FIELDS = ("color", "albedo", "normal", "depth", "position", "object_id", "motion", "emission")
 _COMPRESSIONS = ("none", "zip", "zips", "piz", "rle", "dwaa")  # denoiser.io.canonical.COMPRESSIONS
+# what a job's error names (``frames: ...``) -> the flag of each command
+_DENOISE_FLAGS = {"frames": "--frames", "aovs": "--aov", "compression": "--compression", "preview": "--preview",
+                  "reset_at": "--reset-at", "io_threads": "--io-threads"}
+_COMPARE_FLAGS = {"frames": "--frames", "skip": "--skip", "sheet_frames": "--sheet-frames"}
+_RENDER_FLAGS = {"frames": "--frames", "output": "-o", "reference_out": "--reference-out",
+                 "reference_spp": "--reference-spp"}
 
 
 def _settings_options(f):
@@ -298,7 +323,8 @@ def denoise(input, output, frames, mapping, device, reference, aov, preview, res
 
     from denoiser.io.canonical import FrameFormatError
     from denoiser.io.header import DecodeBudgetError
-    from denoiser.sequence import SequenceError, make_denoiser_factory, plan_denoise, run_denoise
+    from denoiser.io.pattern import SequenceError
+    from svgf.jobs.denoise import make_denoiser_factory, plan_denoise, run_denoise
 
     budget, budget_hint = _decode_budget(max_decoded_mb)
     settings = _settings_from(kw)
@@ -320,7 +346,7 @@ def denoise(input, output, frames, mapping, device, reference, aov, preview, res
     except DecodeBudgetError as exc:
         raise InputError(f"{exc.explain(budget_hint[0])}; {budget_hint[1]}") from exc
     except (FrameFormatError, SequenceError) as exc:
-        raise InputError(str(exc)) from exc
+        raise InputError(_flagged(exc, _DENOISE_FLAGS)) from exc
     except RuntimeError as exc:  # no OpenCL platform, device build failure
         raise InputError(str(exc)) from exc
     except OSError as exc:  # a file that cannot be read or written, named by the error
@@ -355,9 +381,11 @@ def compare(test, ref, frames, skip, noisy, sheet, sheet_frames, json_path, fail
     """
     from pathlib import Path
 
-    from denoiser.compare import compare_sequences, table, to_json, write_json
     from denoiser.io.canonical import FrameFormatError
-    from denoiser.sequence import SequenceError, check_outputs, parse_frames, resolve
+    from denoiser.io.pattern import SequenceError
+    from svgf.jobs.args import parse_frames
+    from svgf.jobs.compare import compare_sequences, table, to_json, write_json
+    from svgf.jobs.sequence import check_outputs, resolve
 
     try:
         outs = [Path(p) for p in (sheet, json_path) if p and p != "-"]
@@ -368,7 +396,7 @@ def compare(test, ref, frames, skip, noisy, sheet, sheet_frames, json_path, fail
         result = compare_sequences(test, ref, frames=frames, skip=skip, noisy=noisy, sheet=sheet,
                                    sheet_frames=sheet_frames, exposure=exposure)
     except (FrameFormatError, SequenceError) as exc:
-        raise InputError(str(exc)) from exc
+        raise InputError(_flagged(exc, _COMPARE_FLAGS)) from exc
     if json_path == "-":
         click.echo(to_json(result))
     else:
@@ -401,8 +429,9 @@ def compare(test, ref, frames, skip, noisy, sheet, sheet_frames, json_path, fail
 def render(scene, list_scenes, frames, spp, size, output, reference_spp, reference_out, max_depth, seed, half,
            device, quiet) -> None:
     """Path-trace built-in SCENE (OpenCL, noisy + G-buffer + motion) to canonical EXRs."""
+    from svgf.jobs.args import parse_frames, parse_size
+    from svgf.jobs.render import render_sequence
     from tracer import scenes
-    from tracer.sequence import parse_frames, parse_size, render_sequence
 
     if list_scenes:
         for name, desc in scenes.describe().items():
@@ -414,13 +443,13 @@ def render(scene, list_scenes, frames, spp, size, output, reference_spp, referen
         raise click.BadParameter(f"unknown scene {scene!r}; have: {', '.join(scenes.names())}",
                                  param_hint="SCENE")
     try:
-        frame_list = parse_frames(frames)
+        frame_list = parse_frames(frames) or []
     except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--frames") from exc
+        raise _bad_parameter(exc, "--frames") from exc
     try:
         w, h = parse_size(size)
     except ValueError as exc:
-        raise click.BadParameter(str(exc), param_hint="--size") from exc
+        raise _bad_parameter(exc, "--size") from exc
     if spp < 1 or (reference_spp is not None and reference_spp < 1):
         raise click.BadParameter("expected >= 1", param_hint="--spp/--reference-spp")
     if (reference_spp is None) != (reference_out is None):
@@ -432,7 +461,7 @@ def render(scene, list_scenes, frames, spp, size, output, reference_spp, referen
                                   half=half, progress=None if not quiet else False,
                                   echo=None if quiet else click.echo)
     except ValueError as exc:
-        raise click.UsageError(str(exc)) from exc
+        raise click.UsageError(_flagged(exc, _RENDER_FLAGS)) from exc
     if not quiet:
         click.echo(f"wrote {len(written)} files ({written[0]} ... {written[-1]})")
 

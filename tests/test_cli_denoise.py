@@ -9,8 +9,8 @@ import OpenEXR
 import pytest
 from click.testing import CliRunner
 
+from datasets_gen.synthetic import scene
 from denoiser.io import read_color, read_exr, write_canonical, write_image
-from denoiser.synthetic import scene
 from svgf.cli import cli
 
 W, H, N = 32, 24, 4

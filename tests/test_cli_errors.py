@@ -15,8 +15,8 @@ from click.testing import CliRunner
 from exr_craft import data_window_at, flip_bit, zip_bomb
 
 import denoiser.io.canonical as canonical
+from datasets_gen.synthetic import scene
 from denoiser.io import read_exr, write_canonical
-from denoiser.synthetic import scene
 from svgf.cli import cli
 
 W, H = 16, 12

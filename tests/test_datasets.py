@@ -136,7 +136,7 @@ def test_cli_datasets_list_and_build(ci_tiny, tmp_path):
 
 
 def test_demo_renders_denoises_and_writes_outputs(tmp_path, cl_device):
-    from datasets_gen.demo import run_demo
+    from svgf.jobs.demo import run_demo
 
     lines = []
     summary = run_demo(tmp_path / "demo", width=40, height=24, frames=6, reference_spp=4, echo=lines.append)

@@ -12,6 +12,7 @@ import OpenEXR
 import pytest
 from exr_craft import data_window_at, flip_bit, zip_bomb
 
+from datasets_gen.synthetic import scene
 from denoiser.io import (
     MAX_DECODED_BYTES,
     DecodeBudgetError,
@@ -23,7 +24,6 @@ from denoiser.io import (
     write_canonical,
 )
 from denoiser.io.header import ChannelInfo, PartInfo
-from denoiser.synthetic import scene
 
 _REAL_FILE = OpenEXR.File
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from datasets_gen.synthetic import scene
 from denoiser.io import read_exr, write_canonical, write_image
 from denoiser.io.canonical import HALF_MAX, to_half
-from denoiser.synthetic import scene
 
 
 def _hot(h=6, w=8):

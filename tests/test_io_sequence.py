@@ -7,19 +7,13 @@ import threading
 import numpy as np
 import pytest
 
+from datasets_gen.synthetic import scene
 from denoiser.io import read_color, write_canonical
 from denoiser.io.canonical import FrameFormatError
-from denoiser.sequence import (
-    FramePattern,
-    SequenceError,
-    check_outputs,
-    output_paths,
-    parse_frames,
-    plan_denoise,
-    resolve,
-    run_denoise,
-)
-from denoiser.synthetic import scene
+from denoiser.io.pattern import FramePattern, SequenceError
+from svgf.jobs.args import parse_frames
+from svgf.jobs.denoise import plan_denoise, run_denoise
+from svgf.jobs.sequence import check_outputs, output_paths, resolve
 
 
 def test_patterns():
@@ -37,7 +31,7 @@ def test_parse_frames():
     assert parse_frames("5,1-2,2") == [1, 2, 5]
     assert parse_frames(None) is None
     for bad in ("a-b", "5-1", "1-3:0"):
-        with pytest.raises(SequenceError, match="--frames"):
+        with pytest.raises(SequenceError, match="^frames: "):
             parse_frames(bad)
 
 
@@ -136,7 +130,7 @@ def test_run_denoise_resolution_change_and_truncated(tmp_path):
 @pytest.mark.parametrize("io_threads", [1, 3])
 def test_reader_holds_at_most_io_threads_frames_ahead(tmp_path, monkeypatch, io_threads):
     _seq(tmp_path, range(1, 9))
-    import denoiser.sequence as seq
+    import svgf.jobs.denoise as seq
 
     state = {"read": 0, "done": 0, "max_ahead": 0}
     real = seq._read_item

@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from denoiser import Denoiser, DenoiserSettings, Frame, GBuffer, ReferenceDenoiser, denoise_sequence, synthetic
+from datasets_gen import synthetic
+from denoiser import Denoiser, DenoiserSettings, Frame, GBuffer, ReferenceDenoiser, denoise_sequence
 
 F = np.float32
 

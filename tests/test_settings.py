@@ -7,7 +7,8 @@ from dataclasses import fields
 import numpy as np
 import pytest
 
-from denoiser import Denoiser, DenoiserSettings, Frame, GBuffer, synthetic
+from datasets_gen import synthetic
+from denoiser import Denoiser, DenoiserSettings, Frame, GBuffer
 
 # field -> (a different value, settings it needs to matter)
 CHANGES = {

@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from denoiser.io.pattern import frame_path
+from svgf.jobs.args import parse_frames, parse_size
 from tracer import bvh, geometry, scenes
 from tracer.animation import Keyed, rotation_matrix
 from tracer.camera import Camera
 from tracer.scene import CameraKey, Material, Mesh, Object, Transform
-from tracer.sequence import frame_path, parse_frames, parse_size
 
 
 def test_keyed_linear_and_held():

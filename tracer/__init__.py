@@ -4,14 +4,23 @@
     pt = PathTracer(scenes.get("room"), 640, 360)
     frame = pt.render(1)          # spp=1; render(1, spp=256) for a reference
 
-Scenes are code (`tracer.scenes`); `render_sequence` writes canonical EXR sequences (``svgf render``).
+Scenes are code (`tracer.scenes`). A reference render of a sequence seeded `seed` uses
+``reference_seed(seed)``, so its noise is independent of the noisy input's (``svgf render``, the
+datasets and the demo all render references so).
 """
 
 from tracer import scenes
 from tracer.scene import CameraKey, Material, Mesh, Object, Scene, Sky, Transform
 
-__all__ = ["PathTracer", "render_sequence", "scenes", "CameraKey", "Material", "Mesh", "Object", "Scene",
-           "Sky", "Transform"]
+REFERENCE_SEED_XOR = 0x5EED5EED
+
+__all__ = ["PathTracer", "REFERENCE_SEED_XOR", "reference_seed", "scenes", "CameraKey", "Material", "Mesh",
+           "Object", "Scene", "Sky", "Transform"]
+
+
+def reference_seed(seed: int) -> int:
+    """The tracer seed of the references of a sequence rendered with `seed`."""
+    return int(seed) ^ REFERENCE_SEED_XOR
 
 
 def __getattr__(name):  # pyopencl is imported only when rendering
@@ -19,8 +28,4 @@ def __getattr__(name):  # pyopencl is imported only when rendering
         from tracer.pathtracer import PathTracer
 
         return PathTracer
-    if name == "render_sequence":
-        from tracer.sequence import render_sequence
-
-        return render_sequence
     raise AttributeError(name)

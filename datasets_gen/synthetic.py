@@ -1,4 +1,4 @@
-"""Built-in synthetic sequences with a known clean image, for tests and the interim demo.
+"""Synthetic sequences with a known clean image (no path tracer), for the tests and the benchmarks.
 
 The scene: a floor plane receding from the camera (depth grows towards the top, object id 1), a
 back wall (id 2) and a box in front (id 3) that can slide horizontally by `speed` pixels a frame

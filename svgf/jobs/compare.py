@@ -1,8 +1,9 @@
 """``svgf compare TEST REF``: per-frame and mean quality of a denoised sequence against references.
 
-Frames are matched by number. TEST drives the list (``--frames`` or what is on disk); each needs
+Frames are matched by number. TEST drives the list (`frames` or what is on disk); each needs
 its REF (and NOISY, when a contact sheet with a noisy column is asked for). The first `skip` frames
-are listed but left out of the means (temporal warm-up). Metrics: :mod:`denoiser.metrics`.
+are listed but left out of the means (temporal warm-up). Metrics: :mod:`denoiser.metrics`; their
+names and units, as every report lists them: :data:`METRICS`, :data:`UNITS`.
 """
 
 from __future__ import annotations
@@ -15,15 +16,18 @@ from pathlib import Path
 import numpy as np
 
 from denoiser import metrics
+from denoiser.io.pattern import SequenceError
 from denoiser.io.reader import read_color
-from denoiser.io.sheet import tile, write_sheet
-from denoiser.sequence import SequenceError, parse_frames, parse_index_list, resolve
+from svgf.jobs.args import parse_frames, parse_index_list
+from svgf.jobs.sequence import resolve
+from svgf.jobs.sheet import tile, write_sheet
 
 METRICS = ("psnr", "ssim", "flip", "relmse", "temporal")
 UNITS = {"psnr": "dB", "ssim": "", "flip": "", "relmse": "", "temporal": ""}
 
 
-def _finite_mean(vals: list[float]) -> float | None:
+def finite_mean(vals: list[float | None]) -> float | None:
+    """Mean of the values that are not None; inf if one is +inf (identical images), nan if -inf and +inf mix."""
     vals = [v for v in vals if v is not None]
     if not vals:
         return None
@@ -41,20 +45,20 @@ def compare_sequences(test: str, ref: str, frames: str | None = None, skip: int 
     after the warm-up, middle, last) to `sheet` if given. SequenceError / FrameFormatError name the file.
     """
     if skip < 0:
-        raise SequenceError(f"--skip: {skip} must be >= 0")
+        raise SequenceError(f"skip: {skip} must be >= 0")
     pats = {"color": test, "ref": ref}
     if noisy:
         pats["noisy"] = noisy
     items, _ = resolve(pats, parse_frames(frames))
     if skip >= len(items):
-        raise SequenceError(f"--skip {skip}: the sequence has only {len(items)} frames")
+        raise SequenceError(f"skip: {skip} leaves no frame to score (the sequence has only {len(items)} frames)")
     idx = [i for i, _ in items]
-    chosen = parse_index_list(sheet_frames) if sheet_frames else None
+    chosen = parse_index_list(sheet_frames, "sheet_frames") if sheet_frames else None
     if sheet and not chosen:
         rest = idx[skip:]
         chosen = {rest[0], rest[len(rest) // 2], rest[-1]}
     if sheet and chosen and not (chosen & set(idx)):
-        raise SequenceError(f"--sheet-frames: none of {sorted(chosen)} is among the compared frames")
+        raise SequenceError(f"sheet_frames: none of {sorted(chosen)} is among the compared frames")
     rows, per_frame = [], []
     prev = None
     shape = None
@@ -85,7 +89,7 @@ def compare_sequences(test: str, ref: str, frames: str | None = None, skip: int 
             rows.append((f"frame {i}: PSNR {m['psnr']:.2f} dB, FLIP {m['flip']:.4f}", tiles))
         prev = (t, r)
     used = [row for row in per_frame if not row["warmup"]]
-    mean = {name: _finite_mean([row[name] for row in used]) for name in METRICS}
+    mean = {name: finite_mean([row[name] for row in used]) for name in METRICS}
     result = {"test": test, "ref": ref, "frames_compared": len(per_frame), "skip": skip,
               "width": shape[1], "height": shape[0], "mean": mean, "frames": per_frame,
               "notes": "psnr/ssim/temporal on Reinhard+sRGB tonemapped images; flip (HDR) and relmse "

@@ -1,4 +1,4 @@
-"""The per-frame peer: Intel Open Image Denoise (pyoidn, optional), used by benchmarks and the demo.
+"""The per-frame peer: Intel Open Image Denoise (pyoidn, optional), used by the demo and the benchmarks.
 
 OIDN runs on the CPU (its own threads), on colour + albedo + normal, HDR. It keeps no history.
 """

@@ -1,17 +1,13 @@
-"""Frame sequences on disk and the streaming denoise loop behind ``svgf denoise``.
+"""``svgf denoise``: the streaming denoise loop over an EXR sequence.
 
-Patterns: ``frame_####.exr`` (as many digits as ``#``, more allowed), ``frame_%04d.exr`` / ``%d``, a
-single file, or a folder holding one numbered sequence. ``frames="1-100"`` (also ``"1-100:2"``,
-``"1,5,9-12"``) lists the indices; without it the pattern is matched on disk and a gap in the
-numbers counts as a missing frame.
-
-The loop streams: one frame is denoised while a reader thread reads the next (never more than the
-current frame and the next one in memory) and a writer thread writes the previous result;
+`plan_denoise` resolves the inputs (`svgf.jobs.sequence`) and checks every output before any work
+starts; `run_denoise` streams: one frame is denoised while a reader thread reads the next (never more
+than the current frame and the next one in memory) and a writer thread writes the previous result;
 ``io_threads=N`` reads N frames ahead (and writes N behind) in parallel, for fast GPU denoisers.
 
 Outputs are written to ``<name>.part`` and renamed when complete; after the run, also after any error,
 no ``.part`` of the job's outputs is left. Half outputs are clamped to ±65504 (a warning per frame says
-how many values were, and the summary the total).
+how many values were, and the summary the total). Errors name the argument (``aovs: ...``) or the file.
 """
 
 from __future__ import annotations
@@ -19,231 +15,23 @@ from __future__ import annotations
 import logging
 import os
 import queue
-import re
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from denoiser.io.canonical import COMPRESSIONS, FrameFormatError, remove_part, write_image
+from denoiser.io.canonical import COMPRESSIONS, remove_part, write_image
 from denoiser.io.header import MAX_DECODED_BYTES
+from denoiser.io.pattern import SequenceError
 from denoiser.io.preview import write_png
 from denoiser.io.reader import read_aov_frame, read_frame
+from svgf.jobs.args import parse_frames, parse_index_list
+from svgf.jobs.sequence import check_output_dirs, check_outputs, lead_path, output_paths, resolve
 
 log = logging.getLogger("svgf.sequence")
 
-_PLACEHOLDER = re.compile(r"#+|%(0?\d*)d")
 AOVS = ("variance", "history")
-
-
-class SequenceError(ValueError):
-    """A sequence that cannot be processed as asked: missing frame, resolution change, would overwrite..."""
-
-
-# --- patterns -----------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class FramePattern:
-    """``render/frame_####.exr``: a path with at most one frame-number placeholder."""
-
-    text: str
-
-    def __post_init__(self):
-        if len(_PLACEHOLDER.findall(os.path.basename(self.text))) > 1:
-            raise SequenceError(f"{self.text}: more than one frame-number placeholder (#### or %04d)")
-        if _PLACEHOLDER.search(os.path.dirname(self.text)):
-            raise SequenceError(f"{self.text}: the frame-number placeholder must be in the file name")
-
-    @property
-    def is_sequence(self) -> bool:
-        return _PLACEHOLDER.search(self.text) is not None
-
-    def _match(self) -> re.Match:
-        return _PLACEHOLDER.search(self.text)
-
-    @property
-    def width(self) -> int:
-        m = self._match()
-        if m.group(0).startswith("#"):
-            return len(m.group(0))
-        return int(m.group(1) or 0)
-
-    def path(self, index: int) -> Path:
-        if not self.is_sequence:
-            return Path(self.text)
-        m = self._match()
-        num = f"{index:0{self.width}d}" if self.width else str(index)
-        return Path(self.text[:m.start()] + num + self.text[m.end():])
-
-    def scan(self) -> dict[int, Path]:
-        """Frame index -> path of every file on disk that matches."""
-        if not self.is_sequence:
-            p = Path(self.text)
-            return {single_index(p): p} if p.exists() else {}
-        folder = Path(os.path.dirname(self.text) or ".")
-        name = os.path.basename(self.text)
-        nm = _PLACEHOLDER.search(name)
-        width = self.width
-        rx = re.compile(re.escape(name[:nm.start()]) + r"(\d{" + str(max(width, 1)) + r",})"
-                        + re.escape(name[nm.end():]) + "$")
-        found: dict[int, Path] = {}
-        if not folder.is_dir():
-            return found
-        for entry in os.scandir(folder):
-            mm = rx.match(entry.name)
-            if mm:
-                found.setdefault(int(mm.group(1)), Path(os.path.join(os.path.dirname(self.text), entry.name)))
-        return dict(sorted(found.items()))
-
-    def __str__(self) -> str:
-        return self.text
-
-
-def infer_pattern(folder: str | os.PathLike, suffix: str = ".exr") -> str:
-    """The one numbered sequence in `folder` (``render/`` -> ``render/shot_####.exr``); SequenceError if
-    there is none or there are several."""
-    groups: dict[tuple[str, int], int] = {}
-    for entry in os.scandir(folder):
-        if not entry.name.lower().endswith(suffix) or entry.name.endswith(".part"):
-            continue
-        m = re.fullmatch(r"(.*?)(\d+)", entry.name[: -len(suffix)])
-        if m:
-            key = (m.group(1), len(m.group(2)))
-            groups[key] = groups.get(key, 0) + 1
-    if not groups:
-        raise SequenceError(f"{folder}: no numbered {suffix} files in this folder")
-    if len(groups) > 1:
-        found = ", ".join(f"{p}{'#' * w}{suffix} ({n} files)" for (p, w), n in sorted(groups.items()))
-        raise SequenceError(f"{folder}: several sequences in this folder ({found}); give a pattern")
-    (prefix, width), = groups
-    return os.path.join(os.fspath(folder), prefix + "#" * width + suffix)
-
-
-def single_index(path: Path) -> int:
-    """The frame number at the end of a file's stem (``shot_0042.exr`` -> 42), else 0."""
-    m = re.search(r"(\d+)$", Path(path).stem)
-    return int(m.group(1)) if m else 0
-
-
-def parse_frames(spec: str | None) -> list[int] | None:
-    """``"1-100"``, ``"1-100:2"``, ``"1,5,9-12"`` -> sorted unique indices; None stays None."""
-    if spec is None or str(spec).strip() == "":
-        return None
-    out: set[int] = set()
-    for part in str(spec).split(","):
-        part = part.strip()
-        m = re.fullmatch(r"(-?\d+)(?:\s*-\s*(-?\d+)(?::(\d+))?)?", part)
-        if not m:
-            raise SequenceError(f"--frames: {part!r} is not N, A-B or A-B:STEP")
-        a = int(m.group(1))
-        b = int(m.group(2)) if m.group(2) is not None else a
-        step = int(m.group(3) or 1)
-        if b < a or step < 1:
-            raise SequenceError(f"--frames: {part!r} is an empty range")
-        out.update(range(a, b + 1, step))
-    return sorted(out)
-
-
-def parse_index_list(spec: str | Iterable[int] | None) -> set[int]:
-    """``"1,50"`` or ``"1-3,50"`` -> {1, 2, 3, 50} (for --reset-at and --sheet-frames)."""
-    if spec is None:
-        return set()
-    if not isinstance(spec, str):
-        return {int(v) for v in spec}
-    return set(parse_frames(spec) or [])
-
-
-def resolve(patterns: Mapping[str, str], frames: list[int] | None = None,
-            skip_missing: bool = False) -> tuple[list[tuple[int, dict[str, Path]]], list[Path]]:
-    """The frames to process: ([(index, {key: path})], [missing paths skipped]).
-
-    `patterns` maps a source key (``"frame"`` or a field such as ``"color"``) to a pattern; the first of
-    ``frame``/``color`` (else any) drives the scan. SequenceError names the first missing file unless
-    `skip_missing`.
-    """
-    pats = {k: FramePattern(infer_pattern(v) if os.path.isdir(v) else str(v))
-            for k, v in patterns.items() if v is not None}
-    if not pats:
-        raise SequenceError("no input given")
-    lead_key = next((k for k in ("frame", "color") if k in pats), next(iter(pats)))
-    lead = pats[lead_key]
-    if frames is None:
-        found = lead.scan()
-        if not found:
-            raise SequenceError(f"{lead}: no such file" if not lead.is_sequence
-                                else f"{lead}: no files match this pattern")
-        idx = list(found)
-        wanted = list(range(idx[0], idx[-1] + 1)) if lead.is_sequence else idx
-    else:
-        wanted = frames if lead.is_sequence else frames[:1]
-    out, missing = [], []
-    for i in wanted:
-        paths = {k: p.path(i) for k, p in pats.items()}
-        gone = [p for p in paths.values() if not p.exists()]
-        if gone:
-            if not skip_missing:
-                raise SequenceError(f"{gone[0]}: frame {i} is missing "
-                                    "(pass --skip-missing to go on without it)")
-            missing.extend(gone)
-            continue
-        out.append((i, paths))
-    if not out:
-        raise SequenceError(f"{lead}: none of the requested frames exist")
-    return out, missing
-
-
-def output_paths(output: str, items: list[tuple[int, dict[str, Path]]], suffix: str = ".exr") -> list[Path]:
-    """One output path per frame: OUTPUT is a pattern (``out/den_####.exr``), a file (one frame only),
-    or a folder (the input's file name is kept)."""
-    pat = FramePattern(output)
-    if pat.is_sequence:
-        return [pat.path(i) for i, _ in items]
-    if output.lower().endswith(suffix):
-        if len(items) > 1:
-            raise SequenceError(f"{output}: names one file but there are {len(items)} frames; "
-                                f"use a pattern (out/frame_####{suffix}) or a folder")
-        return [Path(output)]
-    out = []
-    for _, paths in items:
-        src = paths.get("frame") or paths.get("color") or next(iter(paths.values()))
-        out.append(Path(output) / (src.stem + suffix))
-    return out
-
-
-def check_output_dirs(outputs: Iterable[Path], output: str) -> None:
-    """Every output can be written: its folder is a folder (or can be made, under a writable one) and the
-    output is not itself a folder. SequenceError names the path and the -o value."""
-    seen: set[Path] = set()
-    for p in outputs:
-        if p.is_dir():
-            raise SequenceError(f"{p}: is a folder, expected an output file path (-o {output}; a folder, a "
-                                "pattern out/frame_####.exr or one .exr file)")
-        if p.parent in seen:
-            continue
-        seen.add(p.parent)
-        anc = p.parent
-        while not os.path.lexists(anc) and anc.parent != anc:
-            anc = anc.parent
-        if os.path.lexists(anc) and not anc.is_dir():
-            raise SequenceError(f"{anc}: is a file, expected a folder to write the outputs in (-o {output})")
-        if anc.is_dir() and not os.access(anc, os.W_OK | os.X_OK):
-            raise SequenceError(f"{anc}: folder is not writable, expected one the outputs can be written in "
-                                f"(-o {output})")
-
-
-def check_outputs(outputs: Iterable[Path], inputs: Iterable[Path], force: bool) -> None:
-    """Never overwrite an input; an existing output needs `force`."""
-    ins = {os.path.realpath(p) for p in inputs}
-    seen = set()
-    for p in outputs:
-        rp = os.path.realpath(p)
-        if rp in ins:
-            raise SequenceError(f"{p}: is an input file; refusing to overwrite it (choose another -o)")
-        if rp in seen:
-            raise SequenceError(f"{p}: two frames would be written to this file")
-        seen.add(rp)
-        if p.exists() and not force:
-            raise SequenceError(f"{p}: already exists (pass --force to overwrite)")
 
 
 # --- the streaming loop ---------------------------------------------------------------------------------
@@ -321,11 +109,11 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
         aovs = [a.strip() for a in aovs.split(",") if a.strip()]
     bad = [a for a in aovs if a not in AOVS]
     if bad:
-        raise SequenceError(f"--aov: {', '.join(bad)} unknown (choose from {', '.join(AOVS)})")
+        raise SequenceError(f"aovs: {', '.join(bad)} unknown (choose from {', '.join(AOVS)})")
     if compression not in COMPRESSIONS:
-        raise SequenceError(f"--compression: {compression!r} is not one of {', '.join(COMPRESSIONS)}")
+        raise SequenceError(f"compression: {compression!r} is not one of {', '.join(COMPRESSIONS)}")
     if preview not in (None, "", "png"):
-        raise SequenceError(f"--preview: {preview!r} is not supported (png)")
+        raise SequenceError(f"preview: {preview!r} is not supported (png)")
     items, skipped = resolve(inputs, parse_frames(frames), skip_missing)
     outs = output_paths(output, items)
     previews = [p.with_suffix(".png") for p in outs] if preview else None
@@ -333,7 +121,7 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
     check_output_dirs(outs + (previews or []), output)
     check_outputs(outs + (previews or []), all_inputs, force)
     return DenoiseJob(items, outs, previews, tuple(aovs), half, compression, mapping,
-                      parse_index_list(reset_at), skipped, max_decoded_bytes)
+                      parse_index_list(reset_at, "reset_at"), skipped, max_decoded_bytes)
 
 
 _END = object()
@@ -362,7 +150,7 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
     FrameFormatError / SequenceError name the file that was wrong; outputs written so far stay.
     """
     if io_threads < 1:
-        raise SequenceError(f"--io-threads: {io_threads} must be >= 1")
+        raise SequenceError(f"io_threads: {io_threads} must be >= 1")
     summ = DenoiseSummary(skipped=[str(p) for p in job.skipped])
     stop = threading.Event()
     tokens = threading.Semaphore(io_threads)  # frames the readers may hold beyond the one being denoised
@@ -453,7 +241,7 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
             if isinstance(fr, BaseException):
                 raise fr
             tokens.release()  # a reader may start on a further frame while this one is denoised
-            src = paths.get("frame") or paths.get("color") or next(iter(paths.values()))
+            src = lead_path(paths)
             if den is None:
                 summ.width, summ.height, first_src = fr.width, fr.height, src
                 t = time.perf_counter()
@@ -466,7 +254,7 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
             if prev_index is not None and (i in job.reset_at or i in gaps):
                 den.reset()
                 summ.resets.append(i)
-                log.info("frame %d: history reset (%s)", i, "--reset-at" if i in job.reset_at else "gap")
+                log.info("frame %d: history reset (%s)", i, "reset_at" if i in job.reset_at else "gap")
             summ.sanitized += fr.sanitized
             t = time.perf_counter()
             rgb = den.denoise(fr)
@@ -538,6 +326,4 @@ def make_denoiser_factory(settings=None, device: str | None = None, reference: b
     return make
 
 
-__all__ = ["FramePattern", "SequenceError", "FrameFormatError", "parse_frames", "resolve", "output_paths",
-           "check_outputs", "check_output_dirs", "plan_denoise", "run_denoise", "DenoiseJob", "DenoiseSummary",
-           "make_denoiser_factory"]
+__all__ = ["plan_denoise", "run_denoise", "DenoiseJob", "DenoiseSummary", "make_denoiser_factory"]

@@ -22,21 +22,20 @@ import time
 from pathlib import Path
 
 from denoiser import metrics
-from denoiser.baselines import oidn_available, oidn_denoise
-from denoiser.compare import _finite_mean, to_json
 from denoiser.device import Device
 from denoiser.io import tonemap, write_canonical, write_image, write_png
-from denoiser.io.sheet import tile, write_sheet
 from denoiser.pipeline import Denoiser
 from denoiser.settings import DenoiserSettings
+from svgf.jobs.baselines import oidn_available, oidn_denoise
+from svgf.jobs.compare import METRICS, finite_mean, to_json
+from svgf.jobs.sheet import tile, write_sheet
 
 WARMUP = 4  # frames left out of the means (history warm-up), as in the scoreboard
-REFERENCE_SEED_XOR = 0x5EED5EED
 
 
 def run_demo(output="demo", width: int = 320, height: int = 180, frames: int = 16, device: str | None = None,
              scene: str = "cornell-moving", reference_spp: int = 64, echo=print) -> dict:
-    from tracer import scenes
+    from tracer import reference_seed, scenes
     from tracer.pathtracer import PathTracer
 
     if frames <= WARMUP:
@@ -47,7 +46,7 @@ def run_demo(output="demo", width: int = 320, height: int = 180, frames: int = 1
     echo(f"device: {dev.describe()}")
     sc = scenes.get(scene)
     pt = PathTracer(sc, width, height, seed=0, device=dev)
-    ref_pt = PathTracer(sc, width, height, seed=REFERENCE_SEED_XOR, device=dev)
+    ref_pt = PathTracer(sc, width, height, seed=reference_seed(0), device=dev)
     echo(f"scene {pt.describe()}; {frames} frames at 1 spp + {reference_spp}-spp references")
     den = Denoiser(width, height, DenoiserSettings(), dev)
     use_oidn = oidn_available()
@@ -109,7 +108,7 @@ def run_demo(output="demo", width: int = 320, height: int = 180, frames: int = 1
     write_sheet(out / "sheet.png", sheet_rows, names + ["reference"])
     summary = {}
     for name, rs in rows.items():
-        summary[name] = {k: _finite_mean([r[k] for r in rs]) for k in ("psnr", "ssim", "flip", "relmse", "temporal")}
+        summary[name] = {k: finite_mean([r[k] for r in rs]) for k in METRICS}
         summary[name]["ms_per_frame"] = None if name == "noisy" else secs[name] / len(scored) * 1000
     wall = time.perf_counter() - t_start
     lines = [f"`{scene}` path-traced at {width}x{height}, 1 spp, {frames} frames; reference {reference_spp} spp. "
