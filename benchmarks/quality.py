@@ -34,11 +34,11 @@ from datasets_gen import dataset_dir, get, load_manifest
 from denoiser import metrics
 from denoiser.device import Device
 from denoiser.io import read_canonical, tonemap
-from denoiser.io.pattern import frame_path
 from denoiser.pipeline import Denoiser
 from denoiser.settings import DenoiserSettings
 from svgf.jobs.baselines import oidn_available, oidn_denoise
 from svgf.jobs.compare import METRICS, finite_mean, to_json
+from svgf.jobs.sequence import frame_path
 from svgf.jobs.sheet import tile, write_sheet
 
 FRESH_HISTORY = 4  # pixels with fewer frames of history than this count as "recently disoccluded"

@@ -24,9 +24,16 @@ from pathlib import Path
 import numpy as np
 
 from datasets_gen.registry import Dataset, get
-from denoiser.io.pattern import frame_path
 
 MANIFEST_VERSION = 1
+KINDS = ("noisy", "reference")
+
+
+def layout(scene: str, kind: str, frame: int | None = None) -> str:
+    """Where frame `frame` of a sequence's `kind` (noisy, reference) lies under the dataset's folder
+    (``SCENE/noisy/frame_0001.exr``); without `frame`, the pattern the manifest records for its readers
+    (``SCENE/noisy/frame_####.exr``)."""
+    return f"{scene}/{kind}/frame_{'####' if frame is None else f'{frame:04d}'}.exr"
 
 
 def default_root() -> Path:
@@ -106,7 +113,7 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
         "version": MANIFEST_VERSION, "name": ds.name, "description": ds.description, "width": ds.width,
         "height": ds.height, "frames": list(ds.frames), "spp": ds.spp, "warmup": ds.warmup, "notes": ds.notes,
         "device": old.get("device"),
-        "layout": {"noisy": "SCENE/noisy/frame_####.exr", "reference": "SCENE/reference/frame_####.exr"},
+        "layout": {kind: layout("SCENE", kind) for kind in KINDS},
         "sequences": [],
     }
     for seq in ds.sequences:
@@ -114,13 +121,13 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
         if prev and (prev.get("reference_spp"), prev.get("seed")) != (seq.reference_spp, seq.seed):
             # the definition changed: frames on disk belong to the old one, render them again
             for f in ds.frames:
-                for key in ("noisy", "reference"):
-                    _path(out, prev.get(key, f"{seq.scene}/{key}/frame_####.exr"), f).unlink(missing_ok=True)
+                for kind in KINDS:
+                    _path(out, seq.scene, kind, f).unlink(missing_ok=True)
             prev = {}
         entry = {
             "scene": seq.scene, "seed": seq.seed, "reference_seed": reference_seed(seq.seed),
             "spp": ds.spp, "reference_spp": seq.reference_spp,
-            "noisy": f"{seq.scene}/noisy/frame_####.exr", "reference": f"{seq.scene}/reference/frame_####.exr",
+            **{kind: layout(seq.scene, kind) for kind in KINDS},
             "frames_done": 0, "complete": False,
             "tracer_fingerprint": prev.get("tracer_fingerprint", "unknown" if prev.get("frames_done") else fp),
             "render_seconds": dict(prev.get("render_seconds") or {"noisy": 0.0, "reference": 0.0}),
@@ -132,8 +139,7 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
         if scenes and seq.scene not in scenes:
             _refresh(entry, out, ds, read_canonical)
             continue
-        todo = [f for f in ds.frames if not (_path(out, entry["noisy"], f).exists()
-                                              and _path(out, entry["reference"], f).exists())]
+        todo = [f for f in ds.frames if not _rendered(out, seq.scene, f)]
         if todo:
             if entry["tracer_fingerprint"] != fp and len(todo) < len(ds.frames):
                 if echo:
@@ -141,7 +147,7 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
                          f"tracer ({entry['tracer_fingerprint']}, now {fp}); the sequence mixes both (delete "
                          f"{out / seq.scene} to render it again)")
                 entry["tracer_fingerprint"] = f"{entry['tracer_fingerprint']}+{fp}"
-            elif not _path(out, entry["noisy"], ds.frames[0]).exists() and len(todo) == len(ds.frames):
+            elif not _path(out, entry["scene"], "noisy", ds.frames[0]).exists() and len(todo) == len(ds.frames):
                 entry["tracer_fingerprint"] = fp
             if dev is None:
                 dev = device if isinstance(device, Device) else (Device.select(device) if device
@@ -164,8 +170,8 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
                 t1 = time.perf_counter()
                 rf = ref.render(f, spp=seq.reference_spp)
                 t2 = time.perf_counter()
-                write_canonical(_path(out, entry["noisy"], f), frame)
-                write_canonical(_path(out, entry["reference"], f), rf)
+                write_canonical(_path(out, entry["scene"], "noisy", f), frame)
+                write_canonical(_path(out, entry["scene"], "reference", f), rf)
                 entry["render_seconds"]["noisy"] += t1 - t0
                 entry["render_seconds"]["reference"] += t2 - t1
                 entry["per_frame"][f] = {"mean_motion_px": mean_motion(frame), "noisy_s": round(t1 - t0, 3),
@@ -181,18 +187,23 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
     return manifest
 
 
-def _path(out: Path, pattern: str, frame: int) -> Path:
-    return out / frame_path(pattern, frame)
+def _path(out: Path, scene: str, kind: str, frame: int) -> Path:
+    return out / layout(scene, kind, frame)
+
+
+def _rendered(out: Path, scene: str, frame: int) -> bool:
+    """Both the noisy frame and its reference are on disk."""
+    return all(_path(out, scene, kind, frame).exists() for kind in KINDS)
 
 
 def _refresh(entry: dict, out: Path, ds: Dataset, read_canonical, measure: bool = True) -> None:
     """Count finished frames; fill in the mean motion of frames rendered before the manifest knew them."""
-    done = [f for f in ds.frames if _path(out, entry["noisy"], f).exists()
-            and _path(out, entry["reference"], f).exists()]
+    done = [f for f in ds.frames if _rendered(out, entry["scene"], f)]
     if measure:
         for f in done:
             if f not in entry["per_frame"]:
-                entry["per_frame"][f] = {"mean_motion_px": mean_motion(read_canonical(_path(out, entry["noisy"], f)))}
+                noisy = read_canonical(_path(out, entry["scene"], "noisy", f))
+                entry["per_frame"][f] = {"mean_motion_px": mean_motion(noisy)}
     entry["frames_done"] = len(done)
     entry["complete"] = len(done) == len(ds.frames)
     motions = [entry["per_frame"][f]["mean_motion_px"] for f in done if f in entry["per_frame"]]

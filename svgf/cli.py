@@ -323,8 +323,8 @@ def denoise(input, output, frames, mapping, device, reference, aov, preview, res
 
     from denoiser.io.canonical import FrameFormatError
     from denoiser.io.header import DecodeBudgetError
-    from denoiser.io.pattern import SequenceError
     from svgf.jobs.denoise import make_denoiser_factory, plan_denoise, run_denoise
+    from svgf.jobs.sequence import SequenceError
 
     budget, budget_hint = _decode_budget(max_decoded_mb)
     settings = _settings_from(kw)
@@ -382,10 +382,9 @@ def compare(test, ref, frames, skip, noisy, sheet, sheet_frames, json_path, fail
     from pathlib import Path
 
     from denoiser.io.canonical import FrameFormatError
-    from denoiser.io.pattern import SequenceError
     from svgf.jobs.args import parse_frames
     from svgf.jobs.compare import compare_sequences, table, to_json, write_json
-    from svgf.jobs.sequence import check_outputs, resolve
+    from svgf.jobs.sequence import SequenceError, check_outputs, resolve
 
     try:
         outs = [Path(p) for p in (sheet, json_path) if p and p != "-"]

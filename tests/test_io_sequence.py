@@ -10,10 +10,9 @@ import pytest
 from datasets_gen.synthetic import scene
 from denoiser.io import read_color, write_canonical
 from denoiser.io.canonical import FrameFormatError
-from denoiser.io.pattern import FramePattern, SequenceError
 from svgf.jobs.args import parse_frames
 from svgf.jobs.denoise import plan_denoise, run_denoise
-from svgf.jobs.sequence import check_outputs, output_paths, resolve
+from svgf.jobs.sequence import FramePattern, SequenceError, check_outputs, output_paths, resolve
 
 
 def test_patterns():

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from denoiser.io.pattern import frame_path
 from svgf.jobs.args import parse_frames, parse_size
+from svgf.jobs.sequence import frame_path
 from tracer import bvh, geometry, scenes
 from tracer.animation import Keyed, rotation_matrix
 from tracer.camera import Camera

@@ -11,7 +11,7 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable
 
-from denoiser.io.pattern import SequenceError
+from svgf.jobs.sequence import SequenceError
 
 _RANGE = re.compile(r"(-?\d+)(?:\s*-\s*(-?\d+)(?::(\d+))?)?")
 _SIZE = re.compile(r"\s*(\d+)\s*[xX]\s*(\d+)\s*")

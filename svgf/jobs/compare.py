@@ -16,10 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from denoiser import metrics
-from denoiser.io.pattern import SequenceError
 from denoiser.io.reader import read_color
 from svgf.jobs.args import parse_frames, parse_index_list
-from svgf.jobs.sequence import resolve
+from svgf.jobs.sequence import SequenceError, resolve
 from svgf.jobs.sheet import tile, write_sheet
 
 METRICS = ("psnr", "ssim", "flip", "relmse", "temporal")

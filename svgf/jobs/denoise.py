@@ -23,11 +23,10 @@ from pathlib import Path
 
 from denoiser.io.canonical import COMPRESSIONS, remove_part, write_image
 from denoiser.io.header import MAX_DECODED_BYTES
-from denoiser.io.pattern import SequenceError
 from denoiser.io.preview import write_png
 from denoiser.io.reader import read_aov_frame, read_frame
 from svgf.jobs.args import parse_frames, parse_index_list
-from svgf.jobs.sequence import check_output_dirs, check_outputs, lead_path, output_paths, resolve
+from svgf.jobs.sequence import SequenceError, check_output_dirs, check_outputs, lead_path, output_paths, resolve
 
 log = logging.getLogger("svgf.sequence")
 

@@ -6,7 +6,7 @@ import sys
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
-from denoiser.io.pattern import frame_path
+from svgf.jobs.sequence import frame_path
 
 
 def render_sequence(scene: str, frames: Iterable[int], output: str, *, spp: int = 1, size=(640, 360),
