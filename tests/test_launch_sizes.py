@@ -1,4 +1,4 @@
-"""Every kernel at a matrix of frame sizes, on every OpenCL CPU platform present, in a subprocess.
+"""Every kernel at a matrix of frame sizes, on every OpenCL device present, in a subprocess.
 
 A kernel launch can crash the whole process natively (PoCL's default work-group choice segfaulted
 ``temporal_accumulate`` at 256x256, 512x512, 1024x1024 and 4096x4096): each platform's matrix runs
@@ -30,7 +30,7 @@ def _platforms():
         rows = list_devices()
     except Exception:  # no OpenCL at all: the test below skips with the reason
         return []
-    return [r for r in rows if r.kind == "CPU"] or rows
+    return rows
 
 
 PLATFORMS = _platforms()
@@ -50,7 +50,7 @@ def _run(spec: str, sizes: str, *extra: str, env=None, timeout=900) -> None:
 
 
 needs_cl = pytest.mark.skipif(not PLATFORMS, reason="no OpenCL platform: nothing to launch")
-ids = [r.spec + "".join("-PoCL" + m for m in re.findall(r"PoCL (\d+\.\d+)", r.platform_version)[:1])
+ids = [f"{r.spec}-{r.kind}" + "".join("-PoCL" + m for m in re.findall(r"PoCL (\d+\.\d+)", r.platform_version)[:1])
        for r in PLATFORMS]
 
 
@@ -69,5 +69,6 @@ def test_4096_squared_runs_the_pipeline(spec):
 @needs_cl
 def test_gpu_code_path_one_pixel_per_work_item():
     """VW=1 (the GPU kernels) on the first CPU platform, where a wrong launch shape shows too."""
-    _run(PLATFORMS[0].spec, f"{SMALL},256x256,512x512", "--tracer-max-pixels", "0",
+    cpu = next((r for r in PLATFORMS if r.kind == "CPU"), PLATFORMS[0])
+    _run(cpu.spec, f"{SMALL},256x256,512x512", "--tracer-max-pixels", "0",
          env={"SVGF_VECTOR_WIDTH": "1"})
