@@ -10,6 +10,10 @@ Selection is explicit and predictable:
    3.0, measured ~2x on the same kernel), then the most compute units.
 
 The chosen device is logged at INFO level and reported by :meth:`Device.describe`.
+
+Failures of the OpenCL runtime (no platform, context or queue creation, a build, a launch) raise
+:class:`~denoiser.errors.DeviceError`; a bad spec or setting raises
+:class:`~denoiser.errors.InvalidArgument` (a ``ValueError``).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import kernels
+from denoiser.errors import BuildError, DeviceError, InvalidArgument, device_errors
 
 log = logging.getLogger("svgf.device")
 
@@ -59,7 +64,7 @@ def _cl():
     try:
         import pyopencl as cl
     except ImportError as exc:  # pragma: no cover - pyopencl is a hard dependency
-        raise RuntimeError("pyopencl is not installed: " + INSTALL_HINT) from exc
+        raise DeviceError("pyopencl is not installed: " + INSTALL_HINT) from exc
     return cl
 
 
@@ -106,10 +111,11 @@ def list_devices() -> list[DeviceInfo]:
             devs = plat.get_devices()
         except cl.Error:
             devs = []
-        for di, dev in enumerate(devs):
-            rows.append(DeviceInfo(pi, di, plat.name.strip(), plat.version.strip(), dev.name.strip(),
-                                   dev.version.strip(), _kind(cl, dev), int(dev.max_compute_units),
-                                   int(dev.global_mem_size)))
+        with device_errors(f"listing the devices of OpenCL platform {pi}"):
+            for di, dev in enumerate(devs):
+                rows.append(DeviceInfo(pi, di, plat.name.strip(), plat.version.strip(), dev.name.strip(),
+                                       dev.version.strip(), _kind(cl, dev), int(dev.max_compute_units),
+                                       int(dev.global_mem_size)))
     return rows
 
 
@@ -121,7 +127,7 @@ def _pocl_version(platform_version: str) -> tuple[int, int]:
 def choose(rows: list[DeviceInfo], spec: str | None) -> DeviceInfo:
     """Pick a device row following the module's rules (pure function: testable without OpenCL)."""
     if not rows:
-        raise RuntimeError(INSTALL_HINT)
+        raise DeviceError(INSTALL_HINT)
     if spec:
         spec = spec.strip()
         m = re.fullmatch(r"(\d+):(\d+)", spec)
@@ -135,7 +141,7 @@ def choose(rows: list[DeviceInfo], spec: str | None) -> DeviceInfo:
                 if spec.lower() in f"{r.platform} {r.name}".lower():
                     return r
         listing = "; ".join(f"{r.spec} {r.platform} / {r.name}" for r in rows)
-        raise ValueError(f"device spec {spec!r} (SVGF_DEVICE or --device) matches no device; have: {listing}")
+        raise InvalidArgument(f"device spec {spec!r} (SVGF_DEVICE or --device) matches no device; have: {listing}")
     gpus = [r for r in rows if r.kind == "GPU"]
     if gpus:
         return gpus[0]
@@ -157,11 +163,16 @@ class Device:
         cl = _cl()
         self.cl = cl
         self.info = info
-        plat = _platforms(cl)[info.platform_index]
-        self.device = plat.get_devices()[info.device_index]
-        self.context = cl.Context([self.device])
-        props = cl.command_queue_properties.PROFILING_ENABLE if profiling else 0
-        self.queue = cl.CommandQueue(self.context, self.device, properties=props)
+        with device_errors(f"opening OpenCL device {info.spec} ({info.platform} / {info.name})"):
+            plats = _platforms(cl)
+            devs = plats[info.platform_index].get_devices() if info.platform_index < len(plats) else []
+            if info.device_index >= len(devs):
+                raise DeviceError(f"OpenCL device {info.spec} ({info.platform} / {info.name}) is gone: "
+                                  f"see 'svgf devices' for the devices present now")
+            self.device = devs[info.device_index]
+            self.context = cl.Context([self.device])
+            props = cl.command_queue_properties.PROFILING_ENABLE if profiling else 0
+            self.queue = cl.CommandQueue(self.context, self.device, properties=props)
         self.profiling = profiling
         self._programs: collections.OrderedDict[tuple[str, tuple[str, ...]], object] = collections.OrderedDict()
         self._lock = threading.Lock()
@@ -172,10 +183,11 @@ class Device:
         if vw is None:
             vw = 16 if info.kind == "CPU" else 1
         if str(vw) not in ("1", "4", "8", "16"):
-            raise ValueError(f"vector width (SVGF_VECTOR_WIDTH): expected 1, 4, 8 or 16, got {vw!r}")
+            raise InvalidArgument(f"vector width (SVGF_VECTOR_WIDTH): expected 1, 4, 8 or 16, got {vw!r}")
         self.vector_width = int(vw)
-        self.local_sizes = _local_sizes(info.kind, os.environ.get("SVGF_LOCAL_SIZE"),
-                                        int(self.device.max_work_group_size))
+        with device_errors(f"querying OpenCL device {info.spec}"):
+            max_items = int(self.device.max_work_group_size)
+        self.local_sizes = _local_sizes(info.kind, os.environ.get("SVGF_LOCAL_SIZE"), max_items)
         log.info("OpenCL device %s: %s / %s (%s, %s, %d compute units, vector width %d)", info.spec,
                  info.platform, info.name, info.kind, info.version, info.compute_units, self.vector_width)
 
@@ -209,15 +221,27 @@ class Device:
             if prog is not None:
                 self._programs.move_to_end(key)
                 return prog
-            src = kernels.source(name)
-            try:
-                prog = self.cl.Program(self.context, src).build(options=opts)
-            except self.cl.RuntimeError as exc:
-                raise RuntimeError(f"OpenCL build of {name} failed on {self.describe()}: {exc}") from exc
+            prog = self._build(name, kernels.source(name), opts)
             self._programs[key] = prog
             while len(self._programs) > PROGRAM_CACHE_SIZE:  # kernels made from an evicted program keep it alive
                 self._programs.popitem(last=False)
             return prog
+
+    def _build(self, name: str, src: str, opts: list[str]):
+        """Compile `src`; a failure is a `BuildError` naming the file and the device, with the log."""
+        cl = self.cl
+        prog = None
+        try:
+            prog = cl.Program(self.context, src)
+            return prog.build(options=opts)
+        except cl.Error as exc:
+            build_log = ""
+            if prog is not None:
+                try:
+                    build_log = str(prog.get_build_info(self.device, cl.program_build_info.LOG) or "").strip()
+                except cl.Error:
+                    pass
+            raise BuildError(f"OpenCL build of {name} failed on {self.describe()}: {exc}", build_log) from exc
 
     def launch_shape(self, grid: tuple[int, ...]) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """(global, local) work sizes for a kernel over `grid` work-items (see :data:`LOCAL_SIZES`)."""
@@ -228,9 +252,13 @@ class Device:
         """Launch `kernel` over `grid` work-items with this device's explicit local size; returns the event.
         `args` set the kernel's arguments first (none: they were set with ``set_args``)."""
         glob, local = self.launch_shape(grid)
-        if args:
-            kernel.set_args(*args)
-        return self.cl.enqueue_nd_range_kernel(self.queue, kernel, glob, local)
+        try:
+            if args:
+                kernel.set_args(*args)
+            return self.cl.enqueue_nd_range_kernel(self.queue, kernel, glob, local)
+        except self.cl.Error as exc:
+            raise DeviceError(f"launch of kernel {_kernel_name(kernel)} over {tuple(grid)} "
+                              f"(global {glob}, local {local}) on {self.describe()}: {exc}") from exc
 
     def __repr__(self) -> str:
         return f"Device({self.describe()})"
@@ -247,7 +275,7 @@ def _local_sizes(kind: str, override: str | None, max_items: int) -> dict[int, t
         except ValueError:
             shape = ()
         if not 1 <= len(shape) <= 2 or min(shape) < 1:
-            raise ValueError(f"local size (SVGF_LOCAL_SIZE): expected e.g. 64 or 8x8, got {part!r}")
+            raise InvalidArgument(f"local size (SVGF_LOCAL_SIZE): expected e.g. 64 or 8x8, got {part!r}")
         sizes[len(shape)] = shape
     for dims, shape in sizes.items():  # a device with smaller work-groups: shrink the first axis
         while int(np.prod(shape)) > max_items and shape[0] > 1:
@@ -256,3 +284,10 @@ def _local_sizes(kind: str, override: str | None, max_items: int) -> dict[int, t
             shape = (shape[0], *(max(1, v // 2) for v in shape[1:]))
         sizes[dims] = shape
     return sizes
+
+
+def _kernel_name(kernel) -> str:
+    try:
+        return str(kernel.function_name)
+    except Exception:  # the kernel object itself may be what is broken
+        return "?"

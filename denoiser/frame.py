@@ -1,10 +1,10 @@
 """`Frame` and `GBuffer`: the data contract of DESIGN §3.
 
 Arrays are numpy, row-major ``(H, W, C)``, row 0 at the top, x right, y down; pixel centres at
-``(x + 0.5, y + 0.5)``. Construction validates shapes and dtypes (``ValueError`` naming the field)
-and sanitizes values: non-finite ones are replaced, finite ones past the documented ceilings below
-(colour 1e8, emission 65504, motion 1e6 pixels, normals longer than unit) are clamped, so no NaN or
-inf can reach the denoiser's history from any field. What was replaced is counted in ``frame.stats``.
+``(x + 0.5, y + 0.5)``. Construction validates shapes and dtypes (``InvalidArgument``, a ``ValueError``,
+naming the field) and sanitizes values: non-finite ones are replaced, finite ones past the documented
+ceilings below (colour 1e8, emission 65504, motion 1e6 pixels, normals longer than unit) are clamped, so
+no NaN or inf can reach the denoiser's history from any field. What was replaced is counted in ``frame.stats``.
 """
 
 from __future__ import annotations
@@ -12,6 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from denoiser.errors import InvalidArgument
 
 MISS_DEPTH = 1e9
 """Depth at or above this (or ``inf``) marks a pixel whose primary ray missed (sky)."""
@@ -36,12 +38,12 @@ _FLOAT3 = ("albedo", "normal", "position", "emission")
 
 def _check(name: str, arr, shape: tuple[int, ...], dtype) -> None:
     if not isinstance(arr, np.ndarray):
-        raise ValueError(f"{name}: expected a numpy array of shape {shape} and dtype {np.dtype(dtype).name}, "
+        raise InvalidArgument(f"{name}: expected a numpy array of shape {shape} and dtype {np.dtype(dtype).name}, "
                          f"got {type(arr).__name__}")
     if arr.shape != shape:
-        raise ValueError(f"{name}: expected shape {shape}, got {arr.shape}")
+        raise InvalidArgument(f"{name}: expected shape {shape}, got {arr.shape}")
     if arr.dtype != np.dtype(dtype):
-        raise ValueError(f"{name}: expected dtype {np.dtype(dtype).name}, got {arr.dtype.name}")
+        raise InvalidArgument(f"{name}: expected dtype {np.dtype(dtype).name}, got {arr.dtype.name}")
 
 
 def _sanitize(arr: np.ndarray, bad: np.ndarray, value: float) -> tuple[np.ndarray, int]:
@@ -145,15 +147,15 @@ class GBuffer:
         return int(self.depth.shape[1]) if isinstance(self.depth, np.ndarray) and self.depth.ndim == 2 else -1
 
     def validate(self, height: int | None = None, width: int | None = None) -> None:
-        """Raise ValueError naming the first field whose shape or dtype is wrong."""
+        """Raise InvalidArgument (a ValueError) naming the first field whose shape or dtype is wrong."""
         if not isinstance(self.depth, np.ndarray) or self.depth.ndim != 2:
             got = getattr(self.depth, "shape", type(self.depth).__name__)
-            raise ValueError(f"depth: expected a 2-D (H,W) float32 array, got {got}")
+            raise InvalidArgument(f"depth: expected a 2-D (H,W) float32 array, got {got}")
         h, w = self.depth.shape
         if height is not None and (h, w) != (height, width):
-            raise ValueError(f"depth: expected resolution {width}x{height} (W x H), got {w}x{h}")
+            raise InvalidArgument(f"depth: expected resolution {width}x{height} (W x H), got {w}x{h}")
         if h < 1 or w < 1:
-            raise ValueError(f"depth: empty image {w}x{h}")
+            raise InvalidArgument(f"depth: empty image {w}x{h}")
         _check("depth", self.depth, (h, w), np.float32)
         _check("normal", self.normal, (h, w, 3), np.float32)
         for name in ("albedo", "position", "emission"):
@@ -202,13 +204,13 @@ class Frame:
         return self.gbuffer.width
 
     def validate(self, height: int | None = None, width: int | None = None) -> None:
-        """Raise ValueError naming the field that is wrong (shape, dtype, resolution)."""
+        """Raise InvalidArgument (a ValueError) naming the field that is wrong (shape, dtype, resolution)."""
         if not isinstance(self.gbuffer, GBuffer):
-            raise ValueError(f"gbuffer: expected a GBuffer, got {type(self.gbuffer).__name__}")
+            raise InvalidArgument(f"gbuffer: expected a GBuffer, got {type(self.gbuffer).__name__}")
         self.gbuffer.validate(height, width)
         _check("color", self.color, (self.gbuffer.height, self.gbuffer.width, 3), np.float32)
         if not isinstance(self.index, (int, np.integer)):
-            raise ValueError(f"index: expected an int, got {type(self.index).__name__}")
+            raise InvalidArgument(f"index: expected an int, got {type(self.index).__name__}")
 
     @property
     def sanitized(self) -> int:

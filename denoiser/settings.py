@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field, fields
 
+from denoiser.errors import InvalidArgument
+
 LUMINANCE_WEIGHTS = (0.2126, 0.7152, 0.0722)
 """Rec. 709 luminance of linear RGB, used for moments, outlier removal and edge-stopping."""
 
@@ -77,28 +79,28 @@ class DenoiserSettings:
             v = getattr(self, f.name)
             if f.type in ("bool", bool):
                 if not isinstance(v, bool):
-                    raise ValueError(f"{f.name}: expected a bool, got {v!r}")
+                    raise InvalidArgument(f"{f.name}: expected a bool, got {v!r}")
                 continue
             lo, hi = f.metadata["range"]
             want_int = f.type in ("int", int)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or (want_int and not float(v).is_integer()):
                 kind = "an int" if want_int else "a number"
-                raise ValueError(f"{f.name}: expected {kind} in [{lo}; {hi}], got {v!r}")
+                raise InvalidArgument(f"{f.name}: expected {kind} in [{lo}; {hi}], got {v!r}")
             if not (lo <= v <= hi):
-                raise ValueError(f"{f.name}: {v!r} is outside its range [{lo}; {hi}]")
+                raise InvalidArgument(f"{f.name}: {v!r} is outside its range [{lo}; {hi}]")
             object.__setattr__(self, f.name, int(v) if want_int else float(v))
         if self.spatial and self.atrous_iterations > 0 and self.feedback_tap >= self.atrous_iterations:
-            raise ValueError(f"feedback_tap: {self.feedback_tap} must be < atrous_iterations "
+            raise InvalidArgument(f"feedback_tap: {self.feedback_tap} must be < atrous_iterations "
                              f"({self.atrous_iterations}), or -1")
         if not self.temporal and not self.spatial:
-            raise ValueError("temporal, spatial: at least one of the two must be on")
+            raise InvalidArgument("temporal, spatial: at least one of the two must be on")
 
     # --- convenience ----------------------------------------------------------------------------
     def replace(self, **changes) -> DenoiserSettings:
         """A copy with `changes` applied (validated)."""
         unknown = set(changes) - {f.name for f in fields(self)}
         if unknown:
-            raise ValueError(f"{', '.join(sorted(unknown))}: no such DenoiserSettings field")
+            raise InvalidArgument(f"{', '.join(sorted(unknown))}: no such DenoiserSettings field")
         return dataclasses.replace(self, **changes)
 
     @classmethod
@@ -127,7 +129,7 @@ class DenoiserSettings:
     def from_dict(cls, d: dict) -> DenoiserSettings:
         unknown = set(d) - {f.name for f in fields(cls)}
         if unknown:
-            raise ValueError(f"{', '.join(sorted(unknown))}: no such DenoiserSettings field")
+            raise InvalidArgument(f"{', '.join(sorted(unknown))}: no such DenoiserSettings field")
         return cls(**d)
 
     @classmethod
