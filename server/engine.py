@@ -10,6 +10,7 @@ import logging
 
 import numpy as np
 
+from denoiser.errors import DeviceError, is_device_failure
 from denoiser.frame import Frame, GBuffer
 from denoiser.settings import DenoiserSettings
 
@@ -26,20 +27,14 @@ class WorkerLost(RuntimeError):
         self.retry_after_s = retry_after_s
 
 
-class RemoteDeviceError(RuntimeError):
+class RemoteDeviceError(DeviceError):
     """An OpenCL error raised in the worker process (``server.worker``), carried to the front end."""
 
 
 def is_device_error(exc: BaseException) -> bool:
-    """True for OpenCL failures (pyopencl.Error and its MemoryError/LogicError/RuntimeError, here or
-    in the worker process)."""
-    if isinstance(exc, RemoteDeviceError):
-        return True
-    try:
-        import pyopencl as cl
-    except ImportError:  # pragma: no cover
-        return False
-    return isinstance(exc, cl.Error)
+    """True for OpenCL failures, here (the library's `DeviceError`, or a pyopencl error it let through)
+    or in the worker process (`RemoteDeviceError`, itself a `DeviceError`)."""
+    return is_device_failure(exc)
 
 
 def dummy_frame(width: int, height: int) -> Frame:

@@ -110,7 +110,7 @@ def _child_main(conn, spec: str | None, threads: int) -> None:
         dev = Device.select(spec)
         conn.send(("ready", dev.info, dev.describe()))
     except BaseException as exc:  # a bad spec, no OpenCL: the front end fails start-up with this text
-        conn.send(("error", type(exc).__name__, str(exc)))
+        conn.send(("error", *_error_reply(exc)))
         return
     child = _Child(dev)
     lock = threading.Lock()
@@ -137,12 +137,11 @@ def _child_main(conn, spec: str | None, threads: int) -> None:
 
 
 def _error_reply(exc: BaseException) -> tuple[str, str, str]:
-    try:
-        import pyopencl as cl
+    """(kind, type name, message) of a failure in the worker: "device" for the library's DeviceError
+    (or a pyopencl error it let through), "value" for a bad argument, else "other"."""
+    from denoiser.errors import is_device_failure
 
-        device = isinstance(exc, cl.Error)
-    except ImportError:  # pragma: no cover
-        device = False
+    device = is_device_failure(exc)
     kind = "device" if device else "value" if isinstance(exc, ValueError) else "other"
     return kind, type(exc).__name__, str(exc)
 
@@ -216,8 +215,8 @@ class _Worker:
             raise RuntimeError(f"OpenCL worker exited while starting (exit code {self.proc.exitcode})") from exc
         if msg[0] == "error":
             self.proc.join(5)
-            err = ValueError if msg[1] == "ValueError" else RuntimeError
-            raise err(msg[2])
+            kind, _, text = msg[1:]
+            raise (ValueError if kind == "value" else RemoteDeviceError if kind == "device" else RuntimeError)(text)
         _, self.info, self.description = msg
         self._on_exit = on_exit
         threading.Thread(target=self._read, name="svgf-worker-reader", daemon=True).start()
