@@ -8,13 +8,30 @@ from __future__ import annotations
 import logging
 import sys
 
-import click
+try:
+    import click
+except ModuleNotFoundError as _exc:  # the core install is the library alone; the command line is an extra
+    if _exc.name != "click":
+        raise
+    raise SystemExit("svgf: the command line is not installed: pip install 'svgf-denoiser[cli]' "
+                     "(or [tracer], [server], [all])") from None
 
 
 class InputError(click.ClickException):
     """Bad input (missing/unreadable file, wrong resolution...): exit code 2."""
 
     exit_code = 2
+
+
+def _require(extra: str, *modules: str) -> None:
+    """Stop the command (exit 1) naming the extra to install when a module it needs is missing."""
+    import importlib.util
+
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    if missing:
+        what = click.get_current_context().command_path
+        raise click.ClickException(f"{what} needs {', '.join(missing)}, which the core install leaves out: "
+                                   f"pip install 'svgf-denoiser[{extra}]'")
 
 
 def _split_field(message: str) -> tuple[str | None, str]:
@@ -75,6 +92,7 @@ def devices() -> None:
 @click.option("--reference-spp", type=int, default=64, show_default=True, help="Samples per pixel of the references.")
 def demo(output: str, device: str | None, frames: int, size: str, scene: str, reference_spp: int) -> None:
     """Path-trace a built-in scene (1 spp + references), denoise it, write EXRs, PNGs, a sheet and metrics."""
+    _require("cli,tracer", "PIL", "flip_evaluator")
     from svgf.jobs.args import parse_size
     from svgf.jobs.demo import run_demo
     from tracer import scenes
@@ -128,6 +146,7 @@ def datasets_list(root: str | None) -> None:
 @click.option("-q", "--quiet", is_flag=True, help="No progress or summary.")
 def datasets_build(name: str, root: str | None, scenes: str | None, device: str | None, quiet: bool) -> None:
     """Render dataset NAME (what is missing: building again skips finished frames) and write its manifest."""
+    _require("tracer", "tqdm")
     from datasets_gen import build as build_dataset
     from datasets_gen import dataset_dir, names
 
@@ -182,6 +201,7 @@ def serve(host, port, device, max_sessions, session_ttl, max_body_mb, max_width,
     concurrency) is an SVGF_* variable listed in the README. The bearer token is read from
     SVGF_API_TOKEN only (never a flag: it would show in ps).
     """
+    _require("server", "fastapi", "uvicorn")
     import json
     from pathlib import Path
 
@@ -319,6 +339,7 @@ def denoise(input, output, frames, mapping, device, reference, aov, preview, res
     one is denoised. Exit 2 on bad input (missing/truncated file, missing channel, resolution change,
     an output that cannot be written). Half outputs are clamped to ±65504 (a warning says how many values).
     """
+    _require("cli", *(["tqdm"] if not quiet and sys.stderr.isatty() else []), *(["PIL"] if preview else []))
     import logging as _logging
 
     from denoiser.io.canonical import FrameFormatError
@@ -379,6 +400,7 @@ def compare(test, ref, frames, skip, noisy, sheet, sheet_frames, json_path, fail
 
     TEST and REF are sequences (frame_####.exr) or single files, matched by frame number.
     """
+    _require("cli", "flip_evaluator", *(["PIL"] if sheet else []))
     from pathlib import Path
 
     from denoiser.io.canonical import FrameFormatError
@@ -428,6 +450,7 @@ def compare(test, ref, frames, skip, noisy, sheet, sheet_frames, json_path, fail
 def render(scene, list_scenes, frames, spp, size, output, reference_spp, reference_out, max_depth, seed, half,
            device, quiet) -> None:
     """Path-trace built-in SCENE (OpenCL, noisy + G-buffer + motion) to canonical EXRs."""
+    _require("tracer", "tqdm")
     from svgf.jobs.args import parse_frames, parse_size
     from svgf.jobs.render import render_sequence
     from tracer import scenes
