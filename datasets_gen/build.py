@@ -60,7 +60,8 @@ def tracer_fingerprint() -> str:
     import tracer
 
     h = hashlib.sha1()
-    files = sorted(Path(tracer.__file__).parent.glob("*.py")) + sorted(Path(kernels.include_dir()).glob("trace*"))
+    trace_dir = Path(kernels.include_dir("trace.cl"))
+    files = sorted(Path(tracer.__file__).parent.glob("*.py")) + sorted(trace_dir.glob("trace*"))
     for p in files:
         h.update(p.name.encode())
         h.update(p.read_bytes())

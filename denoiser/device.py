@@ -174,7 +174,7 @@ class Device:
             props = cl.command_queue_properties.PROFILING_ENABLE if profiling else 0
             self.queue = cl.CommandQueue(self.context, self.device, properties=props)
         self.profiling = profiling
-        self._programs: collections.OrderedDict[tuple[str, tuple[str, ...]], object] = collections.OrderedDict()
+        self._programs: collections.OrderedDict[tuple[str, tuple[str, ...], str], object] = collections.OrderedDict()
         self._lock = threading.Lock()
         # Pixels per work-item in the vectorised kernels: explicit float16 on CPUs (PoCL does not
         # vectorise the tap loops by itself), one pixel per work-item on GPUs. SVGF_VECTOR_WIDTH
@@ -199,6 +199,17 @@ class Device:
         return cls(choose(list_devices(), spec), profiling=profiling, vector_width=vector_width)
 
     @classmethod
+    def resolve(cls, device: Device | str | None) -> Device:
+        """`device` itself; a new Device for a spec string (as SVGF_DEVICE); the process default for None."""
+        if device is None:
+            return cls.default()
+        if isinstance(device, Device):
+            return device
+        if isinstance(device, str):
+            return cls.select(device)
+        raise TypeError(f"device: expected a Device, a spec string or None, got {type(device).__name__}")
+
+    @classmethod
     def default(cls) -> Device:
         """The process-wide device (created on first use with :meth:`select`)."""
         with cls._default_lock:
@@ -210,18 +221,19 @@ class Device:
         i = self.info
         return f"{i.spec} {i.platform} / {i.name} ({i.kind}, {i.version}, vector width {self.vector_width})"
 
-    def program(self, name: str, defines: dict[str, object] | None = None):
-        """The built program of kernel file `name` with ``-D`` `defines`, cached per device."""
-        opts = [f"-I{kernels.include_dir()}", f"-DVW={self.vector_width}", "-cl-mad-enable"]
+    def program(self, name: str, defines: dict[str, object] | None = None, prelude: str = ""):
+        """The built program of kernel file `name` with ``-D`` `defines`, cached per device; `prelude`
+        (generated declarations, e.g. the parameter structs of denoiser/params.py) goes before the source."""
+        opts = [f"-I{kernels.include_dir(name)}", f"-DVW={self.vector_width}", "-cl-mad-enable"]
         for k, v in sorted((defines or {}).items()):
             opts.append(f"-D{k}={v}")
-        key = (name, tuple(opts))
+        key = (name, tuple(opts), prelude)
         with self._lock:
             prog = self._programs.get(key)
             if prog is not None:
                 self._programs.move_to_end(key)
                 return prog
-            prog = self._build(name, kernels.source(name), opts)
+            prog = self._build(name, prelude + kernels.source(name), opts)
             self._programs[key] = prog
             while len(self._programs) > PROGRAM_CACHE_SIZE:  # kernels made from an evicted program keep it alive
                 self._programs.popitem(last=False)

@@ -1,4 +1,5 @@
-"""Thin wrappers, one per kernel file: set arguments and enqueue. No logic beyond launch geometry.
+"""Thin wrappers, one per kernel file: bind buffers by name, fill the pass's parameter struct
+(denoiser/params.py), enqueue. No logic beyond launch geometry.
 
 Every image buffer is planar (one plane of W*H values per channel, row 0 at the top). The
 vectorised kernels take VW = ``device.vector_width`` adjacent pixels per work-item.
@@ -6,14 +7,11 @@ vectorised kernels take VW = ``device.vector_width`` adjacent pixels per work-it
 
 from __future__ import annotations
 
-import numpy as np
-
+from denoiser import params
 from denoiser.device import Device
+from denoiser.errors import InvalidArgument
 from denoiser.frame import MISS_DEPTH
 from denoiser.settings import LUMINANCE_WEIGHTS, DenoiserSettings
-
-i32, f32 = np.int32, np.float32
-
 
 WEIGHT_EXP2_MIN = -50.0
 """log2 of the floor of the edge-stopping exponential: exp(-wz - wl) is at least 2^-50. That is nothing
@@ -31,85 +29,85 @@ def build_defines() -> dict[str, str]:
 class Passes:
     """The denoiser's kernels on one device. Programs come from the device's cache (built once per
     device); the ``cl.Kernel`` objects are this instance's own, so two Denoisers (e.g. two server
-    sessions in two threads) never share argument state."""
+    sessions in two threads) never share argument state.
+
+    Each wrapper names its buffers as the kernel's `KernelSpec` does (they are bound by name) and
+    fills the kernel's parameter struct by field name."""
 
     def __init__(self, device: Device, width: int, height: int, settings: DenoiserSettings):
         cl = device.cl
         self.device, self.queue = device, device.queue
         self.W, self.H, self.n = width, height, width * height
         vw = device.vector_width
-        self.grid_v = (-(-width // vw), height)  # vectorised kernels
-        self.grid_2d = (width, height)
-        self.grid_1d = (-(-self.n // vw),)  # elementwise kernels: VW pixels per work-item
+        self.grid_v = (-(-width // vw), height)  # vectorised kernels: VW adjacent pixels of a row
+        self.grid_1d = (-(-self.n // vw),)  # elementwise kernels: VW consecutive pixels
         d = build_defines()
         # the normal weight's exponent is a build constant (its squaring loop unrolls): one program per value
         filt = {**d, "SIGMA_NORMAL": str(int(settings.sigma_normal))}
+        self.sigma_normal = int(settings.sigma_normal)
         # (pass name, event) of each launch when the device queue has profiling on (benchmarks)
         self.events: list | None = [] if device.profiling else None
+        pre = params.prelude()
+        self._kernels = {}
+        for spec in params.KERNELS:
+            k = cl.Kernel(device.program(spec.file, filt if spec in (params.VARIANCE, params.ATROUS) else d, pre),
+                          spec.name)
+            k.set_scalar_arg_dtypes([None] * (len(spec.buffers) + 1))  # buffers, then the struct by value
+            self._kernels[spec.name] = k
 
-        def kernel(file, name, dtypes, defines=d):
-            k = cl.Kernel(device.program(file, defines), name)
-            k.set_scalar_arg_dtypes(dtypes)
-            return k
-
-        B = None  # buffer argument
-        self._pack = kernel("pack.cl", "pack_half3", [B, B, i32])
-        self._demod = kernel("demodulate.cl", "demodulate", [B] * 5 + [i32, i32, f32, i32])
-        self._remod = kernel("remodulate.cl", "remodulate", [B] * 5 + [i32, i32, f32, i32])
-        self._outlier = kernel("outlier.cl", "outlier_removal", [B] * 3 + [i32, i32, i32, f32])
-        self._temporal = kernel("temporal.cl", "temporal_accumulate",
-                                [B] * 12 + [i32] * 5 + [f32] * 7 + [i32, i32, f32])
-        self._variance = kernel("variance.cl", "estimate_variance",
-                                [B] * 6 + [i32, i32, f32, i32, f32, f32, f32], filt)
-        self._atrous = kernel("atrous.cl", "atrous", [B] * 6 + [i32] * 3 + [f32] * 4, filt)
-        self.sigma_normal = int(settings.sigma_normal)
-
-    def _run(self, k, grid, *args):
-        ev = self.device.enqueue(k, grid, *args)
+    def _launch(self, spec: params.KernelSpec, grid, scope: dict, **values) -> None:
+        """Run `spec`'s kernel: its buffers taken from `scope` by name (None: absent), then its struct."""
+        args = [scope[b] for b in spec.buffers] + [spec.params.pack(**values)]
+        ev = self.device.enqueue(self._kernels[spec.name], grid, *args)
         if self.events is not None:
-            self.events.append((k.function_name, ev))
+            self.events.append((spec.name, ev))
 
     # -- step 0: upload helper ---------------------------------------------------------------------
     def pack_half3(self, src, dst):
         """Interleaved (H,W,3) float32 -> planar half."""
-        self._run(self._pack, self.grid_1d, src, dst, self.n)
+        self._launch(params.PACK, self.grid_1d, locals(), n=self.n)
 
     # -- steps 1 and 7 -----------------------------------------------------------------------------
     def demodulate(self, color, albedo, emission, depth, illum, s: DenoiserSettings):
-        self._run(self._demod, self.grid_1d, color, albedo, emission, depth, illum, int(albedo is not None),
-                  int(emission is not None), s.albedo_epsilon, self.n)
+        self._launch(params.DEMODULATE, self.grid_1d, locals(), **self._modulation(albedo, emission, s))
 
     def remodulate(self, illum, albedo, emission, depth, out, s: DenoiserSettings):
-        self._run(self._remod, self.grid_1d, illum, albedo, emission, depth, out, int(albedo is not None),
-                  int(emission is not None), s.albedo_epsilon, self.n)
+        self._launch(params.REMODULATE, self.grid_1d, locals(), **self._modulation(albedo, emission, s))
+
+    def _modulation(self, albedo, emission, s: DenoiserSettings) -> dict:
+        return dict(n=self.n, has_albedo=albedo is not None, has_emission=emission is not None,
+                    albedo_eps=s.albedo_epsilon)
 
     # -- step 2 --------------------------------------------------------------------------------------
     def outlier_removal(self, src, depth, dst, s: DenoiserSettings):
-        self._run(self._outlier, self.grid_v, src, depth, dst, self.W, self.H, s.outlier_radius, s.outlier_k)
+        self._launch(params.OUTLIER, self.grid_v, locals(), W=self.W, H=self.H, radius=s.outlier_radius,
+                     k=s.outlier_k)
 
     # -- steps 3-4 -----------------------------------------------------------------------------------
     def temporal_accumulate(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
                             prev_color, prev_moments, out_color, moments, has_history: bool,
                             s: DenoiserSettings):
-        self._run(self._temporal, self.grid_v, illum, motion, depth, normal, ids, prev_depth, prev_normal,
-                  prev_ids, prev_color, prev_moments, out_color, moments, self.W, self.H, int(has_history),
-                  int(motion is not None), int(ids is not None and prev_ids is not None), s.alpha,
-                  s.alpha_moments, float(s.history_cap), s.reproj_depth_tolerance, s.reproj_depth_relative,
-                  s.reproj_normal_cos, s.reproj_min_weight, int(s.clamp_history), s.clamp_radius, s.clamp_k)
+        self._launch(params.TEMPORAL, self.grid_v, locals(), W=self.W, H=self.H, has_history=has_history,
+                     has_motion=motion is not None, has_ids=ids is not None and prev_ids is not None,
+                     alpha=s.alpha, alpha_moments=s.alpha_moments, cap=s.history_cap,
+                     depth_tol=s.reproj_depth_tolerance, depth_rel=s.reproj_depth_relative,
+                     normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight, clamp_history=s.clamp_history,
+                     clamp_radius=s.clamp_radius, clamp_k=s.clamp_k)
 
     # -- step 5 --------------------------------------------------------------------------------------
     def _check_sigma_normal(self, s: DenoiserSettings):
         if int(s.sigma_normal) != self.sigma_normal:
-            raise ValueError(f"sigma_normal: these kernels were built for {self.sigma_normal}, got {s.sigma_normal} "
-                             "(it is a build constant: make a new Passes/Denoiser)")
+            raise InvalidArgument(f"sigma_normal: these kernels were built for {self.sigma_normal}, got "
+                                  f"{s.sigma_normal} (it is a build constant: make a new Passes/Denoiser)")
 
     def estimate_variance(self, color, moments, depth, normal, out_color, out_var, s: DenoiserSettings):
         self._check_sigma_normal(s)
-        self._run(self._variance, self.grid_v, color, moments, depth, normal, out_color, out_var, self.W, self.H,
-                  float(s.variance_min_history), s.variance_radius, s.sigma_depth, s.sigma_luminance, s.eps_depth)
+        self._launch(params.VARIANCE, self.grid_v, locals(), W=self.W, H=self.H,
+                     min_history=s.variance_min_history, radius=s.variance_radius, sigma_depth=s.sigma_depth,
+                     sigma_luminance=s.sigma_luminance, eps_depth=s.eps_depth)
 
     # -- step 6 --------------------------------------------------------------------------------------
-    def atrous(self, color, var, depth, normal, out_color, out_var, step: int, s: DenoiserSettings):
+    def atrous(self, color, variance, depth, normal, out_color, out_var, step: int, s: DenoiserSettings):
         self._check_sigma_normal(s)
-        self._run(self._atrous, self.grid_v, color, var, depth, normal, out_color, out_var, self.W, self.H,
-                  step, s.sigma_depth, s.sigma_luminance, s.eps_depth, s.eps_luminance)
+        self._launch(params.ATROUS, self.grid_v, locals(), W=self.W, H=self.H, step=step, sigma_depth=s.sigma_depth,
+                     sigma_luminance=s.sigma_luminance, eps_depth=s.eps_depth, eps_luminance=s.eps_luminance)

@@ -14,15 +14,75 @@ current and previous) and, once a frame brings them, albedo and emission (half3)
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
 from denoiser.device import Device
+from denoiser.errors import InvalidArgument, device_errors
 from denoiser.frame import Frame
 from denoiser.passes import Passes
 from denoiser.settings import DenoiserSettings
 
 log = logging.getLogger("svgf.denoiser")
+
+
+AOVS = ("variance", "history")
+"""Debug outputs a denoiser can read back after a frame (`Denoiser.aovs`): the filtered luminance
+variance and the history length in frames."""
+
+
+class FrameDenoiser(Protocol):
+    """What `Denoiser` (OpenCL) and `ReferenceDenoiser` (numpy) both provide."""
+
+    width: int
+    height: int
+
+    def denoise(self, frame: Frame) -> np.ndarray: ...
+    def reset(self) -> None: ...
+    def history_length(self) -> np.ndarray: ...
+    def variance(self) -> np.ndarray: ...
+    def memory_bytes(self) -> int: ...
+
+
+def read_aovs(den: FrameDenoiser, names) -> dict[str, np.ndarray]:
+    """{name: (H,W) float32} of the debug outputs `names` (a subset of :data:`AOVS`) of `den`'s last frame."""
+    bad = [n for n in names if n not in AOVS]
+    if bad:
+        raise InvalidArgument(f"aovs: {', '.join(map(repr, bad))} not one of {', '.join(AOVS)}")
+    read = {"variance": den.variance, "history": den.history_length}
+    return {n: np.asarray(read[n](), np.float32) for n in names}
+
+
+@dataclass
+class Buffers:
+    """The device memory of one Denoiser (planar, n = W*H per plane).
+
+    Permanent, kept between frames:
+      history       3n float   colour history (the output of à-trous iteration `feedback_tap`)
+      moments[2]    3n float   m1, m2, history length: [parity] this frame's, [1 - parity] the last one's
+      depth[2], normal[2] (half3), ids[2]: this frame's and the last frame's G-buffer, same parity rule
+    Transient, one frame:
+      scratch[2]    3n float   illumination, its accumulation, the à-trous ping-pong (with `history`)
+      motion        8n bytes   the motion vectors until accumulation has read them
+      albedo, emission (half3) this frame's, allocated by the first frame that has them
+    Aliases (same memory, never live at once):
+      staging       = scratch[1]: host uploads land here before packing/demodulation
+      variance[0/1] = two 4n sub-regions of `motion`, written only after accumulation
+    The three colour buffers (history, scratch[0], scratch[1]) swap roles instead of being copied.
+    """
+
+    history: object
+    scratch: list
+    moments: list
+    depth: list
+    normal: list
+    ids: list
+    motion: object
+    variance: list
+    albedo: object = None
+    emission: object = None
 
 
 class Denoiser:
@@ -33,50 +93,43 @@ class Denoiser:
     """
 
     def __init__(self, width: int, height: int, settings: DenoiserSettings | None = None,
-                 device: Device | None = None):
+                 device: Device | str | None = None):
         if not (isinstance(width, (int, np.integer)) and isinstance(height, (int, np.integer))) or width < 1 \
                 or height < 1:
-            raise ValueError(f"width, height: expected positive ints, got {width!r} x {height!r}")
+            raise InvalidArgument(f"width, height: expected positive ints, got {width!r} x {height!r}")
         self.width, self.height = int(width), int(height)
         self.settings = settings if settings is not None else DenoiserSettings()
         if not isinstance(self.settings, DenoiserSettings):
-            raise ValueError(f"settings: expected DenoiserSettings, got {type(self.settings).__name__}")
-        self.device = device if device is not None else Device.default()
-        self.passes = Passes(self.device, self.width, self.height, self.settings)
-        cl, ctx = self.device.cl, self.device.context
+            raise InvalidArgument(f"settings: expected DenoiserSettings, got {type(self.settings).__name__}")
+        self.device = Device.resolve(device)
         n = self.n = self.width * self.height
-        rw = cl.mem_flags.READ_WRITE
-        self._buffers: list = []
-
-        def buf(nbytes):
-            b = cl.Buffer(ctx, rw, size=max(int(nbytes), 4))
-            self._buffers.append(b)
-            return b
-
-        # three colour buffers (3n float): the history (feedback tap output) and two scratch ones,
-        # whichever they are this frame; the second scratch one doubles as the upload staging area
-        self._colour = [buf(12 * n), buf(12 * n), buf(12 * n)]
-        self._hist = self._colour[2]
-        align = max(self.device.device.mem_base_addr_align // 8, 4)
-        off = -(-4 * n // align) * align
-        self._vbuf = buf(off + 4 * n)  # holds the motion vectors (8n bytes) until accumulation is done
-        self._var = [self._vbuf.get_sub_region(0, 4 * n), self._vbuf.get_sub_region(off, 4 * n)]
-        self._mom = [buf(12 * n), buf(12 * n)]  # m1, m2, history length
-        self._depth = [buf(4 * n), buf(4 * n)]
-        self._normal = [buf(6 * n), buf(6 * n)]
-        self._ids = [buf(4 * n), buf(4 * n)]
-        self._buf = buf
-        self._albedo = self._emission = None  # allocated by the first frame that has them
-        self._cur = 0
+        self._allocations: list = []
+        with device_errors(f"allocating a {self.width}x{self.height} denoiser on {self.device.describe()}"):
+            self.passes = Passes(self.device, self.width, self.height, self.settings)
+            align = max(self.device.device.mem_base_addr_align // 8, 4)
+            off = -(-4 * n // align) * align
+            motion = self._alloc(off + 4 * n)  # 8n bytes of motion, later the two variance planes
+            self.buffers = Buffers(
+                history=self._alloc(12 * n), scratch=[self._alloc(12 * n), self._alloc(12 * n)],
+                moments=[self._alloc(12 * n), self._alloc(12 * n)], depth=[self._alloc(4 * n), self._alloc(4 * n)],
+                normal=[self._alloc(6 * n), self._alloc(6 * n)], ids=[self._alloc(4 * n), self._alloc(4 * n)],
+                motion=motion, variance=[motion.get_sub_region(0, 4 * n), motion.get_sub_region(off, 4 * n)])
+        self._parity = 0  # which of the [2] buffers hold this frame's data
         self._has_history = False
         self._had_ids = False
         self._last_var = None
         self.frames = 0
 
+    def _alloc(self, nbytes: int):
+        cl = self.device.cl
+        b = cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+        self._allocations.append(b)
+        return b
+
     # -- public API -------------------------------------------------------------------------------
     def memory_bytes(self) -> int:
         """Device memory held by this denoiser (all buffers)."""
-        return int(sum(b.size for b in self._buffers))
+        return int(sum(b.size for b in self._allocations))
 
     def reset(self) -> None:
         """Drop the temporal history: the next frame starts fresh (history length 0)."""
@@ -86,109 +139,146 @@ class Denoiser:
         """(H,W) float32 history length of the last denoised frame (0 = disoccluded/sky)."""
         if self.frames == 0:
             return np.zeros((self.height, self.width), np.float32)
-        return self._read_plane(self._mom[1 - self._cur], 2)
+        return self._read_plane(self.buffers.moments[1 - self._parity], 2)
 
     def variance(self) -> np.ndarray:
         """(H,W) float32 luminance variance of the last frame after filtering (debug AOV)."""
         if self.frames == 0:
             return np.zeros((self.height, self.width), np.float32)
         if self._last_var is None:
-            m = self._read_plane(self._mom[1 - self._cur], 0), self._read_plane(self._mom[1 - self._cur], 1)
-            return np.maximum(m[1] - m[0] * m[0], 0).astype(np.float32)
+            mom = self.buffers.moments[1 - self._parity]
+            m1, m2 = self._read_plane(mom, 0), self._read_plane(mom, 1)
+            return np.maximum(m2 - m1 * m1, 0).astype(np.float32)
         return self._read_plane(self._last_var, 0)
+
+    def aovs(self, names) -> dict[str, np.ndarray]:
+        """The debug outputs `names` (of :data:`AOVS`) of the last frame."""
+        return read_aovs(self, names)
 
     def denoise(self, frame: Frame) -> np.ndarray:
         """Denoise one frame (the next in the stream) and return (H,W,3) float32 linear radiance."""
         if not isinstance(frame, Frame):
-            raise ValueError(f"frame: expected a denoiser.Frame, got {type(frame).__name__}")
+            raise InvalidArgument(f"frame: expected a denoiser.Frame, got {type(frame).__name__}")
         frame.validate(self.height, self.width)
-        s, p, q, cl = self.settings, self.passes, self.device.queue, self.device.cl
-        g = frame.gbuffer
-        cur, prev = self._cur, 1 - self._cur
-        c0, c1 = (b for b in self._colour if b is not self._hist)
-        stage = c1
-        keep = []  # host arrays of the non-blocking uploads stay alive until the final read
+        keep: list = []  # host arrays of the non-blocking uploads stay alive until the final read
+        with device_errors(f"denoising frame {frame.index} on {self.device.describe()}"):
+            f = self._upload(frame, keep)
+            self._demodulate(f)
+            self._reproject_accumulate(f)
+            self._filter(f)
+            out = self._remodulate(f)
+        keep.clear()  # the blocking read in _remodulate finished every queued upload
+        self._last_var = f.final_var
+        self._had_ids = f.has_ids
+        self._has_history = True
+        self._parity = 1 - self._parity
+        self.frames += 1
+        return out
+
+    # -- the steps of one frame ----------------------------------------------------------------------
+    def _upload(self, frame: Frame, keep: list) -> _Frame:
+        """G-buffer to the device (albedo, emission, normal packed to half via the staging area), then
+        the colour into the staging area."""
+        b, s, g, q = self.buffers, self.settings, frame.gbuffer, self.device.queue
+        cur, stage = self._parity, b.scratch[1]
 
         def upload(dst, arr):
             a = np.ascontiguousarray(arr)
             keep.append(a)
-            cl.enqueue_copy(q, dst, a, is_blocking=False)
+            self.device.cl.enqueue_copy(q, dst, a, is_blocking=False)
 
-        albedo = emission = None
-        if s.demodulate and g.albedo is not None:
-            if self._albedo is None:
-                self._albedo = self._buf(6 * self.n)
-            albedo = self._albedo
-        if g.emission is not None:
-            if self._emission is None:
-                self._emission = self._buf(6 * self.n)
-            emission = self._emission
-        if albedo is not None:
-            upload(stage, g.albedo)
-            p.pack_half3(stage, albedo)
-        if emission is not None:
-            upload(stage, g.emission)
-            p.pack_half3(stage, emission)
-        upload(stage, g.normal)
-        p.pack_half3(stage, self._normal[cur])
-        upload(self._depth[cur], g.depth)
-        has_ids = g.object_id is not None
-        if has_ids:
-            upload(self._ids[cur], g.object_id)
-        upload(stage, frame.color)
-        p.demodulate(stage, albedo, emission, self._depth[cur], c0, s)
-        illum, free = c0, c1
-        if s.outlier_removal:
-            p.outlier_removal(illum, self._depth[cur], free, s)
-            illum, free = free, illum
-        motion = None
+        if s.demodulate and g.albedo is not None and b.albedo is None:
+            b.albedo = self._alloc(6 * self.n)
+        if g.emission is not None and b.emission is None:
+            b.emission = self._alloc(6 * self.n)
+        albedo = b.albedo if s.demodulate and g.albedo is not None else None
+        emission = b.emission if g.emission is not None else None
+        for dst, arr in ((albedo, g.albedo), (emission, g.emission), (b.normal[cur], g.normal)):
+            if dst is not None:
+                upload(stage, arr)
+                self.passes.pack_half3(stage, dst)
+        upload(b.depth[cur], g.depth)
+        if g.object_id is not None:
+            upload(b.ids[cur], g.object_id)
         if g.motion is not None:
-            upload(self._vbuf, g.motion)
-            motion = self._vbuf
-        has_history = self._has_history and s.temporal
-        p.temporal_accumulate(illum, motion, self._depth[cur], self._normal[cur], self._ids[cur] if has_ids else None,
-                              self._depth[prev], self._normal[prev],
-                              self._ids[prev] if (has_ids and self._had_ids) else None, self._hist,
-                              self._mom[prev], free, self._mom[cur], has_history, s)
-        integ, other = free, illum  # `other` (the current illumination) is dead from here on
-        tap = s.effective_feedback_tap
-        if tap < 0:  # history = unfiltered accumulated colour: swap roles instead of copying
-            self._hist, integ = integ, self._hist
-            src = self._hist
+            upload(b.motion, g.motion)
+        upload(stage, frame.color)
+        return _Frame(cur, 1 - cur, albedo, emission, g.object_id is not None, g.motion is not None)
+
+    def _demodulate(self, f: _Frame) -> None:
+        """Colour (in the staging area) -> illumination in scratch[0], then outlier removal."""
+        b, p, s = self.buffers, self.passes, self.settings
+        f.illum, f.free = b.scratch
+        p.demodulate(f.free, f.albedo, f.emission, b.depth[f.cur], f.illum, s)
+        if s.outlier_removal:
+            p.outlier_removal(f.illum, b.depth[f.cur], f.free, s)
+            f.illum, f.free = f.free, f.illum
+
+    def _reproject_accumulate(self, f: _Frame) -> None:
+        """Back projection and temporal accumulation into the free scratch buffer (`f.integ`); with
+        feedback_tap -1 the accumulated colour becomes the history at once (roles swap, no copy)."""
+        b, s = self.buffers, self.settings
+        cur, prev = f.cur, f.prev
+        self.passes.temporal_accumulate(
+            f.illum, b.motion if f.has_motion else None, b.depth[cur], b.normal[cur], b.ids[cur] if f.has_ids else None,
+            b.depth[prev], b.normal[prev], b.ids[prev] if (f.has_ids and self._had_ids) else None, b.history,
+            b.moments[prev], f.free, b.moments[cur], self._has_history and s.temporal, s)
+        f.integ, f.other = f.free, f.illum  # the current illumination is dead from here on
+        if s.effective_feedback_tap < 0:
+            b.scratch[b.scratch.index(f.integ)] = b.history
+            b.history, f.integ = f.integ, b.history
+            f.final = b.history
         else:
-            src = integ
+            f.final = f.integ
+
+    def _filter(self, f: _Frame) -> None:
+        """Variance, then the à-trous iterations (steps 1, 2, 4, ...) ping-ponging between the two
+        scratch roles; iteration `feedback_tap` writes into the history."""
+        b, p, s = self.buffers, self.passes, self.settings
         if s.effective_iterations == 0:
-            final, final_var = src, None
-        else:
-            p.estimate_variance(src, self._mom[cur], self._depth[cur], self._normal[cur], other, self._var[1], s)
-            cin, vin = other, self._var[1]
-            scratch = [integ, other]
-            for it in range(s.effective_iterations):
-                if it == tap:
-                    cout = self._hist
-                else:
-                    cout = scratch[0] if scratch[0] is not cin else scratch[1]
-                vout = self._var[0] if vin is self._var[1] else self._var[1]
-                p.atrous(cin, vin, self._depth[cur], self._normal[cur], cout, vout, 1 << it, s)
-                cin, vin = cout, vout
-            final, final_var = cin, vin
-        out_buf = integ if integ is not final else other
-        p.remodulate(final, albedo, emission, self._depth[cur], out_buf, s)
+            return
+        cur, tap = f.cur, s.effective_feedback_tap
+        p.estimate_variance(f.final, b.moments[cur], b.depth[cur], b.normal[cur], f.other, b.variance[1], s)
+        cin, vin = f.other, b.variance[1]
+        for it in range(s.effective_iterations):
+            cout = b.history if it == tap else (f.integ if f.integ is not cin else f.other)
+            vout = b.variance[0] if vin is b.variance[1] else b.variance[1]
+            p.atrous(cin, vin, b.depth[cur], b.normal[cur], cout, vout, 1 << it, s)
+            cin, vin = cout, vout
+        f.final, f.final_var = cin, vin
+
+    def _remodulate(self, f: _Frame) -> np.ndarray:
+        """Remodulate into a scratch buffer that is not the result, and read it back (blocking)."""
+        out_buf = f.integ if f.integ is not f.final else f.other
+        self.passes.remodulate(f.final, f.albedo, f.emission, self.buffers.depth[f.cur], out_buf, self.settings)
         out = np.empty((self.height, self.width, 3), np.float32)
-        cl.enqueue_copy(q, out, out_buf, is_blocking=True)
-        keep.clear()  # the blocking read above finished every queued upload
-        self._last_var = final_var
-        self._had_ids = has_ids
-        self._has_history = True
-        self._cur = prev
-        self.frames += 1
+        self.device.cl.enqueue_copy(self.device.queue, out, out_buf, is_blocking=True)
         return out
 
     # -- helpers ----------------------------------------------------------------------------------
     def _read_plane(self, buf, plane: int) -> np.ndarray:
         out = np.empty((self.height, self.width), np.float32)
-        self.device.cl.enqueue_copy(self.device.queue, out, buf, src_offset=plane * 4 * self.n, is_blocking=True)
+        with device_errors("reading back a debug output"):
+            self.device.cl.enqueue_copy(self.device.queue, out, buf, src_offset=plane * 4 * self.n, is_blocking=True)
         return out
+
+
+@dataclass
+class _Frame:
+    """The buffer roles of the frame being denoised."""
+
+    cur: int
+    prev: int
+    albedo: object
+    emission: object
+    has_ids: bool
+    has_motion: bool
+    illum: object = None
+    free: object = None
+    integ: object = None
+    other: object = None
+    final: object = None
+    final_var: object = None
 
 
 def denoise_sequence(frames, settings: DenoiserSettings | None = None, device: Device | None = None):

@@ -124,97 +124,103 @@ def _rgb(c):
     return np.stack([y + co - cg, y + cg, y - co - cg], -1)
 
 
+def back_project(motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color, prev_moments,
+                 s: DenoiserSettings):
+    """Step 3: the history at p + motion, from the 2x2 bilinear taps that pass the depth, normal and
+    id tests (renormalised later), else equal-weight 3x3 taps around it. Returns (colour sum (H,W,3),
+    m1, m2, length sums (H,W) each, weight sum (H,W)), all weighted, not yet divided."""
+    h, w = depth.shape
+    hit = hit_mask(depth)
+    use_ids = ids is not None and prev_ids is not None
+    gx, gy = depth_gradient(depth)
+    ztol = F(s.reproj_depth_tolerance) * (np.abs(gx) + np.abs(gy)) + F(s.reproj_depth_relative) * depth
+    mv = motion if motion is not None else np.zeros((h, w, 2), F)
+    xs, ys = np.meshgrid(np.arange(w, dtype=F), np.arange(h, dtype=F))
+    qx, qy = xs + F(0.5) + mv[..., 0], ys + F(0.5) + mv[..., 1]
+    bx, by = np.floor(qx - F(0.5)), np.floor(qy - F(0.5))
+    fx, fy = qx - F(0.5) - bx, qy - F(0.5) - by
+    ix, iy = bx.astype(np.int64), by.astype(np.int64)
+
+    def tap(tx, ty):
+        inside = (tx >= 0) & (ty >= 0) & (tx < w) & (ty < h)
+        cx, cy = np.clip(tx, 0, w - 1), np.clip(ty, 0, h - 1)
+        zp = prev_depth[cy, cx]
+        with np.errstate(invalid="ignore"):
+            ok = inside & hit_mask(zp) & ~(np.abs(zp - depth) > ztol)
+        nd = np.sum(normal * prev_normal[cy, cx], axis=-1, dtype=F)
+        ok &= ~(nd < F(s.reproj_normal_cos))
+        if use_ids:
+            ok &= prev_ids[cy, cx] == ids
+        return ok & hit, cy, cx
+
+    def gather(taps):
+        """Weighted sums over `taps` ((tx, ty, weight or None for 1) rows)."""
+        c, m, sw = np.zeros((h, w, 3), F), np.zeros((h, w, 3), F), np.zeros((h, w), F)
+        for tx, ty, wt in taps:
+            ok, cy, cx = tap(tx, ty)
+            wt = np.where(ok, F(1) if wt is None else wt, F(0)).astype(F)
+            c = c + wt[..., None] * prev_color[cy, cx]
+            m = m + wt[..., None] * prev_moments[cy, cx]
+            sw = sw + wt
+        return c, m, sw
+
+    hc, hm, sumw = gather((ix + (t & 1), iy + (t >> 1), ((fx if t & 1 else F(1) - fx) *
+                                                          (fy if t >> 1 else F(1) - fy)).astype(F)) for t in range(4))
+    fb = hit & (sumw < F(s.reproj_min_weight))
+    if fb.any():
+        cx0, cy0 = np.floor(qx).astype(np.int64), np.floor(qy).astype(np.int64)
+        fc, fm, fw = gather((cx0 + dx, cy0 + dy, None) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
+        hc, hm, sumw = np.where(fb[..., None], fc, hc), np.where(fb[..., None], fm, hm), np.where(fb, fw, sumw)
+    return hc, hm[..., 0], hm[..., 1], hm[..., 2], sumw
+
+
+def clamp_history(hcol, illum, depth, acc, s: DenoiserSettings):
+    """Step 4's optional clamp: the history colour into mu +- k sigma (YCoCg) of the current
+    (2r+1)^2 neighbourhood of hits, except where that window is black (it says nothing)."""
+    h, w = depth.shape
+    r = s.clamp_radius
+    mu, mu2, cnt = np.zeros((h, w, 3), F), np.zeros((h, w, 3), F), np.zeros((h, w), F)
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            c, inside = shifted(illum, dx, dy)
+            z, _ = shifted(depth, dx, dy)
+            ok = (inside & hit_mask(z)).astype(F)[..., None]
+            yc = _ycocg(c)
+            mu = mu + ok * yc
+            mu2 = mu2 + ok * yc * yc
+            cnt = cnt + ok[..., 0]
+    cnt = np.maximum(cnt, F(1))[..., None]
+    mu = mu / cnt
+    sigma = np.sqrt(np.maximum(mu2 / cnt - mu * mu, F(0)))
+    k = F(s.clamp_k)
+    lit = acc & (mu[..., 0] > 0)
+    return np.where(lit[..., None], _rgb(np.clip(_ycocg(hcol), mu - k * sigma, mu + k * sigma)), hcol)
+
+
 def temporal_accumulate(illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color,
                         prev_moments, has_history: bool, s: DenoiserSettings):
-    """Back projection + accumulation. Returns (colour (H,W,3), moments (H,W,3): m1, m2, length).
-
-    normal/prev_normal: the half-quantised normals; prev_moments: (H,W,3) m1, m2, length."""
+    """Steps 3-4, back projection + accumulation. Returns (colour (H,W,3), moments (H,W,3): m1, m2,
+    length). normal/prev_normal: the half-quantised normals; prev_moments: (H,W,3) m1, m2, length.
+    alpha_eff = max(alpha, 1 / (n + 1)) on colour (alpha_moments on the moments), n = history length."""
     h, w = depth.shape
     lum = luminance(illum)
     hit = hit_mask(depth)
-    col = illum.astype(F).copy()
-    m1, m2 = lum.copy(), (lum * lum).astype(F)
-    length = np.zeros((h, w), F)
-    sumw = np.zeros((h, w), F)
-    hc = np.zeros((h, w, 3), F)
-    hm1, hm2, hl = (np.zeros((h, w), F) for _ in range(3))
-    use_ids = ids is not None and prev_ids is not None
     if has_history:
-        gx, gy = depth_gradient(depth)
-        ztol = F(s.reproj_depth_tolerance) * (np.abs(gx) + np.abs(gy)) + F(s.reproj_depth_relative) * depth
-        mv = motion if motion is not None else np.zeros((h, w, 2), F)
-        xs, ys = np.meshgrid(np.arange(w, dtype=F), np.arange(h, dtype=F))
-        qx, qy = xs + F(0.5) + mv[..., 0], ys + F(0.5) + mv[..., 1]
-        bx, by = np.floor(qx - F(0.5)), np.floor(qy - F(0.5))
-        fx, fy = qx - F(0.5) - bx, qy - F(0.5) - by
-        ix, iy = bx.astype(np.int64), by.astype(np.int64)
-
-        def tap(tx, ty):
-            inside = (tx >= 0) & (ty >= 0) & (tx < w) & (ty < h)
-            cx, cy = np.clip(tx, 0, w - 1), np.clip(ty, 0, h - 1)
-            zp = prev_depth[cy, cx]
-            with np.errstate(invalid="ignore"):
-                ok = inside & hit_mask(zp) & ~(np.abs(zp - depth) > ztol)
-            nd = np.sum(normal * prev_normal[cy, cx], axis=-1, dtype=F)
-            ok &= ~(nd < F(s.reproj_normal_cos))
-            if use_ids:
-                ok &= prev_ids[cy, cx] == ids
-            return ok & hit, cy, cx
-
-        for t in range(4):
-            ok, cy, cx = tap(ix + (t & 1), iy + (t >> 1))
-            wt = ((fx if t & 1 else F(1) - fx) * (fy if t >> 1 else F(1) - fy)).astype(F)
-            wt = np.where(ok, wt, F(0))
-            hc = hc + wt[..., None] * prev_color[cy, cx]
-            hm1 = hm1 + wt * prev_moments[cy, cx, 0]
-            hm2 = hm2 + wt * prev_moments[cy, cx, 1]
-            hl = hl + wt * prev_moments[cy, cx, 2]
-            sumw = sumw + wt
-        fb = hit & (sumw < F(s.reproj_min_weight))
-        if fb.any():
-            fc = np.zeros((h, w, 3), F)
-            f1, f2, fl, fw = (np.zeros((h, w), F) for _ in range(4))
-            cx0, cy0 = np.floor(qx).astype(np.int64), np.floor(qy).astype(np.int64)
-            for dy in (-1, 0, 1):
-                for dx in (-1, 0, 1):
-                    ok, cy, cx = tap(cx0 + dx, cy0 + dy)
-                    wt = ok.astype(F)
-                    fc = fc + wt[..., None] * prev_color[cy, cx]
-                    f1 = f1 + wt * prev_moments[cy, cx, 0]
-                    f2 = f2 + wt * prev_moments[cy, cx, 1]
-                    fl = fl + wt * prev_moments[cy, cx, 2]
-                    fw = fw + wt
-            hc = np.where(fb[..., None], fc, hc)
-            hm1, hm2, hl, sumw = (np.where(fb, a, b) for a, b in ((f1, hm1), (f2, hm2), (fl, hl), (fw, sumw)))
+        hc, hm1, hm2, hl, sumw = back_project(motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
+                                              prev_color, prev_moments, s)
+    else:
+        hc, (hm1, hm2, hl, sumw) = np.zeros((h, w, 3), F), (np.zeros((h, w), F) for _ in range(4))
     acc = hit & (sumw > 0)
     inv = F(1) / np.where(acc, sumw, F(1))
     hcol = hc * inv[..., None]
     hlen = hl * inv
     if s.clamp_history and acc.any():
-        r = s.clamp_radius
-        mu = np.zeros((h, w, 3), F)
-        mu2 = np.zeros((h, w, 3), F)
-        cnt = np.zeros((h, w), F)
-        for dy in range(-r, r + 1):
-            for dx in range(-r, r + 1):
-                c, inside = shifted(illum, dx, dy)
-                z, _ = shifted(depth, dx, dy)
-                ok = (inside & hit_mask(z)).astype(F)[..., None]
-                yc = _ycocg(c)
-                mu = mu + ok * yc
-                mu2 = mu2 + ok * yc * yc
-                cnt = cnt + ok[..., 0]
-        cnt = np.maximum(cnt, F(1))[..., None]
-        mu = mu / cnt
-        sigma = np.sqrt(np.maximum(mu2 / cnt - mu * mu, F(0)))
-        k = F(s.clamp_k)
-        lit = acc & (mu[..., 0] > 0)  # a black window says nothing about the history: keep it
-        hcol = np.where(lit[..., None], _rgb(np.clip(_ycocg(hcol), mu - k * sigma, mu + k * sigma)), hcol)
+        hcol = clamp_history(hcol, illum, depth, acc, s)
     a = np.maximum(F(s.alpha), F(1) / (hlen + F(1)))
     am = np.maximum(F(s.alpha_moments), F(1) / (hlen + F(1)))
-    col = np.where(acc[..., None], hcol + a[..., None] * (illum - hcol), col)
-    m1 = np.where(acc, hm1 * inv + am * (lum - hm1 * inv), m1)
-    m2 = np.where(acc, hm2 * inv + am * (lum * lum - hm2 * inv), m2)
+    col = np.where(acc[..., None], hcol + a[..., None] * (illum - hcol), illum.astype(F))
+    m1 = np.where(acc, hm1 * inv + am * (lum - hm1 * inv), lum)
+    m2 = np.where(acc, hm2 * inv + am * (lum * lum - hm2 * inv), (lum * lum).astype(F))
     length = np.where(acc, np.minimum(hlen + F(1), F(s.history_cap)), np.where(hit, F(1), F(0)))
     return col.astype(F), np.stack([m1, m2, length], -1).astype(F)
 

@@ -206,6 +206,7 @@ class _Worker:
         self.lock = threading.Lock()
         self.alive = True
         self.kill_reason = ""
+        self.retry_after_s = 1.0  # how long a restart is expected to take (set by the engine)
         if not self.conn.poll(start_timeout_s):
             self.kill()
             raise RuntimeError(f"OpenCL worker did not start within {start_timeout_s:g} s")
@@ -241,21 +242,21 @@ class _Worker:
             self.alive = False
             pending, self.pending = self.pending, {}
         for fut in pending.values():
-            fut.set_exception(WorkerLost(why))
+            fut.set_exception(WorkerLost(why, self.retry_after_s))
         self._on_exit(self, why)
 
     def send(self, rid, op: str, args) -> Future | None:
         fut = Future() if rid is not None else None
         with self.lock:
             if not self.alive:
-                raise WorkerLost("the OpenCL worker process is restarting")
+                raise WorkerLost("the OpenCL worker process is restarting", self.retry_after_s)
             if fut is not None:
                 self.pending[rid] = fut
             try:
                 self.conn.send((rid, op, args))
             except (OSError, ValueError) as exc:
                 self.pending.pop(rid, None)
-                raise WorkerLost(f"the OpenCL worker process is gone ({exc})") from exc
+                raise WorkerLost(f"the OpenCL worker process is gone ({exc})", self.retry_after_s) from exc
         return fut
 
     def kill(self, reason: str = "") -> None:
@@ -312,7 +313,10 @@ class WorkerEngine:
 
     # -- life cycle --------------------------------------------------------------------------------
     def _start(self) -> None:
+        t0 = time.monotonic()
         w = _Worker(self.spec, self.threads, self.start_timeout_s, self._exited)
+        # a restart: the delay, a start like this one, the warm-up (kernels from PoCL's cache: about as long)
+        w.retry_after_s = self.restart_delay_s + 2 * (time.monotonic() - t0)
         with self._lock:
             self._worker = w
             self.generation += 1
@@ -366,7 +370,8 @@ class WorkerEngine:
         if generation is not None and generation != self.generation:
             raise WorkerLost("the OpenCL worker restarted since this session began: its history is gone")
         if w is None or not w.alive:
-            raise WorkerLost(f"the OpenCL worker process is restarting (after: {self.last_loss})")
+            raise WorkerLost(f"the OpenCL worker process is restarting (after: {self.last_loss})",
+                             w.retry_after_s if w is not None else 1.0)
         fut = w.send(next(self._ids), op, args)
         try:
             ok, value = fut.result(timeout=self.deadline_s)

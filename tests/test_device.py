@@ -101,12 +101,13 @@ def test_the_server_maps_device_errors_by_type():
 
 
 def test_programs_are_built_once_per_device(cl_device):
+    from denoiser.params import prelude
     from denoiser.passes import build_defines
 
-    a = cl_device.program("outlier.cl", build_defines())
-    b = cl_device.program("outlier.cl", build_defines())
+    a = cl_device.program("outlier.cl", build_defines(), prelude())
+    b = cl_device.program("outlier.cl", build_defines(), prelude())
     assert a is b
-    assert cl_device.program("outlier.cl", {**build_defines(), "EXTRA": 1}) is not a
+    assert cl_device.program("outlier.cl", {**build_defines(), "EXTRA": 1}, prelude()) is not a
     assert "vector width" in cl_device.describe()
 
 
@@ -135,15 +136,16 @@ def test_launch_shape_rounds_the_grid_up(cl_device):
 
 def test_program_cache_is_bounded_lru(cl_device, monkeypatch):
     import denoiser.device as device_mod
+    from denoiser.params import prelude
     from denoiser.passes import build_defines
 
     monkeypatch.setattr(device_mod, "PROGRAM_CACHE_SIZE", 2)
     dev = device_mod.Device(cl_device.info)  # its own cache
-    d = build_defines()
-    a = dev.program("pack.cl", {**d, "SWEEP": 1})
-    b = dev.program("pack.cl", {**d, "SWEEP": 2})
-    assert dev.program("pack.cl", {**d, "SWEEP": 1}) is a  # a hit refreshes it
-    dev.program("pack.cl", {**d, "SWEEP": 3})  # evicts 2, the least recently used
+    d, pre = build_defines(), prelude()
+    a = dev.program("pack.cl", {**d, "SWEEP": 1}, pre)
+    b = dev.program("pack.cl", {**d, "SWEEP": 2}, pre)
+    assert dev.program("pack.cl", {**d, "SWEEP": 1}, pre) is a  # a hit refreshes it
+    dev.program("pack.cl", {**d, "SWEEP": 3}, pre)  # evicts 2, the least recently used
     assert len(dev._programs) == 2
-    assert dev.program("pack.cl", {**d, "SWEEP": 1}) is a
-    assert dev.program("pack.cl", {**d, "SWEEP": 2}) is not b  # rebuilt
+    assert dev.program("pack.cl", {**d, "SWEEP": 1}, pre) is a
+    assert dev.program("pack.cl", {**d, "SWEEP": 2}, pre) is not b  # rebuilt

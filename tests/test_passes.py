@@ -219,3 +219,42 @@ def test_reference_pow_int_and_exp2_cut():
     np.testing.assert_allclose(ref.pow_int(b, 128), b.astype(np.float64) ** 128, rtol=1e-5)
     np.testing.assert_array_equal(ref.pow_int(b, 0), 1.0)
     np.testing.assert_array_equal(ref.exp2_cut(np.array([-60.0, -1.0], F)), [2.0 ** -50, 0.5])
+
+
+def test_kernel_specs_match_the_kernel_signatures():
+    """Each KernelSpec's buffer names, in order, then one struct of its type: as the source declares."""
+    import re
+
+    import kernels
+    from denoiser import params
+
+    for spec in params.KERNELS:
+        src = kernels.source(spec.file)
+        m = re.search(r"__kernel\s+void\s+" + spec.name + r"\s*\(([^)]*)\)", src)
+        assert m, f"{spec.file}: no kernel {spec.name}"
+        args = m.group(1)
+        if "TEMPORAL_ARGS" in args:  # the macro holds the list
+            args = re.search(r"#define TEMPORAL_ARGS((?:.*\\\n)*.*)", src).group(1).replace("\\\n", " ")
+        names = [re.findall(r"\w+", a)[-1] for a in args.split(",")]
+        assert names[:-1] == list(spec.buffers), spec.name
+        assert re.search(r"const\s+" + spec.params.name + r"\s+p\s*$", args.split(",")[-1].strip()), spec.name
+
+
+def test_param_structs_have_the_device_layout(cl_device):
+    from pyopencl.tools import match_dtype_to_c_struct
+
+    from denoiser import params
+
+    for struct in dict.fromkeys(k.params for k in params.KERNELS):
+        dtype, decl = match_dtype_to_c_struct(cl_device.device, struct.name, struct.dtype)
+        assert dtype == struct.dtype and dtype.itemsize == 4 * len(struct.dtype.names), struct.name
+
+
+def test_param_struct_pack_names_every_field():
+    from denoiser import params
+
+    rec = params.OUTLIER_PARAMS.pack(W=3, H=2, radius=1, k=2.5)
+    assert rec["W"] == 3 and rec["k"] == np.float32(2.5)
+    with pytest.raises(TypeError, match="missing \\['k'\\], unknown \\['kk'\\]"):
+        params.OUTLIER_PARAMS.pack(W=3, H=2, radius=1, kk=2.5)
+    assert "float k;" in params.OUTLIER_PARAMS.c_typedef() and "} OutlierParams;" in params.OUTLIER_PARAMS.c_typedef()

@@ -9,9 +9,9 @@
 #include "trace_bvh.h"
 #include "trace_bsdf.h"
 
-#define SCENE_ARGS                                                                                    \
-    __global const float4 *nodes, __global const float4 *packs, __global const float4 *tris,           \
-        __global const float4 *tnorm, __global const int2 *tinfo, __global const float4 *mats,            \
+#define SCENE_ARGS                                                                             \
+    __global const float4 *nodes, __global const float4 *packs, __global const float4 *tris,   \
+        __global const float4 *tnorm, __global const int2 *tinfo, __global const float4 *mats, \
         __global const float4 *inst, int n_inst
 #define SCENE nodes, packs, inst, n_inst
 
@@ -23,7 +23,8 @@ typedef struct {
     int object;
 } Surface;
 
-inline Surface surface_at(SCENE_ARGS, Hit h, float3 o, float3 d) {
+inline Surface surface_at(SCENE_ARGS, Hit h, float3 o, float3 d)
+{
     Surface s;
     __global const float4 *w2o = inst + INST_STRIDE * h.inst;
     s.p = o + h.t * d;
@@ -32,35 +33,42 @@ inline Surface surface_at(SCENE_ARGS, Hit h, float3 o, float3 d) {
     float w = 1.0f - h.u - h.v;
     float3 n = w * tnorm[3 * h.tri].xyz + h.u * tnorm[3 * h.tri + 1].xyz + h.v * tnorm[3 * h.tri + 2].xyz;
     s.ns = xform_normal(w2o, n);
-    if (dot(s.ng, d) > 0.0f) s.ng = -s.ng;
-    if (dot(s.ns, s.ng) < 0.0f) s.ns = -s.ns;
+    if (dot(s.ng, d) > 0.0f)
+        s.ng = -s.ng;
+    if (dot(s.ns, s.ng) < 0.0f)
+        s.ns = -s.ns;
     int2 info = tinfo[h.tri];
     s.mat = info.x;
     s.object = info.y;
     return s;
 }
 
-inline float3 sky(float3 d, float4 zenith, float4 horizon) {
+inline float3 sky(float3 d, float4 zenith, float4 horizon)
+{
     float t = clamp(d.y, 0.0f, 1.0f);
     return mix(horizon.xyz, zenith.xyz, t);
 }
 
-inline float3 offset_origin(float3 p, float3 n) {
+inline float3 offset_origin(float3 p, float3 n)
+{
     float m = fmax(fmax(fabs(p.x), fabs(p.y)), fabs(p.z));
     return p + n * (RAY_EPS * (1.0f + m));
 }
 
-inline float power_heuristic(float a, float b) {
+inline float power_heuristic(float a, float b)
+{
     float a2 = a * a, b2 = b * b;
     return a2 / fmax(a2 + b2, 1e-30f);
 }
 
 __kernel void trace_gbuffer(SCENE_ARGS, __global const float4 *cam, int width, int height, float4 sky_zenith,
-                            float4 sky_horizon, __global float *depth, __global float *normal,
-                            __global float *albedo, __global float *position, __global float *emission,
-                            __global uint *object_id, __global float *motion) {
+                            float4 sky_horizon, __global float *depth, __global float *normal, __global float *albedo,
+                            __global float *position, __global float *emission, __global uint *object_id,
+                            __global float *motion)
+{
     int x = get_global_id(0), y = get_global_id(1);
-    if (x >= width || y >= height) return;
+    if (x >= width || y >= height)
+        return;
     int pix = y * width + x;
     float2 centre = (float2)(x + 0.5f, y + 0.5f);
     float3 o = cam[0].xyz;
@@ -75,7 +83,8 @@ __kernel void trace_gbuffer(SCENE_ARGS, __global const float4 *cam, int width, i
         vstore3(sky(d, sky_zenith, sky_horizon), pix, emission);
         object_id[pix] = 0u;
         /* the sky is at infinity: only the camera's rotation moves it */
-        if (!camera_project_dir(cam + 4, d, width, height, &prev)) prev = (float2)(-1e4f, -1e4f);
+        if (!camera_project_dir(cam + 4, d, width, height, &prev))
+            prev = (float2)(-1e4f, -1e4f);
         vstore2(prev - centre, pix, motion);
         return;
     }
@@ -90,18 +99,21 @@ __kernel void trace_gbuffer(SCENE_ARGS, __global const float4 *cam, int width, i
     /* exact motion: object space of this frame -> world of the previous frame -> previous camera */
     __global const float4 *in = inst + INST_STRIDE * h.inst;
     float3 p_prev = xform_point(in + 3, xform_point(in, s.p));
-    if (!camera_project_dir(cam + 4, p_prev - cam[4].xyz, width, height, &prev)) prev = (float2)(-1e4f, -1e4f);
+    if (!camera_project_dir(cam + 4, p_prev - cam[4].xyz, width, height, &prev))
+        prev = (float2)(-1e4f, -1e4f);
     vstore2(prev - centre, pix, motion);
 }
 
 /* one path sample through image point (px, py) */
 inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const float *lcdf,
-                       __global const float *tlpdf, int n_lights, float4 sky_zenith, float4 sky_horizon,
-                       float3 o, float3 d, int max_depth, int rr_depth, uint rng_base, uint *n_rays) {
+                       __global const float *tlpdf, int n_lights, float4 sky_zenith, float4 sky_horizon, float3 o,
+                       float3 d, int max_depth, int rr_depth, uint rng_base, uint *n_rays)
+{
     float3 L = (float3)(0.0f), beta = (float3)(1.0f);
     Hit h;
     *n_rays += 1u;
-    if (!scene_intersect(SCENE, o, d, INFINITY, &h, false)) return sky(d, sky_zenith, sky_horizon);
+    if (!scene_intersect(SCENE, o, d, INFINITY, &h, false))
+        return sky(d, sky_zenith, sky_horizon);
     Surface s = surface_at(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
     Material m = load_material(mats, s.mat);
     L += m.emission; /* bounce 0: seen directly */
@@ -119,7 +131,10 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
             int lo = 0, hi = n_lights - 1;
             while (lo < hi) {
                 int mid = (lo + hi) >> 1;
-                if (lcdf[mid] <= ul) lo = mid + 1; else hi = mid;
+                if (lcdf[mid] <= ul)
+                    lo = mid + 1;
+                else
+                    hi = mid;
             }
             float4 lv0 = lights[3 * lo];
             float3 le1 = lights[3 * lo + 1].xyz, le2 = lights[3 * lo + 2].xyz;
@@ -153,9 +168,11 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
         float3 wi;
         float pdf_b;
         float3 w = bsdf_sample(m, wo, u0, u1, u2, &wi, &pdf_b);
-        if (!(pdf_b > 0.0f)) break;
+        if (!(pdf_b > 0.0f))
+            break;
         d = normalize(wi.x * t + wi.y * b + wi.z * s.ns);
-        if (dot(d, s.ng) <= 0.0f) break; /* shading normal sent it below the surface */
+        if (dot(d, s.ng) <= 0.0f)
+            break; /* shading normal sent it below the surface */
         beta *= w;
         o = origin;
         *n_rays += 1u;
@@ -176,7 +193,8 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
         /* 4. Russian roulette on the path throughput */
         if (depth >= rr_depth) {
             float q = fmin(fmax(fmax(beta.x, beta.y), beta.z), 0.95f);
-            if (rng_next(&rng) >= q) break;
+            if (rng_next(&rng) >= q)
+                break;
             beta /= q;
         }
     }
@@ -184,12 +202,13 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
 }
 
 __kernel void trace_paths(SCENE_ARGS, __global const float4 *lights, __global const float *lcdf,
-                          __global const float *tlpdf, int n_lights, __global const float4 *cam, int width,
-                          int height, float4 sky_zenith, float4 sky_horizon, uint seed, uint frame,
-                          int sample0, int n_samples, int max_depth, int rr_depth, __global float *accum,
-                          __global uint *ray_count) {
+                          __global const float *tlpdf, int n_lights, __global const float4 *cam, int width, int height,
+                          float4 sky_zenith, float4 sky_horizon, uint seed, uint frame, int sample0, int n_samples,
+                          int max_depth, int rr_depth, __global float *accum, __global uint *ray_count)
+{
     int x = get_global_id(0), y = get_global_id(1);
-    if (x >= width || y >= height) return;
+    if (x >= width || y >= height)
+        return;
     int pix = y * width + x;
     float3 sum = vload3(pix, accum);
     uint n_rays = 0u;
@@ -202,7 +221,8 @@ __kernel void trace_paths(SCENE_ARGS, __global const float4 *lights, __global co
         float3 d = camera_dir(cam, x + jx, y + jy, width, height);
         float3 L = radiance(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, lights, lcdf, tlpdf, n_lights,
                             sky_zenith, sky_horizon, cam[0].xyz, d, max_depth, rr_depth, base, &n_rays);
-        if (isfinite(L.x) && isfinite(L.y) && isfinite(L.z)) sum += fmax(L, (float3)(0.0f));
+        if (isfinite(L.x) && isfinite(L.y) && isfinite(L.z))
+            sum += fmax(L, (float3)(0.0f));
     }
     vstore3(sum, pix, accum);
     ray_count[pix] += n_rays; /* rays traced (primary, bounce and shadow), for benchmarks */

@@ -26,18 +26,21 @@
 #define RAY_EPS 1e-4f
 
 /* ---- random numbers: a PCG hash per (seed, frame, pixel, sample, bounce), then a PCG stream ---- */
-inline uint pcg_hash(uint v) {
+inline uint pcg_hash(uint v)
+{
     uint state = v * 747796405u + 2891336453u;
     uint word = ((state >> ((state >> 28u) + 4u)) ^ state) * 277803737u;
     return (word >> 22u) ^ word;
 }
 
-inline uint rng_init(uint seed, uint frame, uint pixel, uint sample, uint bounce) {
+inline uint rng_init(uint seed, uint frame, uint pixel, uint sample, uint bounce)
+{
     return pcg_hash(bounce + pcg_hash(sample + pcg_hash(pixel + pcg_hash(frame + pcg_hash(seed)))));
 }
 
 /* uniform in [0, 1) */
-inline float rng_next(uint *state) {
+inline float rng_next(uint *state)
+{
     *state = pcg_hash(*state);
     return (float)(*state >> 8) * (1.0f / 16777216.0f);
 }
@@ -45,24 +48,27 @@ inline float rng_next(uint *state) {
 /* ---- small vector helpers ---- */
 inline float3 ld3(__global const float4 *a, int i) { return a[i].xyz; }
 
-inline float3 xform_point(__global const float4 *rows, float3 p) {
-    return (float3)(dot(rows[0].xyz, p) + rows[0].w, dot(rows[1].xyz, p) + rows[1].w,
-                    dot(rows[2].xyz, p) + rows[2].w);
+inline float3 xform_point(__global const float4 *rows, float3 p)
+{
+    return (float3)(dot(rows[0].xyz, p) + rows[0].w, dot(rows[1].xyz, p) + rows[1].w, dot(rows[2].xyz, p) + rows[2].w);
 }
 
-inline float3 xform_vector(__global const float4 *rows, float3 v) {
+inline float3 xform_vector(__global const float4 *rows, float3 v)
+{
     return (float3)(dot(rows[0].xyz, v), dot(rows[1].xyz, v), dot(rows[2].xyz, v));
 }
 
 /* normal from object to world: transpose of the world->object linear part */
-inline float3 xform_normal(__global const float4 *w2o, float3 n) {
+inline float3 xform_normal(__global const float4 *w2o, float3 n)
+{
     return normalize(n.x * w2o[0].xyz + n.y * w2o[1].xyz + n.z * w2o[2].xyz);
 }
 
 inline float luminance3(float3 c) { return 0.2126f * c.x + 0.7152f * c.y + 0.0722f * c.z; }
 
 /* orthonormal basis around unit n (Duff et al. 2017) */
-inline void onb(float3 n, float3 *t, float3 *b) {
+inline void onb(float3 n, float3 *t, float3 *b)
+{
     float s = n.z >= 0.0f ? 1.0f : -1.0f;
     float a = -1.0f / (s + n.z);
     float c = n.x * n.y * a;
@@ -72,18 +78,21 @@ inline void onb(float3 n, float3 *t, float3 *b) {
 
 /* ---- camera ---- */
 /* direction through image point (px, py) in pixels (row 0 at the top) */
-inline float3 camera_dir(__global const float4 *cam, float px, float py, int width, int height) {
+inline float3 camera_dir(__global const float4 *cam, float px, float py, int width, int height)
+{
     float sx = px / (float)width * 2.0f - 1.0f;
     float sy = 1.0f - py / (float)height * 2.0f;
     return normalize(cam[3].xyz + sx * cam[1].xyz + sy * cam[2].xyz);
 }
 
 /* pixel position of view-space offset d = p - eye; returns false if behind the camera */
-inline bool camera_project_dir(__global const float4 *cam, float3 d, int width, int height, float2 *px) {
+inline bool camera_project_dir(__global const float4 *cam, float3 d, int width, int height, float2 *px)
+{
     float f = dot(d, cam[3].xyz);
-    if (!(f > 1e-6f)) return false;
+    if (!(f > 1e-6f))
+        return false;
     float3 r = cam[1].xyz, u = cam[2].xyz;
-    float sx = dot(d, r) / (dot(r, r) * f);  /* r = right * tan_x: dot(d, right) / (tan_x f) */
+    float sx = dot(d, r) / (dot(r, r) * f); /* r = right * tan_x: dot(d, right) / (tan_x f) */
     float sy = dot(d, u) / (dot(u, u) * f);
     *px = (float2)((sx + 1.0f) * 0.5f * (float)width, (1.0f - sy) * 0.5f * (float)height);
     return true;

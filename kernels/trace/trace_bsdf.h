@@ -26,7 +26,8 @@ typedef struct {
     float spec;  /* normal-incidence reflectance of the glossy coat */
 } Material;
 
-inline Material load_material(__global const float4 *mats, int m) {
+inline Material load_material(__global const float4 *mats, int m)
+{
     Material r;
     float4 a = mats[3 * m], b = mats[3 * m + 1], c = mats[3 * m + 2];
     r.albedo = a.xyz;
@@ -38,17 +39,25 @@ inline Material load_material(__global const float4 *mats, int m) {
 }
 
 /* the G-buffer albedo (DESIGN §3): diffuse albedo; metal F0; glossy F0 + (1 - F0) albedo */
-inline float3 gbuffer_albedo(Material m) {
-    if (m.kind == MAT_METAL) return m.albedo;
-    if (m.kind == MAT_GLOSSY) return m.spec + (1.0f - m.spec) * m.albedo;
+inline float3 gbuffer_albedo(Material m)
+{
+    if (m.kind == MAT_METAL)
+        return m.albedo;
+    if (m.kind == MAT_GLOSSY)
+        return m.spec + (1.0f - m.spec) * m.albedo;
     return m.albedo;
 }
 
-inline float pow5(float x) { float x2 = x * x; return x2 * x2 * x; }
+inline float pow5(float x)
+{
+    float x2 = x * x;
+    return x2 * x2 * x;
+}
 
 inline float3 fresnel_schlick(float3 f0, float c) { return f0 + (1.0f - f0) * pow5(1.0f - clamp(c, 0.0f, 1.0f)); }
 
-inline float ggx_d(float a2, float cos_h) {
+inline float ggx_d(float a2, float cos_h)
+{
     float t = cos_h * cos_h * (a2 - 1.0f) + 1.0f;
     return a2 / (PI_F * t * t);
 }
@@ -57,7 +66,8 @@ inline float ggx_d(float a2, float cos_h) {
 inline float ggx_g1(float a2, float c) { return 2.0f * c / (c + sqrt(a2 + (1.0f - a2) * c * c)); }
 
 /* microfacet lobe: returns f, writes the VNDF pdf of wi */
-inline float3 ggx_eval(float3 f0, float alpha, float3 wo, float3 wi, float *pdf) {
+inline float3 ggx_eval(float3 f0, float alpha, float3 wo, float3 wi, float *pdf)
+{
     float3 h = normalize(wo + wi);
     float a2 = alpha * alpha;
     float d = ggx_d(a2, h.z);
@@ -67,7 +77,8 @@ inline float3 ggx_eval(float3 f0, float alpha, float3 wo, float3 wi, float *pdf)
 }
 
 /* visible-normal sample (Heitz 2018, "Sampling the GGX distribution of visible normals") */
-inline float3 ggx_sample_h(float alpha, float3 wo, float u1, float u2) {
+inline float3 ggx_sample_h(float alpha, float3 wo, float u1, float u2)
+{
     float3 vh = normalize((float3)(alpha * wo.x, alpha * wo.y, wo.z));
     float lensq = vh.x * vh.x + vh.y * vh.y;
     float3 t1 = lensq > 0.0f ? (float3)(-vh.y, vh.x, 0.0f) * rsqrt(lensq) : (float3)(1.0f, 0.0f, 0.0f);
@@ -80,21 +91,25 @@ inline float3 ggx_sample_h(float alpha, float3 wo, float u1, float u2) {
     return normalize((float3)(alpha * nh.x, alpha * nh.y, max(1e-6f, nh.z)));
 }
 
-inline float glossy_pick(Material m, float cos_o) {
+inline float glossy_pick(Material m, float cos_o)
+{
     float fs = m.spec + (1.0f - m.spec) * pow5(1.0f - cos_o);
     float fd = (1.0f - fs) * luminance3(m.albedo);
     return clamp(fs / max(fs + fd, 1e-6f), GLOSSY_PICK_MIN, GLOSSY_PICK_MAX);
 }
 
 /* f(wo, wi) (without the cosine) and the pdf of bsdf_sample producing wi */
-inline float3 bsdf_eval(Material m, float3 wo, float3 wi, float *pdf) {
+inline float3 bsdf_eval(Material m, float3 wo, float3 wi, float *pdf)
+{
     *pdf = 0.0f;
-    if (wo.z <= 0.0f || wi.z <= 0.0f) return (float3)(0.0f);
+    if (wo.z <= 0.0f || wi.z <= 0.0f)
+        return (float3)(0.0f);
     if (m.kind == MAT_DIFFUSE) {
         *pdf = wi.z / PI_F;
         return m.albedo / PI_F;
     }
-    if (m.kind == MAT_METAL) return ggx_eval(m.albedo, m.alpha, wo, wi, pdf);
+    if (m.kind == MAT_METAL)
+        return ggx_eval(m.albedo, m.alpha, wo, wi, pdf);
     float ps = glossy_pick(m, wo.z), pdf_s;
     float3 fs = ggx_eval((float3)(m.spec), m.alpha, wo, wi, &pdf_s);
     float fo = m.spec + (1.0f - m.spec) * pow5(1.0f - wo.z);
@@ -103,9 +118,11 @@ inline float3 bsdf_eval(Material m, float3 wo, float3 wi, float *pdf) {
 }
 
 /* sample wi; returns f·cos/pdf (0 if the sample is invalid) and writes wi and its pdf */
-inline float3 bsdf_sample(Material m, float3 wo, float u0, float u1, float u2, float3 *wi, float *pdf) {
+inline float3 bsdf_sample(Material m, float3 wo, float u0, float u1, float u2, float3 *wi, float *pdf)
+{
     *pdf = 0.0f;
-    if (wo.z <= 0.0f) return (float3)(0.0f);
+    if (wo.z <= 0.0f)
+        return (float3)(0.0f);
     bool spec = m.kind == MAT_METAL || (m.kind == MAT_GLOSSY && u0 < glossy_pick(m, wo.z));
     if (spec) {
         float3 h = ggx_sample_h(m.alpha, wo, u1, u2);
@@ -114,9 +131,11 @@ inline float3 bsdf_sample(Material m, float3 wo, float u0, float u1, float u2, f
         float r = sqrt(u1), phi = 2.0f * PI_F * u2;
         *wi = (float3)(r * cos(phi), r * sin(phi), sqrt(max(0.0f, 1.0f - u1)));
     }
-    if ((*wi).z <= 0.0f) return (float3)(0.0f);
+    if ((*wi).z <= 0.0f)
+        return (float3)(0.0f);
     float3 f = bsdf_eval(m, wo, *wi, pdf);
-    if (!(*pdf > 0.0f)) return (float3)(0.0f);
+    if (!(*pdf > 0.0f))
+        return (float3)(0.0f);
     return f * ((*wi).z / *pdf);
 }
 

@@ -6,24 +6,19 @@
  * Vectorised: VW adjacent pixels per work-item. */
 #include "common.h"
 
-__kernel void estimate_variance(const __global float *color, const __global float *moments,
-                                const __global float *depth, const __global half *normal,
-                                __global float *out_color, __global float *out_var, const int W,
-                                const int H, const float min_history, const int radius,
-                                const float sigma_depth,
-                                const float sigma_luminance, const float eps_depth)
+__kernel void estimate_variance(const __global float *color, const __global float *moments, const __global float *depth,
+                                const __global half *normal, __global float *out_color, __global float *out_var,
+                                const VarianceParams p)
 {
-    const int x0 = get_global_id(0) * VW, y = get_global_id(1);
+    const int W = p.W, H = p.H, radius = p.radius;
+    const float min_history = p.min_history, sigma_depth = p.sigma_depth, eps_depth = p.eps_depth;
+    ROW_PIXELS(x0, y, W, H);
     const int n = W * H;
-    if (x0 >= W || y >= H)
-        return;
     intV in_c;
-    floatV r = load_row(color, x0, y, W, &in_c);
-    floatV g = load_row(color + n, x0, y, W, &in_c);
-    floatV b = load_row(color + 2 * n, x0, y, W, &in_c);
-    const floatV m1 = load_row(moments, x0, y, W, &in_c);
-    const floatV m2 = load_row(moments + n, x0, y, W, &in_c);
-    const floatV len = load_row(moments + 2 * n, x0, y, W, &in_c);
+    floatV r, g, b;
+    load_row3(color, n, x0, y, W, &r, &g, &b, &in_c);
+    floatV m1, m2, len;
+    load_row3(moments, n, x0, y, W, &m1, &m2, &len, &in_c);
     const floatV zc = load_row(depth, x0, y, W, &in_c);
     const intV hit = zc < MISS_DEPTH;
     floatV var = select((floatV)(0.0f), fmax(m2 - m1 * m1, 0.0f), hit);
@@ -34,7 +29,7 @@ __kernel void estimate_variance(const __global float *color, const __global floa
         const floatV ncy = load_row_half(normal + n, x0, y, W);
         const floatV ncz = load_row_half(normal + 2 * n, x0, y, W);
         const floatV lc = luminance_v(r, g, b);
-        const float inv_sigma_l = 1.0f / sigma_luminance;
+        const float inv_sigma_l = 1.0f / p.sigma_luminance;
         floatV gx, gy;
         depth_gradient_v(depth, x0, y, W, H, zc, &gx, &gy);
         floatV sw = 0.0f, s1 = 0.0f, s2 = 0.0f, sr = 0.0f, sg = 0.0f, sb = 0.0f;
@@ -46,17 +41,12 @@ __kernel void estimate_variance(const __global float *color, const __global floa
                 const int xx = x0 + dx;
                 intV inside;
                 const floatV z = load_row(depth, xx, yy, W, &inside);
-                const floatV pr = load_row(color, xx, yy, W, &inside);
-                const floatV pg = load_row(color + n, xx, yy, W, &inside);
-                const floatV pb = load_row(color + 2 * n, xx, yy, W, &inside);
-                const floatV nd = ncx * load_row_half(normal, xx, yy, W) +
-                                  ncy * load_row_half(normal + n, xx, yy, W) +
+                floatV pr, pg, pb;
+                load_row3(color, n, xx, yy, W, &pr, &pg, &pb, &inside);
+                const floatV nd = ncx * load_row_half(normal, xx, yy, W) + ncy * load_row_half(normal + n, xx, yy, W) +
                                   ncz * load_row_half(normal + 2 * n, xx, yy, W);
-                const floatV wz = fabs(zc - z) / (sigma_depth * fabs(gx * (float)dx + gy * (float)dy) + eps_depth);
-                const floatV wl = fabs(lc - luminance_v(pr, pg, pb)) * inv_sigma_l;
-                const intV ok = inside & (z < MISS_DEPTH) & (nd > 0.0f);
-                floatV w = edge_weight(nd, wz, wl);
-                w = select((floatV)(0.0f), w, ok);
+                const floatV w = edge_tap(zc, z, gx, gy, dx, dy, sigma_depth, eps_depth, lc, luminance_v(pr, pg, pb),
+                                          inv_sigma_l, nd, inside);
                 sw += w;
                 s1 += w * load_row(moments, xx, yy, W, &inside);
                 s2 += w * load_row(moments + n, xx, yy, W, &inside);
@@ -74,8 +64,6 @@ __kernel void estimate_variance(const __global float *color, const __global floa
         g = select(g, sg * inv, use);
         b = select(b, sb * inv, use);
     }
-    store_row(out_color, x0, y, W, r);
-    store_row(out_color + n, x0, y, W, g);
-    store_row(out_color + 2 * n, x0, y, W, b);
+    store_row3(out_color, n, x0, y, W, r, g, b);
     store_row(out_var, x0, y, W, var);
 }

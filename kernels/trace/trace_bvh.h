@@ -13,16 +13,17 @@ typedef struct {
     int inst;
 } Hit;
 
-inline float3 safe_inv(float3 d) {
+inline float3 safe_inv(float3 d)
+{
     float3 a = fabs(d);
-    float3 s = (float3)(d.x < 0.0f ? -1e-30f : 1e-30f, d.y < 0.0f ? -1e-30f : 1e-30f,
-                        d.z < 0.0f ? -1e-30f : 1e-30f);
-    return (float3)(1.0f, 1.0f, 1.0f) / (float3)(a.x > 1e-30f ? d.x : s.x, a.y > 1e-30f ? d.y : s.y,
-                                                 a.z > 1e-30f ? d.z : s.z);
+    float3 s = (float3)(d.x < 0.0f ? -1e-30f : 1e-30f, d.y < 0.0f ? -1e-30f : 1e-30f, d.z < 0.0f ? -1e-30f : 1e-30f);
+    return (float3)(1.0f, 1.0f, 1.0f) /
+           (float3)(a.x > 1e-30f ? d.x : s.x, a.y > 1e-30f ? d.y : s.y, a.z > 1e-30f ? d.z : s.z);
 }
 
 /* entry distance of the slab test, or INFINITY */
-inline float slab(float3 lo, float3 hi, float3 o, float3 inv, float tmax) {
+inline float slab(float3 lo, float3 hi, float3 o, float3 inv, float tmax)
+{
     float ax = (lo.x - o.x) * inv.x, bx = (hi.x - o.x) * inv.x;
     float ay = (lo.y - o.y) * inv.y, by = (hi.y - o.y) * inv.y;
     float az = (lo.z - o.z) * inv.z, bz = (hi.z - o.z) * inv.z;
@@ -32,7 +33,8 @@ inline float slab(float3 lo, float3 hi, float3 o, float3 inv, float tmax) {
 }
 
 /* four triangles of a packet (SoA rows, tracer/bvh.py Wide) against one ray; updates *h */
-inline bool packet_hit(__global const float4 *pk, float3 o, float3 d, Hit *h) {
+inline bool packet_hit(__global const float4 *pk, float3 o, float3 d, Hit *h)
+{
     float4 e1x = pk[3], e1y = pk[4], e1z = pk[5], e2x = pk[6], e2y = pk[7], e2z = pk[8];
     float4 px = d.y * e2z - d.z * e2y, py = d.z * e2x - d.x * e2z, pz = d.x * e2y - d.y * e2x;
     float4 det = e1x * px + e1y * py + e1z * pz;
@@ -43,9 +45,10 @@ inline bool packet_hit(__global const float4 *pk, float3 o, float3 d, Hit *h) {
     float4 v = (d.x * qx + d.y * qy + d.z * qz) * inv;
     float4 t = (e2x * qx + e2y * qy + e2z * qz) * inv;
     /* a slightly widened barycentric test closes cracks along shared edges (rounding) */
-    int4 ok = (det != 0.0f) & (u >= -BARY_EPS) & (v >= -BARY_EPS) & (u + v <= 1.0f + BARY_EPS) & (t > 0.0f) &
-              (t < h->t);
-    if (!any(ok)) return false;
+    int4 ok =
+        (det != 0.0f) & (u >= -BARY_EPS) & (v >= -BARY_EPS) & (u + v <= 1.0f + BARY_EPS) & (t > 0.0f) & (t < h->t);
+    if (!any(ok))
+        return false;
     t = select((float4)(INFINITY), t, ok);
     float tm = fmin(fmin(t.x, t.y), fmin(t.z, t.w));
     int lane = t.x == tm ? 0 : (t.y == tm ? 1 : (t.z == tm ? 2 : 3));
@@ -61,8 +64,9 @@ inline bool packet_hit(__global const float4 *pk, float3 o, float3 d, Hit *h) {
 
 /* traverse one 4-wide BVH from wide node `root` with an object-space ray; any_hit: stop at the
  * first hit. Children are entered nearest first; popped nodes farther than the hit are skipped. */
-inline bool bvh_traverse(__global const float4 *nodes, __global const float4 *packs, int root, float3 o,
-                         float3 d, Hit *h, bool any_hit) {
+inline bool bvh_traverse(__global const float4 *nodes, __global const float4 *packs, int root, float3 o, float3 d,
+                         Hit *h, bool any_hit)
+{
     float3 inv = safe_inv(d);
     /* near/far planes by the ray's direction signs: rows 0..2 are lo, 3..5 hi */
     int nx = inv.x >= 0.0f ? 0 : 3, ny = inv.y >= 0.0f ? 1 : 4, nz = inv.z >= 0.0f ? 2 : 5;
@@ -89,7 +93,8 @@ inline bool bvh_traverse(__global const float4 *nodes, __global const float4 *pa
                 int sc[4];
                 int n = 0;
                 for (int k = 0; k < 4; ++k) {
-                    if (!ha[k]) continue;
+                    if (!ha[k])
+                        continue;
                     int j = n++;
                     while (!any_hit && j > 0 && st[j - 1] > ta[k]) {
                         st[j] = st[j - 1];
@@ -112,7 +117,8 @@ inline bool bvh_traverse(__global const float4 *nodes, __global const float4 *pa
             for (int k = 0; k < (code & 3); ++k) {
                 if (packet_hit(pk + PACKET_ROWS * k, o, d, h)) {
                     found = true;
-                    if (any_hit) return true;
+                    if (any_hit)
+                        return true;
                 }
             }
         }
@@ -126,26 +132,29 @@ inline bool bvh_traverse(__global const float4 *nodes, __global const float4 *pa
                 break;
             }
         }
-        if (!more) break;
+        if (!more)
+            break;
     }
     return found;
 }
 
 /* closest hit (any_hit = false) or occlusion test (true) over every instance, world-space ray */
-inline bool scene_intersect(__global const float4 *nodes, __global const float4 *packs,
-                            __global const float4 *inst, int n_inst, float3 o, float3 d, float tmax,
-                            Hit *h, bool any_hit) {
+inline bool scene_intersect(__global const float4 *nodes, __global const float4 *packs, __global const float4 *inst,
+                            int n_inst, float3 o, float3 d, float tmax, Hit *h, bool any_hit)
+{
     h->t = tmax;
     h->tri = -1;
     h->inst = -1;
     float3 inv = safe_inv(d);
     for (int i = 0; i < n_inst; ++i) {
         __global const float4 *in = inst + INST_STRIDE * i;
-        if (slab(in[6].xyz, in[7].xyz, o, inv, h->t) == INFINITY) continue;
+        if (slab(in[6].xyz, in[7].xyz, o, inv, h->t) == INFINITY)
+            continue;
         float3 oo = xform_point(in, o), dd = xform_vector(in, d);
         if (bvh_traverse(nodes, packs, as_int(in[6].w), oo, dd, h, any_hit)) {
             h->inst = i;
-            if (any_hit) return true;
+            if (any_hit)
+                return true;
         }
     }
     return h->tri >= 0;

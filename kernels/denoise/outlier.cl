@@ -1,20 +1,19 @@
 /* Step 2, outlier removal (before history): each pixel's luminance is clamped to mu +- k sigma
  * of its (2r+1)^2 neighbourhood, centre excluded, misses excluded. Clamping scales the colour;
- * a pixel whose neighbourhood is black (mu + k sigma = 0) is left alone rather than zeroed. Vectorised: VW adjacent pixels per work-item. */
+ * a pixel whose neighbourhood is black (mu + k sigma = 0) is left alone rather than zeroed. Vectorised: VW adjacent
+ * pixels per work-item. */
 #include "common.h"
 
-__kernel void outlier_removal(const __global float *src, const __global float *depth,
-                              __global float *dst, const int W, const int H, const int radius,
-                              const float k)
+__kernel void outlier_removal(const __global float *src, const __global float *depth, __global float *dst,
+                              const OutlierParams p)
 {
-    const int x0 = get_global_id(0) * VW, y = get_global_id(1);
+    const int W = p.W, H = p.H, radius = p.radius;
+    const float k = p.k;
+    ROW_PIXELS(x0, y, W, H);
     const int n = W * H;
-    if (x0 >= W || y >= H)
-        return;
     intV in_c;
-    floatV r = load_row(src, x0, y, W, &in_c);
-    floatV g = load_row(src + n, x0, y, W, &in_c);
-    floatV b = load_row(src + 2 * n, x0, y, W, &in_c);
+    floatV r, g, b;
+    load_row3(src, n, x0, y, W, &r, &g, &b, &in_c);
     floatV zc = load_row(depth, x0, y, W, &in_c);
     floatV sum = 0.0f, sum2 = 0.0f, cnt = 0.0f;
     for (int dy = -radius; dy <= radius; ++dy) {
@@ -26,8 +25,7 @@ __kernel void outlier_removal(const __global float *src, const __global float *d
                 continue;
             intV inside;
             floatV z = load_row(depth, x0 + dx, yy, W, &inside);
-            floatV l = luminance_v(load_row(src, x0 + dx, yy, W, &inside),
-                                   load_row(src + n, x0 + dx, yy, W, &inside),
+            floatV l = luminance_v(load_row(src, x0 + dx, yy, W, &inside), load_row(src + n, x0 + dx, yy, W, &inside),
                                    load_row(src + 2 * n, x0 + dx, yy, W, &inside));
             intV ok = inside & (z < MISS_DEPTH);
             l = select((floatV)(0.0f), l, ok);
@@ -45,7 +43,5 @@ __kernel void outlier_removal(const __global float *src, const __global float *d
     scale = select(scale, lo / l, (l < lo) & (l > 0.0f));
     /* nothing to compare with (no valid neighbour, or a black neighbourhood): leave it alone */
     scale = select((floatV)(1.0f), scale, (cnt > 0.0f) & (hi > 0.0f) & (zc < MISS_DEPTH));
-    store_row(dst, x0, y, W, r * scale);
-    store_row(dst + n, x0, y, W, g * scale);
-    store_row(dst + 2 * n, x0, y, W, b * scale);
+    store_row3(dst, n, x0, y, W, r * scale, g * scale, b * scale);
 }

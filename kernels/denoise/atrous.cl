@@ -16,8 +16,8 @@ inline void atrous_taps(const __global float *color, const __global float *varia
                         const __global half *normal, const int W, const int H, const int x0, const int y,
                         const int step, const floatV zc, const floatV lc, const floatV gx, const floatV gy,
                         const floatV ncx, const floatV ncy, const floatV ncz, const floatV inv_phi_l,
-                        const float sigma_depth, const float eps_depth, const int interior, floatV *sw_,
-                        floatV *sv_, floatV *sr_, floatV *sg_, floatV *sb_)
+                        const float sigma_depth, const float eps_depth, const int interior, floatV *sw_, floatV *sv_,
+                        floatV *sr_, floatV *sg_, floatV *sb_)
 {
     const int n = W * H;
     floatV sw = 0.0f, sv = 0.0f, sr = 0.0f, sg = 0.0f, sb = 0.0f;
@@ -50,11 +50,9 @@ inline void atrous_taps(const __global float *color, const __global float *varia
                 qz = load_row_half(normal + 2 * n, xx, yy, W);
             }
             const floatV nd = ncx * qx + ncy * qy + ncz * qz;
-            const floatV wz = fabs(zc - z) / (sigma_depth * fabs(gx * (float)ox + gy * (float)oy) + eps_depth);
-            const floatV wl = fabs(lc - luminance_v(pr, pg, pb)) * inv_phi_l;
-            const intV ok = inside & (z < MISS_DEPTH) & (nd > 0.0f);
-            floatV w = B3[i] * B3[j] * edge_weight(nd, wz, wl);
-            w = select((floatV)(0.0f), w, ok);
+            const floatV w = B3[i] * B3[j] *
+                             edge_tap(zc, z, gx, gy, ox, oy, sigma_depth, eps_depth, lc, luminance_v(pr, pg, pb),
+                                      inv_phi_l, nd, inside);
             sw += w;
             sv += w * w * pv;
             sr += w * pr;
@@ -69,26 +67,22 @@ inline void atrous_taps(const __global float *color, const __global float *varia
     *sb_ = sb;
 }
 
-__kernel void atrous(const __global float *color, const __global float *variance,
-                     const __global float *depth, const __global half *normal,
-                     __global float *out_color, __global float *out_var, const int W, const int H,
-                     const int step, const float sigma_depth, const float sigma_luminance, const float eps_depth, const float eps_luminance)
+__kernel void atrous(const __global float *color, const __global float *variance, const __global float *depth,
+                     const __global half *normal, __global float *out_color, __global float *out_var,
+                     const AtrousParams p)
 {
-    const int x0 = get_global_id(0) * VW, y = get_global_id(1);
+    const int W = p.W, H = p.H, step = p.step;
+    const float sigma_depth = p.sigma_depth, eps_depth = p.eps_depth;
+    ROW_PIXELS(x0, y, W, H);
     const int n = W * H;
-    if (x0 >= W || y >= H)
-        return;
     intV in_c;
-    const floatV cr = load_row(color, x0, y, W, &in_c);
-    const floatV cg = load_row(color + n, x0, y, W, &in_c);
-    const floatV cb = load_row(color + 2 * n, x0, y, W, &in_c);
+    floatV cr, cg, cb;
+    load_row3(color, n, x0, y, W, &cr, &cg, &cb, &in_c);
     const floatV cv = load_row(variance, x0, y, W, &in_c);
     const floatV zc = load_row(depth, x0, y, W, &in_c);
     const intV hit = zc < MISS_DEPTH;
     if (!ANY(hit & in_c)) {
-        store_row(out_color, x0, y, W, cr);
-        store_row(out_color + n, x0, y, W, cg);
-        store_row(out_color + 2 * n, x0, y, W, cb);
+        store_row3(out_color, n, x0, y, W, cr, cg, cb);
         store_row(out_var, x0, y, W, cv);
         return;
     }
@@ -114,7 +108,7 @@ __kernel void atrous(const __global float *color, const __global float *variance
             gw += k;
         }
     }
-    const floatV inv_phi_l = 1.0f / (sigma_luminance * sqrt(fmax(gv / fmax(gw, FLT_MIN), 0.0f)) + eps_luminance);
+    const floatV inv_phi_l = 1.0f / (p.sigma_luminance * sqrt(fmax(gv / fmax(gw, FLT_MIN), 0.0f)) + p.eps_luminance);
 
     floatV sw = 0.0f, sv = 0.0f, sr = 0.0f, sg = 0.0f, sb = 0.0f;
     /* work-items whose whole 5x5 footprint lies inside the row need no per-load bounds checks */
@@ -126,8 +120,6 @@ __kernel void atrous(const __global float *color, const __global float *variance
                     sigma_depth, eps_depth, 0, &sw, &sv, &sr, &sg, &sb);
     const floatV inv = 1.0f / fmax(sw, FLT_MIN);
     const intV use = hit & (sw > 0.0f);
-    store_row(out_color, x0, y, W, select(cr, sr * inv, use));
-    store_row(out_color + n, x0, y, W, select(cg, sg * inv, use));
-    store_row(out_color + 2 * n, x0, y, W, select(cb, sb * inv, use));
+    store_row3(out_color, n, x0, y, W, select(cr, sr * inv, use), select(cg, sg * inv, use), select(cb, sb * inv, use));
     store_row(out_var, x0, y, W, select(cv, sv * inv * inv, use));
 }

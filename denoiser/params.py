@@ -1,0 +1,125 @@
+"""Each pass's kernel interface, declared once: its buffers by name and its scalars as a struct.
+
+A `ParamStruct` is a numpy structured dtype of int32/float32 fields (4-byte fields only, so the C
+layout has no padding). `c_typedef()` generates the ``typedef struct {...} <Name>;`` that every
+denoiser kernel source is built with (see `prelude`), and each kernel takes its buffers followed by
+one ``const <Name> p`` by value. The host fills one record per launch by field name (`pack`:
+a missing or unknown field is an error), so a scalar is never mirrored in a positional list.
+
+A `KernelSpec` names the kernel, its file, the order of its buffer arguments and its struct;
+tests check the order against the kernel's signature in the source.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+i32, f32 = np.int32, np.float32
+_C_TYPES = {np.dtype(i32): "int", np.dtype(f32): "float"}
+
+
+class ParamStruct:
+    """One pass's scalar parameters: (field, numpy type, description) rows."""
+
+    def __init__(self, name: str, fields: list[tuple[str, type, str]]):
+        self.name = name
+        self.docs = {f: doc for f, _, doc in fields}
+        self.dtype = np.dtype([(f, t) for f, t, _ in fields])
+        bad = [f for f, t, _ in fields if np.dtype(t) not in _C_TYPES]
+        if bad:
+            raise TypeError(f"{name}: fields {bad} must be int32 or float32")
+
+    def c_typedef(self) -> str:
+        rows = [f"    {_C_TYPES[self.dtype.fields[f][0]]} {f}; /* {self.docs[f]} */" for f in self.dtype.names]
+        return "typedef struct {\n" + "\n".join(rows) + f"\n}} {self.name};\n"
+
+    def pack(self, **values) -> np.ndarray:
+        """One record (a 0-d structured array, passed to the kernel by value)."""
+        names = set(self.dtype.names)
+        missing, unknown = names - values.keys(), values.keys() - names
+        if missing or unknown:
+            raise TypeError(f"{self.name}: missing {sorted(missing)}, unknown {sorted(unknown)}")
+        rec = np.zeros((), self.dtype)
+        for k, v in values.items():
+            rec[k] = v
+        return rec
+
+
+def _image(extra: list[tuple[str, type, str]]) -> list[tuple[str, type, str]]:
+    return [("W", i32, "image width in pixels"), ("H", i32, "image height in pixels"), *extra]
+
+
+ELEMENT_PARAMS = ParamStruct("ElementParams", [("n", i32, "pixels (W * H)")])
+MODULATE_PARAMS = ParamStruct("ModulateParams", [
+    ("n", i32, "pixels (W * H)"),
+    ("has_albedo", i32, "1: divide by / multiply with the albedo; 0: no albedo buffer"),
+    ("has_emission", i32, "1: subtract / add the emission; 0: no emission buffer"),
+    ("albedo_eps", f32, "albedo floor (DenoiserSettings.albedo_epsilon)"),
+])
+OUTLIER_PARAMS = ParamStruct("OutlierParams", _image([
+    ("radius", i32, "window radius (DenoiserSettings.outlier_radius)"),
+    ("k", f32, "clamp to mu +- k sigma (DenoiserSettings.outlier_k)"),
+]))
+TEMPORAL_PARAMS = ParamStruct("TemporalParams", _image([
+    ("has_history", i32, "0 on the first frame and after a reset"),
+    ("has_motion", i32, "0: zero motion, the motion buffer is not read"),
+    ("has_ids", i32, "0: no object ids this frame or the last: the id test is skipped"),
+    ("alpha", f32, "colour blend floor (DenoiserSettings.alpha)"),
+    ("alpha_moments", f32, "moments blend floor (DenoiserSettings.alpha_moments)"),
+    ("cap", f32, "history length cap (DenoiserSettings.history_cap)"),
+    ("depth_tol", f32, "depth test: times the depth gradient (DenoiserSettings.reproj_depth_tolerance)"),
+    ("depth_rel", f32, "depth test: times the depth (DenoiserSettings.reproj_depth_relative)"),
+    ("normal_cos", f32, "normal test: least cosine (DenoiserSettings.reproj_normal_cos)"),
+    ("min_weight", f32, "least bilinear weight before the 3x3 fallback (DenoiserSettings.reproj_min_weight)"),
+    ("clamp_history", i32, "1: clamp the history to the current neighbourhood (DenoiserSettings.clamp_history)"),
+    ("clamp_radius", i32, "its window radius (DenoiserSettings.clamp_radius)"),
+    ("clamp_k", f32, "its mu +- k sigma box (DenoiserSettings.clamp_k)"),
+]))
+VARIANCE_PARAMS = ParamStruct("VarianceParams", _image([
+    ("min_history", f32, "frames of history below which the estimate is spatial (variance_min_history)"),
+    ("radius", i32, "spatial window radius (DenoiserSettings.variance_radius)"),
+    ("sigma_depth", f32, "DenoiserSettings.sigma_depth"),
+    ("sigma_luminance", f32, "DenoiserSettings.sigma_luminance"),
+    ("eps_depth", f32, "DenoiserSettings.eps_depth"),
+]))
+ATROUS_PARAMS = ParamStruct("AtrousParams", _image([
+    ("step", i32, "tap spacing of this iteration (1, 2, 4, ...)"),
+    ("sigma_depth", f32, "DenoiserSettings.sigma_depth"),
+    ("sigma_luminance", f32, "DenoiserSettings.sigma_luminance"),
+    ("eps_depth", f32, "DenoiserSettings.eps_depth"),
+    ("eps_luminance", f32, "DenoiserSettings.eps_luminance"),
+]))
+
+
+@dataclass(frozen=True)
+class KernelSpec:
+    """A kernel: its source file, its name, its buffer arguments in order, then its struct."""
+
+    file: str
+    name: str
+    buffers: tuple[str, ...]
+    params: ParamStruct
+
+
+PACK = KernelSpec("pack.cl", "pack_half3", ("src", "dst"), ELEMENT_PARAMS)
+DEMODULATE = KernelSpec("demodulate.cl", "demodulate", ("color", "albedo", "emission", "depth", "illum"),
+                        MODULATE_PARAMS)
+REMODULATE = KernelSpec("remodulate.cl", "remodulate", ("illum", "albedo", "emission", "depth", "out"),
+                        MODULATE_PARAMS)
+OUTLIER = KernelSpec("outlier.cl", "outlier_removal", ("src", "depth", "dst"), OUTLIER_PARAMS)
+TEMPORAL = KernelSpec("temporal.cl", "temporal_accumulate",
+                        ("illum", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
+                         "prev_color", "prev_moments", "out_color", "moments"), TEMPORAL_PARAMS)
+VARIANCE = KernelSpec("variance.cl", "estimate_variance",
+                        ("color", "moments", "depth", "normal", "out_color", "out_var"), VARIANCE_PARAMS)
+ATROUS = KernelSpec("atrous.cl", "atrous", ("color", "variance", "depth", "normal", "out_color", "out_var"),
+                    ATROUS_PARAMS)
+KERNELS = (PACK, DEMODULATE, REMODULATE, OUTLIER, TEMPORAL, VARIANCE, ATROUS)
+
+
+def prelude() -> str:
+    """The typedefs of every struct: prepended to each denoiser kernel source at build time."""
+    structs = dict.fromkeys(k.params for k in KERNELS)
+    return "/* generated from denoiser/params.py */\n" + "\n".join(s.c_typedef() for s in structs)

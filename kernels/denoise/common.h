@@ -1,0 +1,476 @@
+/* Shared maths of the denoiser kernels: vector-width macros, row loads with border masks,
+ * luminance, miss test, screen-space depth gradient.
+ *
+ * Layout: every image is planar, one plane of W*H values per channel, row-major, row 0 at the top.
+ * The vectorised kernels give each work-item VW horizontally adjacent pixels (x0 = gid0 * VW,
+ * y = gid1); VW is chosen per device at build time (16 on CPUs, 1 on GPUs).
+ * Build-time constants come from the host (denoiser/passes.py), never from literals here:
+ *   VW          pixels per work-item
+ *   MISS_DEPTH  depth at or above which a pixel is a miss (sky)
+ *   LUM_R/G/B   luminance weights (DenoiserSettings.LUMINANCE_WEIGHTS)
+ *   WEIGHT_EXP2_MIN  log2 of the floor of the edge-stopping exponential
+ *   SIGMA_NORMAL  integer exponent of the normal weight (DenoiserSettings.sigma_normal)
+ */
+#ifndef SVGF_COMMON_H
+#define SVGF_COMMON_H
+
+#ifndef VW
+#error "VW (pixels per work-item) must be defined by the host"
+#endif
+
+#define CAT_(a, b) a##b
+#define CAT(a, b) CAT_(a, b)
+
+#if VW == 1
+typedef float floatV;
+typedef int intV;
+#define VLOAD(p) (*(p))
+#define VSTORE(v, p) (*(p) = (v))
+#define VLOAD_HALF(p) vload_half(0, (p))
+#define LANES 0
+#define ANY(m) (m)
+#define ALL(m) (m)
+#define LANE0(v) (v)
+#define AS_INTV as_int
+#define AS_FLOATV as_float
+#define CONVERT_INTV convert_int
+#define CONVERT_FLOATV convert_float
+#else
+#define AS_INTV CAT(as_int, VW)
+#define AS_FLOATV CAT(as_float, VW)
+#define CONVERT_INTV CAT(convert_int, VW)
+#define CONVERT_FLOATV CAT(convert_float, VW)
+typedef CAT(float, VW) floatV;
+typedef CAT(int, VW) intV;
+#define VLOAD(p) CAT(vload, VW)(0, (p))
+#define VSTORE(v, p) CAT(vstore, VW)((v), 0, (p))
+#define VLOAD_HALF(p) CAT(vload_half, VW)(0, (p))
+#define ANY(m) any(m)
+#define ALL(m) all(m)
+#define LANE0(v) ((v).s0)
+#if VW == 4
+#define LANES ((intV)(0, 1, 2, 3))
+#elif VW == 8
+#define LANES ((intV)(0, 1, 2, 3, 4, 5, 6, 7))
+#elif VW == 16
+#define LANES ((intV)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15))
+#else
+#error "VW must be 1, 4, 8 or 16"
+#endif
+#endif
+
+/* true lanes are all-ones (-1) in vectors and 1 for VW == 1: select() and & work for both */
+#define TRUE_V ((intV)(-1))
+
+inline float luminance(float r, float g, float b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
+inline floatV luminance_v(floatV r, floatV g, floatV b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
+
+/* 2^max(x, WEIGHT_EXP2_MIN) for x <= 127. WEIGHT_EXP2_MIN (a host define, about -50) floors the
+ * edge-stopping weights: 2^-50 is nothing beside the centre's weight, and the floor keeps w and w^2
+ * out of the denormal range, where x86 arithmetic is ~100x slower. Round-to-nearest range
+ * reduction, then the degree-6 Taylor series of 2^f = e^(f ln 2) on [-1/2, 1/2] (relative error
+ * < 2e-7). Written out because PoCL's vector exp is a library call that costs as much as the rest
+ * of an à-trous tap. The coefficients are (ln 2)^k / k!, not tuning constants. */
+inline floatV fast_exp2(floatV x)
+{
+    const floatV xc = fmax(x, WEIGHT_EXP2_MIN);
+    /* round to nearest without a library call: adding 1.5 * 2^23 leaves the integer in the low
+     * mantissa bits (exact for |x| < 2^22) */
+    const floatV t = xc + 12582912.0f;
+    const intV i = AS_INTV(t) - 0x4B400000;
+    const floatV f = xc - (t - 12582912.0f);
+    floatV p = 1.5403530393381606e-4f;
+    p = mad(p, f, 1.3333558146428443e-3f);
+    p = mad(p, f, 9.618129107628477e-3f);
+    p = mad(p, f, 5.550410866482158e-2f);
+    p = mad(p, f, 2.402265069591007e-1f);
+    p = mad(p, f, 6.931471805599453e-1f);
+    p = mad(p, f, 1.0f);
+    return p * AS_FLOATV((i + 127) << 23);
+}
+
+/* b^e for an integer e >= 0 by repeated squaring (exact same products as the numpy twin). */
+inline floatV pow_int(floatV b, int e)
+{
+    floatV r = 1.0f;
+    for (; e; e >>= 1) {
+        if (e & 1)
+            r *= b;
+        b *= b;
+    }
+    return r;
+}
+
+/* The edge-stopping weight max(0, nd)^sigma_n * exp(-wz - wl) shared by the variance estimate
+ * and the à-trous filter. sigma_n is the build constant SIGMA_NORMAL (DenoiserSettings.sigma_normal),
+ * so the squaring loop unrolls. */
+#ifdef SIGMA_NORMAL
+inline floatV edge_weight(floatV nd, floatV wz, floatV wl)
+{
+    return pow_int(fmax(nd, 0.0f), SIGMA_NORMAL) * fast_exp2(-(wz + wl) * M_LOG2E_F);
+}
+
+/* The edge-stopping weight of one filter tap at offset (dx, dy) (variance estimate, à-trous): the
+ * depth term |zc - z| / (sigma_z |grad z . (dx, dy)| + eps_z), the luminance term |lc - l| * inv_phi_l
+ * (inv_phi_l = 1 / (sigma_l sqrt(Var) + eps_l), or 1 / sigma_l without variance), the normal term
+ * max(0, nd)^sigma_n; 0 for taps outside the image, misses and back-facing normals. */
+inline floatV edge_tap(floatV zc, floatV z, floatV gx, floatV gy, int dx, int dy, float sigma_depth, float eps_depth,
+                       floatV lc, floatV l, floatV inv_phi_l, floatV nd, intV inside)
+{
+    const floatV wz = fabs(zc - z) / (sigma_depth * fabs(gx * (float)dx + gy * (float)dy) + eps_depth);
+    const floatV wl = fabs(lc - l) * inv_phi_l;
+    return select((floatV)(0.0f), edge_weight(nd, wz, wl), inside & (z < MISS_DEPTH) & (nd > 0.0f));
+}
+#endif
+
+inline int is_miss(float z) { return !(z < MISS_DEPTH); }
+
+/* Lanes of x0 + LANES inside [0, W). */
+inline intV lanes_inside(int x0, int W)
+{
+    intV xs = (intV)(x0) + LANES;
+    return (xs >= 0) & (xs < W);
+}
+
+/* VW consecutive values of row y of plane p starting at column x (which may stick out of the
+ * image): one vector load when the segment is inside, else a clamped gather. *inside gets the
+ * lanes whose column is inside [0, W). */
+inline floatV load_row(const __global float *p, int x, int y, int W, intV *inside)
+{
+    const __global float *row = p + (size_t)y * W;
+    if (x >= 0 && x + VW <= W) {
+        *inside = TRUE_V;
+        return VLOAD(row + x);
+    }
+    *inside = lanes_inside(x, W);
+    float tmp[VW];
+    for (int i = 0; i < VW; ++i)
+        tmp[i] = row[clamp(x + i, 0, W - 1)];
+    return VLOAD(tmp);
+}
+
+inline floatV load_row_half(const __global half *p, int x, int y, int W)
+{
+    const __global half *row = p + (size_t)y * W;
+    if (x >= 0 && x + VW <= W)
+        return VLOAD_HALF(row + x);
+    float tmp[VW];
+    for (int i = 0; i < VW; ++i)
+        tmp[i] = vload_half(0, row + clamp(x + i, 0, W - 1));
+    return VLOAD(tmp);
+}
+
+inline intV load_row_int(const __global int *p, int x, int y, int W)
+{
+    const __global int *row = p + (size_t)y * W;
+    if (x >= 0 && x + VW <= W)
+        return VLOAD(row + x);
+    int tmp[VW];
+    for (int i = 0; i < VW; ++i)
+        tmp[i] = row[clamp(x + i, 0, W - 1)];
+    return VLOAD(tmp);
+}
+
+/* The three planes (n values apart) of a colour image, VW pixels of row y from column x. */
+inline void load_row3(const __global float *p, int n, int x, int y, int W, floatV *r, floatV *g, floatV *b,
+                      intV *inside)
+{
+    *r = load_row(p, x, y, W, inside);
+    *g = load_row(p + n, x, y, W, inside);
+    *b = load_row(p + 2 * n, x, y, W, inside);
+}
+
+/* Interleaved RGB (the host's (H,W,3) layout) <-> VW-wide planar vectors, for the `count` (<= VW)
+ * whole pixels at p. A full group with VW = 16 is six two-source shuffles (the index vectors only say
+ * which float goes where); a partial group (the image's last) and other widths go through private
+ * arrays, repeating the last pixel on load and writing only `count` pixels on store. */
+inline void load_rgb(const __global float *p, int count, floatV *r, floatV *g, floatV *b)
+{
+#if VW == 1
+    *r = p[0];
+    *g = p[1];
+    *b = p[2];
+#else
+#if VW == 16
+    if (count == VW) {
+        const floatV A = VLOAD(p), B = VLOAD(p + 16), C = VLOAD(p + 32);
+        *r = shuffle2(shuffle2(A, B, (uint16)(0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 0, 0, 0, 0, 0)), C,
+                      (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 17, 20, 23, 26, 29));
+        *g = shuffle2(shuffle2(A, B, (uint16)(1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, 0, 0, 0, 0, 0)), C,
+                      (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21, 24, 27, 30));
+        *b = shuffle2(shuffle2(A, B, (uint16)(2, 5, 8, 11, 14, 17, 20, 23, 26, 29, 0, 0, 0, 0, 0, 0)), C,
+                      (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22, 25, 28, 31));
+        return;
+    }
+#endif
+    float x[VW], y[VW], z[VW];
+    for (int k = 0; k < VW; ++k) {
+        const int c = min(k, count - 1);
+        x[k] = p[3 * c];
+        y[k] = p[3 * c + 1];
+        z[k] = p[3 * c + 2];
+    }
+    *r = VLOAD(x);
+    *g = VLOAD(y);
+    *b = VLOAD(z);
+#endif
+}
+
+inline void store_rgb(__global float *p, int count, floatV r, floatV g, floatV b)
+{
+#if VW == 1
+    p[0] = r;
+    p[1] = g;
+    p[2] = b;
+#else
+#if VW == 16
+    if (count == VW) {
+        VSTORE(shuffle2(shuffle2(r, g, (uint16)(0, 16, 0, 1, 17, 0, 2, 18, 0, 3, 19, 0, 4, 20, 0, 5)), b,
+                        (uint16)(0, 1, 16, 3, 4, 17, 6, 7, 18, 9, 10, 19, 12, 13, 20, 15)),
+               p);
+        VSTORE(shuffle2(shuffle2(r, g, (uint16)(21, 0, 6, 22, 0, 7, 23, 0, 8, 24, 0, 9, 25, 0, 10, 26)), b,
+                        (uint16)(0, 21, 2, 3, 22, 5, 6, 23, 8, 9, 24, 11, 12, 25, 14, 15)),
+               p + 16);
+        VSTORE(shuffle2(shuffle2(r, g, (uint16)(0, 11, 27, 0, 12, 28, 0, 13, 29, 0, 14, 30, 0, 15, 31, 0)), b,
+                        (uint16)(26, 1, 2, 27, 4, 5, 28, 7, 8, 29, 10, 11, 30, 13, 14, 31)),
+               p + 32);
+        return;
+    }
+#endif
+    float x[VW], y[VW], z[VW];
+    VSTORE(r, x);
+    VSTORE(g, y);
+    VSTORE(b, z);
+    for (int k = 0; k < count; ++k) {
+        p[3 * k] = x[k];
+        p[3 * k + 1] = y[k];
+        p[3 * k + 2] = z[k];
+    }
+#endif
+}
+
+#if VW == 1
+#define VSTORE_HALF(v, p) vstore_half((v), 0, (p))
+#else
+#define VSTORE_HALF(v, p) CAT(vstore_half, VW)((v), 0, (p))
+#endif
+
+/* Store the lanes of v that fall inside the row. */
+inline void store_row(__global float *p, int x, int y, int W, floatV v)
+{
+    __global float *row = p + (size_t)y * W;
+    if (x + VW <= W) {
+        VSTORE(v, row + x);
+        return;
+    }
+    float tmp[VW];
+    VSTORE(v, tmp);
+    for (int i = 0; x + i < W; ++i)
+        row[x + i] = tmp[i];
+}
+
+inline void store_row3(__global float *p, int n, int x, int y, int W, floatV r, floatV g, floatV b)
+{
+    store_row(p, x, y, W, r);
+    store_row(p + n, x, y, W, g);
+    store_row(p + 2 * n, x, y, W, b);
+}
+
+/* Store the lanes of v that fall inside the row, as half. */
+inline void store_row_half(__global half *p, int x, int y, int W, floatV v)
+{
+    __global half *row = p + (size_t)y * W;
+    if (x + VW <= W) {
+        VSTORE_HALF(v, row + x);
+        return;
+    }
+    float tmp[VW];
+    VSTORE(v, tmp);
+    for (int i = 0; x + i < W; ++i)
+        vstore_half(tmp[i], 0, row + x + i);
+}
+
+/* Row kernels: work-item (g0, g1) owns the VW adjacent pixels from x0 = g0 * VW of row y = g1 (the
+ * grid is rounded up to the work-group size, so some work-items own nothing). */
+#define ROW_PIXELS(x0, y, W, H)                                 \
+    const int x0 = get_global_id(0) * VW, y = get_global_id(1); \
+    if (x0 >= (W) || y >= (H))                                  \
+    return
+
+/* Element-wise kernels see each plane of n pixels as one row of width n: work-item g owns the VW
+ * pixels from i0 = g * VW (the last group may be partial; load_row / store_row mask it). */
+#define ELEMENTS(i0, count, n)            \
+    const int i0 = get_global_id(0) * VW; \
+    if (i0 >= (n))                        \
+        return;                           \
+    const int count = min(VW, (n) - i0)
+
+/* One-sided depth difference with the smaller magnitude (robust at silhouettes); 0 when neither
+ * neighbour is a valid surface. Both the scalar and the vector version use exactly this rule. */
+inline float pick_gradient(float zc, float zm, int okm, float zp, int okp)
+{
+    float dm = zc - zm, dp = zp - zc;
+    if (okm && okp)
+        return fabs(dm) <= fabs(dp) ? dm : dp;
+    if (okm)
+        return dm;
+    if (okp)
+        return dp;
+    return 0.0f;
+}
+
+inline floatV pick_gradient_v(floatV zc, floatV zm, intV okm, floatV zp, intV okp)
+{
+    floatV dm = zc - zm, dp = zp - zc;
+    floatV both = select(dp, dm, fabs(dm) <= fabs(dp));
+    floatV g = select((floatV)(0.0f), dp, okp);
+    g = select(g, dm, okm);
+    return select(g, both, okm & okp);
+}
+
+/* Screen-space depth gradient (dz/dx, dz/dy) at pixel (x, y) of depth plane z. */
+inline float2 depth_gradient(const __global float *z, int x, int y, int W, int H)
+{
+    size_t i = (size_t)y * W + x;
+    float zc = z[i];
+    float zl = x > 0 ? z[i - 1] : MISS_DEPTH, zr = x + 1 < W ? z[i + 1] : MISS_DEPTH;
+    float zu = y > 0 ? z[i - W] : MISS_DEPTH, zd = y + 1 < H ? z[i + W] : MISS_DEPTH;
+    return (float2)(pick_gradient(zc, zl, !is_miss(zl), zr, !is_miss(zr)),
+                    pick_gradient(zc, zu, !is_miss(zu), zd, !is_miss(zd)));
+}
+
+/* Vector version for the VW pixels at (x0.., y); zc is their depth. */
+inline void depth_gradient_v(const __global float *z, int x0, int y, int W, int H, floatV zc, floatV *gx, floatV *gy)
+{
+    intV inl, inr, dummy;
+    floatV zl = load_row(z, x0 - 1, y, W, &inl);
+    floatV zr = load_row(z, x0 + 1, y, W, &inr);
+    intV okl = inl & (zl < MISS_DEPTH), okr = inr & (zr < MISS_DEPTH);
+    *gx = pick_gradient_v(zc, zl, okl, zr, okr);
+    floatV zu = y > 0 ? load_row(z, x0, y - 1, W, &dummy) : (floatV)(MISS_DEPTH);
+    floatV zd = y + 1 < H ? load_row(z, x0, y + 1, W, &dummy) : (floatV)(MISS_DEPTH);
+    *gy = pick_gradient_v(zc, zu, zu < MISS_DEPTH, zd, zd < MISS_DEPTH);
+}
+
+/* --- back projection and history clamping (temporal.cl) ------------------------------------------ */
+
+/* The history-tap consistency test: a previous-frame tap at depth zp whose normal has dot product nd
+ * with this pixel's is the same surface if it is a hit, its depth is within ztol and the normals agree
+ * (the object-id test is the caller's). Scalars give 0/1, vectors 0/-1 lanes. */
+#define TAP_CONSISTENT(zp, z, ztol, nd, normal_cos) \
+    (((zp) < MISS_DEPTH) & (fabs((zp) - (z)) <= (ztol)) & ((nd) >= (normal_cos)))
+
+inline floatV ycocg_y(floatV r, floatV g, floatV b) { return 0.25f * r + 0.5f * g + 0.25f * b; }
+inline floatV ycocg_co(floatV r, floatV g, floatV b) { return 0.5f * r - 0.5f * b; }
+inline floatV ycocg_cg(floatV r, floatV g, floatV b) { return -0.25f * r + 0.5f * g - 0.25f * b; }
+
+/* The history clamp box of VW pixels: mu +- k sigma of the YCoCg colour over the hits of each one's
+ * (2r+1)^2 window; `lit` is false where that window is black (mean luma 0: it says nothing about the
+ * history, which is then kept). One pixel's box is a `ClampBox`. */
+typedef struct {
+    floatV lo[3], hi[3];
+    intV lit;
+} ClampBoxV;
+
+typedef struct {
+    float3 lo, hi;
+    int lit;
+} ClampBox;
+
+inline ClampBoxV no_clamp_box_v(void)
+{
+    ClampBoxV b;
+    for (int c = 0; c < 3; ++c)
+        b.lo[c] = b.hi[c] = 0.0f;
+    b.lit = (intV)(0);
+    return b;
+}
+
+inline ClampBoxV clamp_box_v(const __global float *illum, const __global float *depth, int x0, int y, int W, int H,
+                             int radius, float k)
+{
+    const int n = W * H;
+    floatV s0 = 0.0f, s1 = 0.0f, s2 = 0.0f, q0 = 0.0f, q1 = 0.0f, q2 = 0.0f, cnt = 0.0f;
+    for (int dy = -radius; dy <= radius; ++dy) {
+        const int yy = y + dy;
+        if (yy < 0 || yy >= H)
+            continue;
+        for (int dx = -radius; dx <= radius; ++dx) {
+            intV inside;
+            const floatV zz = load_row(depth, x0 + dx, yy, W, &inside);
+            const floatV r = load_row(illum, x0 + dx, yy, W, &inside);
+            const floatV g = load_row(illum + n, x0 + dx, yy, W, &inside);
+            const floatV b = load_row(illum + 2 * n, x0 + dx, yy, W, &inside);
+            const floatV w = select((floatV)(0.0f), (floatV)(1.0f), inside & (zz < MISS_DEPTH));
+            const floatV a0 = ycocg_y(r, g, b), a1 = ycocg_co(r, g, b), a2 = ycocg_cg(r, g, b);
+            s0 += w * a0;
+            s1 += w * a1;
+            s2 += w * a2;
+            q0 += w * (a0 * a0);
+            q1 += w * (a1 * a1);
+            q2 += w * (a2 * a2);
+            cnt += w;
+        }
+    }
+    cnt = fmax(cnt, 1.0f);
+    s0 /= cnt;
+    s1 /= cnt;
+    s2 /= cnt;
+    const floatV d0 = k * sqrt(fmax(q0 / cnt - s0 * s0, 0.0f)), d1 = k * sqrt(fmax(q1 / cnt - s1 * s1, 0.0f)),
+                 d2 = k * sqrt(fmax(q2 / cnt - s2 * s2, 0.0f));
+    ClampBoxV box;
+    box.lo[0] = s0 - d0;
+    box.lo[1] = s1 - d1;
+    box.lo[2] = s2 - d2;
+    box.hi[0] = s0 + d0;
+    box.hi[1] = s1 + d1;
+    box.hi[2] = s2 + d2;
+    box.lit = s0 > 0.0f;
+    return box;
+}
+
+/* Lane k of a box (for the per-pixel path). */
+inline ClampBox clamp_box_lane(const ClampBoxV b, int k)
+{
+    ClampBox out;
+#if VW == 1
+    out.lo = (float3)(b.lo[0], b.lo[1], b.lo[2]);
+    out.hi = (float3)(b.hi[0], b.hi[1], b.hi[2]);
+    out.lit = b.lit;
+#else
+    float t[6][VW];
+    int lit[VW];
+    for (int c = 0; c < 3; ++c) {
+        VSTORE(b.lo[c], t[c]);
+        VSTORE(b.hi[c], t[3 + c]);
+    }
+    VSTORE(b.lit, lit);
+    out.lo = (float3)(t[0][k], t[1][k], t[2][k]);
+    out.hi = (float3)(t[3][k], t[4][k], t[5][k]);
+    out.lit = lit[k];
+#endif
+    return out;
+}
+
+/* The history colour clamped into the box, in YCoCg, where the box is lit (one pixel, VW pixels). */
+inline float3 clamp_to_box(float3 c, const ClampBox b)
+{
+    if (!b.lit)
+        return c;
+    const float y = clamp(0.25f * c.x + 0.5f * c.y + 0.25f * c.z, b.lo.x, b.hi.x);
+    const float co = clamp(0.5f * c.x - 0.5f * c.z, b.lo.y, b.hi.y);
+    const float cg = clamp(-0.25f * c.x + 0.5f * c.y - 0.25f * c.z, b.lo.z, b.hi.z);
+    return (float3)(y + co - cg, y + cg, y - co - cg);
+}
+
+inline void clamp_to_box_v(floatV *r, floatV *g, floatV *b, const ClampBoxV box)
+{
+    const floatV y = clamp(ycocg_y(*r, *g, *b), box.lo[0], box.hi[0]);
+    const floatV co = clamp(ycocg_co(*r, *g, *b), box.lo[1], box.hi[1]);
+    const floatV cg = clamp(ycocg_cg(*r, *g, *b), box.lo[2], box.hi[2]);
+    *r = select(*r, y + co - cg, box.lit);
+    *g = select(*g, y + cg, box.lit);
+    *b = select(*b, y - co - cg, box.lit);
+}
+
+#endif

@@ -1,0 +1,220 @@
+/* Steps 3-4, back projection and temporal accumulation. VW adjacent pixels per work-item: where
+ * their footprints are adjacent (coherent motion) every fetch is a vector load, else each pixel
+ * takes the per-pixel path (temporal_pixel), whose history fetch is a gather.
+ *
+ * Back projection: the surface at pixel centre p was at q = p + motion in the previous frame.
+ * A 2x2 bilinear footprint around q is fetched; each tap must be inside, not a miss, pass the
+ * depth test |z_prev - z| <= depth_tol * (|dz/dx| + |dz/dy|) + depth_rel * z, the normal test
+ * dot(n, n_prev) >= normal_cos and (when ids exist) have the same object id. Passing weights are
+ * renormalised; if they sum below min_weight, the 3x3 pixels around q are tried with equal
+ * weights; if none passes, the pixel is disoccluded (history length 0).
+ *
+ * Accumulation: alpha_eff = max(alpha, 1/(n+1)) on colour and (alpha_moments) on the first and
+ * second luminance moments; the new history length is min(n+1, cap). Optionally the history
+ * colour is first clamped to mu +- k sigma (YCoCg) of the current (2r+1)^2 neighbourhood, except
+ * where that neighbourhood is black (mean luma 0: 1-spp windows often are), which says nothing.
+ *
+ * Buffers (planar, n = W*H per plane): illum 3 planes; motion interleaved (x, y) per pixel;
+ * prev_color 3 planes; prev_moments / moments: m1, m2, length planes; normals planar half. */
+#include "common.h"
+
+typedef struct {
+    float3 c;
+    float m1, m2, len;
+} History;
+
+inline float3 load3(const __global float *p, int i, int n) { return (float3)(p[i], p[n + i], p[2 * n + i]); }
+
+inline float3 load3h(const __global half *p, int i, int n)
+{
+    return (float3)(vload_half(0, p + i), vload_half(0, p + n + i), vload_half(0, p + 2 * n + i));
+}
+
+#define TEMPORAL_ARGS                                                                                      \
+    const __global float *illum, const __global float *motion, const __global float *depth,                \
+        const __global half *normal, const __global uint *ids, const __global float *prev_depth,           \
+        const __global half *prev_normal, const __global uint *prev_ids, const __global float *prev_color, \
+        const __global float *prev_moments, __global float *out_color, __global float *moments, const TemporalParams p
+#define TEMPORAL_PASS                                                                                          \
+    illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color, prev_moments, out_color, \
+        moments, p
+
+/* The whole step for one pixel: used where the vector path below does not apply (incoherent
+ * motion, a failed 2x2 footprint). `box` is this pixel's clamp box, computed with its neighbours'. */
+inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORAL_ARGS)
+{
+    const int W = p.W, H = p.H;
+    const int n = W * H, i = y * W + x;
+    const float3 cur = load3(illum, i, n);
+    const float l = luminance(cur.x, cur.y, cur.z);
+    const float z = depth[i];
+    float3 col = cur;
+    float m1 = l, m2 = l * l, len = 0.0f;
+    if (!is_miss(z)) {
+        History h = {(float3)(0.0f), 0.0f, 0.0f, 0.0f};
+        float sumw = 0.0f;
+        if (p.has_history) {
+            const float3 nc = load3h(normal, i, n);
+            const uint idc = p.has_ids ? ids[i] : 0u;
+            const float2 g = depth_gradient(depth, x, y, W, H);
+            const float ztol = p.depth_tol * (fabs(g.x) + fabs(g.y)) + p.depth_rel * z;
+            const float2 mv = p.has_motion ? (float2)(motion[2 * i], motion[2 * i + 1]) : (float2)(0.0f);
+            /* previous-frame position of the pixel centre, in pixel units with centres at +0.5 */
+            const float qx = (float)x + 0.5f + mv.x, qy = (float)y + 0.5f + mv.y;
+            const float bx = floor(qx - 0.5f), by = floor(qy - 0.5f);
+            const float fx = qx - 0.5f - bx, fy = qy - 0.5f - by;
+            /* pass 0: the 2x2 bilinear footprint; pass 1 (if that weighs too little): the 3x3 pixels
+             * around q with equal weights */
+            for (int pass = 0; pass < 2; ++pass) {
+                if (pass && sumw >= p.min_weight)
+                    break;
+                h = (History){(float3)(0.0f), 0.0f, 0.0f, 0.0f};
+                sumw = 0.0f;
+                for (int t = 0; t < (pass ? 9 : 4); ++t) {
+                    const int tx = pass ? (int)floor(qx) + t % 3 - 1 : (int)bx + (t & 1);
+                    const int ty = pass ? (int)floor(qy) + t / 3 - 1 : (int)by + (t >> 1);
+                    if (tx < 0 || ty < 0 || tx >= W || ty >= H)
+                        continue;
+                    const int j = ty * W + tx;
+                    if (!TAP_CONSISTENT(prev_depth[j], z, ztol, dot(nc, load3h(prev_normal, j, n)), p.normal_cos) ||
+                        (p.has_ids && prev_ids[j] != idc))
+                        continue;
+                    const float w = pass ? 1.0f : ((t & 1) ? fx : 1.0f - fx) * ((t >> 1) ? fy : 1.0f - fy);
+                    h.c += w * load3(prev_color, j, n);
+                    h.m1 += w * prev_moments[j];
+                    h.m2 += w * prev_moments[n + j];
+                    h.len += w * prev_moments[2 * n + j];
+                    sumw += w;
+                }
+            }
+        }
+        len = 1.0f;
+        if (sumw > 0.0f) {
+            const float inv = 1.0f / sumw;
+            const float3 hc = p.clamp_history ? clamp_to_box(h.c * inv, box) : h.c * inv;
+            const float hl = h.len * inv;
+            const float a = fmax(p.alpha, 1.0f / (hl + 1.0f));
+            const float am = fmax(p.alpha_moments, 1.0f / (hl + 1.0f));
+            col = hc + a * (cur - hc);
+            m1 = h.m1 * inv + am * (l - h.m1 * inv);
+            m2 = h.m2 * inv + am * (l * l - h.m2 * inv);
+            len = fmin(hl + 1.0f, p.cap);
+        }
+    }
+    out_color[i] = col.x;
+    out_color[n + i] = col.y;
+    out_color[2 * n + i] = col.z;
+    moments[i] = m1;
+    moments[n + i] = m2;
+    moments[2 * n + i] = len;
+}
+
+/* Motion of the VW pixels at (x0.., y): interleaved (x, y) pairs, split with even/odd swizzles. */
+inline void load_motion(const __global float *motion, int x0, int y, int W, floatV *mx, floatV *my)
+{
+    const __global float *p = motion + 2 * ((size_t)y * W + x0);
+#if VW == 1
+    *mx = p[0];
+    *my = p[1];
+#else
+    if (x0 + VW <= W) {
+        const floatV a = VLOAD(p), b = VLOAD(p + VW);
+        *mx = (floatV)(a.even, b.even);
+        *my = (floatV)(a.odd, b.odd);
+    } else {
+        float tx[VW], ty[VW];
+        for (int k = 0; k < VW; ++k) {
+            const int c = min(k, W - 1 - x0);
+            tx[k] = p[2 * c];
+            ty[k] = p[2 * c + 1];
+        }
+        *mx = VLOAD(tx);
+        *my = VLOAD(ty);
+    }
+#endif
+}
+
+/* VW adjacent pixels per work-item. Where their 2x2 footprints are VW adjacent columns of one row
+ * (the usual case: motion locally constant to within a pixel) every fetch is a vector load and the
+ * maths is the per-pixel path's, lane-wise; other work-items, and lanes whose footprint fails,
+ * take temporal_pixel. */
+__kernel void temporal_accumulate(TEMPORAL_ARGS)
+{
+    const int W = p.W, H = p.H;
+    ROW_PIXELS(x0, y, W, H);
+    const int n = W * H;
+    intV in_c;
+    floatV cr, cg, cb;
+    load_row3(illum, n, x0, y, W, &cr, &cg, &cb, &in_c);
+    const floatV z = load_row(depth, x0, y, W, &in_c);
+    const intV hit = in_c & (z < MISS_DEPTH);
+    /* every lane's clamp box, once, for both paths */
+    const ClampBoxV box = p.clamp_history && p.has_history && ANY(hit)
+                              ? clamp_box_v(illum, depth, x0, y, W, H, p.clamp_radius, p.clamp_k)
+                              : no_clamp_box_v();
+    floatV mx = 0.0f, my = 0.0f;
+    if (p.has_motion)
+        load_motion(motion, x0, y, W, &mx, &my);
+    const floatV qx = CONVERT_FLOATV((intV)(x0) + LANES) + 0.5f + mx, qy = (float)y + 0.5f + my;
+    const floatV bx = floor(qx - 0.5f), by = floor(qy - 0.5f);
+    const floatV fx = qx - 0.5f - bx, fy = qy - 0.5f - by;
+    const intV ix = CONVERT_INTV(bx), iy = CONVERT_INTV(by);
+    const int ix0 = LANE0(ix), iy0 = LANE0(iy);
+    if (!p.has_history || !ANY(hit) || !ALL((ix == (intV)(ix0) + LANES) & (iy == (intV)(iy0)))) {
+        for (int k = 0; k < VW && x0 + k < W; ++k)
+            temporal_pixel(x0 + k, y, clamp_box_lane(box, k), TEMPORAL_PASS);
+        return;
+    }
+    const floatV ncx = load_row_half(normal, x0, y, W), ncy = load_row_half(normal + n, x0, y, W),
+                 ncz = load_row_half(normal + 2 * n, x0, y, W);
+    const intV idc = p.has_ids ? load_row_int((const __global int *)ids, x0, y, W) : (intV)(0);
+    floatV gx, gy;
+    depth_gradient_v(depth, x0, y, W, H, z, &gx, &gy);
+    const floatV ztol = p.depth_tol * (fabs(gx) + fabs(gy)) + p.depth_rel * z;
+    floatV hr = 0.0f, hg = 0.0f, hb = 0.0f, h1 = 0.0f, h2 = 0.0f, hl = 0.0f, sumw = 0.0f;
+    for (int t = 0; t < 4; ++t) {
+        const int tx = ix0 + (t & 1), ty = iy0 + (t >> 1);
+        if (ty < 0 || ty >= H)
+            continue;
+        intV inside;
+        const floatV zp = load_row(prev_depth, tx, ty, W, &inside);
+        const floatV nd = ncx * load_row_half(prev_normal, tx, ty, W) +
+                          ncy * load_row_half(prev_normal + n, tx, ty, W) +
+                          ncz * load_row_half(prev_normal + 2 * n, tx, ty, W);
+        intV ok = hit & inside & TAP_CONSISTENT(zp, z, ztol, nd, p.normal_cos);
+        if (p.has_ids)
+            ok &= load_row_int((const __global int *)prev_ids, tx, ty, W) == idc;
+        const floatV w = select((floatV)(0.0f), ((t & 1) ? fx : 1.0f - fx) * ((t >> 1) ? fy : 1.0f - fy), ok);
+        hr += w * load_row(prev_color, tx, ty, W, &inside);
+        hg += w * load_row(prev_color + n, tx, ty, W, &inside);
+        hb += w * load_row(prev_color + 2 * n, tx, ty, W, &inside);
+        h1 += w * load_row(prev_moments, tx, ty, W, &inside);
+        h2 += w * load_row(prev_moments + n, tx, ty, W, &inside);
+        hl += w * load_row(prev_moments + 2 * n, tx, ty, W, &inside);
+        sumw += w;
+    }
+    const intV acc = hit & (sumw >= p.min_weight);
+    const floatV inv = 1.0f / select((floatV)(1.0f), sumw, acc);
+    floatV pr = hr * inv, pg = hg * inv, pb = hb * inv;
+    if (p.clamp_history)
+        clamp_to_box_v(&pr, &pg, &pb, box);
+    const floatV plen = hl * inv;
+    const floatV l = luminance_v(cr, cg, cb);
+    const floatV a = fmax(p.alpha, 1.0f / (plen + 1.0f)), am = fmax(p.alpha_moments, 1.0f / (plen + 1.0f));
+    const floatV m1 = h1 * inv, m2 = h2 * inv;
+    store_row3(out_color, n, x0, y, W, select(cr, pr + a * (cr - pr), acc), select(cg, pg + a * (cg - pg), acc),
+               select(cb, pb + a * (cb - pb), acc));
+    store_row(moments, x0, y, W, select(l, m1 + am * (l - m1), acc));
+    store_row(moments + n, x0, y, W, select(l * l, m2 + am * (l * l - m2), acc));
+    store_row(moments + 2 * n, x0, y, W,
+              select(select((floatV)(0.0f), (floatV)(1.0f), hit), fmin(plen + 1.0f, p.cap), acc));
+    /* lanes whose 2x2 footprint failed: the 3x3 fallback, per pixel */
+    const intV redo = hit & (sumw < p.min_weight);
+    if (ANY(redo)) {
+        int r[VW];
+        VSTORE(redo, r);
+        for (int k = 0; k < VW && x0 + k < W; ++k)
+            if (r[k])
+                temporal_pixel(x0 + k, y, clamp_box_lane(box, k), TEMPORAL_PASS);
+    }
+}
