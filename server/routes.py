@@ -24,6 +24,7 @@ from fastapi.responses import PlainTextResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from denoiser.io import COMPRESSIONS
+from denoiser.pipeline import AOVS, read_aovs
 from denoiser.settings import DenoiserSettings
 from server.codec import decode_frame, encode_image
 from server.engine import WorkerLost, dummy_frame, is_device_error
@@ -35,7 +36,6 @@ from server.sessions import Session
 log = logging.getLogger("svgf.server")
 
 EXR_TYPES = ("image/x-exr", "image/aces", "application/octet-stream")
-AOVS = ("variance", "history")
 COMPRESSION_DOC = ("EXR compression of the response: zip, none, rle, zips, piz, dwaa (default: the server's "
                    "SVGF_OUTPUT_COMPRESSION, zip). none is ~15x cheaper to write at 640x360.")
 _BINARY = {"schema": {"type": "string", "format": "binary"}}
@@ -190,12 +190,9 @@ def _denoise_error(exc: Exception, what: str, state=None) -> ApiError:
 
 
 def _outputs(den, out: np.ndarray, aovs: tuple[str, ...]) -> tuple[dict, float]:
-    hist = np.asarray(den.history_length(), dtype=np.float32)
-    extra = {}
-    if "variance" in aovs:
-        extra["variance"] = den.variance()
-    if "history" in aovs:
-        extra["history"] = hist
+    """The requested debug outputs and the mean history length (X-History-Mean) of `den`'s last frame."""
+    extra = read_aovs(den, tuple(dict.fromkeys(("history", *aovs))))
+    hist = extra["history"] if "history" in aovs else extra.pop("history")
     return extra, float(hist.mean()) if hist.size else 0.0
 
 

@@ -23,17 +23,6 @@ class InputError(click.ClickException):
     exit_code = 2
 
 
-def _require(extra: str, *modules: str) -> None:
-    """Stop the command (exit 1) naming the extra to install when a module it needs is missing."""
-    import importlib.util
-
-    missing = [m for m in modules if importlib.util.find_spec(m) is None]
-    if missing:
-        what = click.get_current_context().command_path
-        raise click.ClickException(f"{what} needs {', '.join(missing)}, which the core install leaves out: "
-                                   f"pip install 'svgf-denoiser[{extra}]'")
-
-
 def _split_field(message: str) -> tuple[str | None, str]:
     """``"frames: '5-1' is an empty range"`` -> ("frames", "'5-1' is an empty range"); (None, message) when
     it does not start with an argument name."""
@@ -50,6 +39,17 @@ def _flagged(exc: Exception, flags: dict[str, str]) -> str:
 
 def _bad_parameter(exc: Exception, flag: str) -> click.BadParameter:
     return click.BadParameter(_split_field(str(exc))[1], param_hint=flag)
+
+
+def _require(extra: str, *modules: str) -> None:
+    """Stop the command (exit 1) naming the extra to install when a module it needs is missing."""
+    import importlib.util
+
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    if missing:
+        what = click.get_current_context().command_path
+        raise click.ClickException(f"{what} needs {', '.join(missing)}, which the core install leaves out: "
+                                   f"pip install 'svgf-denoiser[{extra}]'")
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -296,6 +296,12 @@ def _decode_budget(max_decoded_mb: float | None) -> tuple[int, tuple[str, str]]:
                                "SVGF_MAX_DECODED_BYTES) to raise it if the file is right")
 
 
+def _aov_names() -> tuple[str, ...]:
+    from denoiser.pipeline import AOVS
+
+    return AOVS
+
+
 def _aov_options(f):
     for name in reversed(_AOV_FIELDS):
         f = click.option(f"--{name.replace('_', '-')}", f"aov_{name}", default=None, metavar="PATTERN",
@@ -315,7 +321,7 @@ def _aov_options(f):
               "(repeatable; layer=NAME picks a Blender view layer).")
 @click.option("--device", default=None, help="OpenCL device spec P:D or name substring [SVGF_DEVICE; auto].")
 @click.option("--reference", is_flag=True, help="Use the numpy reference denoiser (no OpenCL; slow).")
-@click.option("--aov", default="", metavar="LIST", help="Extra output channels: variance,history.")
+@click.option("--aov", default="", metavar="LIST", help=f"Extra output channels: {','.join(_aov_names())}.")
 @click.option("--preview", type=click.Choice(["png"]), default=None,
               help="Also write a tonemapped PNG per frame.")
 @click.option("--reset-at", default=None, metavar="LIST",

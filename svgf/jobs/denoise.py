@@ -25,12 +25,11 @@ from denoiser.io.canonical import COMPRESSIONS, remove_part, write_image
 from denoiser.io.header import MAX_DECODED_BYTES
 from denoiser.io.preview import write_png
 from denoiser.io.reader import read_aov_frame, read_frame
+from denoiser.pipeline import AOVS, read_aovs
 from svgf.jobs.args import parse_frames, parse_index_list
 from svgf.jobs.sequence import SequenceError, check_output_dirs, check_outputs, lead_path, output_paths, resolve
 
 log = logging.getLogger("svgf.sequence")
-
-AOVS = ("variance", "history")
 
 
 # --- the streaming loop ---------------------------------------------------------------------------------
@@ -257,11 +256,7 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
             summ.sanitized += fr.sanitized
             t = time.perf_counter()
             rgb = den.denoise(fr)
-            aov = {}
-            if "variance" in job.aovs:
-                aov["variance"] = den.variance()
-            if "history" in job.aovs:
-                aov["history"] = den.history_length()
+            aov = read_aovs(den, job.aovs)
             summ.denoise_s += time.perf_counter() - t
             del fr
             if write_err:
