@@ -80,16 +80,16 @@ class Metrics:
                 out.append(f'svgf_frame_seconds_bucket{{endpoint="{ep}",le="+Inf"}} {cum}')
                 out.append(f'svgf_frame_seconds_sum{{endpoint="{ep}"}} {h.sum:.6f}')
                 out.append(f'svgf_frame_seconds_count{{endpoint="{ep}"}} {cum}')
-            head("svgf_sessions", "gauge", "Live temporal sessions.")
-            out.append(f"svgf_sessions {sessions}")
-            head("svgf_sessions_created_total", "counter", "Sessions created.")
-            out.append(f"svgf_sessions_created_total {self.created}")
-            head("svgf_sessions_evicted_total", "counter", "Sessions evicted after the idle TTL.")
-            out.append(f"svgf_sessions_evicted_total {self.evicted}")
-            head("svgf_session_device_bytes", "gauge", "Device memory held by live sessions' histories.")
-            out.append(f"svgf_session_device_bytes {device_bytes}")
-            head("svgf_requests_in_flight", "gauge", "/v1 requests being handled (waiting, reading or running).")
-            out.append(f"svgf_requests_in_flight {in_flight}")
+            for name, kind, doc, value in (
+                    ("svgf_sessions", "gauge", "Live temporal sessions.", sessions),
+                    ("svgf_sessions_created_total", "counter", "Sessions created.", self.created),
+                    ("svgf_sessions_evicted_total", "counter", "Sessions evicted after the idle TTL.", self.evicted),
+                    ("svgf_session_device_bytes", "gauge", "Device memory held by live sessions' histories.",
+                     device_bytes),
+                    ("svgf_requests_in_flight", "gauge", "/v1 requests being handled (waiting, reading or running).",
+                     in_flight)):
+                head(name, kind, doc)
+                out.append(f"{name} {value}")
             head("svgf_errors_total", "counter", "Error responses, by error kind.")
             for kind in sorted(self.errors):
                 out.append(f'svgf_errors_total{{kind="{_esc(kind)}"}} {self.errors[kind]}')

@@ -73,8 +73,7 @@ __kernel void atrous(const __global float *color, const __global float *variance
 {
     const int W = p.W, H = p.H, step = p.step;
     const float sigma_depth = p.sigma_depth, eps_depth = p.eps_depth;
-    ROW_PIXELS(x0, y, W, H);
-    const int n = W * H;
+    ROW_PIXELS(x0, y, n, W, H);
     intV in_c;
     floatV cr, cg, cb;
     load_row3(color, n, x0, y, W, &cr, &cg, &cb, &in_c);

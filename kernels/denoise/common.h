@@ -149,27 +149,22 @@ inline floatV load_row(const __global float *p, int x, int y, int W, intV *insid
     return VLOAD(tmp);
 }
 
-inline floatV load_row_half(const __global half *p, int x, int y, int W)
-{
-    const __global half *row = p + (size_t)y * W;
-    if (x >= 0 && x + VW <= W)
-        return VLOAD_HALF(row + x);
-    float tmp[VW];
-    for (int i = 0; i < VW; ++i)
-        tmp[i] = vload_half(0, row + clamp(x + i, 0, W - 1));
-    return VLOAD(tmp);
-}
-
-inline intV load_row_int(const __global int *p, int x, int y, int W)
-{
-    const __global int *row = p + (size_t)y * W;
-    if (x >= 0 && x + VW <= W)
-        return VLOAD(row + x);
-    int tmp[VW];
-    for (int i = 0; i < VW; ++i)
-        tmp[i] = row[clamp(x + i, 0, W - 1)];
-    return VLOAD(tmp);
-}
+/* The same row load for half planes (read as float) and int planes, without the mask. */
+#define LOAD_ROW_AS(NAME, T, RET, TMP, LOADV, LOAD1)          \
+    inline RET NAME(const __global T *p, int x, int y, int W) \
+    {                                                         \
+        const __global T *row = p + (size_t)y * W;            \
+        if (x >= 0 && x + VW <= W)                            \
+            return LOADV(row + x);                            \
+        TMP tmp[VW];                                          \
+        for (int i = 0; i < VW; ++i)                          \
+            tmp[i] = LOAD1(row + clamp(x + i, 0, W - 1));     \
+        return VLOAD(tmp);                                    \
+    }
+#define LOAD_HALF_AS_FLOAT(q) vload_half(0, (q))
+#define LOAD_SCALAR(q) (*(q))
+LOAD_ROW_AS(load_row_half, half, floatV, float, VLOAD_HALF, LOAD_HALF_AS_FLOAT)
+LOAD_ROW_AS(load_row_int, int, intV, int, VLOAD, LOAD_SCALAR)
 
 /* The three planes (n values apart) of a colour image, VW pixels of row y from column x. */
 inline void load_row3(const __global float *p, int n, int x, int y, int W, floatV *r, floatV *g, floatV *b,
@@ -255,19 +250,24 @@ inline void store_rgb(__global float *p, int count, floatV r, floatV g, floatV b
 #define VSTORE_HALF(v, p) CAT(vstore_half, VW)((v), 0, (p))
 #endif
 
-/* Store the lanes of v that fall inside the row. */
-inline void store_row(__global float *p, int x, int y, int W, floatV v)
-{
-    __global float *row = p + (size_t)y * W;
-    if (x + VW <= W) {
-        VSTORE(v, row + x);
-        return;
+/* Store the lanes of v that fall inside the row (as float, as half). */
+#define STORE_ROW_AS(NAME, T, STOREV, STORE1)                      \
+    inline void NAME(__global T *p, int x, int y, int W, floatV v) \
+    {                                                              \
+        __global T *row = p + (size_t)y * W;                       \
+        if (x + VW <= W) {                                         \
+            STOREV(v, row + x);                                    \
+            return;                                                \
+        }                                                          \
+        float tmp[VW];                                             \
+        VSTORE(v, tmp);                                            \
+        for (int i = 0; x + i < W; ++i)                            \
+            STORE1(tmp[i], row + x + i);                           \
     }
-    float tmp[VW];
-    VSTORE(v, tmp);
-    for (int i = 0; x + i < W; ++i)
-        row[x + i] = tmp[i];
-}
+#define STORE_SCALAR(v, q) (*(q) = (v))
+#define STORE_FLOAT_AS_HALF(v, q) vstore_half((v), 0, (q))
+STORE_ROW_AS(store_row, float, VSTORE, STORE_SCALAR)
+STORE_ROW_AS(store_row_half, half, VSTORE_HALF, STORE_FLOAT_AS_HALF)
 
 inline void store_row3(__global float *p, int n, int x, int y, int W, floatV r, floatV g, floatV b)
 {
@@ -276,26 +276,13 @@ inline void store_row3(__global float *p, int n, int x, int y, int W, floatV r, 
     store_row(p + 2 * n, x, y, W, b);
 }
 
-/* Store the lanes of v that fall inside the row, as half. */
-inline void store_row_half(__global half *p, int x, int y, int W, floatV v)
-{
-    __global half *row = p + (size_t)y * W;
-    if (x + VW <= W) {
-        VSTORE_HALF(v, row + x);
-        return;
-    }
-    float tmp[VW];
-    VSTORE(v, tmp);
-    for (int i = 0; x + i < W; ++i)
-        vstore_half(tmp[i], 0, row + x + i);
-}
-
 /* Row kernels: work-item (g0, g1) owns the VW adjacent pixels from x0 = g0 * VW of row y = g1 (the
- * grid is rounded up to the work-group size, so some work-items own nothing). */
-#define ROW_PIXELS(x0, y, W, H)                                 \
+ * grid is rounded up to the work-group size, so some work-items own nothing); n = W * H per plane. */
+#define ROW_PIXELS(x0, y, n, W, H)                              \
     const int x0 = get_global_id(0) * VW, y = get_global_id(1); \
     if (x0 >= (W) || y >= (H))                                  \
-    return
+        return;                                                 \
+    const int n = (W) * (H)
 
 /* Element-wise kernels see each plane of n pixels as one row of width n: work-item g owns the VW
  * pixels from i0 = g * VW (the last group may be partial; load_row / store_row mask it). */

@@ -9,8 +9,7 @@ __kernel void outlier_removal(const __global float *src, const __global float *d
 {
     const int W = p.W, H = p.H, radius = p.radius;
     const float k = p.k;
-    ROW_PIXELS(x0, y, W, H);
-    const int n = W * H;
+    ROW_PIXELS(x0, y, n, W, H);
     intV in_c;
     floatV r, g, b;
     load_row3(src, n, x0, y, W, &r, &g, &b, &in_c);

@@ -141,8 +141,7 @@ inline void load_motion(const __global float *motion, int x0, int y, int W, floa
 __kernel void temporal_accumulate(TEMPORAL_ARGS)
 {
     const int W = p.W, H = p.H;
-    ROW_PIXELS(x0, y, W, H);
-    const int n = W * H;
+    ROW_PIXELS(x0, y, n, W, H);
     intV in_c;
     floatV cr, cg, cb;
     load_row3(illum, n, x0, y, W, &cr, &cg, &cb, &in_c);

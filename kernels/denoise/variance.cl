@@ -12,8 +12,7 @@ __kernel void estimate_variance(const __global float *color, const __global floa
 {
     const int W = p.W, H = p.H, radius = p.radius;
     const float min_history = p.min_history, sigma_depth = p.sigma_depth, eps_depth = p.eps_depth;
-    ROW_PIXELS(x0, y, W, H);
-    const int n = W * H;
+    ROW_PIXELS(x0, y, n, W, H);
     intV in_c;
     floatV r, g, b;
     load_row3(color, n, x0, y, W, &r, &g, &b, &in_c);
