@@ -14,7 +14,7 @@ With an OpenCL *CPU* device the denoiser already keeps every core busy, so EXR d
 hidden behind it; `--simulate-ms` replaces it by a stand-in that waits without using the CPU, as a
 GPU denoiser does from the host's point of view, to show what the overlap buys there.
 
-Overhead = streamed wall / denoiser alone - 1; target (issue 4): <= 30 %. The share columns are of
+Overhead = streamed wall / denoiser alone - 1; target: <= 30 %. The share columns are of
 each run's own wall time. The three are run `--repeat` times interleaved; the median (or `--best`)
 is shown. Prints a table, writes benchmarks/results/io_overhead.json. The machine may
 be shared: "cpu s" is this process's CPU time over the run.

@@ -16,7 +16,7 @@ each half-float result, for `--seconds`. Rows:
   decodes frame i+1 while it denoises frame i, frames still processed in order).
 
 "overhead" is mean latency over the library's (1 session, 1 in flight), else library fps over fps.
-Target (issue 5): HTTP + EXR overhead <= 25% at 640x360. Writes benchmarks/results/server_load.json.
+Target: HTTP + EXR overhead <= 25% at 640x360. Writes benchmarks/results/server_load.json.
 """
 
 from __future__ import annotations

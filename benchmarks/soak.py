@@ -23,7 +23,7 @@ which lives through the crash, at 10-20% against 90-100%; the server plus its wo
 lifetime (10-20% against the 10% before the kill; from 10% after the restart against the end),
 since the restarted worker is a new process with its own footprint (~170 MiB more when it compiles
 kernels itself, e.g. after a PoCL cache miss, than when it loads them from the cache); the whole
-run's change is reported only. Targets (issue 9): 0 lost good frames except the crash-affected ones (resent),
+run's change is reported only. Targets: 0 lost good frames except the crash-affected ones (resent),
 0 5xx other than the documented 503s, RSS flat within 10% after warm-up. Prints a table and
 writes benchmarks/results/soak.json; exit status 1 if a target fails. Loopback only, bounded in
 count and in time (``--max-seconds``).

@@ -6,7 +6,7 @@ Prints a table and writes benchmarks/results/tracer_speed.json. Times are wall-c
 `--repeat` colour passes (`PathTracer.render_color`, 1 spp) after one warm-up; the G-buffer pass
 (one ray per pixel) is included in "frame" = colour + G-buffer + read-back. The machine may be
 shared: "cpu ms" (this process's CPU time over the pass) / cores estimates the uncontended time. Rays count
-primary, bounce and shadow rays. Target (issue 3): room <= 500 ms per frame on the 2-core CPU.
+primary, bounce and shadow rays. Target: room <= 500 ms per frame on the 2-core CPU.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Named, deterministic datasets (scene x camera/object path x frames x size x reference spp), and the
 synthetic sequences of the tests and benchmarks (`datasets_gen.synthetic`). May import `tracer` and
-`denoiser` (DESIGN §2).
+`denoiser` (docs/design.md §2.2).
 
     from datasets_gen import build, get, names
     manifest = build("ci-tiny")          # renders what is missing, returns the manifest dict

@@ -6,11 +6,12 @@
 """
 
 from denoiser.device import Device, list_devices
+from denoiser.errors import DenoiserError, DeviceError, InvalidArgument
 from denoiser.frame import MISS_DEPTH, Frame, GBuffer
 from denoiser.settings import DenoiserSettings
 
 __all__ = ["Device", "list_devices", "Frame", "GBuffer", "MISS_DEPTH", "DenoiserSettings",
-           "Denoiser", "ReferenceDenoiser", "denoise_sequence"]
+           "Denoiser", "ReferenceDenoiser", "denoise_sequence", "DenoiserError", "DeviceError", "InvalidArgument"]
 
 
 def __getattr__(name):  # the pipeline modules import pyopencl kernels lazily

@@ -1,4 +1,4 @@
-"""`Frame` and `GBuffer`: the data contract of DESIGN §3.
+"""`Frame` and `GBuffer`: the data contract (docs/design.md §3).
 
 Arrays are numpy, row-major ``(H, W, C)``, row 0 at the top, x right, y down; pixel centres at
 ``(x + 0.5, y + 0.5)``. Construction validates shapes and dtypes (``InvalidArgument``, a ``ValueError``,
@@ -90,7 +90,7 @@ def _unit_normals(n: np.ndarray) -> tuple[np.ndarray, int]:
 
 @dataclass(frozen=True)
 class GBuffer:
-    """Noise-free first-hit data for one frame (DESIGN §3).
+    """Noise-free first-hit data for one frame (docs/design.md §3.2).
 
     normal: (H,W,3) float32, world-space unit shading normal; (0,0,0) where the ray missed.
     depth: (H,W) float32, linear view-space depth > 0; ``inf`` (or >= 1e9) where the ray missed.

@@ -1,4 +1,4 @@
-"""`Denoiser`: orchestration of the OpenCL passes (DESIGN §4), and `denoise_sequence`.
+"""`Denoiser`: orchestration of the OpenCL passes (docs/design.md §4-5), and `denoise_sequence`.
 
 Per frame: upload -> demodulate -> outlier removal -> back projection + temporal accumulation ->
 variance -> N à-trous iterations (iteration `feedback_tap` becomes the colour history) ->

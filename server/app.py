@@ -1,4 +1,4 @@
-"""`create_app(config)`: the FastAPI service (DESIGN §5 HTTP, issue 5).
+"""`create_app(config)`: the FastAPI service (docs/design.md §10-11).
 
 The lifespan opens the OpenCL device once (``Engine``), compiles the kernels in the background
 (``/readyz`` says when), starts the idle-session sweeper and the worker pool that decodes,

@@ -495,7 +495,7 @@ def render(scene, list_scenes, frames, spp, size, output, reference_spp, referen
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point; exit codes (DESIGN §5): 0 ok, 1 usage error, 2 input error."""
+    """Entry point; exit codes (docs/design.md §10): 0 ok, 1 usage error, 2 input error."""
     try:
         rv = cli.main(args=argv, prog_name="svgf", standalone_mode=False)
     except click.UsageError as exc:  # bad flag or value: click's own code would be 2

@@ -1,6 +1,6 @@
 """Pinhole camera: orthonormal basis, primary rays and projection (numpy twin of the kernel's).
 
-Image convention (DESIGN §3): row 0 at the top, x right, y down, pixel centres at (x+0.5, y+0.5).
+Image convention (docs/design.md §3.1): row 0 at the top, x right, y down, pixel centres at (x+0.5, y+0.5).
 A view-space point (right r, up u, forward f) lands at
 ``px = (r / (f·tx) + 1)·W/2`` and ``py = (1 − u / (f·ty))·H/2`` with ``ty = tan(fov/2)``,
 ``tx = ty·W/H``. Linear depth is ``f`` (distance along the camera axis).

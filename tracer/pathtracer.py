@@ -1,4 +1,4 @@
-"""`PathTracer`: uploads a `Scene` once, renders any frame of it as a `Frame` (DESIGN §3).
+"""`PathTracer`: uploads a `Scene` once, renders any frame of it as a `Frame` (docs/design.md §3.2).
 
     pt = PathTracer(scenes.get("room"), 640, 360)
     frame = pt.render(5)            # 1 spp noisy colour + noise-free G-buffer + exact motion
@@ -9,7 +9,7 @@ animated object gets its own object-space BVH, so a frame only updates instance 
 (world-space) emitter list. The G-buffer comes from one ray through each pixel centre; colour
 samples are jittered inside the pixel (so a reference is anti-aliased).
 
-Frame fields (DESIGN §3): ``depth`` is the distance along the camera axis (``inf`` on a miss);
+Frame fields (docs/design.md §3.2, §3.4): ``depth`` is the distance along the camera axis (``inf`` on a miss);
 ``normal`` the shading normal turned towards the camera ((0,0,0) on a miss); ``albedo`` the
 material's `Material.gbuffer_albedo` (0 on a miss); ``emission`` the first hit's emitted radiance,
 and on a miss the sky radiance (so ``color − emission`` is 0 there and remodulation restores the

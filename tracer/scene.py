@@ -49,7 +49,7 @@ class Material:
         return max(self.emission) > 0.0
 
     def gbuffer_albedo(self) -> tuple[float, float, float]:
-        """The G-buffer albedo (DESIGN §3): diffuse albedo; metal: F0; glossy: F0 + (1-F0)·albedo."""
+        """The G-buffer albedo (docs/design.md §3.4): diffuse albedo; metal: F0; glossy: F0 + (1-F0)·albedo."""
         if self.kind == "metal":
             return self.albedo
         if self.kind == "glossy":

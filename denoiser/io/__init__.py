@@ -1,4 +1,4 @@
-"""Image and frame I/O: canonical EXR (DESIGN §3) read and write, Blender Cycles multilayer and
+"""Image and frame I/O: canonical EXR (docs/design.md §3.5) read and write, Blender Cycles multilayer and
 per-AOV file sets (auto-detected, :mod:`denoiser.io.layout`), PNG previews. Headers are checked
 (and the decoded size held to a budget, :mod:`denoiser.io.header`) before any pixel is decoded."""
 

@@ -1,4 +1,4 @@
-"""The canonical EXR layout (DESIGN §3): one part, scanline, ZIP by default.
+"""The canonical EXR layout (docs/design.md §3.5): one part, scanline, ZIP by default.
 
 ``R G B`` noisy colour · ``albedo.R/G/B`` · ``N.X/Y/Z`` · ``Z`` depth · ``P.X/Y/Z`` ·
 ``motion.X/Y`` (pixels, previous − current) · ``id`` (UINT) · ``emission.R/G/B``.

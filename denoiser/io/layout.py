@@ -3,7 +3,7 @@
 A :class:`Plan` names, per field, the channels to read (each with a sign, so ``-Vector.Y`` is
 possible). :func:`plan_frame` detects the layout from the channel names alone:
 
-* **canonical** (DESIGN §3): ``R G B``, ``N.X/Y/Z``, ``Z``, ``albedo.R/G/B``, ``motion.X/Y``, ``id``...
+* **canonical** (docs/design.md §3.5): ``R G B``, ``N.X/Y/Z``, ``Z``, ``albedo.R/G/B``, ``motion.X/Y``, ``id``...
 * **blender** (Cycles multilayer, 3.x to 5.x names): ``<ViewLayer>.<Pass>.<chan>``, split on the
   **last** dot twice, so layer names may hold dots. ``Noisy Image`` (Blender's denoiser on) or
   ``Combined`` -> color; ``Denoising Albedo`` -> albedo (clamped to 1 by `GBuffer`); world ``Normal``

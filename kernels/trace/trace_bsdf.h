@@ -38,7 +38,7 @@ inline Material load_material(__global const float4 *mats, int m)
     return r;
 }
 
-/* the G-buffer albedo (DESIGN §3): diffuse albedo; metal F0; glossy F0 + (1 - F0) albedo */
+/* the G-buffer albedo (docs/design.md §3.4): diffuse albedo; metal F0; glossy F0 + (1 - F0) albedo */
 inline float3 gbuffer_albedo(Material m)
 {
     if (m.kind == MAT_METAL)
