@@ -38,9 +38,9 @@ uses 7 (the filter programs once per sigma_normal value, a build constant), the 
 ~1.5 s to build and ~15 MiB, so a client sweeping a build constant cannot grow a process without bound."""
 
 LOCAL_SIZES: dict[str, dict[int, tuple[int, ...]]] = {
-    "CPU": {1: (64,), 2: (2, 32)},
+    "CPU": {1: (64,), 2: (32, 8)},
     "GPU": {1: (128,), 2: (16, 8)},
-    "OTHER": {1: (64,), 2: (2, 32)},
+    "OTHER": {1: (64,), 2: (32, 8)},
 }
 """Work-group shape of every kernel launch, by device kind and grid dimensions; SVGF_LOCAL_SIZE
 (``64`` or ``8x8``; both may be given, ``64,8x8``) overrides it, capped at the device's maximum.
@@ -48,9 +48,10 @@ LOCAL_SIZES: dict[str, dict[int, tuple[int, ...]]] = {
 Launches never leave the local size to the runtime: PoCL's CPU device then picks the largest
 work-group that divides the grid (up to 4096 work-items) and its work-group function crashed
 (segfault, exit 139) in ``temporal_accumulate`` at 256x256, 512x512, 1024x1024, 4096x4096 on PoCL
-3.0 and 3.1, while any group up to 2048 work-items ran. On CPUs a work-item is VW = 16 pixels, so
-8x8 work-items are 1024 pixels (720p: ~900 groups for 2 threads); on GPUs 16x8 one-pixel work-items
-(128, a multiple of NVIDIA's 32 and AMD's 64 lanes). The global size is rounded up to a multiple of
+3.0 and 3.1, and with 2048-item groups in the full pipeline at 1280x720. On CPUs a work-item is VW = 16
+pixels, so 32x8 work-items are 512 pixels wide and 8 rows (720p: 270 groups for 2 threads; wide rows
+measured 20-25% less CPU time than 2x32 in one run, and about the runtime's own choice); on GPUs 16x8
+one-pixel work-items (128, a multiple of NVIDIA's 32 and AMD's 64 lanes). The global size is rounded up to a multiple of
 the local size; every kernel returns early for work-items past the image."""
 
 INSTALL_HINT = (
