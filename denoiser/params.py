@@ -117,9 +117,30 @@ VARIANCE = KernelSpec("variance.cl", "estimate_variance",
 ATROUS = KernelSpec("atrous.cl", "atrous", ("color", "variance", "depth", "normal", "out_color", "out_var"),
                     ATROUS_PARAMS)
 KERNELS = (PACK, DEMODULATE, REMODULATE, OUTLIER, TEMPORAL, VARIANCE, ATROUS)
+"""The SVGF pipeline's kernels (built by every `Passes`)."""
+
+STABILIZE_PARAMS = ParamStruct("StabilizeParams", _image([
+    ("has_history", i32, "0 on the first frame and after a reset"),
+    ("has_motion", i32, "0: zero motion, the motion buffer is not read"),
+    ("has_ids", i32, "0: no object ids this frame or the last: the id test is skipped"),
+    ("alpha", f32, "blend floor toward the current frame (StabilizerSettings.alpha)"),
+    ("cap", f32, "history length cap (StabilizerSettings.history_cap)"),
+    ("depth_tol", f32, "depth test: times the depth gradient (DenoiserSettings.reproj_depth_tolerance)"),
+    ("depth_rel", f32, "depth test: times the depth (DenoiserSettings.reproj_depth_relative)"),
+    ("normal_cos", f32, "normal test: least cosine (DenoiserSettings.reproj_normal_cos)"),
+    ("min_weight", f32, "least bilinear weight of the passing taps (DenoiserSettings.reproj_min_weight)"),
+    ("box_radius", i32, "clamp box window radius (StabilizerSettings.box_radius)"),
+    ("box_k", f32, "clamp box mu +- k sigma (StabilizerSettings.box_k)"),
+    ("gate_threshold", f32, "relative change the gate ignores (StabilizerSettings.gate_threshold)"),
+    ("gate_gain", f32, "slope of the gate past it (StabilizerSettings.gate_gain)"),
+]))
+STABILIZE = KernelSpec("stabilize.cl", "stabilize",
+                       ("cur", "prev_out", "prev_len", "motion", "depth", "normal", "ids", "prev_depth",
+                        "prev_normal", "prev_ids", "out", "out_len"), STABILIZE_PARAMS)
+ALL_KERNELS = (*KERNELS, STABILIZE)
 
 
 def prelude() -> str:
     """The typedefs of every struct: prepended to each denoiser kernel source at build time."""
-    structs = dict.fromkeys(k.params for k in KERNELS)
+    structs = dict.fromkeys(k.params for k in ALL_KERNELS)
     return "/* generated from denoiser/params.py */\n" + "\n".join(s.c_typedef() for s in structs)

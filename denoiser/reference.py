@@ -125,9 +125,9 @@ def _rgb(c):
 
 
 def back_project(motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color, prev_moments,
-                 s: DenoiserSettings):
+                 s: DenoiserSettings, fallback: bool = True):
     """Step 3: the history at p + motion, from the 2x2 bilinear taps that pass the depth, normal and
-    id tests (renormalised later), else equal-weight 3x3 taps around it. Returns (colour sum (H,W,3),
+    id tests (renormalised later), else (with `fallback`) equal-weight 3x3 taps around it. Returns (colour sum (H,W,3),
     m1, m2, length sums (H,W) each, weight sum (H,W)), all weighted, not yet divided."""
     h, w = depth.shape
     hit = hit_mask(depth)
@@ -167,7 +167,7 @@ def back_project(motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, 
     hc, hm, sumw = gather((ix + (t & 1), iy + (t >> 1), ((fx if t & 1 else F(1) - fx) *
                                                           (fy if t >> 1 else F(1) - fy)).astype(F)) for t in range(4))
     fb = hit & (sumw < F(s.reproj_min_weight))
-    if fb.any():
+    if fallback and fb.any():
         cx0, cy0 = np.floor(qx).astype(np.int64), np.floor(qy).astype(np.int64)
         fc, fm, fw = gather((cx0 + dx, cy0 + dy, None) for dy in (-1, 0, 1) for dx in (-1, 0, 1))
         hc, hm, sumw = np.where(fb[..., None], fc, hc), np.where(fb[..., None], fm, hm), np.where(fb, fw, sumw)
@@ -329,6 +329,79 @@ def atrous(color, var, depth, normal, step: int, s: DenoiserSettings):
     use = hit & (sw > 0)
     return (np.where(use[..., None], sc * inv[..., None], color).astype(F),
             np.where(use, sv * inv * inv, var).astype(F))
+
+
+def stabilize(cur, prev_out, prev_len, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
+              has_history: bool, st, rs: DenoiserSettings):
+    """The `quality` preset's stabiliser (stabilize.cl): the current denoised frame `cur` blended with
+    the clamped, reprojected previous output. Returns (out (H,W,3), history length (H,W))."""
+    h, w = depth.shape
+    hit = hit_mask(depth)
+    if has_history:
+        hc, _, _, hl, sumw = back_project(motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_out,
+                                          np.stack([prev_len] * 3, -1), rs, fallback=False)
+    else:
+        hc, hl, sumw = np.zeros((h, w, 3), F), np.zeros((h, w), F), np.zeros((h, w), F)
+    acc = hit & (sumw >= F(rs.reproj_min_weight))
+    inv = F(1) / np.where(acc, sumw, F(1))
+    r = st.box_radius
+    mu, mu2, cnt = np.zeros((h, w, 3), F), np.zeros((h, w, 3), F), np.zeros((h, w), F)
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            c, inside = shifted(cur, dx, dy)
+            z, _ = shifted(depth, dx, dy)
+            ok = (inside & hit_mask(z)).astype(F)[..., None]
+            yc = _ycocg(c)
+            mu, mu2, cnt = mu + ok * yc, mu2 + ok * yc * yc, cnt + ok[..., 0]
+    cnt = np.maximum(cnt, F(1))[..., None]
+    mu = mu / cnt
+    d = F(st.box_k) * np.sqrt(np.maximum(mu2 / cnt - mu * mu, F(0)))
+    hu = hc * inv[..., None]
+    hcol = _rgb(np.clip(_ycocg(hu), mu - d, mu + d))
+    n_hist = hl * inv
+    lh, lc = luminance(hu), luminance(cur)
+    rel = np.abs(lh - lc) / np.maximum(lh + lc, F(FLT_MIN))
+    gate = np.clip((rel - F(st.gate_threshold)) * F(st.gate_gain), F(0), F(1))
+    a = np.maximum(np.maximum(F(st.alpha), F(1) / (n_hist + F(1))), gate)
+    out = np.where(acc[..., None], hcol + a[..., None] * (cur - hcol), cur).astype(F)
+    length = np.where(acc, np.minimum(n_hist + F(1), F(st.history_cap)), np.where(hit, F(1), F(0))).astype(F)
+    return out, length
+
+
+class ReferenceStabilizer:
+    """The numpy `Stabilizer`: ``step(frame, current)``, ``reset()``, ``history_length()``."""
+
+    def __init__(self, width: int, height: int, settings=None, reprojection: DenoiserSettings | None = None,
+                 device=None):
+        from denoiser.stabilize import StabilizerSettings
+
+        self.width, self.height = int(width), int(height)
+        self.settings = settings or StabilizerSettings()
+        self.reprojection = reprojection or DenoiserSettings()
+        self._prev: dict | None = None  # the last frame's output, length, depth, normal, ids
+        self._has_history = False
+
+    def reset(self) -> None:
+        self._has_history = False
+
+    def history_length(self) -> np.ndarray:
+        return np.zeros((self.height, self.width), F) if self._prev is None else self._prev["length"].copy()
+
+    def step(self, frame: Frame, current: np.ndarray) -> np.ndarray:
+        g, p = frame.gbuffer, self._prev
+        normal = to_half(g.normal)
+        has_history = self._has_history and p is not None
+        if has_history:
+            has_ids = g.object_id is not None and p["ids"] is not None
+            out, length = stabilize(np.asarray(current, F), p["out"], p["length"], g.motion, g.depth, normal,
+                                    g.object_id if has_ids else None, p["depth"], p["normal"],
+                                    p["ids"] if has_ids else None, True, self.settings, self.reprojection)
+        else:
+            out, length = stabilize(np.asarray(current, F), None, None, g.motion, g.depth, normal, None, None, None,
+                                    None, False, self.settings, self.reprojection)
+        self._prev = {"out": out, "length": length, "depth": g.depth, "normal": normal, "ids": g.object_id}
+        self._has_history = True
+        return out
 
 
 class ReferenceDenoiser:

@@ -19,6 +19,29 @@ def _f(default, lo, hi, doc):
     return field(default=default, metadata={"range": (lo, hi), "doc": doc})
 
 
+def validate_fields(obj) -> None:
+    """Check every field of the frozen settings dataclass `obj` against its type and ``[lo; hi]``
+    range (InvalidArgument naming the field) and store ints as int, numbers as float."""
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if f.type in ("bool", bool):
+            if not isinstance(v, bool):
+                raise InvalidArgument(f"{f.name}: expected a bool, got {v!r}")
+            continue
+        if "choices" in f.metadata:
+            if v not in f.metadata["choices"]:
+                raise InvalidArgument(f"{f.name}: {v!r} is not one of {', '.join(f.metadata['choices'])}")
+            continue
+        lo, hi = f.metadata["range"]
+        want_int = f.type in ("int", int)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (want_int and not float(v).is_integer()):
+            kind = "an int" if want_int else "a number"
+            raise InvalidArgument(f"{f.name}: expected {kind} in [{lo}; {hi}], got {v!r}")
+        if not (lo <= v <= hi):
+            raise InvalidArgument(f"{f.name}: {v!r} is outside its range [{lo}; {hi}]")
+        object.__setattr__(obj, f.name, int(v) if want_int else float(v))
+
+
 @dataclass(frozen=True)
 class DenoiserSettings:
     # --- modes -----------------------------------------------------------------------------------
@@ -75,20 +98,7 @@ class DenoiserSettings:
     albedo_epsilon: float = _f(1e-3, 1e-6, 0.5, "Albedo floor for demodulation: illum = (c - e) / max(albedo, this).")
 
     def __post_init__(self):
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if f.type in ("bool", bool):
-                if not isinstance(v, bool):
-                    raise InvalidArgument(f"{f.name}: expected a bool, got {v!r}")
-                continue
-            lo, hi = f.metadata["range"]
-            want_int = f.type in ("int", int)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or (want_int and not float(v).is_integer()):
-                kind = "an int" if want_int else "a number"
-                raise InvalidArgument(f"{f.name}: expected {kind} in [{lo}; {hi}], got {v!r}")
-            if not (lo <= v <= hi):
-                raise InvalidArgument(f"{f.name}: {v!r} is outside its range [{lo}; {hi}]")
-            object.__setattr__(self, f.name, int(v) if want_int else float(v))
+        validate_fields(self)
         if self.spatial and self.atrous_iterations > 0 and self.feedback_tap >= self.atrous_iterations:
             raise InvalidArgument(f"feedback_tap: {self.feedback_tap} must be < atrous_iterations "
                              f"({self.atrous_iterations}), or -1")

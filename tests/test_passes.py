@@ -228,7 +228,7 @@ def test_kernel_specs_match_the_kernel_signatures():
     import kernels
     from denoiser import params
 
-    for spec in params.KERNELS:
+    for spec in params.ALL_KERNELS:
         src = kernels.source(spec.file)
         m = re.search(r"__kernel\s+void\s+" + spec.name + r"\s*\(([^)]*)\)", src)
         assert m, f"{spec.file}: no kernel {spec.name}"
@@ -245,7 +245,7 @@ def test_param_structs_have_the_device_layout(cl_device):
 
     from denoiser import params
 
-    for struct in dict.fromkeys(k.params for k in params.KERNELS):
+    for struct in dict.fromkeys(k.params for k in params.ALL_KERNELS):
         dtype, decl = match_dtype_to_c_struct(cl_device.device, struct.name, struct.dtype)
         assert dtype == struct.dtype and dtype.itemsize == 4 * len(struct.dtype.names), struct.name
 

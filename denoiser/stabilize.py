@@ -1,0 +1,218 @@
+"""The `quality` preset: a per-frame denoiser (Intel OIDN) followed by a temporal stabiliser.
+
+Per-frame denoisers give the best single frames but flicker: each frame's 1-spp noise leaves a
+different residue. `Stabilizer` (kernels/denoise/stabilize.cl, numpy twin `reference.stabilize`)
+blends each denoised frame with its own reprojected history, TAA-style: the history is fetched
+with the SVGF back-projection tests, clamped into the current denoised frame's mu +- k sigma box
+(so a change of lighting or a missed disocclusion does not lag), and blended with
+``max(alpha, 1 / (n + 1))``. `QualityDenoiser` chains OIDN (pyoidn, the ``[quality]`` extra) and
+the stabiliser behind the same interface as `Denoiser`.
+
+An independent study of Blender renders found this ordering (OIDN first, then a gradient-gated
+TAA-like stabiliser with alpha about 0.2-0.33) the only variant above per-frame OIDN in both PSNR
+and flicker; accumulating first and running OIDN on the history did worse (lag feeds OIDN).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from denoiser import params
+from denoiser.device import Device
+from denoiser.errors import InvalidArgument, device_errors
+from denoiser.frame import Frame
+from denoiser.settings import DenoiserSettings, validate_fields
+
+OIDN_QUALITIES = ("high", "balanced", "fast")
+
+
+def _f(default, lo, hi, doc):
+    return field(default=default, metadata={"range": (lo, hi), "doc": doc})
+
+
+@dataclass(frozen=True)
+class StabilizerSettings:
+    """The stabiliser's constants (the back-projection tests come from `DenoiserSettings`)."""
+
+    alpha: float = _f(0.25, 0.02, 1.0, "Blend toward the current denoised frame: out = lerp(clamped history, "
+                      "current, max(alpha, 1/(n+1))). Lower: steadier, slower to follow.")
+    box_radius: int = _f(1, 1, 3, "Window radius of the clamp box around the current denoised frame (1 = 3x3).")
+    box_k: float = _f(1.25, 0.0, 100.0, "The history is clamped to mu +- k sigma (YCoCg) of that window.")
+    history_cap: int = _f(16, 1, 255, "Largest history length n (frames).")
+    gate_threshold: float = _f(0.1, 0.0, 1.0, "The gate: where the history's luminance differs from the current "
+                               "pixel's by more than this relative change, |l_h - l_c| / (l_h + l_c), the blend rises "
+                               "toward the current frame (0.1: about a 22% change; a denoiser's residue stays below).")
+    gate_gain: float = _f(4.0, 0.0, 100.0, "Slope of that rise: blend >= (change - gate_threshold) * gain; 0 turns "
+                          "the gate off (the clamp box alone).")
+    oidn_quality: str = field(default="high", metadata={"choices": OIDN_QUALITIES, "doc": "OIDN's quality "
+                              "mode for the per-frame pass: high, balanced or fast."})
+
+    def __post_init__(self):
+        validate_fields(self)
+
+    def replace(self, **changes) -> StabilizerSettings:
+        unknown = set(changes) - {f.name for f in fields(self)}
+        if unknown:
+            raise InvalidArgument(f"{', '.join(sorted(unknown))}: no such StabilizerSettings field")
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def describe_fields(cls) -> list[tuple[str, object, object, str]]:
+        return [(f.name, f.default, f.metadata.get("range", f.metadata.get("choices")), f.metadata["doc"])
+                for f in fields(cls)]
+
+
+def _kernel_values(w: int, h: int, has_history: bool, has_motion: bool, has_ids: bool, st: StabilizerSettings,
+                   rs: DenoiserSettings) -> dict:
+    """The StabilizeParams fields (shared by the kernel and the numpy twin)."""
+    return dict(W=w, H=h, has_history=has_history, has_motion=has_motion, has_ids=has_ids, alpha=st.alpha,
+                cap=st.history_cap, depth_tol=rs.reproj_depth_tolerance, depth_rel=rs.reproj_depth_relative,
+                normal_cos=rs.reproj_normal_cos, min_weight=rs.reproj_min_weight, box_radius=st.box_radius,
+                box_k=st.box_k, gate_threshold=st.gate_threshold, gate_gain=st.gate_gain)
+
+
+class Stabilizer:
+    """The OpenCL temporal stabiliser for one stream at a fixed resolution.
+
+    ``step(frame, current)`` takes the frame (its G-buffer and motion) and its per-frame denoised
+    colour (H,W,3) and returns the stabilised colour; ``reset()`` drops the history."""
+
+    def __init__(self, width: int, height: int, settings: StabilizerSettings | None = None,
+                 reprojection: DenoiserSettings | None = None, device: Device | str | None = None):
+        self.width, self.height, n = int(width), int(height), int(width) * int(height)
+        self.settings = settings or StabilizerSettings()
+        self.reprojection = reprojection or DenoiserSettings()
+        self.device = Device.resolve(device)
+        cl = self.device.cl
+        self._allocations: list = []
+        with device_errors(f"allocating a {width}x{height} stabiliser on {self.device.describe()}"):
+            from denoiser.passes import build_defines
+
+            pre, d = params.prelude(), build_defines()
+            self._pack = cl.Kernel(self.device.program(params.PACK.file, d, pre), params.PACK.name)
+            self._stab = cl.Kernel(self.device.program(params.STABILIZE.file, d, pre), params.STABILIZE.name)
+            for k, spec in ((self._pack, params.PACK), (self._stab, params.STABILIZE)):
+                k.set_scalar_arg_dtypes([None] * (len(spec.buffers) + 1))
+            self._cur, self._motion = self._alloc(12 * n), self._alloc(8 * n)
+            self._out = [self._alloc(12 * n), self._alloc(12 * n)]
+            self._len = [self._alloc(4 * n), self._alloc(4 * n)]
+            self._depth = [self._alloc(4 * n), self._alloc(4 * n)]
+            self._normal = [self._alloc(6 * n), self._alloc(6 * n)]
+            self._ids = [self._alloc(4 * n), self._alloc(4 * n)]
+        self._parity, self._has_history, self._had_ids, self.frames = 0, False, False, 0
+
+    def _alloc(self, nbytes: int):
+        cl = self.device.cl
+        b = cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+        self._allocations.append(b)
+        return b
+
+    def memory_bytes(self) -> int:
+        return int(sum(b.size for b in self._allocations))
+
+    def reset(self) -> None:
+        self._has_history = False
+
+    def history_length(self) -> np.ndarray:
+        out = np.zeros((self.height, self.width), np.float32)
+        if self.frames:
+            self.device.cl.enqueue_copy(self.device.queue, out, self._len[1 - self._parity], is_blocking=True)
+        return out
+
+    def step(self, frame: Frame, current: np.ndarray) -> np.ndarray:
+        frame.validate(self.height, self.width)
+        current = np.ascontiguousarray(current, dtype=np.float32)
+        if current.shape != (self.height, self.width, 3):
+            raise InvalidArgument(f"current: expected shape {(self.height, self.width, 3)}, got {current.shape}")
+        g, cl, q = frame.gbuffer, self.device.cl, self.device.queue
+        cur, prev = self._parity, 1 - self._parity
+        has_ids = g.object_id is not None
+        n = self.width * self.height
+        with device_errors(f"stabilising frame {frame.index} on {self.device.describe()}"):
+            cl.enqueue_copy(q, self._cur, np.ascontiguousarray(g.normal))
+            self.device.enqueue(self._pack, (-(-n // self.device.vector_width),), self._cur, self._normal[cur],
+                                params.PACK.params.pack(n=n))
+            cl.enqueue_copy(q, self._depth[cur], np.ascontiguousarray(g.depth))
+            if has_ids:
+                cl.enqueue_copy(q, self._ids[cur], np.ascontiguousarray(g.object_id))
+            if g.motion is not None:
+                cl.enqueue_copy(q, self._motion, np.ascontiguousarray(g.motion))
+            cl.enqueue_copy(q, self._cur, current)
+            values = _kernel_values(self.width, self.height, self._has_history, g.motion is not None,
+                                    has_ids and self._had_ids, self.settings, self.reprojection)
+            self.device.enqueue(self._stab, (-(-self.width // self.device.vector_width), self.height),
+                                self._cur, self._out[prev], self._len[prev], self._motion, self._depth[cur],
+                                self._normal[cur], self._ids[cur], self._depth[prev], self._normal[prev],
+                                self._ids[prev], self._out[cur], self._len[cur],
+                                params.STABILIZE.params.pack(**values))
+            out = np.empty((self.height, self.width, 3), np.float32)
+            cl.enqueue_copy(q, out, self._out[cur], is_blocking=True)
+        self._has_history, self._had_ids = True, has_ids
+        self._parity, self.frames = prev, self.frames + 1
+        return out
+
+
+def oidn_denoise(frame: Frame, quality: str = "high") -> np.ndarray:
+    """Intel OIDN's RT filter on one frame (colour, albedo, normal; HDR, noise-free auxiliaries) ->
+    (H,W,3) float32; misses keep their input colour. Needs pyoidn (the ``[quality]`` extra)."""
+    try:
+        import pyoidn
+    except ImportError as exc:
+        raise InvalidArgument("the quality preset needs Intel OIDN: pip install 'svgf-denoiser[quality]' "
+                              "(pyoidn)") from exc
+    g = frame.gbuffer
+    out = pyoidn.denoise(np.ascontiguousarray(frame.color), g.albedo, np.ascontiguousarray(g.normal), hdr=True,
+                         clean_aux=True, quality=quality)
+    out = np.asarray(out, dtype=np.float32)
+    miss = g.miss_mask()
+    out[miss] = frame.color[miss]
+    return out
+
+
+class QualityDenoiser:
+    """The `quality` preset behind `Denoiser`'s interface: OIDN per frame, then the `Stabilizer`.
+    `variance()` is zeros (OIDN reports none)."""
+
+    def __init__(self, width: int, height: int, settings: DenoiserSettings | None = None,
+                 device: Device | str | None = None, stabilizer: StabilizerSettings | None = None):
+        self.width, self.height = int(width), int(height)
+        self.settings = settings or DenoiserSettings()
+        self.stabilizer = Stabilizer(width, height, stabilizer, self.settings, device)
+        self.device = self.stabilizer.device
+
+    def denoise(self, frame: Frame) -> np.ndarray:
+        return self.stabilizer.step(frame, oidn_denoise(frame, self.stabilizer.settings.oidn_quality))
+
+    def reset(self) -> None:
+        self.stabilizer.reset()
+
+    def history_length(self) -> np.ndarray:
+        return self.stabilizer.history_length()
+
+    def variance(self) -> np.ndarray:
+        return np.zeros((self.height, self.width), np.float32)
+
+    def memory_bytes(self) -> int:
+        return self.stabilizer.memory_bytes()
+
+
+PRESETS = ("realtime", "quality")
+"""`realtime`: the SVGF pipeline (`Denoiser`), the default. `quality`: `QualityDenoiser`."""
+
+
+def make_denoiser(width: int, height: int, preset: str = "realtime", settings: DenoiserSettings | None = None,
+                  device: Device | str | None = None, stabilizer: StabilizerSettings | None = None):
+    """A denoiser of `preset` (one of :data:`PRESETS`)."""
+    if preset == "realtime":
+        from denoiser.pipeline import Denoiser
+
+        return Denoiser(width, height, settings, device)
+    if preset == "quality":
+        return QualityDenoiser(width, height, settings, device, stabilizer)
+    raise InvalidArgument(f"preset: {preset!r} is not one of {', '.join(PRESETS)}")
