@@ -321,6 +321,9 @@ def _aov_options(f):
               "(repeatable; layer=NAME picks a Blender view layer).")
 @click.option("--device", default=None, help="OpenCL device spec P:D or name substring [SVGF_DEVICE; auto].")
 @click.option("--reference", is_flag=True, help="Use the numpy reference denoiser (no OpenCL; slow).")
+@click.option("--preset", type=click.Choice(["realtime", "quality"]), default="realtime", show_default=True,
+              help="realtime: the OpenCL SVGF pipeline. quality: Intel OIDN per frame, then the OpenCL temporal "
+              "stabiliser (needs pyoidn: the [quality] extra; about 10x the time of realtime).")
 @click.option("--aov", default="", metavar="LIST", help=f"Extra output channels: {','.join(_aov_names())}.")
 @click.option("--preview", type=click.Choice(["png"]), default=None,
               help="Also write a tonemapped PNG per frame.")
@@ -337,7 +340,7 @@ def _aov_options(f):
               f"[SVGF_MAX_DECODED_BYTES in bytes; {_MAX_DECODED_MIB} MiB].")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar, mapping line or summary.")
 @_settings_options
-def denoise(input, output, frames, mapping, device, reference, aov, preview, reset_at, use_float, compression,
+def denoise(input, output, frames, mapping, device, reference, preset, aov, preview, reset_at, use_float, compression,
             force, skip_missing, io_threads, max_decoded_mb, quiet, **kw) -> None:
     """Denoise an EXR sequence (canonical, Blender Cycles multilayer, or one file per AOV) to OUTPUT.
 
@@ -346,6 +349,10 @@ def denoise(input, output, frames, mapping, device, reference, aov, preview, res
     an output that cannot be written). Half outputs are clamped to ±65504 (a warning says how many values).
     """
     _require("cli", *(["tqdm"] if not quiet and sys.stderr.isatty() else []), *(["PIL"] if preview else []))
+    if preset == "quality":
+        _require("quality", "pyoidn")
+        if reference:
+            raise click.UsageError("--reference is the numpy twin of the realtime pipeline: not with --preset quality")
     import logging as _logging
 
     from denoiser.io.canonical import FrameFormatError
@@ -368,7 +375,7 @@ def denoise(input, output, frames, mapping, device, reference, aov, preview, res
                            force=force, skip_missing=skip_missing, max_decoded_bytes=budget)
         for p in job.skipped:
             click.echo(f"warning: {p}: missing, skipped", err=True)
-        make = make_denoiser_factory(settings, device=device, reference=reference)
+        make = make_denoiser_factory(settings, device=device, reference=reference, preset=preset)
         summary = run_denoise(job, make, progress=not quiet and sys.stderr.isatty(), io_threads=io_threads)
     except DecodeBudgetError as exc:
         raise InputError(f"{exc.explain(budget_hint[0])}; {budget_hint[1]}") from exc

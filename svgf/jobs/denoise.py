@@ -301,21 +301,18 @@ def _gap_starts(job: DenoiseJob) -> set[int]:
     return {b for a, b in zip(idx, idx[1:], strict=False) if b != a + 1}
 
 
-def make_denoiser_factory(settings=None, device: str | None = None, reference: bool = False):
-    """`make_denoiser(width, height)` for `run_denoise`: the OpenCL `Denoiser` or the numpy reference."""
+def make_denoiser_factory(settings=None, device: str | None = None, reference: bool = False,
+                          preset: str = "realtime"):
+    """`make_denoiser(width, height)` for `run_denoise`: a denoiser of `preset` (realtime: the OpenCL
+    `Denoiser`; quality: OIDN + the stabiliser), or with `reference` the numpy twin of realtime."""
 
     def make(width: int, height: int):
         import denoiser as pkg
+        from denoiser.stabilize import make_denoiser
 
-        kw = {}
-        if settings is not None:
-            kw["settings"] = settings
         if reference:
-            return pkg.ReferenceDenoiser(width, height, **kw)
-        from denoiser.device import Device
-
-        dev = Device.select(device) if device else None
-        return pkg.Denoiser(width, height, device=dev, **kw)
+            return pkg.ReferenceDenoiser(width, height, settings)
+        return make_denoiser(width, height, preset, settings, device or None)
 
     return make
 
