@@ -18,7 +18,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 from fastapi import FastAPI
 
-from server import errors
+from server import errors, ui
 from server.config import ServerConfig
 from server.engine import Engine
 from server.metrics import Metrics
@@ -104,4 +104,5 @@ def create_app(config: ServerConfig | None = None, *, engine: Engine | None = No
     errors.install(app)
     app.include_router(router)
     app.include_router(v1)
+    ui.install(app)  # /v1/preview and the page at /ui
     return app

@@ -30,7 +30,7 @@ log = logging.getLogger("svgf.server")
 request_id: contextvars.ContextVar[str] = contextvars.ContextVar("svgf_request_id", default="-")
 """The id of the request being handled ("-" outside one); `server.routes._run` carries it into the pool."""
 
-FRAME_ROUTE = re.compile(r"^/v1/(sessions/[^/]+/frames|denoise)/?$")
+FRAME_ROUTE = re.compile(r"^/v1/(sessions/[^/]+/frames|denoise|preview)/?$")
 """Routes whose (EXR) body the route itself reads, under ``max_body_bytes``."""
 _SESSION = re.compile(r"^/v1/sessions/([^/]+)")
 _CLIENT_ID = re.compile(r"^[A-Za-z0-9._:-]{1,64}$")

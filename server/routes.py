@@ -30,6 +30,7 @@ from server.codec import decode_frame, encode_image
 from server.engine import WorkerLost, dummy_frame, is_device_error
 from server.errors import ApiError
 from server.middleware import check_token, read_limited, request_id
+from server.preview import PNG_TYPE, VIEWS, preview_png, wants_png
 from server.schemas import DeviceOut, ErrorOut, HealthOut, ReadyOut, SessionCreate, SessionOut
 from server.sessions import Session
 
@@ -43,7 +44,10 @@ EXR_BODY = {"requestBody": {"required": True, "description": "One frame as an EX
                             "(R G B, N.X/Y/Z, Z, optional albedo.*, motion.X/Y, id, ...) or Blender Cycles "
                             "multilayer.", "content": {t: _BINARY for t in EXR_TYPES}}}
 EXR_OUT = {"description": "The denoised frame: EXR with R G B (half unless float=true) and the requested "
-           "AOVs as <name>.Y.", "content": {"image/x-exr": _BINARY}}
+           "AOVs as <name>.Y; or, with Accept: image/png (preferred to the EXR types) or preview=png, a PNG "
+           "preview of its colour (8-bit sRGB, at exposure, through view).",
+           "content": {"image/x-exr": _BINARY, PNG_TYPE: _BINARY}}
+PREVIEW_DOC = "png: answer a PNG preview of the denoised colour instead of the EXR (as Accept: image/png)."
 
 
 def _err(*codes: int) -> dict:
@@ -196,9 +200,23 @@ def _outputs(den, out: np.ndarray, aovs: tuple[str, ...]) -> tuple[dict, float]:
     return extra, float(hist.mean()) if hist.size else 0.0
 
 
-def _frame_response(body: bytes, idx: int, t0: float, t_denoise: float, hist_mean: float, enc: dict) -> Response:
+def _encode(out, extra, as_float: bool, comp: str, enc: dict, png: tuple | None) -> bytes:
+    """The answer's body: the EXR, or with `png` = (exposure, view) a PNG preview of `out`."""
+    if png is not None:
+        return preview_png(out, *png)
+    return encode_image(out, extra, half=not as_float, compression=comp, stats=enc)
+
+
+def _png_choice(request: Request, preview: str | None, exposure: float, view: str) -> tuple | None:
+    if view not in VIEWS:
+        raise ApiError(422, "validation_error", f"view: {view!r} not one of {', '.join(VIEWS)}")
+    return (exposure, view) if wants_png(request.headers.get("accept"), preview) else None
+
+
+def _frame_response(body: bytes, idx: int, t0: float, t_denoise: float, hist_mean: float, enc: dict,
+                    media_type: str = "image/x-exr") -> Response:
     """The EXR answer; ``X-Clamped-Values``: output values outside the half range written as ±65504 (NaN as 0)."""
-    return Response(body, media_type="image/x-exr", headers={
+    return Response(body, media_type=media_type, headers={
         "X-Frame-Index": str(idx), "X-Elapsed-Ms": f"{(time.perf_counter() - t0) * 1e3:.2f}",
         "X-Denoise-Ms": f"{t_denoise * 1e3:.2f}", "X-History-Mean": f"{hist_mean:.3f}",
         "X-Clamped-Values": str(int(enc.get("clamped", 0)))})
@@ -351,8 +369,11 @@ async def post_frame(
     as_float: bool = Query(False, alias="float", description="Write float32 instead of half."),
     aov: str | None = Query(None, description="Extra outputs, comma-separated: variance, history."),
     compression: str | None = Query(None, description=COMPRESSION_DOC),
+    preview: str | None = Query(None, pattern="^png$", description=PREVIEW_DOC),
+    exposure: float = Query(1.0, gt=0, le=1e6, description="PNG previews: multiplies the colour first."),
+    view: str = Query("srgb", description="PNG previews: srgb (Reinhard, then sRGB) or clip (sRGB, clipped)."),
 ) -> Response:
-    """Denoise the next frame of a session: EXR in, denoised EXR out.
+    """Denoise the next frame of a session: EXR in, denoised EXR out (a PNG preview with Accept: image/png).
 
     Headers: ``X-Frame-Index``; ``X-Elapsed-Ms`` (server time after the body arrived: decode, wait for
     the session's previous frame, denoise, encode); ``X-Denoise-Ms`` (the denoiser alone);
@@ -365,6 +386,7 @@ async def post_frame(
     s = st.store.get(session_id, who)
     aovs = _parse_aov(aov)
     comp = _compression(compression, cfg)
+    png = _png_choice(request, preview, exposure, view)
     if s.busy >= cfg.max_queued_frames:
         raise ApiError(429, "too_many_queued", f"session {s.id[:8]}…: {s.busy} requests already in flight "
                        f"(max_queued_frames={cfg.max_queued_frames}, SVGF_MAX_QUEUED_FRAMES); wait for an answer "
@@ -428,8 +450,8 @@ async def post_frame(
                                                         barrier=reset or frame_index is None)
     # encoding runs after the session's turn is passed on: it overlaps the next frame's denoising
     enc: dict = {}
-    body = await _run(request, lambda: encode_image(out, extra, half=not as_float, compression=comp, stats=enc))
-    resp = _frame_response(body, idx, t0, t_den, hist_mean, enc)
+    body = await _run(request, lambda: _encode(out, extra, as_float, comp, enc, png))
+    resp = _frame_response(body, idx, t0, t_den, hist_mean, enc, PNG_TYPE if png else "image/x-exr")
     st.metrics.frame("session", time.perf_counter() - t0)
     return resp
 
@@ -442,12 +464,16 @@ async def denoise_one(
     as_float: bool = Query(False, alias="float", description="Write float32 instead of half."),
     aov: str | None = Query(None, description="Extra outputs, comma-separated: variance, history."),
     compression: str | None = Query(None, description=COMPRESSION_DOC),
+    preview: str | None = Query(None, pattern="^png$", description=PREVIEW_DOC),
+    exposure: float = Query(1.0, gt=0, le=1e6, description="PNG previews: multiplies the colour first."),
+    view: str = Query("srgb", description="PNG previews: srgb (Reinhard, then sRGB) or clip (sRGB, clipped)."),
 ) -> Response:
-    """One frame without a session: spatial filtering only (no history)."""
+    """One frame without a session: spatial filtering only (no history). A PNG preview with Accept: image/png."""
     st = request.app.state
     cfg = st.config
     aovs = _parse_aov(aov)
     comp = _compression(compression, cfg)
+    png = _png_choice(request, preview, exposure, view)
     changes: dict = {}
     if settings:
         try:
@@ -482,7 +508,7 @@ async def denoise_one(
         t_den = time.perf_counter() - t1
         st.device_error_streak = 0
         enc: dict = {}
-        body = encode_image(out, extra, half=not as_float, compression=comp, stats=enc)
+        body = _encode(out, extra, as_float, comp, enc, png)
         return body, t_den, hist_mean, enc
 
     try:
@@ -495,7 +521,7 @@ async def denoise_one(
     finally:
         if not handed_over:
             release()
-    resp = _frame_response(body, 0, t0, t_den, hist_mean, enc)
+    resp = _frame_response(body, 0, t0, t_den, hist_mean, enc, PNG_TYPE if png else "image/x-exr")
     st.metrics.frame("stateless", time.perf_counter() - t0)
     return resp
 
