@@ -132,3 +132,23 @@ def test_quality_preset_flickers_less_than_oidn_alone(cl_device):
     err = [np.mean([np.mean(((x[i] - seq[i][1]) ** 2)[hit]) for i in range(6, 12)]) for x in (oidn, ours)]
     assert flick[1] < 0.75 * flick[0] and err[1] < 0.95 * err[0]
     assert q.history_length().max() > 1 and q.memory_bytes() > 0
+
+
+def test_cli_quality_preset_equals_the_library(tmp_path, cl_device):
+    pytest.importorskip("pyoidn")
+    from click.testing import CliRunner
+
+    from denoiser.io import read_color, write_canonical
+    from svgf.cli import cli
+
+    frames = [f for f, _ in synthetic.sequence(40, 24, 3, speed=1.0, seed=8)]
+    for f in frames:
+        write_canonical(tmp_path / f"in_{f.index + 1:04d}.exr", f)
+    r = CliRunner().invoke(cli, ["denoise", str(tmp_path / "in_####.exr"), "-o", str(tmp_path / "out_####.exr"),
+                                 "--preset", "quality", "--float", "-q"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    q = QualityDenoiser(40, 24, device=cl_device)
+    for f in frames:
+        want = q.denoise(f)
+        got = read_color(tmp_path / f"out_{f.index + 1:04d}.exr")
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
