@@ -36,6 +36,7 @@ from denoiser.device import Device
 from denoiser.io import read_canonical, tonemap
 from denoiser.pipeline import Denoiser
 from denoiser.settings import DenoiserSettings
+from denoiser.stabilize import Stabilizer
 from svgf.jobs.baselines import oidn_available, oidn_denoise
 from svgf.jobs.compare import METRICS, finite_mean, to_json
 from svgf.jobs.sequence import frame_path
@@ -84,8 +85,8 @@ def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
             out.append((f"svgf, feedback tap {tap}", d.replace(feedback_tap=tap)))
     for spec in EXTRA:
         out.append((f"svgf, {spec}", d.replace(**parse_extra(spec))))
-    if oidn:
-        out.append(("oidn", "oidn"))
+    if oidn:  # the quality preset stabilises OIDN's own frames (computed once, just before it)
+        out += [("oidn", "oidn"), ("quality preset", "quality")]
     return out
 
 
@@ -118,6 +119,7 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
     flip_frames |= sheet_frames
     ms = methods(oidn)
     dens = {name: Denoiser(w, h, s, device) for name, s in ms if isinstance(s, DenoiserSettings)}
+    stabs = {name: Stabilizer(w, h, device=device) for name, s in ms if s == "quality"}
     rows: dict[str, list[dict]] = {name: [] for name, _ in ms}
     secs: dict[str, float] = {name: 0.0 for name, _ in ms}
     prev: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -142,6 +144,8 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
                 outs[name] = frame.color
             elif s == "oidn":
                 outs[name] = oidn_denoise(frame, quality="high")
+            elif s == "quality":
+                outs[name] = stabs[name].step(frame, outs["oidn"])
             else:
                 outs[name] = dens[name].denoise(frame)
             if k >= warmup:
