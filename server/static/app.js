@@ -308,7 +308,7 @@ function fmt(v, d) { return v === Infinity ? "inf" : v.toFixed(d); }
 
 // --- wipe, scrub, play ----------------------------------------------------------------------------
 function setWipe(pct) {
-  pct = Math.max(0, Math.min(100, pct));
+  pct = Math.round(Math.max(0, Math.min(100, pct)) * 10) / 10;
   $("wipe").value = String(pct);
   $("clip-b").style.clipPath = `inset(0 0 0 ${pct}%)`;
   $("wipe-line").style.left = pct + "%";
@@ -348,7 +348,8 @@ function el(name, attrs, parent) {
 function drawChart() {
   const svg = $("chart");
   svg.innerHTML = "";
-  const W = 640, H = 300, left = 52, right = 8;
+  const W = Math.max(200, Math.round(svg.getBoundingClientRect().width) || 640), H = 300, left = 52, right = 8;
+  svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
   const n = Math.max(1, state.files.length);
   const hasRef = state.files.some((f) => f.ref);
   const series = SERIES.filter(([s]) => hasRef || s === "ms");
@@ -359,7 +360,7 @@ function drawChart() {
     const pts = state.frames.map((f, k) => [k, f && f[s]]).filter(([, v]) => typeof v === "number" && isFinite(v));
     const g = el("g", { "class": "series", "data-series": s }, svg);
     el("line", { x1: left, x2: W - right, y1: bottom, y2: bottom, "class": "axis" }, g);
-    const t = el("text", { x: 4, y: top - 4 }, g);
+    const t = el("text", { x: left + 4, y: top - 4 }, g);
     t.textContent = label;
     if (!pts.length) return;
     let lo = Math.min(...pts.map((p) => p[1])), hi = Math.max(...pts.map((p) => p[1]));
