@@ -75,8 +75,10 @@ def relmse(test: np.ndarray, ref: np.ndarray, eps: float = RELMSE_EPS) -> float:
     return float(np.mean((t - r) ** 2 / (r * r + eps)))
 
 
-def flip(test: np.ndarray, ref: np.ndarray, heatmap: bool = False) -> tuple[float, np.ndarray | None]:
-    """HDR-FLIP of linear (H,W,3) images: (mean error, magma heatmap (H,W,3) in [0,1] if `heatmap`)."""
+def flip(test: np.ndarray, ref: np.ndarray, heatmap: bool = False,
+         error_map: bool = False) -> tuple[float, np.ndarray | None]:
+    """HDR-FLIP of linear (H,W,3) images: (mean error, magma heatmap (H,W,3) in [0,1] if `heatmap`;
+    with `error_map` instead, the per-pixel error (H,W) in [0,1] itself)."""
     import flip_evaluator
 
     t, r = _pair(test, ref)
@@ -87,11 +89,13 @@ def flip(test: np.ndarray, ref: np.ndarray, heatmap: bool = False) -> tuple[floa
     if not (lum.max(initial=0.0) > 0.0):
         # an all-black reference: FLIP cannot derive its exposure range (and exits the process); give it one
         if not t.any():
-            zeros = np.zeros(r.shape[:2] + (3,), np.float32)
-            return 0.0, (zeros if heatmap else None)
+            zeros = np.zeros(r.shape[:2] + (() if error_map else (3,)), np.float32)
+            return 0.0, (zeros if heatmap or error_map else None)
         params = {"startExposure": 0.0, "stopExposure": 1.0, "numExposures": 2}
-    emap, mean, _ = flip_evaluator.evaluate(r, t, "HDR", applyMagma=heatmap, computeMeanError=True,
-                                            parameters=params)
+    emap, mean, _ = flip_evaluator.evaluate(r, t, "HDR", applyMagma=heatmap and not error_map,
+                                            computeMeanError=True, parameters=params)
+    if error_map:
+        return float(mean), np.asarray(emap, dtype=np.float32).reshape(r.shape[:2])
     return float(mean), (np.asarray(emap, dtype=np.float32) if heatmap else None)
 
 
@@ -106,16 +110,17 @@ def temporal_error(out_t: np.ndarray, out_prev: np.ndarray, ref_t: np.ndarray, r
 
 def frame_metrics(test_hdr: np.ndarray, ref_hdr: np.ndarray,
                   prev: tuple[np.ndarray, np.ndarray] | None = None,
-                  exposure: float = 1.0, heatmap: bool = False) -> dict:
+                  exposure: float = 1.0, heatmap: bool = False, error_map: bool = False) -> dict:
     """Every metric of one frame of linear HDR images; `prev` = (test, ref) HDR of the previous frame.
 
-    With `heatmap`, the FLIP heatmap (H,W,3) is returned too, under ``"flip_map"``.
+    With `heatmap`, the FLIP heatmap (H,W,3) is returned too, under ``"flip_map"``; with `error_map`,
+    FLIP's per-pixel error (H,W) in [0,1], under ``"flip_error"``.
     """
     tt, tr = tonemap(test_hdr, exposure), tonemap(ref_hdr, exposure)
     temporal = None
     if prev is not None:
         temporal = temporal_error(tt, tonemap(prev[0], exposure), tr, tonemap(prev[1], exposure))
-    fl, fmap = flip(test_hdr, ref_hdr, heatmap=heatmap)
+    fl, fmap = flip(test_hdr, ref_hdr, heatmap=heatmap, error_map=error_map)
     out = {
         "psnr": psnr(tt, tr),
         "ssim": ssim(tt, tr),
@@ -123,6 +128,8 @@ def frame_metrics(test_hdr: np.ndarray, ref_hdr: np.ndarray,
         "relmse": relmse(test_hdr, ref_hdr),
         "temporal": temporal,
     }
-    if heatmap:
+    if error_map:
+        out["flip_error"] = fmap
+    elif heatmap:
         out["flip_map"] = fmap
     return out

@@ -397,7 +397,9 @@ def denoise(input, output, frames, mapping, device, reference, preset, aov, prev
 @click.option("--noisy", default=None, metavar="PATTERN",
               help="Noisy input sequence (a column of the sheet).")
 @click.option("--sheet", default=None, metavar="PNG", help="Write a contact sheet: noisy | denoised | "
-              "reference | FLIP heatmap.")
+              "reference, and under each frame a row of their FLIP heatmaps.")
+@click.option("--plot", default=None, metavar="PNG", help="Write a chart of PSNR, FLIP and temporal error per "
+              "frame (TEST, and NOISY when given).")
 @click.option("--sheet-frames", default=None, metavar="LIST", help="Frames on the sheet [first after the "
               "warm-up, middle, last].")
 @click.option("--json", "json_path", default=None, metavar="PATH",
@@ -407,13 +409,13 @@ def denoise(input, output, frames, mapping, device, reference, preset, aov, prev
 @click.option("--exposure", type=float, default=1.0, show_default=True, help="Exposure before tonemapping.")
 @click.option("--force", is_flag=True, help="Overwrite an existing --sheet / --json file.")
 @click.option("-q", "--quiet", is_flag=True, help="Only the mean line (and errors).")
-def compare(test, ref, frames, skip, noisy, sheet, sheet_frames, json_path, fail_psnr, exposure, force,
+def compare(test, ref, frames, skip, noisy, sheet, plot, sheet_frames, json_path, fail_psnr, exposure, force,
             quiet) -> None:
     """Per-frame and mean PSNR, SSIM (tonemapped), FLIP (HDR), relMSE and temporal error of TEST vs REF.
 
     TEST and REF are sequences (frame_####.exr) or single files, matched by frame number.
     """
-    _require("cli", "flip_evaluator", *(["PIL"] if sheet else []))
+    _require("cli", "flip_evaluator", *(["PIL"] if sheet else []), *(["matplotlib"] if sheet or plot else []))
     from pathlib import Path
 
     from denoiser.io.canonical import FrameFormatError
@@ -422,13 +424,13 @@ def compare(test, ref, frames, skip, noisy, sheet, sheet_frames, json_path, fail
     from svgf.jobs.sequence import SequenceError, check_outputs, resolve
 
     try:
-        outs = [Path(p) for p in (sheet, json_path) if p and p != "-"]
+        outs = [Path(p) for p in (sheet, plot, json_path) if p and p != "-"]
         if outs:
             pats = {"a": test, "b": ref, **({"c": noisy} if noisy else {})}
             items, _ = resolve(pats, parse_frames(frames), skip_missing=True)
             check_outputs(outs, [p for _, ps in items for p in ps.values()], force)
         result = compare_sequences(test, ref, frames=frames, skip=skip, noisy=noisy, sheet=sheet,
-                                   sheet_frames=sheet_frames, exposure=exposure)
+                                   sheet_frames=sheet_frames, exposure=exposure, plot=plot)
     except (FrameFormatError, SequenceError) as exc:
         raise InputError(_flagged(exc, _COMPARE_FLAGS)) from exc
     if json_path == "-":
@@ -439,6 +441,8 @@ def compare(test, ref, frames, skip, noisy, sheet, sheet_frames, json_path, fail
         click.echo(table(result, per_frame=not quiet))
         if sheet and not quiet:
             click.echo(f"contact sheet: {sheet}")
+        if plot and not quiet:
+            click.echo(f"per-frame chart: {plot}")
     mean_psnr = result["mean"]["psnr"]
     if fail_psnr is not None and mean_psnr is not None and not (mean_psnr >= fail_psnr):
         raise InputError(f"mean PSNR {mean_psnr:.2f} dB is below --fail-psnr {fail_psnr:g}")

@@ -63,7 +63,7 @@ def test_denoise_then_compare_opencl(seq, tmp_path, caplog, cl_device):
     from PIL import Image
 
     with Image.open(tmp_path / "sheet.png") as im:
-        assert im.width == 4 * W and im.height > 3 * H  # noisy | denoised | reference | FLIP, 3 rows
+        assert im.width == 3 * W and im.height > 6 * H  # noisy | denoised | reference, 3 frames + heatmap rows
     # --fail-psnr: exit 2 below the threshold
     code, text = run("compare", out / "frame_####.exr", seq / "ref" / "frame_####.exr", "--fail-psnr", "99")
     assert code == 2 and "below --fail-psnr 99" in text

@@ -18,6 +18,7 @@ import numpy as np
 from denoiser import metrics
 from denoiser.io.reader import read_color
 from svgf.jobs.args import parse_frames, parse_index_list
+from svgf.jobs.plots import heatmap, heatmap_legend, metrics_plot
 from svgf.jobs.sequence import SequenceError, resolve
 from svgf.jobs.sheet import tile, write_sheet
 
@@ -37,11 +38,14 @@ def finite_mean(vals: list[float | None]) -> float | None:
 
 def compare_sequences(test: str, ref: str, frames: str | None = None, skip: int = 0, noisy: str | None = None,
                       sheet: str | None = None, sheet_frames: str | None = None, exposure: float = 1.0,
-                      mapping=None, on_frame: Callable[[dict], None] | None = None) -> dict:
+                      mapping=None, on_frame: Callable[[dict], None] | None = None, plot: str | None = None) -> dict:
     """Compare TEST with REF frame by frame; returns ``{"frames": [...], "mean": {...}, ...}``.
 
-    Writes a contact sheet (noisy | denoised | reference | FLIP) of `sheet_frames` (default: first
-    after the warm-up, middle, last) to `sheet` if given. SequenceError / FrameFormatError name the file.
+    Writes a contact sheet of `sheet_frames` (default: first after the warm-up, middle, last) to `sheet`
+    if given: per frame a row noisy | denoised | reference and under it a heatmap row, the FLIP error of
+    each against the reference (`svgf.jobs.plots.heatmap`) and a colour bar. With `plot`, a PNG of PSNR,
+    FLIP and temporal error per frame (of TEST, and of NOISY when given: its metrics are then computed too,
+    under ``"noisy_frames"``). SequenceError / FrameFormatError name the file.
     """
     if skip < 0:
         raise SequenceError(f"skip: {skip} must be >= 0")
@@ -58,8 +62,8 @@ def compare_sequences(test: str, ref: str, frames: str | None = None, skip: int 
         chosen = {rest[0], rest[len(rest) // 2], rest[-1]}
     if sheet and chosen and not (chosen & set(idx)):
         raise SequenceError(f"sheet_frames: none of {sorted(chosen)} is among the compared frames")
-    rows, per_frame = [], []
-    prev = None
+    rows, per_frame, noisy_rows = [], [], []
+    prev = prev_noisy = None
     shape = None
     key = f"compare-{id(items)}"
     for k, (i, paths) in enumerate(items):
@@ -74,18 +78,30 @@ def compare_sequences(test: str, ref: str, frames: str | None = None, skip: int 
             raise SequenceError(f"{paths['color']}: resolution {t.shape[1]}x{t.shape[0]} differs from the "
                                 f"sequence's {shape[1]}x{shape[0]}")
         on_sheet = bool(sheet) and i in chosen
-        m = metrics.frame_metrics(t, r, prev=prev, exposure=exposure, heatmap=on_sheet)
-        fmap = m.pop("flip_map", None)
+        m = metrics.frame_metrics(t, r, prev=prev, exposure=exposure, error_map=on_sheet)
+        ferr = m.pop("flip_error", None)
+        nimg = read_color(paths["noisy"], mapping=mapping) if noisy and (on_sheet or plot) else None
+        nerr = None
+        if nimg is not None and plot:
+            nm = metrics.frame_metrics(nimg, r, prev=prev_noisy, exposure=exposure, error_map=on_sheet)
+            nerr = nm.pop("flip_error", None)
+            noisy_rows.append({"frame": i, "warmup": k < skip, **nm})
+            prev_noisy = (nimg, r)
+        elif nimg is not None:
+            nerr = metrics.flip(nimg, r, error_map=True)[1]
         row = {"frame": i, "test": str(paths["color"]), "ref": str(paths["ref"]), "warmup": k < skip, **m}
         per_frame.append(row)
         if on_frame is not None:
             on_frame(row)
         if on_sheet:
-            tiles = []
+            tiles, heat = [], []
             if noisy:
-                tiles.append(tile(read_color(paths["noisy"], mapping=mapping), exposure=exposure))
-            tiles += [tile(t, exposure=exposure), tile(r, exposure=exposure), tile(fmap, ldr=True)]
+                tiles.append(tile(nimg, exposure=exposure))
+                heat.append(heatmap(nerr))
+            tiles += [tile(t, exposure=exposure), tile(r, exposure=exposure)]
+            heat += [heatmap(ferr), heatmap_legend(*ferr.shape)]
             rows.append((f"frame {i}: PSNR {m['psnr']:.2f} dB, FLIP {m['flip']:.4f}", tiles))
+            rows.append((f"frame {i}: FLIP vs reference (0 black .. 1 yellow; right: the scale)", heat))
         prev = (t, r)
     used = [row for row in per_frame if not row["warmup"]]
     mean = {name: finite_mean([row[name] for row in used]) for name in METRICS}
@@ -94,9 +110,15 @@ def compare_sequences(test: str, ref: str, frames: str | None = None, skip: int 
               "notes": "psnr/ssim/temporal on Reinhard+sRGB tonemapped images; flip (HDR) and relmse "
                        "(eps 1e-2) on linear radiance; means exclude the first `skip` frames"}
     if sheet:
-        cols = (["noisy"] if noisy else []) + ["denoised", "reference", "FLIP (HDR)"]
+        cols = (["noisy"] if noisy else []) + ["denoised", "reference"]
         write_sheet(sheet, rows, cols)
         result["sheet"] = str(sheet)
+    if noisy_rows:
+        result["noisy_frames"] = noisy_rows
+    if plot:
+        series = {Path(test).parent.name or "test": per_frame, **({"noisy": noisy_rows} if noisy_rows else {})}
+        metrics_plot(series, plot, skip_frames=skip, title=f"{test} vs {ref}")
+        result["plot"] = str(plot)
     return result
 
 
