@@ -1,6 +1,7 @@
 """Denoiser speed: per-pass and total ms per frame at 640x360, 1280x720, 1920x1080 on the selected
 device, with Intel OIDN (pyoidn, balanced, colour + albedo + normal, HDR) on the same frames in the
-same run, ms per megapixel, and device memory per pixel. Prints a table, writes JSON.
+same run, ms per megapixel, and device memory per pixel. Prints a table, writes JSON and a per-pass bar
+chart (``--plot``).
 
 Besides wall time it reports the process's CPU time per frame (both run in this process on the CPU
 here: PoCL's and OIDN's threads): on a shared machine wall time depends on the others' load, CPU
@@ -63,6 +64,8 @@ def main(argv=None):
     ap.add_argument("--oidn-frames", type=int, default=2, help="0 skips OIDN")
     ap.add_argument("--device", default=None)
     ap.add_argument("--json", default="benchmarks/results/denoise_speed.json")
+    ap.add_argument("--plot", default="benchmarks/results/denoise_speed.png",
+                    help="Per-pass bar chart (PNG; '' for none).")
     a = ap.parse_args(argv)
     dev = Device.select(a.device, profiling=True)
     settings = DenoiserSettings()
@@ -97,6 +100,11 @@ def main(argv=None):
     out.write_text(json.dumps({"device": dev.describe(), "host": platform.processor() or platform.machine(),
                                "settings": settings.to_dict(), "rows": rows}, indent=1))
     print(f"wrote {out}")
+    if a.plot:
+        from svgf.jobs.plots import speed_plot
+
+        speed_plot(rows, a.plot, title=f"OpenCL time per pass: {dev.describe()}")
+        print(f"wrote {a.plot}")
 
 
 if __name__ == "__main__":

@@ -12,7 +12,10 @@ per frame (pyoidn, quality high, albedo + normal), when installed.
 
 Writes to --out (default benchmarks/results/): ``quality_<dataset>.md`` (the tables printed),
 ``quality_<dataset>.json`` (every number, per frame too) and ``quality_<dataset>_<scene>.png``
-(noisy | temporal only | spatial only | SVGF | OIDN | reference | SVGF's FLIP map).
+(noisy | temporal only | spatial only | SVGF | OIDN | reference | SVGF's FLIP map),
+``quality_<dataset>_curves.png`` (PSNR, FLIP, temporal error per frame) and ``quality_<dataset>_classes.png``
+(PSNR by pixel class and by object), `svgf.jobs.plots.scoreboard_plots`; ``--plots-from JSON`` redraws
+them from an earlier run's JSON without scoring anything.
 
 FLIP (HDR) costs ~1.5 CPU-seconds per 320x180 frame (ten exposures), so it is computed on every
 ``--flip-every``-th scored frame (and the last); PSNR, SSIM, relMSE and temporal error on all of them.
@@ -378,7 +381,24 @@ def run(dataset: str = "bench-small", root=None, out="benchmarks/results", scene
     md = markdown(result)
     (out / f"quality_{dataset}.md").write_text(md + "\n")
     (out / f"quality_{dataset}.json").write_text(to_json(result) + "\n")
+    write_plots(result, out, dataset, echo)
     return result
+
+
+def write_plots(result: dict, out, dataset: str, echo=print) -> list[str]:
+    """``quality_<dataset>_curves.png`` (per-frame PSNR, FLIP, temporal error) and ``_classes.png`` (PSNR by
+    pixel class and object) beside the Markdown table; skipped, saying so, without matplotlib."""
+    try:
+        from svgf.jobs.plots import scoreboard_plots
+    except ImportError as exc:  # pragma: no cover
+        echo(f"plots skipped ({exc})")
+        return []
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        echo("plots skipped (pip install matplotlib, or the [cli] extra)")
+        return []
+    return list(scoreboard_plots(result, out, f"quality_{dataset}"))
 
 
 def main(argv=None) -> int:
@@ -394,7 +414,16 @@ def main(argv=None) -> int:
     ap.add_argument("--no-oidn", action="store_true")
     ap.add_argument("--no-sheets", action="store_true")
     ap.add_argument("-q", "--quiet", action="store_true", help="Only the final tables.")
+    ap.add_argument("--plots-from", default=None, metavar="JSON", help="Only redraw the plots of an earlier "
+                    "run's quality_<dataset>.json into --out.")
     a = ap.parse_args(argv)
+    if a.plots_from:
+        import json
+
+        res = json.loads(Path(a.plots_from).read_text())
+        for p in write_plots(res, Path(a.out), res["dataset"]):
+            print(f"wrote {p}")
+        return 0
     log = (lambda s: None) if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     try:
         for spec in a.extra:
