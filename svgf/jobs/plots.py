@@ -29,6 +29,12 @@ def _figure(rows: int, cols: int = 1, size=(8.0, 2.4)):
     return fig, axes
 
 
+def _integer_frames(ax) -> None:
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+
+
 def _save(fig, path) -> None:
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -56,6 +62,7 @@ def metrics_plot(series: dict[str, list[dict]], path=None, metrics=("psnr", "fli
                 ax.plot(xs, ys, marker="o", markersize=3, linewidth=1.2, label=name)
         ax.set_ylabel(LABELS.get(m, m))
         ax.grid(alpha=0.3)
+        _integer_frames(ax)
         frames = sorted({r["frame"] for rows in series.values() for r in rows})
         if skip_frames and len(frames) > skip_frames:
             ax.axvspan(frames[0] - 0.5, frames[skip_frames] - 0.5, color="0.85", zorder=0, label="_warm-up")
@@ -118,6 +125,7 @@ def scoreboard_plots(result: dict, out_dir, stem: str, methods=MAIN_METHODS) -> 
                     xs, ys = zip(*pts, strict=True)
                     ax.plot(xs, ys, marker="o", markersize=2.5, linewidth=1.0, label=name)
             ax.grid(alpha=0.3)
+            _integer_frames(ax)
             if c == 0:
                 ax.set_ylabel(LABELS[m])
             if r == 0:
@@ -129,18 +137,18 @@ def scoreboard_plots(result: dict, out_dir, stem: str, methods=MAIN_METHODS) -> 
     _save(fig, path)
     figs[str(path)] = fig
 
-    fig, axes = _figure(len(seqs), 2, size=(6.0, 3.0))
+    fig, axes = _figure(len(seqs), 2, size=(13.0, 3.6))
     for r, s in enumerate(seqs):
         a = s.get("analysis", {})
         names = [n for n in methods if n in s["mean"]]
         reg = a.get("psnr_by_region", {})
         _bars(axes[r, 0], names, {"< 4 frames of history": [reg.get(n, {}).get("fresh") for n in names],
                                   "the rest": [reg.get(n, {}).get("history") for n in names]})
-        axes[r, 0].set_title(f"{s['scene']}: PSNR dB by pixel class")
+        axes[r, 0].set_title(f"{s['scene']}: PSNR dB by pixel class", fontsize="medium")
         objs = a.get("psnr_by_object", {})
         _bars(axes[r, 1], names, {f"{k} ({v.get('material', '?')})": [v.get(n) for n in names]
                                   for k, v in objs.items()})
-        axes[r, 1].set_title(f"{s['scene']}: PSNR dB by object")
+        axes[r, 1].set_title(f"{s['scene']}: PSNR dB by object", fontsize="medium")
     path = out_dir / f"{stem}_classes.png"
     _save(fig, path)
     figs[str(path)] = fig
@@ -161,7 +169,7 @@ def _bars(ax, names: list[str], groups: dict[str, list]) -> None:
     if finite:
         ax.set_ylim(min(finite) - 2.0, max(finite) + 1.0)
     if groups:
-        ax.legend(fontsize="x-small", ncols=2 if k > 4 else 1)
+        ax.legend(fontsize="x-small", loc="upper left", bbox_to_anchor=(1.0, 1.0))
 
 
 # --- speed --------------------------------------------------------------------------------------
@@ -174,6 +182,8 @@ def speed_plot(rows: list[dict], path=None, title: str | None = None):
     _bars(ax, passes, {r["size"]: [r["kernel_ms"].get(p) for p in passes] for r in rows})
     ax.set_ylim(0, None)
     ax.set_ylabel("ms per frame")
-    ax.set_title(title or "OpenCL time per pass")
+    import textwrap
+
+    ax.set_title(textwrap.fill(title or "OpenCL time per pass", 100), fontsize="small")
     _save(fig, path)
     return fig
