@@ -1,0 +1,165 @@
+"""One unit of a batch in the current process: read its frames in order, denoise them from a fresh
+history, write the ones it owns (atomically, as ``svgf denoise`` does: same reader, same writer, same
+bytes). The next frame is read and the previous output written on background threads.
+
+`limit_threads` caps the CPU OpenCL runtime at the unit's CPUs; it must run before the process first
+opens OpenCL (the Ray runner also sets the variables in the worker's environment). The PoCL versions
+this project ships with honour ``POCL_MAX_PTHREAD_COUNT`` (the device then reports that many compute
+units); newer ones read ``POCL_CPU_MAX_CU_COUNT``: both are set. `gpu_device_spec` turns the GPU ids a
+scheduler gave the unit into the OpenCL device to open.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+from cluster.plan import Unit
+
+THREAD_VARS = ("POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_COUNT")
+
+
+@dataclass
+class UnitResult:
+    unit: str
+    frames: int = 0  # denoised (warm-up included)
+    written: int = 0
+    wall_s: float = 0.0
+    setup_s: float = 0.0  # building the denoiser
+    denoise_s: float = 0.0
+    device: str = ""
+    host: str = ""
+    pid: int = 0
+    clamped: int = 0
+    log: list[str] = field(default_factory=list)
+
+
+def thread_env(cpus: float | int | None) -> dict[str, str]:
+    """The environment that caps the CPU OpenCL runtime at `cpus` threads (at least 1)."""
+    if not cpus:
+        return {}
+    n = str(max(1, int(cpus)))
+    return {v: n for v in THREAD_VARS}
+
+
+def limit_threads(cpus: float | int | None) -> None:
+    for k, v in thread_env(cpus).items():
+        os.environ[k] = v
+
+
+def gpu_device_spec(gpu_ids: Sequence, devices: Sequence) -> str | None:
+    """The device spec (``P:D``) of the first GPU the scheduler gave this unit, among `devices`
+    (`denoiser.device.list_devices()`), counting GPUs in their listed order: GPU id N is the N-th GPU
+    device (per the scheduler's numbering of the node's GPUs, which Ray takes from the driver's order).
+    None when no GPU was given; ValueError naming the id when there is no such OpenCL GPU."""
+    if not gpu_ids:
+        return None
+    gpus = [d for d in devices if d.kind == "GPU"]
+    gid = int(gpu_ids[0])
+    if gid >= len(gpus):
+        raise ValueError(f"gpu id {gid}: the node has {len(gpus)} OpenCL GPU devices")
+    return gpus[gid].spec
+
+
+class _Capture(logging.Handler):
+    def __init__(self, lines: list[str]):
+        super().__init__(logging.INFO)
+        self.lines = lines
+
+    def emit(self, record):
+        self.lines.append(f"{record.name}: {record.getMessage()}")
+
+
+def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bool = False,
+             cpus: float | int | None = None, gpu_ids: Sequence = ()) -> UnitResult:
+    """Denoise `unit` here; a `UnitResult` with its log lines. Errors propagate (OSError for I/O:
+    worth a retry; FrameFormatError / SequenceError for bad input: not)."""
+    import socket
+
+    from denoiser.io.canonical import remove_part, write_image
+    from denoiser.io.reader import read_aov_frame, read_frame
+    from denoiser.pipeline import read_aovs
+    from svgf.jobs.denoise import make_denoiser_factory
+
+    limit_threads(cpus)
+    res = UnitResult(unit.id, host=socket.gethostname(), pid=os.getpid())
+    lines = res.log
+    cap = _Capture(lines)
+    loggers = [logging.getLogger(n) for n in ("svgf", "denoiser")]
+    old = [(lg, lg.level) for lg in loggers]
+    for lg in loggers:
+        lg.addHandler(cap)
+        if lg.getEffectiveLevel() > logging.INFO:
+            lg.setLevel(logging.INFO)
+    t0 = time.perf_counter()
+    lines.append(f"unit {unit.id} on {res.host} pid {res.pid}: {len(unit.frames)} frames "
+                 f"({unit.warmup} warm-up), cpus {cpus}, gpus {list(gpu_ids)}, "
+                 + ", ".join(f"{k}={os.environ.get(k)}" for k in THREAD_VARS))
+    if device is None and gpu_ids:
+        from denoiser.device import list_devices
+
+        device = gpu_device_spec(gpu_ids, list_devices())
+    log_key = f"unit-{unit.id}-{time.monotonic_ns()}"
+
+    def read(k: int):
+        f = unit.frames[k]
+        if set(f.inputs) == {"frame"}:
+            return read_frame(f.inputs["frame"], index=f.index, mapping=unit.mapping, log_key=log_key)
+        return read_aov_frame(f.inputs, index=f.index, mapping=unit.mapping, log_key=log_key)
+
+    def write(out, rgb, aov):
+        return write_image(out, rgb, aov, half=unit.half, compression=unit.compression)
+
+    den = None
+    size = (0, 0)
+    pending = None
+    try:
+        with ThreadPoolExecutor(1, thread_name_prefix="unit-read") as rd, \
+                ThreadPoolExecutor(1, thread_name_prefix="unit-write") as wr:
+            nxt = rd.submit(read, 0)
+            for k, f in enumerate(unit.frames):
+                fr = nxt.result()
+                if k + 1 < len(unit.frames):
+                    nxt = rd.submit(read, k + 1)
+                if den is None:
+                    t = time.perf_counter()
+                    den = make_denoiser_factory(settings, device=device, reference=reference)(fr.width, fr.height)
+                    res.setup_s = time.perf_counter() - t
+                    dev = getattr(den, "device", None)
+                    res.device = dev.describe() if dev is not None else "numpy reference"
+                    lines.append(f"device {res.device}; setup {res.setup_s:.3f} s")
+                    size = (fr.width, fr.height)
+                elif (fr.width, fr.height) != size:
+                    from svgf.jobs.sequence import SequenceError, lead_path
+
+                    raise SequenceError(f"{lead_path(f.inputs)}: resolution {fr.width}x{fr.height} differs from "
+                                        f"the shot's {size[0]}x{size[1]}")
+                t = time.perf_counter()
+                rgb = den.denoise(fr)
+                aov = read_aovs(den, unit.aovs)
+                res.denoise_s += time.perf_counter() - t
+                res.frames += 1
+                if f.output is not None:
+                    if pending is not None:
+                        res.clamped += pending.result()
+                    pending = wr.submit(write, f.output, rgb, aov)
+                    res.written += 1
+            if pending is not None:
+                res.clamped += pending.result()
+    finally:
+        for out in unit.outputs:
+            remove_part(out)
+        for lg, lvl in old:
+            lg.removeHandler(cap)
+            lg.setLevel(lvl)
+    res.wall_s = time.perf_counter() - t0
+    lines.append(f"done: {res.frames} denoised, {res.written} written in {res.wall_s:.3f} s "
+                 f"(setup {res.setup_s:.3f} s, denoise {res.denoise_s:.3f} s)")
+    return res
+
+
+__all__ = ["UnitResult", "run_unit", "thread_env", "limit_threads", "gpu_device_spec", "THREAD_VARS"]
