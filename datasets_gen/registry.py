@@ -58,6 +58,11 @@ _add(Dataset(
     notes="room's reference is 256 spp, not the 512 of the issue, so that the whole dataset renders in about an "
           "hour on a shared 2-core CPU (room cost ~100 ms per sample per 320x180 frame with the binary BVH); its "
           "reference noise caps the PSNR any method can reach against it"))
+_add(Dataset(
+    "bench-quick", "bench-small's scenes, smaller and shorter, for a scoreboard in minutes", 160, 96,
+    tuple(range(1, 17)), (Sequence("cornell-moving", 256), Sequence("room", 128), Sequence("fence", 256)),
+    notes="its references are noisier than bench-small's (128-256 spp at a quarter of the pixels): PSNRs are lower "
+          "bounds and the reference's own flicker is larger; use it to compare methods, bench-small to quote them"))
 _add(Dataset("bench-720p", "720p sequences (hours on a CPU: run in the background or on a GPU)", 1280, 720,
              tuple(range(1, 17)), (Sequence("cornell-moving", 256), Sequence("room", 256),
                                    Sequence("fence", 256))))

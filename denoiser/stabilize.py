@@ -37,16 +37,20 @@ def _f(default, lo, hi, doc):
 class StabilizerSettings:
     """The stabiliser's constants (the back-projection tests come from `DenoiserSettings`)."""
 
-    alpha: float = _f(0.25, 0.02, 1.0, "Blend toward the current denoised frame: out = lerp(clamped history, "
-                      "current, max(alpha, 1/(n+1))). Lower: steadier, slower to follow.")
+    alpha: float = _f(0.35, 0.02, 1.0, "Blend toward the current denoised frame: out = lerp(clamped history, "
+                      "current, max(alpha, 1/(n+1), gate)). Lower: steadier, slower to follow (bench-quick: 0.35 "
+                      "beat 0.25 and 0.15 on PSNR in every scene).")
     box_radius: int = _f(1, 1, 3, "Window radius of the clamp box around the current denoised frame (1 = 3x3).")
     box_k: float = _f(1.25, 0.0, 100.0, "The history is clamped to mu +- k sigma (YCoCg) of that window.")
     history_cap: int = _f(16, 1, 255, "Largest history length n (frames).")
-    gate_threshold: float = _f(0.1, 0.0, 1.0, "The gate: where the history's luminance differs from the current "
+    gate_threshold: float = _f(0.3, 0.0, 1.0, "The gate: where the history's luminance differs from the current "
                                "pixel's by more than this relative change, |l_h - l_c| / (l_h + l_c), the blend rises "
-                               "toward the current frame (0.1: about a 22% change; a denoiser's residue stays below).")
-    gate_gain: float = _f(4.0, 0.0, 100.0, "Slope of that rise: blend >= (change - gate_threshold) * gain; 0 turns "
-                          "the gate off (the clamp box alone).")
+                               "toward the current frame (0.3: an 86% change).")
+    gate_gain: float = _f(0.0, 0.0, 100.0, "Slope of that rise: blend >= (change - gate_threshold) * gain; 0 (the "
+                          "default) turns the gate off. On bench-quick the clamp box alone flickered least (fence, a "
+                          "light sweeping over still geometry: 0.71x OIDN's temporal error without the gate, 0.91x "
+                          "with threshold 0.3 and gain 4), at equal PSNR; the gate helps where a light switches on "
+                          "over texture, which the box alone follows over a few frames.")
     oidn_quality: str = field(default="high", metadata={"choices": OIDN_QUALITIES, "doc": "OIDN's quality "
                               "mode for the per-frame pass: high, balanced or fast."})
 

@@ -67,16 +67,20 @@ def test_static_sequence_flickers_less_and_stays_unbiased(make):
     assert abs(stab[-1][hit].mean() / clean[hit].mean() - 1) < 0.02
 
 
-def test_a_change_of_lighting_is_followed_at_once(make):
-    """The clamp box: after a step change of brightness the output is at the new level, not lagging."""
+def test_a_change_of_lighting_is_followed_at_once_with_the_gate(make):
+    """The gate: after a step change of brightness over texture the output is at the new level at once;
+    the box alone (the default) lags behind on textured pixels."""
     w, h = 40, 24
-    st = make(w, h)
+    gated = StabilizerSettings(gate_threshold=0.3, gate_gain=8.0)
     (f, clean), = synthetic.sequence(w, h, 1, seed=2)
-    for _ in range(6):
-        st.step(f, clean)
-    out = st.step(f, clean * F(3))
     hit = ~f.gbuffer.miss_mask()
-    assert out[hit].mean() > 0.97 * 3 * clean[hit].mean()
+    means = []
+    for s in (gated, StabilizerSettings()):
+        st = make(w, h, s)
+        for _ in range(6):
+            st.step(f, clean)
+        means.append(st.step(f, clean * F(3))[hit].mean() / clean[hit].mean())
+    assert means[0] > 0.97 * 3 and means[1] < means[0]
 
 
 def test_reset_drops_history(make):
@@ -89,17 +93,25 @@ def test_reset_drops_history(make):
     np.testing.assert_array_equal(st.step(f, other), other)
 
 
-@pytest.mark.parametrize("name, value", [("alpha", 0.9), ("box_radius", 2), ("box_k", 0.3), ("history_cap", 1),
-                                         ("gate_threshold", 0.0), ("gate_gain", 0.0)])
-def test_every_setting_changes_the_output(cl_device, name, value):
-    w, h, rng = 48, 32, np.random.default_rng(9)
+@pytest.mark.parametrize("name, value, base", [("alpha", 0.9, {}), ("box_radius", 2, {}), ("box_k", 0.3, {}),
+                                               ("history_cap", 1, {}), ("gate_gain", 8.0, {"gate_threshold": 0.05}),
+                                               ("gate_threshold", 0.0, {"gate_gain": 8.0})])
+def test_every_setting_changes_the_output(cl_device, name, value, base):
+    w, h = 48, 32
     outs = []
-    for s in (StabilizerSettings(), StabilizerSettings().replace(**{name: value})):
+    for s in (StabilizerSettings(**base), StabilizerSettings(**base).replace(**{name: value})):
         st, rng = Stabilizer(w, h, s, device=cl_device), np.random.default_rng(9)
         for f, clean in synthetic.sequence(w, h, 5, speed=1.0, seed=6):
             out = st.step(f, _noisy_base(clean, rng))
         outs.append(out)
     assert np.abs(outs[0] - outs[1]).max() > 1e-4
+
+
+def test_every_setting_is_in_a_test():
+    from dataclasses import fields
+
+    tested = {"alpha", "box_radius", "box_k", "history_cap", "gate_gain", "gate_threshold", "oidn_quality"}
+    assert {f.name for f in fields(StabilizerSettings)} == tested
 
 
 def test_settings_are_validated():
