@@ -63,6 +63,10 @@ class BatchSummary:
         return {r.host for r in self.results}
 
     @property
+    def nodes(self) -> set[str]:
+        return {r.node or r.host for r in self.results}
+
+    @property
     def processes(self) -> set[tuple[str, int]]:
         return {(r.host, r.pid) for r in self.results}
 
@@ -72,7 +76,7 @@ class BatchSummary:
         return (f"batch ({self.mode}): {self.done}/{self.units} units, {self.frames_written} frames written "
                 f"({self.frames_denoised} denoised with warm-up, {self.frames_skipped} done already), "
                 f"{self.retries} retries{tail} in {self.wall_s:.2f} s ({fps:.2f} frames/s) on "
-                f"{len(self.processes)} processes, {len(self.hosts)} hosts")
+                f"{len(self.processes)} processes, {len(self.nodes)} nodes")
 
 
 def log_path(log_dir: str | os.PathLike, unit: Unit) -> Path:
@@ -192,7 +196,9 @@ def _task(unit_fn, unit: Unit, kw: dict, cpus) -> UnitResult:
     """The body of one Ray task: the unit with the CPUs and GPU ids Ray gave it."""
     import ray
 
-    return unit_fn(unit, cpus=cpus, gpu_ids=tuple(ray.get_gpu_ids()), **kw)
+    res = unit_fn(unit, cpus=cpus, gpu_ids=tuple(ray.get_gpu_ids()), **kw)
+    res.node = ray.get_runtime_context().get_node_id()
+    return res
 
 
 def _retryable(ray, exc: BaseException) -> bool:

@@ -33,6 +33,7 @@ class UnitResult:
     denoise_s: float = 0.0
     device: str = ""
     host: str = ""
+    node: str = ""  # the cluster node (Ray node id) it ran on; "" in this process
     pid: int = 0
     clamped: int = 0
     log: list[str] = field(default_factory=list)
@@ -130,7 +131,8 @@ def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bo
                     den = make_denoiser_factory(settings, device=device, reference=reference)(fr.width, fr.height)
                     res.setup_s = time.perf_counter() - t
                     dev = getattr(den, "device", None)
-                    res.device = dev.describe() if dev is not None else "numpy reference"
+                    res.device = (f"{dev.describe()}, {dev.info.compute_units} compute units" if dev is not None
+                                  else "numpy reference")
                     lines.append(f"device {res.device}; setup {res.setup_s:.3f} s")
                     size = (fr.width, fr.height)
                 elif (fr.width, fr.height) != size:
