@@ -505,6 +505,89 @@ def render(scene, list_scenes, frames, spp, size, output, reference_spp, referen
         click.echo(f"wrote {len(written)} files ({written[0]} ... {written[-1]})")
 
 
+_BATCH_FLAGS = {"frames": "--frames", "reset_at": "--reset-at", "chunk": "--chunk", "warmup": "--warmup",
+                "retries": "--retries", "cpus_per_unit": "--cpus-per-unit", "gpus_per_unit": "--gpus-per-unit"}
+
+
+@cli.command()
+@click.argument("manifest")
+@click.option("-o", "--output", default=None, help="Output pattern when MANIFEST is one shot's input pattern.")
+@click.option("--frames", default=None, help="Frames of that one shot: 1-100 [default: what is on disk].")
+@click.option("--reset-at", default=None, metavar="LIST", help="Cuts of that one shot: 1,50.")
+@click.option("--cluster", "cluster_addr", default="local", show_default=True, metavar="local|auto|ray://HOST:PORT",
+              help="local: this process, one unit after the other; auto: the running Ray cluster (ray start "
+              "--head, RAY_ADDRESS); ray://HOST:PORT: a cluster through the Ray client.")
+@click.option("--chunk", type=int, default=None, metavar="N", help="Cut shots into units of N frames [whole shots].")
+@click.option("--warmup", default="0", show_default=True, metavar="N|all", help="Frames before a chunk denoised "
+              "but not written (never across a cut); all: from the shot's start, exact.")
+@click.option("--retries", type=int, default=2, show_default=True, help="Tries again after a worker died or "
+              "an I/O error.")
+@click.option("--cpus-per-unit", type=float, default=1, show_default=True, help="CPUs a unit asks for (its "
+              "OpenCL threads on a CPU node).")
+@click.option("--gpus-per-unit", type=float, default=0, show_default=True, help="GPUs a unit asks for "
+              "(fractions share one); its GPU id picks the OpenCL device.")
+@click.option("--log-dir", default=None, metavar="DIR", help="Write one log per unit (every attempt) here.")
+@click.option("--device", default=None, help="OpenCL device spec on every node [SVGF_DEVICE; auto].")
+@click.option("--reference", is_flag=True, help="Use the numpy reference denoiser (no OpenCL; slow).")
+@click.option("--force", is_flag=True, help="Write every frame again, also existing outputs.")
+@click.option("--dry-run", is_flag=True, help="Print the units and exit.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bar or summary.")
+@_settings_options
+def batch(manifest, output, frames, reset_at, cluster_addr, chunk, warmup, retries, cpus_per_unit, gpus_per_unit,
+          log_dir, device, reference, force, dry_run, quiet, **kw) -> None:
+    """Denoise many shots, or one long shot in chunks, here or on a Ray cluster.
+
+    MANIFEST: a JSON list of shots ({"input": ..., "output": ..., "frames", "reset_at", ...}; see
+    cluster/plan.py), or one shot's input pattern with -o. Outputs that exist are finished (they are
+    written atomically) and are skipped: run it again to resume. Every path must be the same on every node.
+    """
+    if cluster_addr != "local":
+        _require("cluster", "ray")
+    from cluster.plan import PlanError, load_manifest, parse_warmup, plan, shot
+    from cluster.runner import BatchError, run_batch
+
+    settings = _settings_from(kw)
+    try:
+        warmup = parse_warmup(warmup)
+    except PlanError as exc:
+        raise _bad_parameter(exc, "--warmup") from exc
+    if chunk is not None and chunk < 1:
+        raise click.BadParameter(f"expected a number of frames >= 1, got {chunk}", param_hint="--chunk")
+    try:
+        if manifest.lower().endswith(".json"):
+            if output or frames or reset_at:
+                raise click.UsageError("-o, --frames and --reset-at are for one shot; a manifest gives them per shot")
+            shots = load_manifest(manifest)
+        else:
+            if not output:
+                raise click.UsageError("give -o OUTPUT with an input pattern (or a .json manifest)")
+            shots = [shot(manifest, output, name="shot", frames=frames, reset_at=reset_at)]
+        p = plan(shots, chunk=chunk, warmup=warmup, force=force)
+    except PlanError as exc:
+        raise InputError(_flagged(exc, _BATCH_FLAGS)) from exc
+    if dry_run:
+        for line in p.describe():
+            click.echo(line)
+        return
+    if not p.units:
+        if not quiet:
+            click.echo(f"nothing to do: all {p.frames_total} outputs exist")
+        return
+    try:
+        summary = run_batch(p, cluster_addr, settings=settings, device=device, reference=reference,
+                            cpus_per_unit=cpus_per_unit, gpus_per_unit=gpus_per_unit, retries=retries,
+                            log_dir=log_dir, progress=not quiet and sys.stderr.isatty())
+    except ValueError as exc:
+        raise click.UsageError(_flagged(exc, _BATCH_FLAGS)) from exc
+    except BatchError as exc:
+        click.echo(exc.summary.line(), err=True)
+        raise InputError(str(exc)) from exc
+    except RuntimeError as exc:  # no Ray cluster there, no OpenCL device
+        raise InputError(str(exc)) from exc
+    if not quiet:
+        click.echo(summary.line())
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point; exit codes (docs/design.md §10): 0 ok, 1 usage error, 2 input error."""
     try:

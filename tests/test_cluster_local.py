@@ -180,3 +180,54 @@ def test_pocl_honours_the_thread_cap(cl_device):
                        env={**os.environ, **thread_env(1)})
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "1"
+
+
+def run_cli(args, capsys) -> tuple[int, str, str]:
+    from svgf.cli import main
+
+    with pytest.raises(SystemExit) as ex:
+        main(args)
+    out = capsys.readouterr()
+    return ex.value.code, out.out, out.err
+
+
+def test_svgf_batch_local(data, tmp_path, capsys):
+    import json
+
+    root, shots = data
+    ref = denoise_alone(shots["s0"], str(tmp_path / "ref/s0_####.exr"))
+    m = tmp_path / "m.json"
+    m.write_text(json.dumps([{"name": "a", "input": shots["s0"], "output": "out/a_####.exr"},
+                             {"name": "b", "input": shots["long"], "output": "out/b_####.exr", "frames": "1-8"}]))
+    code, out, _ = run_cli(["batch", str(m), "--chunk", "4", "--warmup", "2", "--dry-run"], capsys)
+    assert code == 0
+    assert out.splitlines() == ["a:1-4: denoise 4 frames (1-4), write 4, warm-up 0",
+                                "a:5-6: denoise 4 frames (3-6), write 2, warm-up 2",
+                                "b:1-4: denoise 4 frames (1-4), write 4, warm-up 0",
+                                "b:5-8: denoise 6 frames (3-8), write 4, warm-up 2",
+                                "4 units over 2 shots: write 14 of 14 frames (0 done already), denoise 18"]
+    assert not (tmp_path / "out").exists()
+    code, out, _ = run_cli(["batch", str(m), "--warmup", "all", "--log-dir", str(tmp_path / "logs")], capsys)
+    assert code == 0 and out.startswith("batch (local): 2/2 units, 14 frames written"), out
+    assert same_bytes(outputs_of(str(tmp_path / "out/a_####.exr"), range(1, 7)), ref)
+    assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == ["a_1-6.log", "b_1-8.log"]
+    code, out, _ = run_cli(["batch", str(m)], capsys)
+    assert (code, out.strip()) == (0, "nothing to do: all 14 outputs exist")
+    # one long shot from its pattern, chunked
+    code, out, _ = run_cli(["batch", shots["long"], "-o", str(tmp_path / "one/l_####.exr"), "--frames", "1-6",
+                            "--chunk", "3", "--warmup", "all", "-q"], capsys)
+    assert (code, out) == (0, "")
+    assert same_bytes(outputs_of(str(tmp_path / "one/l_####.exr"), range(1, 7)),
+                      outputs_of(str(tmp_path / "out/b_####.exr"), range(1, 7)))
+
+
+@pytest.mark.parametrize("args, code, message", [
+    (["--warmup", "some"], 1, "--warmup"),
+    (["--chunk", "0"], 1, "--chunk"),
+    (["--frames", "1-99", "-o", "X"], 2, "frame 7 is missing"),
+    ([], 1, "give -o OUTPUT"),
+])
+def test_svgf_batch_errors(data, capsys, args, code, message):
+    root, shots = data
+    got, out, err = run_cli(["batch", shots["s0"], *args], capsys)
+    assert got == code and message in err, err

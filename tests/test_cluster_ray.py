@@ -132,3 +132,15 @@ def test_resume_schedules_only_the_missing_units(ray_cluster, data, tmp_path):
     summ = run_batch(again, "auto", on_unit=lambda r: ran.append(r.unit))
     assert sorted(ran) == ["l:10-12", "l:4-6"] and summ.frames_written == 3 and summ.frames_skipped == 9
     assert all(p.read_bytes() == b for p, b in before.items())
+
+
+def test_svgf_batch_on_the_cluster(ray_cluster, data, tmp_path, capsys):
+    from test_cluster_local import run_cli
+
+    root, shots = data
+    ref = denoise_alone(shots["s3"], str(tmp_path / "ref/s3_####.exr"))
+    code, out, err = run_cli(["batch", shots["s3"], "-o", str(tmp_path / "out/s3_####.exr"), "--cluster", "auto",
+                              "--chunk", "2", "--warmup", "all"], capsys)
+    assert code == 0, err
+    assert out.startswith("batch (auto): 3/3 units, 5 frames written (11 denoised with warm-up"), out
+    assert same_bytes(outputs_of(str(tmp_path / "out/s3_####.exr"), range(1, 6)), ref)
