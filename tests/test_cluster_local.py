@@ -231,3 +231,15 @@ def test_svgf_batch_errors(data, capsys, args, code, message):
     root, shots = data
     got, out, err = run_cli(["batch", shots["s0"], *args], capsys)
     assert got == code and message in err, err
+
+
+def test_a_cluster_without_ray_names_the_extra(data, tmp_path, capsys, monkeypatch):
+    import sys
+
+    root, shots = data
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if it were not installed
+    code, _, err = run_cli(["batch", shots["s0"], "-o", str(tmp_path / "o_####.exr"), "--cluster", "auto"], capsys)
+    assert code == 1 and "pip install 'svgf-denoiser[cluster]'" in err, err
+    with pytest.raises(RuntimeError, match=r"needs Ray.*\[cluster\]"):
+        run_batch(plan([shot(shots["s0"], str(tmp_path / "o_####.exr"))]), "auto")
+    assert not list(tmp_path.glob("o_*"))
