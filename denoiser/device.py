@@ -304,3 +304,21 @@ def _kernel_name(kernel) -> str:
         return str(kernel.function_name)
     except Exception:  # the kernel object itself may be what is broken
         return "?"
+
+
+class BufferPool:
+    """Device buffers of one owner (a Denoiser, a Stabilizer), for ``memory_bytes()``."""
+
+    def __init__(self, device: Device):
+        self.device = device
+        self.buffers: list = []
+
+    def alloc(self, nbytes: int):
+        """A new read-write buffer of `nbytes` (at least 4)."""
+        cl = self.device.cl
+        b = cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
+        self.buffers.append(b)
+        return b
+
+    def nbytes(self) -> int:
+        return int(sum(b.size for b in self.buffers))

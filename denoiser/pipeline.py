@@ -19,7 +19,7 @@ from typing import Protocol
 
 import numpy as np
 
-from denoiser.device import Device
+from denoiser.device import BufferPool, Device
 from denoiser.errors import InvalidArgument, device_errors
 from denoiser.frame import Frame
 from denoiser.passes import Passes
@@ -103,7 +103,8 @@ class Denoiser:
             raise InvalidArgument(f"settings: expected DenoiserSettings, got {type(self.settings).__name__}")
         self.device = Device.resolve(device)
         n = self.n = self.width * self.height
-        self._allocations: list = []
+        self._pool = BufferPool(self.device)
+        self._alloc = self._pool.alloc
         with device_errors(f"allocating a {self.width}x{self.height} denoiser on {self.device.describe()}"):
             self.passes = Passes(self.device, self.width, self.height, self.settings)
             align = max(self.device.device.mem_base_addr_align // 8, 4)
@@ -120,16 +121,10 @@ class Denoiser:
         self._last_var = None
         self.frames = 0
 
-    def _alloc(self, nbytes: int):
-        cl = self.device.cl
-        b = cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
-        self._allocations.append(b)
-        return b
-
     # -- public API -------------------------------------------------------------------------------
     def memory_bytes(self) -> int:
         """Device memory held by this denoiser (all buffers)."""
-        return int(sum(b.size for b in self._allocations))
+        return self._pool.nbytes()
 
     def reset(self) -> None:
         """Drop the temporal history: the next frame starts fresh (history length 0)."""

@@ -174,27 +174,30 @@ def back_project(motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, 
     return hc, hm[..., 0], hm[..., 1], hm[..., 2], sumw
 
 
-def clamp_history(hcol, illum, depth, acc, s: DenoiserSettings):
-    """Step 4's optional clamp: the history colour into mu +- k sigma (YCoCg) of the current
-    (2r+1)^2 neighbourhood of hits, except where that window is black (it says nothing)."""
+def ycocg_box(img, depth, r: int, k: float):
+    """(lo, hi, mu): mu +- k sigma of `img`'s YCoCg colour over the hits of each pixel's (2r+1)^2 window
+    (common.h's clamp box)."""
     h, w = depth.shape
-    r = s.clamp_radius
     mu, mu2, cnt = np.zeros((h, w, 3), F), np.zeros((h, w, 3), F), np.zeros((h, w), F)
     for dy in range(-r, r + 1):
         for dx in range(-r, r + 1):
-            c, inside = shifted(illum, dx, dy)
+            c, inside = shifted(img, dx, dy)
             z, _ = shifted(depth, dx, dy)
             ok = (inside & hit_mask(z)).astype(F)[..., None]
             yc = _ycocg(c)
-            mu = mu + ok * yc
-            mu2 = mu2 + ok * yc * yc
-            cnt = cnt + ok[..., 0]
+            mu, mu2, cnt = mu + ok * yc, mu2 + ok * yc * yc, cnt + ok[..., 0]
     cnt = np.maximum(cnt, F(1))[..., None]
     mu = mu / cnt
-    sigma = np.sqrt(np.maximum(mu2 / cnt - mu * mu, F(0)))
-    k = F(s.clamp_k)
+    d = F(k) * np.sqrt(np.maximum(mu2 / cnt - mu * mu, F(0)))
+    return mu - d, mu + d, mu
+
+
+def clamp_history(hcol, illum, depth, acc, s: DenoiserSettings):
+    """Step 4's optional clamp: the history colour into mu +- k sigma (YCoCg) of the current
+    (2r+1)^2 neighbourhood of hits, except where that window is black (it says nothing)."""
+    lo, hi, mu = ycocg_box(illum, depth, s.clamp_radius, s.clamp_k)
     lit = acc & (mu[..., 0] > 0)
-    return np.where(lit[..., None], _rgb(np.clip(_ycocg(hcol), mu - k * sigma, mu + k * sigma)), hcol)
+    return np.where(lit[..., None], _rgb(np.clip(_ycocg(hcol), lo, hi)), hcol)
 
 
 def temporal_accumulate(illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color,
@@ -344,20 +347,9 @@ def stabilize(cur, prev_out, prev_len, motion, depth, normal, ids, prev_depth, p
         hc, hl, sumw = np.zeros((h, w, 3), F), np.zeros((h, w), F), np.zeros((h, w), F)
     acc = hit & (sumw >= F(rs.reproj_min_weight))
     inv = F(1) / np.where(acc, sumw, F(1))
-    r = st.box_radius
-    mu, mu2, cnt = np.zeros((h, w, 3), F), np.zeros((h, w, 3), F), np.zeros((h, w), F)
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            c, inside = shifted(cur, dx, dy)
-            z, _ = shifted(depth, dx, dy)
-            ok = (inside & hit_mask(z)).astype(F)[..., None]
-            yc = _ycocg(c)
-            mu, mu2, cnt = mu + ok * yc, mu2 + ok * yc * yc, cnt + ok[..., 0]
-    cnt = np.maximum(cnt, F(1))[..., None]
-    mu = mu / cnt
-    d = F(st.box_k) * np.sqrt(np.maximum(mu2 / cnt - mu * mu, F(0)))
+    lo, hi, _ = ycocg_box(cur, depth, st.box_radius, st.box_k)
     hu = hc * inv[..., None]
-    hcol = _rgb(np.clip(_ycocg(hu), mu - d, mu + d))
+    hcol = _rgb(np.clip(_ycocg(hu), lo, hi))
     n_hist = hl * inv
     lh, lc = luminance(hu), luminance(cur)
     rel = np.abs(lh - lc) / np.maximum(lh + lc, F(FLT_MIN))

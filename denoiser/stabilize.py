@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from denoiser import params
-from denoiser.device import Device
+from denoiser.device import BufferPool, Device
 from denoiser.errors import InvalidArgument, device_errors
 from denoiser.frame import Frame
 from denoiser.settings import DenoiserSettings, validate_fields
@@ -94,7 +94,8 @@ class Stabilizer:
         self.reprojection = reprojection or DenoiserSettings()
         self.device = Device.resolve(device)
         cl = self.device.cl
-        self._allocations: list = []
+        self._pool = BufferPool(self.device)
+        self._alloc = self._pool.alloc
         with device_errors(f"allocating a {width}x{height} stabiliser on {self.device.describe()}"):
             from denoiser.passes import build_defines
 
@@ -111,14 +112,8 @@ class Stabilizer:
             self._ids = [self._alloc(4 * n), self._alloc(4 * n)]
         self._parity, self._has_history, self._had_ids, self.frames = 0, False, False, 0
 
-    def _alloc(self, nbytes: int):
-        cl = self.device.cl
-        b = cl.Buffer(self.device.context, cl.mem_flags.READ_WRITE, size=max(int(nbytes), 4))
-        self._allocations.append(b)
-        return b
-
     def memory_bytes(self) -> int:
-        return int(sum(b.size for b in self._allocations))
+        return self._pool.nbytes()
 
     def reset(self) -> None:
         self._has_history = False

@@ -50,6 +50,15 @@ EXR_OUT = {"description": "The denoised frame: EXR with R G B (half unless float
 PREVIEW_DOC = "png: answer a PNG preview of the denoised colour instead of the EXR (as Accept: image/png)."
 
 
+# the output options both frame routes take (one definition each)
+_FLOAT_Q = Query(False, alias="float", description="Write float32 instead of half.")
+_AOV_Q = Query(None, description=f"Extra outputs, comma-separated: {', '.join(AOVS)}.")
+_COMPRESSION_Q = Query(None, description=COMPRESSION_DOC)
+_PREVIEW_Q = Query(None, pattern="^png$", description=PREVIEW_DOC)
+_EXPOSURE_Q = Query(1.0, gt=0, le=1e6, description="PNG previews: multiplies the colour first.")
+_VIEW_Q = Query("srgb", description="PNG previews: srgb (Reinhard, then sRGB) or clip (sRGB, clipped).")
+
+
 def _err(*codes: int) -> dict:
     return {c: {"model": ErrorOut} for c in codes}
 
@@ -366,12 +375,8 @@ async def post_frame(
                                     "expected index (0 for a new session) waits up to reorder_wait_s "
                                     "(SVGF_REORDER_WAIT) for the frames before it."),
     reset: bool = Query(False, description="Drop the history first (a cut); any frame_index is accepted."),
-    as_float: bool = Query(False, alias="float", description="Write float32 instead of half."),
-    aov: str | None = Query(None, description="Extra outputs, comma-separated: variance, history."),
-    compression: str | None = Query(None, description=COMPRESSION_DOC),
-    preview: str | None = Query(None, pattern="^png$", description=PREVIEW_DOC),
-    exposure: float = Query(1.0, gt=0, le=1e6, description="PNG previews: multiplies the colour first."),
-    view: str = Query("srgb", description="PNG previews: srgb (Reinhard, then sRGB) or clip (sRGB, clipped)."),
+    as_float: bool = _FLOAT_Q, aov: str | None = _AOV_Q, compression: str | None = _COMPRESSION_Q,
+    preview: str | None = _PREVIEW_Q, exposure: float = _EXPOSURE_Q, view: str = _VIEW_Q,
 ) -> Response:
     """Denoise the next frame of a session: EXR in, denoised EXR out (a PNG preview with Accept: image/png).
 
@@ -461,12 +466,8 @@ async def post_frame(
 async def denoise_one(
     request: Request, who: str = Depends(owner),
     settings: str | None = Query(None, description="JSON object of DenoiserSettings fields to override."),
-    as_float: bool = Query(False, alias="float", description="Write float32 instead of half."),
-    aov: str | None = Query(None, description="Extra outputs, comma-separated: variance, history."),
-    compression: str | None = Query(None, description=COMPRESSION_DOC),
-    preview: str | None = Query(None, pattern="^png$", description=PREVIEW_DOC),
-    exposure: float = Query(1.0, gt=0, le=1e6, description="PNG previews: multiplies the colour first."),
-    view: str = Query("srgb", description="PNG previews: srgb (Reinhard, then sRGB) or clip (sRGB, clipped)."),
+    as_float: bool = _FLOAT_Q, aov: str | None = _AOV_Q, compression: str | None = _COMPRESSION_Q,
+    preview: str | None = _PREVIEW_Q, exposure: float = _EXPOSURE_Q, view: str = _VIEW_Q,
 ) -> Response:
     """One frame without a session: spatial filtering only (no history). A PNG preview with Accept: image/png."""
     st = request.app.state

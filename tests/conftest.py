@@ -25,3 +25,9 @@ def cl_device():
     if _DEV is None:
         pytest.skip(_REASON)
     return _DEV
+
+
+@pytest.fixture(params=["opencl", "numpy"])
+def impl(request):
+    """Scenario tests run on both implementations: the OpenCL device, or None for the numpy twin."""
+    return request.getfixturevalue("cl_device") if request.param == "opencl" else None

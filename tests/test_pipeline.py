@@ -12,12 +12,9 @@ from denoiser import Denoiser, DenoiserSettings, Frame, GBuffer, ReferenceDenois
 F = np.float32
 
 
-@pytest.fixture(params=["opencl", "numpy"])
-def make(request):
-    if request.param == "opencl":
-        dev = request.getfixturevalue("cl_device")
-        return lambda w, h, s=None: Denoiser(w, h, s, device=dev)
-    return lambda w, h, s=None: ReferenceDenoiser(w, h, s)
+@pytest.fixture
+def make(impl):
+    return lambda w, h, s=None: Denoiser(w, h, s, device=impl) if impl else ReferenceDenoiser(w, h, s)
 
 
 def mse(a, b, mask):

@@ -14,12 +14,9 @@ from denoiser.stabilize import PRESETS, QualityDenoiser, Stabilizer, StabilizerS
 F = np.float32
 
 
-@pytest.fixture(params=["opencl", "numpy"])
-def make(request):
-    if request.param == "opencl":
-        dev = request.getfixturevalue("cl_device")
-        return lambda w, h, s=None: Stabilizer(w, h, s, device=dev)
-    return lambda w, h, s=None: ReferenceStabilizer(w, h, s)
+@pytest.fixture
+def make(impl):
+    return lambda w, h, s=None: Stabilizer(w, h, s, device=impl) if impl else ReferenceStabilizer(w, h, s)
 
 
 def _noisy_base(clean, rng, sigma=0.15):

@@ -460,4 +460,57 @@ inline void clamp_to_box_v(floatV *r, floatV *g, floatV *b, const ClampBoxV box)
     *b = select(*b, y - co - cg, box.lit);
 }
 
+/* --- back projection, per pixel (temporal.cl, stabilize.cl) -------------------------------------- */
+
+inline float3 load3h(const __global half *p, int i, int n)
+{
+    return (float3)(vload_half(0, p + i), vload_half(0, p + n + i), vload_half(0, p + 2 * n + i));
+}
+
+/* Where pixel (x, y) was in the previous frame, and what a history tap there must match. */
+typedef struct {
+    float3 nc;     /* this pixel's normal */
+    uint idc;      /* its object id (0 without ids) */
+    float z, ztol; /* its depth and the depth test's tolerance */
+    float qx, qy;  /* q = p + motion, in pixels with centres at +0.5 */
+    float bx, by;  /* the 2x2 footprint's top-left tap */
+    float fx, fy;  /* bilinear weights of its right and bottom taps */
+} Reprojection;
+
+inline Reprojection reproject(int x, int y, int W, int H, const __global float *depth, const __global half *normal,
+                              const __global uint *ids, const __global float *motion, int has_ids, int has_motion,
+                              float depth_tol, float depth_rel)
+{
+    const int n = W * H, i = y * W + x;
+    Reprojection r;
+    r.nc = load3h(normal, i, n);
+    r.idc = has_ids ? ids[i] : 0u;
+    r.z = depth[i];
+    const float2 g = depth_gradient(depth, x, y, W, H);
+    r.ztol = depth_tol * (fabs(g.x) + fabs(g.y)) + depth_rel * r.z;
+    const float2 mv = has_motion ? (float2)(motion[2 * i], motion[2 * i + 1]) : (float2)(0.0f);
+    r.qx = (float)x + 0.5f + mv.x;
+    r.qy = (float)y + 0.5f + mv.y;
+    r.bx = floor(r.qx - 0.5f);
+    r.by = floor(r.qy - 0.5f);
+    r.fx = r.qx - 0.5f - r.bx;
+    r.fy = r.qy - 0.5f - r.by;
+    return r;
+}
+
+/* Tap t (0..3) of the 2x2 footprint: its pixel, and its bilinear weight. */
+inline int2 footprint_tap(const Reprojection r, int t) { return (int2)((int)r.bx + (t & 1), (int)r.by + (t >> 1)); }
+inline float footprint_weight(const Reprojection r, int t)
+{
+    return ((t & 1) ? r.fx : 1.0f - r.fx) * ((t >> 1) ? r.fy : 1.0f - r.fy);
+}
+
+/* Whether previous-frame pixel j is the same surface (TAP_CONSISTENT and, with ids, the same object). */
+inline int tap_matches(const Reprojection r, int j, int n, const __global float *prev_depth,
+                       const __global half *prev_normal, const __global uint *prev_ids, int has_ids, float normal_cos)
+{
+    return TAP_CONSISTENT(prev_depth[j], r.z, r.ztol, dot(r.nc, load3h(prev_normal, j, n)), normal_cos) &&
+           !(has_ids && prev_ids[j] != r.idc);
+}
+
 #endif

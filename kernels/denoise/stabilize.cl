@@ -58,25 +58,16 @@ inline void stabilize_pixel(int x, int y, const __global float *cur, const __glo
         float3 h = (float3)(0.0f);
         float hl = 0.0f, sumw = 0.0f;
         if (p.has_history) {
-            const float3 nc =
-                (float3)(vload_half(0, normal + i), vload_half(0, normal + n + i), vload_half(0, normal + 2 * n + i));
-            const uint idc = p.has_ids ? ids[i] : 0u;
-            const float2 g = depth_gradient(depth, x, y, W, H);
-            const float ztol = p.depth_tol * (fabs(g.x) + fabs(g.y)) + p.depth_rel * z;
-            const float2 mv = p.has_motion ? (float2)(motion[2 * i], motion[2 * i + 1]) : (float2)(0.0f);
-            const float qx = (float)x + 0.5f + mv.x, qy = (float)y + 0.5f + mv.y;
-            const float bx = floor(qx - 0.5f), by = floor(qy - 0.5f);
-            const float fx = qx - 0.5f - bx, fy = qy - 0.5f - by;
+            const Reprojection r =
+                reproject(x, y, W, H, depth, normal, ids, motion, p.has_ids, p.has_motion, p.depth_tol, p.depth_rel);
             for (int t = 0; t < 4; ++t) {
-                const int tx = (int)bx + (t & 1), ty = (int)by + (t >> 1);
-                if (tx < 0 || ty < 0 || tx >= W || ty >= H)
+                const int2 q = footprint_tap(r, t);
+                if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
                     continue;
-                const int j = ty * W + tx;
-                const float nd = nc.x * vload_half(0, prev_normal + j) + nc.y * vload_half(0, prev_normal + n + j) +
-                                 nc.z * vload_half(0, prev_normal + 2 * n + j);
-                if (!TAP_CONSISTENT(prev_depth[j], z, ztol, nd, p.normal_cos) || (p.has_ids && prev_ids[j] != idc))
+                const int j = q.y * W + q.x;
+                if (!tap_matches(r, j, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos))
                     continue;
-                const float w = ((t & 1) ? fx : 1.0f - fx) * ((t >> 1) ? fy : 1.0f - fy);
+                const float w = footprint_weight(r, t);
                 h += w * load_rgb3(prev_out, j);
                 hl += w * prev_len[j];
                 sumw += w;

@@ -25,11 +25,6 @@ typedef struct {
 
 inline float3 load3(const __global float *p, int i, int n) { return (float3)(p[i], p[n + i], p[2 * n + i]); }
 
-inline float3 load3h(const __global half *p, int i, int n)
-{
-    return (float3)(vload_half(0, p + i), vload_half(0, p + n + i), vload_half(0, p + 2 * n + i));
-}
-
 #define TEMPORAL_ARGS                                                                                      \
     const __global float *illum, const __global float *motion, const __global float *depth,                \
         const __global half *normal, const __global uint *ids, const __global float *prev_depth,           \
@@ -54,15 +49,8 @@ inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
         History h = {(float3)(0.0f), 0.0f, 0.0f, 0.0f};
         float sumw = 0.0f;
         if (p.has_history) {
-            const float3 nc = load3h(normal, i, n);
-            const uint idc = p.has_ids ? ids[i] : 0u;
-            const float2 g = depth_gradient(depth, x, y, W, H);
-            const float ztol = p.depth_tol * (fabs(g.x) + fabs(g.y)) + p.depth_rel * z;
-            const float2 mv = p.has_motion ? (float2)(motion[2 * i], motion[2 * i + 1]) : (float2)(0.0f);
-            /* previous-frame position of the pixel centre, in pixel units with centres at +0.5 */
-            const float qx = (float)x + 0.5f + mv.x, qy = (float)y + 0.5f + mv.y;
-            const float bx = floor(qx - 0.5f), by = floor(qy - 0.5f);
-            const float fx = qx - 0.5f - bx, fy = qy - 0.5f - by;
+            const Reprojection r =
+                reproject(x, y, W, H, depth, normal, ids, motion, p.has_ids, p.has_motion, p.depth_tol, p.depth_rel);
             /* pass 0: the 2x2 bilinear footprint; pass 1 (if that weighs too little): the 3x3 pixels
              * around q with equal weights */
             for (int pass = 0; pass < 2; ++pass) {
@@ -71,15 +59,14 @@ inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
                 h = (History){(float3)(0.0f), 0.0f, 0.0f, 0.0f};
                 sumw = 0.0f;
                 for (int t = 0; t < (pass ? 9 : 4); ++t) {
-                    const int tx = pass ? (int)floor(qx) + t % 3 - 1 : (int)bx + (t & 1);
-                    const int ty = pass ? (int)floor(qy) + t / 3 - 1 : (int)by + (t >> 1);
-                    if (tx < 0 || ty < 0 || tx >= W || ty >= H)
+                    const int2 q =
+                        pass ? (int2)((int)floor(r.qx) + t % 3 - 1, (int)floor(r.qy) + t / 3 - 1) : footprint_tap(r, t);
+                    if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
                         continue;
-                    const int j = ty * W + tx;
-                    if (!TAP_CONSISTENT(prev_depth[j], z, ztol, dot(nc, load3h(prev_normal, j, n)), p.normal_cos) ||
-                        (p.has_ids && prev_ids[j] != idc))
+                    const int j = q.y * W + q.x;
+                    if (!tap_matches(r, j, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos))
                         continue;
-                    const float w = pass ? 1.0f : ((t & 1) ? fx : 1.0f - fx) * ((t >> 1) ? fy : 1.0f - fy);
+                    const float w = pass ? 1.0f : footprint_weight(r, t);
                     h.c += w * load3(prev_color, j, n);
                     h.m1 += w * prev_moments[j];
                     h.m2 += w * prev_moments[n + j];
