@@ -61,10 +61,11 @@ class Engine:
     def describe(self) -> str:
         return self.device.describe()
 
-    def denoiser(self, width: int, height: int, settings: DenoiserSettings):
-        from denoiser import Denoiser
+    def denoiser(self, width: int, height: int, settings: DenoiserSettings, preset: str = "realtime"):
+        """A denoiser of `preset` (realtime: `Denoiser`; quality: OIDN + the stabiliser) on the device."""
+        from denoiser.stabilize import make_denoiser
 
-        return Denoiser(width, height, settings=settings, device=self.device)
+        return make_denoiser(width, height, preset, settings, self.device)
 
     def warm_up(self, settings: DenoiserSettings) -> None:
         """Build the programs for `settings` and its spatial-only twin (used by /v1/denoise)."""

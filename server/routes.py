@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextvars
 import functools
+import importlib.util
 import json
 import logging
 import math
@@ -186,7 +187,7 @@ def _session_out(s: Session, ttl: float) -> SessionOut:
                       next_index=0 if s.last_index is None else s.last_index + 1, resets=s.resets,
                       device_errors=s.device_errors, memory_bytes=s.memory_bytes(),
                       idle_s=round(time.monotonic() - s.last_used, 3), ttl_s=ttl, created=s.created,
-                      settings=s.settings.to_dict())
+                      settings=s.settings.to_dict(), preset=s.preset)
 
 
 def _denoise_error(exc: Exception, what: str, state=None) -> ApiError:
@@ -297,10 +298,13 @@ async def create_session(body: SessionCreate, request: Request, response: Respon
                            f"(SVGF_MAX_{name.upper()})")
     changes = body.settings.model_dump(exclude_none=True) if body.settings is not None else {}
     settings = _settings(cfg, changes, "settings")
+    if body.preset == "quality" and importlib.util.find_spec("pyoidn") is None:
+        raise ApiError(422, "preset_unavailable", "preset: quality needs Intel OIDN (pyoidn) on the server, which "
+                       "is not installed (pip install 'svgf-denoiser[quality]'); use preset realtime")
     st.store.reserve()
 
     def build():
-        den = st.engine.denoiser(body.width, body.height, settings)
+        den = st.engine.denoiser(body.width, body.height, settings, preset=body.preset)
         if cfg.warmup:  # first launch at a new size is slow on PoCL (kernels specialise): not on frame 0
             den.denoise(dummy_frame(body.width, body.height))
             den.reset()
@@ -312,7 +316,7 @@ async def create_session(body: SessionCreate, request: Request, response: Respon
         raise _denoise_error(exc, f"allocating a {body.width}x{body.height} session", st) from exc
     finally:
         st.store.release()
-    s = st.store.add(who, body.width, body.height, settings, den)
+    s = st.store.add(who, body.width, body.height, settings, den, body.preset)
     st.metrics.session_created()
     response.headers["Location"] = f"/v1/sessions/{s.id}"
     return _session_out(s, cfg.session_ttl_s)
@@ -424,7 +428,7 @@ async def post_frame(
         t1 = time.perf_counter()
         try:
             if s.denoiser is None:
-                s.denoiser = st.engine.denoiser(s.width, s.height, s.settings)
+                s.denoiser = st.engine.denoiser(s.width, s.height, s.settings, preset=s.preset)
             out = s.denoiser.denoise(frame)
             extra, hist_mean = _outputs(s.denoiser, out, aovs)
         except Exception as exc:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import fields
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
@@ -40,6 +40,9 @@ class SessionCreate(BaseModel):
     height: int = Field(ge=1, description="Frame height in pixels (at most the server's max_height).")
     settings: SettingsIn | None = Field(None, description="DenoiserSettings fields to override "
                                         "(unset fields keep the server's defaults).")
+    preset: Literal["realtime", "quality"] = Field("realtime", description="realtime: the OpenCL SVGF pipeline. "
+                                                   "quality: Intel OIDN per frame, then the OpenCL temporal "
+                                                   "stabiliser (the server needs pyoidn; about 10x the time).")
 
 
 class SessionOut(BaseModel):
@@ -57,6 +60,7 @@ class SessionOut(BaseModel):
     ttl_s: float = Field(description="Idle seconds after which the session is evicted.")
     created: float = Field(description="Creation time, Unix seconds.")
     settings: dict[str, Any] = Field(description="The DenoiserSettings in effect.")
+    preset: str = Field("realtime", description="realtime or quality (see POST /v1/sessions).")
 
 
 class DeviceOut(BaseModel):

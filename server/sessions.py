@@ -93,6 +93,7 @@ class Session:
     height: int
     settings: DenoiserSettings
     denoiser: object | None
+    preset: str = "realtime"
     created: float = field(default_factory=time.time)
     last_used: float = field(default_factory=time.monotonic)
     frames: int = 0
@@ -175,10 +176,11 @@ class SessionStore:
         return max(1, math.ceil(min(waits))) if waits else max(1, math.ceil(min(self.ttl_s, 60)))
 
     # --- lifecycle ----------------------------------------------------------------------------
-    def add(self, owner: str, width: int, height: int, settings: DenoiserSettings, denoiser) -> Session:
+    def add(self, owner: str, width: int, height: int, settings: DenoiserSettings, denoiser,
+            preset: str = "realtime") -> Session:
         """Register a session (call `reserve` before building its denoiser, `release` after)."""
         sid = secrets.token_urlsafe(24)
-        s = Session(sid, owner, width, height, settings, denoiser)
+        s = Session(sid, owner, width, height, settings, denoiser, preset)
         s.turns = Turns(s.next_expected, self.reorder_wait_s)
         self._sessions[sid] = s
         return s

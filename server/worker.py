@@ -158,10 +158,10 @@ class _Child:
 
         Engine(self.device).warm_up(DenoiserSettings.from_dict(settings))
 
-    def op_create(self, key: str, width: int, height: int, settings: dict, path: str) -> int:
-        from denoiser import Denoiser
+    def op_create(self, key: str, width: int, height: int, settings: dict, path: str, preset: str) -> int:
+        from denoiser.stabilize import make_denoiser
 
-        den = Denoiser(width, height, DenoiserSettings.from_dict(settings), device=self.device)
+        den = make_denoiser(width, height, preset, DenoiserSettings.from_dict(settings), self.device)
         block = SharedBlock(block_layout(width, height)[1], path)
         self.sessions[key] = (den, block, block.views(width, height))
         return den.memory_bytes()
@@ -401,8 +401,8 @@ class WorkerEngine:
     def describe(self) -> str:
         return f"{self.description} (in worker process {self.pid})"
 
-    def denoiser(self, width: int, height: int, settings: DenoiserSettings):
-        return RemoteDenoiser(self, width, height, settings)
+    def denoiser(self, width: int, height: int, settings: DenoiserSettings, preset: str = "realtime"):
+        return RemoteDenoiser(self, width, height, settings, preset)
 
     def warm_up(self, settings: DenoiserSettings) -> None:
         self._warm_settings = settings
@@ -433,7 +433,8 @@ class RemoteDenoiser:
     ``memory_bytes`` as the in-process one. Made on one child; if that child dies every call raises
     `WorkerLost` (its history is gone) and the owner makes a new one."""
 
-    def __init__(self, engine: WorkerEngine, width: int, height: int, settings: DenoiserSettings):
+    def __init__(self, engine: WorkerEngine, width: int, height: int, settings: DenoiserSettings,
+                 preset: str = "realtime"):
         self.width, self.height, self.settings = int(width), int(height), settings
         self._engine = engine
         self.generation = engine.generation
@@ -444,7 +445,7 @@ class RemoteDenoiser:
                                            self._block, self._views)
         try:
             self._memory = engine._call("create", self.key, self.width, self.height, settings.to_dict(),
-                                        self._block.path, generation=self.generation)
+                                        self._block.path, preset, generation=self.generation)
         finally:
             self._block.unlink()  # the child has it mapped (or failed): nothing stays in /dev/shm
         self._history: np.ndarray | None = None

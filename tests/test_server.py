@@ -492,7 +492,7 @@ def test_frames_of_one_session_never_overlap():
                     active[id(self)] -= 1
 
     class Eng(FakeEngine):
-        def denoiser(self, width, height, settings):
+        def denoiser(self, width, height, settings, preset="realtime"):
             return Tracking(width, height, settings)
 
     with TestClient(create_app(ServerConfig(warmup=False, workers=4), engine=Eng())) as c:

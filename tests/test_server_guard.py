@@ -84,7 +84,7 @@ class _Gated(FakeDenoiser):
 
 
 class _GatedEngine(FakeEngine):
-    def denoiser(self, width, height, settings):
+    def denoiser(self, width, height, settings, preset="realtime"):
         return _Gated(width, height, settings)
 
 
@@ -142,7 +142,7 @@ def test_sigma_normal_only_from_the_allowed_set():
     seen: set[int] = set()
 
     class Recording(FakeEngine):
-        def denoiser(self, width, height, settings):
+        def denoiser(self, width, height, settings, preset="realtime"):
             seen.add(settings.sigma_normal)
             return super().denoiser(width, height, settings)
 
@@ -197,7 +197,7 @@ def test_eight_frames_fired_at_once_in_shuffled_order_all_run_in_index_order():
             return super().denoise(frame)
 
     class Eng(FakeEngine):
-        def denoiser(self, width, height, settings):
+        def denoiser(self, width, height, settings, preset="realtime"):
             return Recording(width, height, settings)
 
     shuffled = [5, 2, 7, 0, 3, 6, 1, 4]
@@ -297,7 +297,7 @@ class _Counting(FakeEngine):
         self.made = 0
         self.fail_make: list = []
 
-    def denoiser(self, width, height, settings):
+    def denoiser(self, width, height, settings, preset="realtime"):
         if self.fail_make:
             raise self.fail_make.pop(0)
         self.made += 1

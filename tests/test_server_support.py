@@ -109,7 +109,7 @@ class FakeEngine(Engine):
     def describe(self):
         return "fake numpy engine"
 
-    def denoiser(self, width, height, settings):
+    def denoiser(self, width, height, settings, preset="realtime"):
         return FakeDenoiser(width, height, settings)
 
     def warm_up(self, settings):
@@ -205,7 +205,7 @@ class GateDenoiser(FakeDenoiser):
 
 
 class GateEngine(FakeEngine):
-    def denoiser(self, width, height, settings):
+    def denoiser(self, width, height, settings, preset="realtime"):
         return GateDenoiser(width, height, settings)
 
 

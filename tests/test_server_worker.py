@@ -168,3 +168,36 @@ def test_an_opencl_error_in_the_worker_is_a_device_error(engine):
         engine._call("variance", "no-such-session")
     assert not is_device_error(other.value) and "KeyError" in str(other.value)
     assert engine.status()[0]  # neither cost the worker
+
+
+def test_quality_preset_session_equals_the_library(engine, cl_device):
+    pytest.importorskip("pyoidn")
+    from denoiser.stabilize import QualityDenoiser
+    from tests.test_server_support import read_rgb
+
+    cfg = ServerConfig(warmup=False)
+    with TestClient(create_app(cfg, engine=engine)) as c:
+        r = c.post("/v1/sessions", json={"width": W, "height": H, "preset": "quality"})
+        assert r.status_code == 201 and r.json()["preset"] == "quality", r.text
+        sid = r.json()["id"]
+        q = QualityDenoiser(W, H, device=cl_device)
+        for t in range(3):
+            r = c.post(f"/v1/sessions/{sid}/frames?frame_index={t}&float=true", content=frame_bytes(W, H, 2, t),
+                       headers=EXR)
+            assert r.status_code == 200, r.text
+            got = np.dstack([read_rgb(r.content)[ch] for ch in "RGB"])
+            np.testing.assert_allclose(got, q.denoise(make_frame(W, H, seed=2, index=t)), rtol=1e-5, atol=1e-6)
+        assert float(r.headers["X-History-Mean"]) > 1
+
+
+def test_quality_preset_without_oidn_is_a_clear_422(engine, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "pyoidn" else real(name, *a))
+    with TestClient(create_app(ServerConfig(warmup=False), engine=engine)) as c:
+        r = c.post("/v1/sessions", json={"width": W, "height": H, "preset": "quality"})
+        assert r.status_code == 422 and r.json()["error"] == "preset_unavailable", r.text
+        assert "svgf-denoiser[quality]" in r.json()["detail"]
+        r = c.post("/v1/sessions", json={"width": W, "height": H, "preset": "best"})
+        assert r.status_code == 422, r.text

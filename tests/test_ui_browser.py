@@ -249,7 +249,7 @@ class HoldDenoiser(FakeDenoiser):
 
 
 class HoldEngine(FakeEngine):
-    def denoiser(self, width, height, settings):
+    def denoiser(self, width, height, settings, preset="realtime"):
         return HoldDenoiser(width, height, settings)
 
 

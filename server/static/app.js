@@ -156,12 +156,12 @@ async function start() {
     const r0 = await api("/v1/preview?exposure=1&view=srgb", { method: "POST", headers: exrType, body: first.file });
     const width = +r0.headers.get("X-Width"), height = +r0.headers.get("X-Height");
     const png0 = URL.createObjectURL(await r0.blob());
-    const mk = async (settings) => (await (await api("/v1/sessions", {
+    const mk = async (settings, preset) => (await (await api("/v1/sessions", {
       method: "POST", headers: { "Content-Type": "application/json" },
-      body: JSON.stringify(settings ? { width, height, settings } : { width, height }),
+      body: JSON.stringify({ width, height, preset, ...(settings && Object.keys(settings).length ? { settings } : {}) }),
     })).json()).id;
-    sessions.push(await mk(null));
-    if (quality) sessions.push(await mk(quality));
+    sessions.push(await mk(null, "realtime"));
+    if (quality) sessions.push(await mk(quality, "quality"));
     state.previews.set(key("noisy", 0, 1, "srgb"), Promise.resolve(png0));
     state.size = [width, height];
     for (let k = 0; k < state.files.length && !state.stop; k++) {
