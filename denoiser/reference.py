@@ -345,7 +345,7 @@ def stabilize(cur, prev_out, prev_len, motion, depth, normal, ids, prev_depth, p
                                           np.stack([prev_len] * 3, -1), rs, fallback=False)
     else:
         hc, hl, sumw = np.zeros((h, w, 3), F), np.zeros((h, w), F), np.zeros((h, w), F)
-    acc = hit & (sumw >= F(rs.reproj_min_weight))
+    acc = hit & (sumw >= F(rs.reproj_min_weight)) & (sumw > 0)
     inv = F(1) / np.where(acc, sumw, F(1))
     lo, hi, _ = ycocg_box(cur, depth, st.box_radius, st.box_k)
     hu = hc * inv[..., None]

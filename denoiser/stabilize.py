@@ -166,8 +166,10 @@ def oidn_denoise(frame: Frame, quality: str = "high") -> np.ndarray:
         raise InvalidArgument("the quality preset needs Intel OIDN: pip install 'svgf-denoiser[quality]' "
                               "(pyoidn)") from exc
     g = frame.gbuffer
-    out = pyoidn.denoise(np.ascontiguousarray(frame.color), g.albedo, np.ascontiguousarray(g.normal), hdr=True,
-                         clean_aux=True, quality=quality)
+    # OIDN takes a normal only together with an albedo
+    normal = np.ascontiguousarray(g.normal) if g.albedo is not None else None
+    out = pyoidn.denoise(np.ascontiguousarray(frame.color), g.albedo, normal, hdr=True, clean_aux=True,
+                         quality=quality)
     out = np.asarray(out, dtype=np.float32)
     miss = g.miss_mask()
     out[miss] = frame.color[miss]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextvars
+import errno
 import functools
 import importlib.util
 import json
@@ -200,6 +201,8 @@ def _denoise_error(exc: Exception, what: str, state=None) -> ApiError:
             state.device_error_streak += 1
             state.last_device_error = f"{what}: {exc}"
         return ApiError(503, "device_error", f"OpenCL error while {what}: {exc}", {"Retry-After": "1"})
+    if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:  # the worker's shared memory is full
+        return ApiError(503, "out_of_shared_memory", f"while {what}: {exc.strerror}", {"Retry-After": "10"})
     return ApiError(500, "internal_error", f"{type(exc).__name__} while {what}: {exc}")
 
 

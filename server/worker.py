@@ -22,6 +22,7 @@ threads sharing the device's queue, as they did in one process.
 from __future__ import annotations
 
 import atexit
+import collections
 import itertools
 import logging
 import mmap
@@ -61,6 +62,24 @@ def block_layout(width: int, height: int) -> tuple[dict[str, tuple[int, tuple[in
     return layout, off
 
 
+def _reserved_file(size: int, folder: str | None) -> tuple[int, str]:
+    """(fd, path) of a new file of `size` bytes whose pages are reserved (posix_fallocate): in `folder`
+    (/dev/shm), else, when that is full (a container's 64 MiB /dev/shm), in the temp folder. A sparse
+    file would instead kill the process with SIGBUS on the first write past the free space."""
+    last: OSError | None = None
+    for where in dict.fromkeys(d for d in (folder, tempfile.gettempdir()) if d):
+        fd, path = tempfile.mkstemp(prefix="svgf-frame-", dir=where)
+        try:
+            os.posix_fallocate(fd, 0, size)
+            return fd, path
+        except OSError as exc:
+            os.close(fd)
+            os.unlink(path)
+            last = exc
+    raise OSError(last.errno if last else 0, f"no room for a {size}-byte frame block in {folder} or the temp "
+                  f"folder ({last.strerror if last else ''}): give the container more shared memory (--shm-size)")
+
+
 class SharedBlock:
     """A file-backed memory map both processes open by path (tmpfs /dev/shm where there is one)."""
 
@@ -68,8 +87,7 @@ class SharedBlock:
         self.size = max(int(size), 1)
         if path is None:
             folder = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
-            fd, path = tempfile.mkstemp(prefix="svgf-frame-", dir=folder or tempfile.gettempdir())
-            os.ftruncate(fd, self.size)
+            fd, path = _reserved_file(self.size, folder)
             self.owner = True
         else:
             fd = os.open(path, os.O_RDWR)
@@ -206,6 +224,7 @@ class _Worker:
         self.lock = threading.Lock()
         self.alive = True
         self.kill_reason = ""
+        self.generation = 0  # set by the engine that starts it
         self.retry_after_s = 1.0  # how long a restart is expected to take (set by the engine)
         if not self.conn.poll(start_timeout_s):
             self.kill()
@@ -267,6 +286,9 @@ class _Worker:
     def stop(self, timeout: float = 5.0) -> None:
         with self.lock:
             self.alive = False
+            pending, self.pending = self.pending, {}
+        for fut in pending.values():  # calls in flight end now, not at their deadline
+            fut.set_exception(WorkerLost("the server is shutting down", self.retry_after_s))
         try:
             self.conn.send(None)
         except (OSError, ValueError):
@@ -301,6 +323,7 @@ class WorkerEngine:
         self.start_timeout_s, self.restart_delay_s = float(start_timeout_s), float(restart_delay_s)
         self._ids = itertools.count()
         self._lock = threading.Lock()
+        self._drops: collections.deque = collections.deque()
         self._warm_settings: DenoiserSettings | None = None
         self.generation = 0
         self.restarts = 0
@@ -318,8 +341,8 @@ class WorkerEngine:
         # a restart: the delay, a start like this one, the warm-up (kernels from PoCL's cache: about as long)
         w.retry_after_s = self.restart_delay_s + 2 * (time.monotonic() - t0)
         with self._lock:
-            self._worker = w
-            self.generation += 1
+            w.generation = self.generation + 1
+            self._worker, self.generation = w, w.generation
         self.description = w.description
 
     def _exited(self, worker: _Worker, why: str) -> None:
@@ -332,19 +355,32 @@ class WorkerEngine:
         threading.Thread(target=self._restart, name="svgf-worker-restart", daemon=True).start()
 
     def _restart(self) -> None:
+        """Start a new child (after a pause that doubles, up to 30 s, while restarts keep failing). A child
+        whose warm-up fails is killed: its reader then reports the loss, which schedules the next try,
+        so there is never more than one restart in flight."""
         while not self._closed:
-            time.sleep(self.restart_delay_s)
+            self._failures = getattr(self, "_failures", 0)
+            time.sleep(min(self.restart_delay_s * 2 ** self._failures, 30.0))
             try:
                 self._start()
-                if self._warm_settings is not None:
-                    self._call("warm", self._warm_settings.to_dict())
-                log.info("event=worker_restarted generation=%d pid=%s", self.generation, self._worker.proc.pid)
-                return
-            except Exception as exc:  # keep trying; status() says why
+            except Exception as exc:  # could not even start: try again; status() says why
                 if self._closed:
                     return
+                self._failures += 1
                 self.last_loss = f"restart failed: {exc}"
                 log.error("event=worker_restart_failed reason=%r", str(exc))
+                continue
+            w = self._worker
+            try:
+                if self._warm_settings is not None:
+                    self._call("warm", self._warm_settings.to_dict())
+            except Exception as exc:
+                self._failures += 1
+                w.kill(f"warm-up after a restart failed: {exc}")
+                return
+            self._failures = 0
+            log.info("event=worker_restarted generation=%d pid=%s", self.generation, w.proc.pid)
+            return
 
     def close(self) -> None:
         self._closed = True
@@ -366,8 +402,9 @@ class WorkerEngine:
 
     # -- calls -------------------------------------------------------------------------------------
     def _call(self, op: str, *args, generation: int | None = None):
+        self._send_drops()
         w = self._worker
-        if generation is not None and generation != self.generation:
+        if w is not None and generation is not None and generation != w.generation:
             raise WorkerLost("the OpenCL worker restarted since this session began: its history is gone")
         if w is None or not w.alive:
             raise WorkerLost(f"the OpenCL worker process is restarting (after: {self.last_loss})",
@@ -388,14 +425,24 @@ class WorkerEngine:
             raise ValueError(text)
         raise RuntimeError(f"{name} in the OpenCL worker: {text}")
 
-    def _post(self, op: str, *args, generation: int) -> None:
-        """Fire and forget (no reply), only to the child of `generation`."""
+    def _queue_drop(self, key: str, generation: int) -> None:
+        """Forget a session in the child of `generation`, on the next call. (Called from a finalizer,
+        which may run inside any thread's `send` while it holds the pipe's lock: queue, never send.)"""
+        self._drops.append((key, generation))
+
+    def _send_drops(self) -> None:
+        """Send the queued drops (fire and forget) to the current child; older generations' are moot."""
         w = self._worker
-        if w is not None and w.alive and generation == self.generation:
+        while self._drops:
             try:
-                w.send(None, op, args)
-            except WorkerLost:
-                pass
+                key, generation = self._drops.popleft()
+            except IndexError:
+                return
+            if w is not None and w.alive and generation == w.generation:
+                try:
+                    w.send(None, "drop", (key,))
+                except WorkerLost:
+                    return
 
     # -- Engine's interface --------------------------------------------------------------------------
     def describe(self) -> str:
@@ -487,6 +534,6 @@ class RemoteDenoiser:
 def _release(engine_ref, key: str, generation: int, block: SharedBlock, views: dict) -> None:
     engine = engine_ref()
     if engine is not None:
-        engine._post("drop", key, generation=generation)
+        engine._queue_drop(key, generation)
     views.clear()
     block.close()

@@ -178,7 +178,8 @@ def test_opencl_equals_numpy_over_a_moving_sequence(cl_device):
     seq = synthetic.sequence(w, h, 5, speed=2.5, seed=9)
     for s in (DenoiserSettings(), DenoiserSettings(clamp_history=True, feedback_tap=1, atrous_iterations=3),
               DenoiserSettings(feedback_tap=-1, demodulate=False, outlier_removal=False),
-              DenoiserSettings.temporal_only(), DenoiserSettings.spatial_only()):
+              DenoiserSettings.temporal_only(), DenoiserSettings.spatial_only(),
+              DenoiserSettings(reproj_min_weight=0.0)):  # no 3x3 fallback: an empty footprint is a disocclusion
         a, b = Denoiser(w, h, s, device=cl_device), ReferenceDenoiser(w, h, s)
         for f, _ in seq:
             x, y = a.denoise(f), b.denoise(f)

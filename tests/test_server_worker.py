@@ -162,8 +162,10 @@ def test_an_opencl_error_in_the_worker_is_a_device_error(engine):
     from server.engine import RemoteDeviceError, is_device_error
 
     with pytest.raises(RemoteDeviceError) as err:  # buffers far past the device's largest allocation
-        engine.denoiser(60000, 60000, DenoiserSettings())
+        engine._call("create", "huge", 60000, 60000, DenoiserSettings().to_dict(), "/nonexistent", "realtime")
     assert is_device_error(err.value)
+    with pytest.raises(OSError, match="no room for a .* frame block"):  # the front end refuses it first
+        engine.denoiser(60000, 60000, DenoiserSettings())
     with pytest.raises(RuntimeError) as other:  # not every failure in the worker is the device's
         engine._call("variance", "no-such-session")
     assert not is_device_error(other.value) and "KeyError" in str(other.value)

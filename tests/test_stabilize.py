@@ -161,3 +161,30 @@ def test_cli_quality_preset_equals_the_library(tmp_path, cl_device):
         want = q.denoise(f)
         got = read_color(tmp_path / f"out_{f.index + 1:04d}.exr")
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+
+
+def test_min_weight_zero_keeps_disocclusions_fresh(make):
+    """reproj_min_weight may be 0: a pixel with no passing tap still starts afresh (no 1/0)."""
+    from denoiser import DenoiserSettings, GBuffer
+
+    w, h = 40, 6
+    st_make = make(w, h)
+    rs = DenoiserSettings(reproj_min_weight=0.0)
+    st_make.reprojection = rs
+    (f, clean), = synthetic.sequence(w, h, 1, seed=3)
+    st_make.step(f, clean)
+    # normals turned away: every history tap fails the normal test
+    far = Frame(f.color, GBuffer(normal=-f.gbuffer.normal, depth=f.gbuffer.depth), index=1)
+    out = st_make.step(far, clean * F(2))
+    np.testing.assert_array_equal(out, clean * F(2))
+    hist = st_make.history_length()
+    assert np.isfinite(out).all() and hist[~far.gbuffer.miss_mask()].max() == 1
+
+
+def test_quality_preset_without_albedo(cl_device):
+    pytest.importorskip("pyoidn")
+    from denoiser import GBuffer
+
+    (f, _), = synthetic.sequence(32, 16, 1, seed=1)
+    bare = Frame(f.color, GBuffer(normal=f.gbuffer.normal, depth=f.gbuffer.depth))
+    assert np.isfinite(QualityDenoiser(32, 16, device=cl_device).denoise(bare)).all()

@@ -73,7 +73,7 @@ inline void stabilize_pixel(int x, int y, const __global float *cur, const __glo
                 sumw += w;
             }
         }
-        if (sumw >= p.min_weight) {
+        if (sumw >= p.min_weight && sumw > 0.0f) { /* min_weight may be 0 */
             const float3 hu = h / sumw;
             const float3 hc = clamp_to_box(hu, rgb_box(cur, depth, x, y, W, H, p.box_radius, p.box_k));
             const float n_hist = hl / sumw;

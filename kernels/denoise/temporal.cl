@@ -179,7 +179,7 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
         hl += w * load_row(prev_moments + 2 * n, tx, ty, W, &inside);
         sumw += w;
     }
-    const intV acc = hit & (sumw >= p.min_weight);
+    const intV acc = hit & (sumw >= p.min_weight) & (sumw > 0.0f); /* min_weight may be 0 */
     const floatV inv = 1.0f / select((floatV)(1.0f), sumw, acc);
     floatV pr = hr * inv, pg = hg * inv, pb = hb * inv;
     if (p.clamp_history)

@@ -1,35 +1,25 @@
 """The per-frame peer: Intel Open Image Denoise (pyoidn, optional), used by the demo and the benchmarks.
 
-OIDN runs on the CPU (its own threads), on colour + albedo + normal, HDR. It keeps no history.
+OIDN runs on the CPU (its own threads), on colour + albedo + normal, HDR. It keeps no history. The
+call itself is the library's (`denoiser.stabilize.oidn_denoise`, the quality preset's first step);
+the baseline runs it at ``balanced`` quality unless asked otherwise.
 """
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 
 from denoiser.frame import Frame
+from denoiser.stabilize import oidn_denoise as _oidn
 
 
 def oidn_available() -> bool:
-    try:
-        import pyoidn  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    return importlib.util.find_spec("pyoidn") is not None
 
 
 def oidn_denoise(frame: Frame, quality: str = "balanced") -> np.ndarray:
-    """OIDN's RT filter on one frame (colour, albedo, normal; hdr, noise-free aux) -> (H,W,3) float32.
-
-    Misses keep their input colour, as the SVGF pipeline does. Raises ImportError if pyoidn is
-    not installed (``pip install pyoidn``, part of the ``dev`` extra)."""
-    import pyoidn
-
-    g = frame.gbuffer
-    albedo = g.albedo if g.albedo is not None else None
-    out = pyoidn.denoise(np.ascontiguousarray(frame.color), albedo, np.ascontiguousarray(g.normal), hdr=True,
-                         clean_aux=True, quality=quality)
-    out = np.asarray(out, dtype=np.float32)
-    miss = g.miss_mask()
-    out[miss] = frame.color[miss]
-    return out
+    """OIDN's RT filter on one frame (colour, albedo, normal; HDR, noise-free aux) -> (H,W,3) float32.
+    Misses keep their input colour, as the SVGF pipeline does."""
+    return _oidn(frame, quality)
