@@ -324,6 +324,7 @@ class WorkerEngine:
         self._ids = itertools.count()
         self._lock = threading.Lock()
         self._drops: collections.deque = collections.deque()
+        self._failures = 0  # restarts that failed in a row (the pause before the next one doubles)
         self._warm_settings: DenoiserSettings | None = None
         self.generation = 0
         self.restarts = 0
@@ -359,7 +360,6 @@ class WorkerEngine:
         whose warm-up fails is killed: its reader then reports the loss, which schedules the next try,
         so there is never more than one restart in flight."""
         while not self._closed:
-            self._failures = getattr(self, "_failures", 0)
             time.sleep(min(self.restart_delay_s * 2 ** self._failures, 30.0))
             try:
                 self._start()
