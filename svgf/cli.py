@@ -313,8 +313,8 @@ def _aov_options(f):
 @click.argument("input", required=False)
 @click.option("-o", "--output", required=True, help="Output pattern (out/frame_####.exr), folder (input "
               "names kept) or, for one frame, file.")
-@click.option("--frames", default=None, help="Frames to process: 1-100, 1-100:2, 1,5,9-12 [default: what is "
-              "on disk; a gap is a missing frame].")
+@click.option("--frames", default=None, help="Frames to process: 1-100, 1-100x2 (or 1-100:2, every 2nd), "
+              "1-10,20,30-40 [default: what is on disk; a gap is a missing frame].")
 @_aov_options
 @click.option("--map", "mapping", multiple=True, metavar="FIELD=CH[,CH..]", help="Override the detected "
               "channels, e.g. normal=N.X,N.Y,N.Z or motion=Vector.X,-Vector.Y or object_id=none "
@@ -344,7 +344,8 @@ def denoise(input, output, frames, mapping, device, reference, preset, aov, prev
             force, skip_missing, io_threads, max_decoded_mb, quiet, **kw) -> None:
     """Denoise an EXR sequence (canonical, Blender Cycles multilayer, or one file per AOV) to OUTPUT.
 
-    INPUT: frame_####.exr, frame_%04d.exr or one file. Streams: the next frame is read while the current
+    INPUT: frame_####.exr (each # one digit of padding, as in Blender and Nuke; @ too), frame_%04d.exr,
+    frame_$F4.exr (Houdini), a folder of one sequence, or one file. Streams: the next frame is read while the current
     one is denoised. Exit 2 on bad input (missing/truncated file, missing channel, resolution change,
     an output that cannot be written). Half outputs are clamped to ±65504 (a warning says how many values).
     """
@@ -392,7 +393,8 @@ def denoise(input, output, frames, mapping, device, reference, preset, aov, prev
 @cli.command()
 @click.argument("test")
 @click.argument("ref")
-@click.option("--frames", default=None, help="Frames to compare: 1-100, 1,5,9-12 [default: TEST on disk].")
+@click.option("--frames", default=None, help="Frames to compare: 1-100, 1-100x2, 1,5,9-12 [default: TEST on "
+              "disk].")
 @click.option("--skip", default=0, show_default=True, help="Warm-up frames left out of the means.")
 @click.option("--noisy", default=None, metavar="PATTERN",
               help="Noisy input sequence (a column of the sheet).")

@@ -1,6 +1,6 @@
 """The text forms of the jobs' arguments, parsed in one place for the CLI, the jobs and the benchmarks.
 
-* frame lists: ``"1-100"``, ``"1-100:2"`` (step), ``"1,5,9-12"`` -> sorted unique frame numbers;
+* frame lists: ``"1-100"``, ``"1-100x2"`` or ``"1-100:2"`` (step), ``"1,5,9-12"`` -> sorted unique frame numbers;
 * image sizes: ``"640x360"`` -> ``(640, 360)``.
 
 Errors name the argument (``frames: '5-1' is an empty range``); the CLI says which flag it was.
@@ -11,30 +11,15 @@ from __future__ import annotations
 import re
 from collections.abc import Iterable
 
-from svgf.jobs.sequence import SequenceError
+from svgf.jobs.sequence import parse_frame_range
 
-_RANGE = re.compile(r"(-?\d+)(?:\s*-\s*(-?\d+)(?::(\d+))?)?")
 _SIZE = re.compile(r"\s*(\d+)\s*[xX]\s*(\d+)\s*")
 
 
 def parse_frames(spec: str | None, field: str = "frames") -> list[int] | None:
-    """``"1-100"``, ``"1-100:2"``, ``"1,5,9-12"`` -> sorted unique indices; None or "" -> None.
-    SequenceError (naming `field`) for anything else."""
-    if spec is None or str(spec).strip() == "":
-        return None
-    out: set[int] = set()
-    for part in str(spec).split(","):
-        part = part.strip()
-        m = _RANGE.fullmatch(part)
-        if not m:
-            raise SequenceError(f"{field}: {part!r} is not N, A-B or A-B:STEP")
-        a = int(m.group(1))
-        b = int(m.group(2)) if m.group(2) is not None else a
-        step = int(m.group(3) or 1)
-        if b < a or step < 1:
-            raise SequenceError(f"{field}: {part!r} is an empty range")
-        out.update(range(a, b + 1, step))
-    return sorted(out)
+    """``"1-100"``, ``"1-100x2"`` / ``"1-100:2"``, ``"1,5,9-12"`` -> sorted unique indices; None or "" -> None.
+    SequenceError (naming `field`) for anything else (`svgf.jobs.sequence.parse_frame_range`)."""
+    return parse_frame_range(spec, field)
 
 
 def parse_index_list(spec: str | Iterable[int] | None, field: str = "frames") -> set[int]:

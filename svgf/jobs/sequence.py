@@ -1,11 +1,20 @@
 """Frame sequences on disk, for the jobs: the file of frame N, which frames there are, which are asked
 for, where their outputs go, and that the outputs can be written without overwriting an input.
 
-Patterns: ``render/frame_####.exr`` (as many digits as ``#``, more allowed) or ``render/frame_%04d.exr``
-/ ``%d``: at most one placeholder, in the file name; a path without one names a single file; a folder
-holding one numbered sequence stands for it. A list of frame numbers (``"1-100"``, see
-`svgf.jobs.args.parse_frames`) picks the frames; without it the pattern is matched on disk and a gap
-in the numbers counts as a missing frame.
+Patterns, as the VFX tools write them (at most one placeholder, in the file name):
+
+* ``frame_####.exr`` (Blender, Nuke) or ``frame_@@@@.exr``: each ``#`` or ``@`` is one digit of zero
+  padding, so ``####`` is frame 7 as ``0007``; a number wider than the padding is written as it is
+  (``12345``), and ``#`` alone is an unpadded number (``7``, ``12``). On disk a file matches only if it
+  is the frame number written that way: ``#.exr`` does not match ``0001.exr`` (the error says which
+  padding the files have);
+* ``frame_%04d.exr`` (printf, Nuke, ffmpeg) or ``%d`` (unpadded);
+* ``frame_$F4.exr`` (Houdini: four digits) or ``$F`` (unpadded); ``${F4}`` too.
+
+A path without a placeholder names a single file; a folder holding one numbered sequence stands for
+it. A frame list (:func:`parse_frame_range`: ``"1-100"``, ``"1-100x2"`` or ``"1-100:2"`` every second
+frame, ``"1-10,20,30-40"``) picks the frames; without it the pattern is matched on disk and a gap in the
+numbers counts as a missing frame.
 """
 
 from __future__ import annotations
@@ -16,42 +25,87 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-PLACEHOLDER = re.compile(r"#+|%(0?\d*)d")
+PLACEHOLDER = re.compile(r"[#@]+|%(\d*)d|\$\{F(\d*)\}|\$F(\d*)(?![A-Za-z_])")
+"""One frame-number placeholder: ``####``/``@@@@``, ``%04d``/``%d``, ``$F4``/``$F``/``${F4}``."""
+
+PLACEHOLDER_FORMS = "frame_####.exr, frame_%04d.exr or frame_$F4.exr"
+
+MAX_FRAMES = 1_000_000
+"""Most frames one frame list may name (a typo such as ``1-1000000000`` is refused, not expanded)."""
+
+_RANGE = re.compile(r"(-?\d+)(?:\s*-\s*(-?\d+)(?:\s*([x:])\s*(-?\d+))?)?")
 
 
 class SequenceError(ValueError):
     """A sequence that cannot be processed as asked: bad pattern, missing frame, resolution change..."""
 
 
+def _placeholder_width(m: re.Match, text: str) -> int:
+    """Digits of zero padding a placeholder asks for (0: unpadded); SequenceError for ``%4d`` (spaces)."""
+    tok = m.group(0)
+    if tok[0] in "#@":
+        return 0 if len(tok) == 1 else len(tok)
+    if tok.startswith("%"):
+        digits = m.group(1)
+        if digits and not digits.startswith("0"):
+            raise SequenceError(f"{text}: {tok} pads with spaces; expected %0{digits}d (zero padding) or %d")
+        return int(digits or 0)
+    digits = m.group(2) if tok.startswith("${") else m.group(3)
+    return int(digits or 0)
+
+
+def written_as(number: str, width: int) -> bool:
+    """Whether the digits `number` are a frame number written with `width` digits of zero padding
+    (``"0007"`` for 4, ``"12345"`` for 4, ``"7"`` for 0 or 1; not ``"0007"`` for 1)."""
+    if not number.isdigit():
+        return False
+    return len(number) == max(width, 1) or (len(number) > max(width, 1) and number[0] != "0")
+
+
 @dataclass(frozen=True)
 class FramePattern:
-    """``render/frame_####.exr``: a path with at most one frame-number placeholder."""
+    """``render/frame_####.exr``: a path with at most one frame-number placeholder (see the module doc)."""
 
     text: str
 
     def __post_init__(self):
-        if len(PLACEHOLDER.findall(os.path.basename(self.text))) > 1:
-            raise SequenceError(f"{self.text}: more than one frame-number placeholder (#### or %04d)")
+        name = os.path.basename(self.text)
+        found = list(PLACEHOLDER.finditer(name))
+        if len(found) > 1:
+            raise SequenceError(f"{self.text}: more than one frame-number placeholder "
+                                f"({', '.join(m.group(0) for m in found)}); expected one, as in {PLACEHOLDER_FORMS}")
         if PLACEHOLDER.search(os.path.dirname(self.text)):
-            raise SequenceError(f"{self.text}: the frame-number placeholder must be in the file name")
+            raise SequenceError(f"{self.text}: the frame-number placeholder must be in the file name, not the "
+                                "folder")
+        if found:
+            _placeholder_width(found[0], self.text)
+
+    def _match(self) -> re.Match | None:
+        name = os.path.basename(self.text)
+        m = PLACEHOLDER.search(name)
+        return m
 
     @property
     def is_sequence(self) -> bool:
-        return PLACEHOLDER.search(self.text) is not None
+        return self._match() is not None
 
     @property
     def width(self) -> int:
-        m = PLACEHOLDER.search(self.text)
-        if m.group(0).startswith("#"):
-            return len(m.group(0))
-        return int(m.group(1) or 0)
+        """Digits of zero padding (0: unpadded)."""
+        return _placeholder_width(self._match(), self.text)
+
+    def _split(self) -> tuple[str, str]:
+        """The text before and after the placeholder (the folder is in the first)."""
+        m = self._match()
+        off = len(self.text) - len(os.path.basename(self.text))
+        return self.text[:off + m.start()], self.text[off + m.end():]
 
     def path(self, index: int) -> Path:
         if not self.is_sequence:
             return Path(self.text)
-        m = PLACEHOLDER.search(self.text)
+        head, tail = self._split()
         num = f"{index:0{self.width}d}" if self.width else str(index)
-        return Path(self.text[:m.start()] + num + self.text[m.end():])
+        return Path(head + num + tail)
 
     def __str__(self) -> str:
         return self.text
@@ -63,41 +117,73 @@ def frame_path(pattern: str | os.PathLike, index: int, field: str = "pattern") -
     pat = FramePattern(os.fspath(pattern))
     if not pat.is_sequence:
         raise SequenceError(f"{field}: {pat.text!r} has no frame-number placeholder "
-                            "(use frame_####.exr or frame_%04d.exr)")
+                            f"(expected one, as in {PLACEHOLDER_FORMS})")
     return pat.path(index)
 
 
-def scan(pattern: FramePattern) -> dict[int, Path]:
-    """Frame index -> path of every file on disk that matches `pattern`."""
-    if not pattern.is_sequence:
-        p = Path(pattern.text)
-        return {single_index(p): p} if p.exists() else {}
+def _numbered(pattern: FramePattern) -> list[tuple[str, str]]:
+    """(digits, file name) of every file in the pattern's folder named like it with any number."""
     folder = Path(os.path.dirname(pattern.text) or ".")
     name = os.path.basename(pattern.text)
-    nm = PLACEHOLDER.search(name)
-    rx = re.compile(re.escape(name[:nm.start()]) + r"(\d{" + str(max(pattern.width, 1)) + r",})"
-                    + re.escape(name[nm.end():]) + "$")
-    found: dict[int, Path] = {}
+    m = PLACEHOLDER.search(name)
+    rx = re.compile(re.escape(name[:m.start()]) + r"(\d+)" + re.escape(name[m.end():]) + "$")
     if not folder.is_dir():
-        return found
+        return []
+    out = []
     for entry in os.scandir(folder):
         mm = rx.match(entry.name)
         if mm:
-            found.setdefault(int(mm.group(1)), Path(os.path.join(os.path.dirname(pattern.text), entry.name)))
+            out.append((mm.group(1), entry.name))
+    return out
+
+
+def scan(pattern: FramePattern) -> dict[int, Path]:
+    """Frame index -> path of every file on disk that matches `pattern` (its number written with the
+    pattern's padding: see :func:`written_as`)."""
+    if not pattern.is_sequence:
+        p = Path(pattern.text)
+        return {single_index(p): p} if p.exists() else {}
+    found: dict[int, Path] = {}
+    width = pattern.width
+    for digits, fname in _numbered(pattern):
+        if written_as(digits, width):
+            found.setdefault(int(digits), Path(os.path.join(os.path.dirname(pattern.text), fname)))
     return dict(sorted(found.items()))
 
 
+def _padding_hint(pattern: FramePattern) -> str:
+    """Why nothing matched when files with other padding are there: ``; found 3 files numbered with 4
+    digits (frame_0001.exr): use frame_####.exr``."""
+    near = _numbered(pattern)
+    if not near:
+        return ""
+    widths = sorted({len(d) if d.startswith("0") else 0 for d, _ in near} - {0}) or [0]
+    w = widths[0]
+    head, tail = pattern._split()
+    example = min(fname for d, fname in near)
+    use = os.path.basename(head + ("#" * w if w > 1 else "#") + tail)
+    digits = f"{w}-digit zero-padded numbers" if w > 1 else "unpadded numbers"
+    return (f"; {len(near)} file(s) here have {digits} ({example}): use {use}"
+            f" (each # is one digit of padding)")
+
+
 def infer_pattern(folder: str | os.PathLike, suffix: str = ".exr") -> str:
-    """The one numbered sequence in `folder` (``render/`` -> ``render/shot_####.exr``); SequenceError if
-    there is none or there are several."""
-    groups: dict[tuple[str, int], int] = {}
+    """The one numbered sequence in `folder` (``render/`` -> ``render/shot_####.exr``, ``render/#.exr`` for
+    unpadded numbers); SequenceError if there is none or there are several."""
+    by_prefix: dict[str, list[str]] = {}
     for entry in os.scandir(folder):
         if not entry.name.lower().endswith(suffix) or entry.name.endswith(".part"):
             continue
         m = re.fullmatch(r"(.*?)(\d+)", entry.name[: -len(suffix)])
         if m:
-            key = (m.group(1), len(m.group(2)))
-            groups[key] = groups.get(key, 0) + 1
+            by_prefix.setdefault(m.group(1), []).append(m.group(2))
+    groups: dict[tuple[str, int], int] = {}
+    for prefix, numbers in by_prefix.items():
+        # the padding is the narrowest number's width; numbers not written with it are another sequence
+        width = min(len(d) for d in numbers)
+        for d in numbers:
+            w = width if written_as(d, width) else len(d)
+            groups[(prefix, w)] = groups.get((prefix, w), 0) + 1
     if not groups:
         raise SequenceError(f"{folder}: no numbered {suffix} files in this folder")
     if len(groups) > 1:
@@ -105,6 +191,37 @@ def infer_pattern(folder: str | os.PathLike, suffix: str = ".exr") -> str:
         raise SequenceError(f"{folder}: several sequences in this folder ({found}); give a pattern")
     (prefix, width), = groups
     return os.path.join(os.fspath(folder), prefix + "#" * width + suffix)
+
+
+def parse_frame_range(spec: str | None, field: str = "frames") -> list[int] | None:
+    """A frame list as the VFX tools write it -> sorted unique frame numbers; None or "" -> None.
+
+    Comma-separated items, each ``N``, ``A-B`` (inclusive), ``A-BxS`` (every S-th frame from A, as in
+    Nuke, Houdini and fileseq) or ``A-B:S`` (the same); ``1-10,20,30-40``, ``1-100x2``. Negative frames
+    as ``-5--1``. SequenceError naming `field`, the item and the forms expected.
+    """
+    if spec is None or str(spec).strip() == "":
+        return None
+    out: set[int] = set()
+    for part in str(spec).split(","):
+        part = part.strip()
+        m = _RANGE.fullmatch(part)
+        if not m:
+            raise SequenceError(f"{field}: {part!r} in {str(spec)!r} is not a frame list item; expected N, A-B "
+                                "or A-BxSTEP (A-B:STEP), comma-separated: 1-10,20,30-40x2")
+        a = int(m.group(1))
+        b = int(m.group(2)) if m.group(2) is not None else a
+        step = int(m.group(4)) if m.group(4) is not None else 1
+        if step < 1:
+            raise SequenceError(f"{field}: {part!r} has step {step}; expected a step of 1 or more")
+        if b < a:
+            raise SequenceError(f"{field}: {part!r} is an empty range (expected A <= B in A-B)")
+        count = (b - a) // step + 1
+        if len(out) + count > MAX_FRAMES:
+            raise SequenceError(f"{field}: {str(spec)!r} names more than {MAX_FRAMES} frames; expected a "
+                                "shot's frame range")
+        out.update(range(a, b + 1, step))
+    return sorted(out)
 
 
 def single_index(path: Path) -> int:
@@ -136,7 +253,7 @@ def resolve(patterns: Mapping[str, str], frames: list[int] | None = None,
         found = scan(lead)
         if not found:
             raise SequenceError(f"{lead}: no such file" if not lead.is_sequence
-                                else f"{lead}: no files match this pattern")
+                                else f"{lead}: no files match this pattern{_padding_hint(lead)}")
         idx = list(found)
         wanted = list(range(idx[0], idx[-1] + 1)) if lead.is_sequence else idx
     else:
@@ -211,4 +328,5 @@ def check_outputs(outputs: Iterable[Path], inputs: Iterable[Path], force: bool) 
 
 
 __all__ = ["PLACEHOLDER", "SequenceError", "FramePattern", "frame_path", "scan", "infer_pattern", "single_index",
+           "parse_frame_range", "written_as", "MAX_FRAMES",
            "resolve", "output_paths", "check_output_dirs", "check_outputs", "lead_path"]
