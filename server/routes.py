@@ -28,7 +28,22 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from denoiser.io import COMPRESSIONS
 from denoiser.pipeline import AOVS, read_aovs
 from denoiser.settings import DenoiserSettings
-from server.codec import decode_frame, encode_image
+from server import rawframe
+from server.codec import (
+    ENCODINGS,
+    EXR_TYPE,
+    EXR_TYPES,
+    FRAME_TYPES,
+    RAW_TYPE,
+    body_format,
+    decode_frame,
+    decode_raw,
+    encode_image,
+    gzip_bytes,
+    inflate,
+    response_encoding,
+    response_format,
+)
 from server.engine import WorkerLost, dummy_frame, is_device_error
 from server.errors import ApiError
 from server.middleware import check_token, read_limited, request_id
@@ -38,17 +53,29 @@ from server.sessions import Session
 
 log = logging.getLogger("svgf.server")
 
-EXR_TYPES = ("image/x-exr", "image/aces", "application/octet-stream")
 COMPRESSION_DOC = ("EXR compression of the response: zip, none, rle, zips, piz, dwaa (default: the server's "
                    "SVGF_OUTPUT_COMPRESSION, zip). none is ~15x cheaper to write at 640x360.")
 _BINARY = {"schema": {"type": "string", "format": "binary"}}
 EXR_BODY = {"requestBody": {"required": True, "description": "One frame as an EXR file: canonical layout "
                             "(R G B, N.X/Y/Z, Z, optional albedo.*, motion.X/Y, id, ...) or Blender Cycles "
                             "multilayer.", "content": {t: _BINARY for t in EXR_TYPES}}}
-EXR_OUT = {"description": "The denoised frame: EXR with R G B (half unless float=true) and the requested "
-           "AOVs as <name>.Y; or, with Accept: image/png (preferred to the EXR types) or preview=png, a PNG "
-           "preview of its colour (8-bit sRGB, at exposure, through view).",
-           "content": {"image/x-exr": _BINARY, PNG_TYPE: _BINARY}}
+FRAME_BODY = {"requestBody": {"required": True, "description": "One frame: an EXR file (canonical layout: "
+                              "R G B, N.X/Y/Z, Z, optional albedo.*, motion.X/Y, id, ...; or Blender Cycles "
+                              f"multilayer), or the raw format ({RAW_TYPE}: a JSON header and planar half/float32/"
+                              "uint32 arrays color, normal, depth, optional albedo, position, motion, object_id, "
+                              "emission; see docs/service-raw-format.md). application/octet-stream is read as "
+                              "raw when it starts with the raw magic SVGF, else as EXR. Content-Encoding: gzip "
+                              "is accepted (inflated under max_body_bytes).",
+                              "content": {t: _BINARY for t in FRAME_TYPES}}}
+EXR_OUT = {"description": "The denoised frame, in the type Accept prefers (EXR when it names none of these): "
+           "EXR with R G B (half unless float=true) and the requested AOVs as <name>.Y (compression=); "
+           f"{RAW_TYPE}, the raw format with planes color (3 channels) and the requested AOVs (1 channel), "
+           "half unless float=true; or image/png (also with preview=png), a PNG preview of its colour "
+           "(8-bit sRGB, at exposure, through view). Content-Encoding: gzip with encoding=gzip, or when "
+           "Accept-Encoding refuses identity.",
+           "headers": {"Content-Encoding": {"description": "gzip when chosen (encoding=gzip), else absent.",
+                                            "schema": {"type": "string"}}},
+           "content": {EXR_TYPE: _BINARY, RAW_TYPE: _BINARY, PNG_TYPE: _BINARY}}
 PREVIEW_DOC = "png: answer a PNG preview of the denoised colour instead of the EXR (as Accept: image/png)."
 
 
@@ -57,6 +84,9 @@ _FLOAT_Q = Query(False, alias="float", description="Write float32 instead of hal
 _AOV_Q = Query(None, description=f"Extra outputs, comma-separated: {', '.join(AOVS)}.")
 _COMPRESSION_Q = Query(None, description=COMPRESSION_DOC)
 _PREVIEW_Q = Query(None, pattern="^png$", description=PREVIEW_DOC)
+_ENCODING_Q = Query(None, description=f"Content-Encoding of the response: {' or '.join(ENCODINGS)}. Default: "
+                    "identity, unless Accept-Encoding refuses it (identity;q=0) and accepts gzip. gzip saves "
+                    "~10-30% of a half frame (noise compresses poorly) for ~15 ms of CPU at 640x360.")
 _EXPOSURE_Q = Query(1.0, gt=0, le=1e6, description="PNG previews: multiplies the colour first.")
 _VIEW_Q = Query("srgb", description="PNG previews: srgb (Reinhard, then sRGB) or clip (sRGB, clipped).")
 
@@ -128,14 +158,22 @@ async def _in_order(request: Request, s: Session, work, prepare=None, index=None
                 turn.add_done_callback(finish)  # pass the turn on as soon as it comes
 
 
-async def read_body(request: Request, limit: int) -> bytes:
+async def read_body(request: Request, limit: int, types: tuple[str, ...] = EXR_TYPES,
+                    encodings: tuple[str, ...] = ("identity",)) -> bytes:
     """The body, refused with 413 once it passes `limit` bytes (Content-Length first, then while
     streaming: an oversized body is never read to its end), 408 when it pauses longer than
-    ``body_chunk_timeout_s`` or takes longer than ``body_timeout_s`` in all."""
+    ``body_chunk_timeout_s`` or takes longer than ``body_timeout_s`` in all; 415 for a Content-Type
+    not in `types` or a Content-Encoding not in `encodings` (a gzip body is returned as it came:
+    `inflate` it in the pool)."""
     ctype = request.headers.get("content-type")
-    if ctype is not None and ctype.split(";")[0].strip().lower() not in EXR_TYPES:
-        raise ApiError(415, "unsupported_media_type", f"Content-Type: {ctype!r}; send the EXR as one of "
-                       f"{', '.join(EXR_TYPES)}")
+    if ctype is not None and ctype.split(";")[0].strip().lower() not in types:
+        what = "the frame" if RAW_TYPE in types else "the EXR"
+        raise ApiError(415, "unsupported_media_type", f"Content-Type: {ctype!r}; send {what} as one of "
+                       f"{', '.join(types)}")
+    cenc = (request.headers.get("content-encoding") or "identity").strip().lower()
+    if cenc not in encodings:
+        raise ApiError(415, "unsupported_media_type", f"Content-Encoding: {cenc!r}; send the body as "
+                       f"{' or '.join(encodings)}")
     too_big = ApiError(413, "body_too_large", f"body: larger than max_body_bytes={limit} "
                        "(SVGF_MAX_BODY_BYTES)", {"Connection": "close"})
     declared = request.headers.get("content-length")
@@ -213,26 +251,51 @@ def _outputs(den, out: np.ndarray, aovs: tuple[str, ...]) -> tuple[dict, float]:
     return extra, float(hist.mean()) if hist.size else 0.0
 
 
-def _encode(out, extra, as_float: bool, comp: str, enc: dict, png: tuple | None) -> bytes:
-    """The answer's body: the EXR, or with `png` = (exposure, view) a PNG preview of `out`."""
-    if png is not None:
-        return preview_png(out, *png)
-    return encode_image(out, extra, half=not as_float, compression=comp, stats=enc)
+class _Output:
+    """What a frame request asked to get back: `kind` exr | raw | png, half or float, the EXR compression,
+    the PNG preview's (exposure, view), the Content-Encoding."""
+
+    def __init__(self, request: Request, cfg, as_float: bool, compression: str | None, preview: str | None,
+                 exposure: float, view: str, encoding: str | None):
+        if view not in VIEWS:
+            raise ApiError(422, "validation_error", f"view: {view!r} not one of {', '.join(VIEWS)}")
+        self.compression = _compression(compression, cfg)
+        accept = request.headers.get("accept")
+        self.kind = response_format(accept, preview == "png" or (preview is None and wants_png(accept, None)))
+        self.png = (exposure, view)
+        self.half = not as_float
+        self.encoding = response_encoding(encoding, request.headers.get("accept-encoding"))
+        self.media_type = {"exr": EXR_TYPE, "raw": RAW_TYPE, "png": PNG_TYPE}[self.kind]
+
+    def encode(self, out, extra, enc: dict) -> bytes:
+        """The answer's body (in the pool): EXR, raw or a PNG preview of `out`, gzipped if asked."""
+        if self.kind == "png":
+            body = preview_png(out, *self.png)
+        elif self.kind == "raw":
+            body = rawframe.encode_image(out, extra, half=self.half, stats=enc)
+        else:
+            body = encode_image(out, extra, half=self.half, compression=self.compression, stats=enc)
+        return gzip_bytes(body) if self.encoding == "gzip" else body
 
 
-def _png_choice(request: Request, preview: str | None, exposure: float, view: str) -> tuple | None:
-    if view not in VIEWS:
-        raise ApiError(422, "validation_error", f"view: {view!r} not one of {', '.join(VIEWS)}")
-    return (exposure, view) if wants_png(request.headers.get("accept"), preview) else None
+def _decode(request: Request, data: bytes, index: int, cfg, expect=None):
+    """The Frame of a frame request's body (in the pool): inflated if gzip, EXR or raw by its type."""
+    if (request.headers.get("content-encoding") or "").strip().lower() == "gzip":
+        data = inflate(data, cfg.max_body_bytes)
+    decode = decode_raw if body_format(request.headers.get("content-type"), data) == "raw" else decode_frame
+    return decode(data, index, max_size=(cfg.max_width, cfg.max_height), expect=expect,
+                  max_decoded_bytes=cfg.max_decoded_bytes or None)
 
 
 def _frame_response(body: bytes, idx: int, t0: float, t_denoise: float, hist_mean: float, enc: dict,
-                    media_type: str = "image/x-exr") -> Response:
-    """The EXR answer; ``X-Clamped-Values``: output values outside the half range written as ±65504 (NaN as 0)."""
-    return Response(body, media_type=media_type, headers={
-        "X-Frame-Index": str(idx), "X-Elapsed-Ms": f"{(time.perf_counter() - t0) * 1e3:.2f}",
-        "X-Denoise-Ms": f"{t_denoise * 1e3:.2f}", "X-History-Mean": f"{hist_mean:.3f}",
-        "X-Clamped-Values": str(int(enc.get("clamped", 0)))})
+                    output: _Output) -> Response:
+    """The answer; ``X-Clamped-Values``: output values outside the half range written as ±65504 (NaN as 0)."""
+    headers = {"X-Frame-Index": str(idx), "X-Elapsed-Ms": f"{(time.perf_counter() - t0) * 1e3:.2f}",
+               "X-Denoise-Ms": f"{t_denoise * 1e3:.2f}", "X-History-Mean": f"{hist_mean:.3f}",
+               "X-Clamped-Values": str(int(enc.get("clamped", 0))), "Vary": "Accept, Accept-Encoding"}
+    if output.encoding == "gzip":
+        headers["Content-Encoding"] = "gzip"
+    return Response(body, media_type=output.media_type, headers=headers)
 
 
 # --- service endpoints ----------------------------------------------------------------------------
@@ -373,8 +436,8 @@ def _reset(s: Session) -> None:
         s.denoiser = None
 
 
-@v1.post("/sessions/{session_id}/frames", response_class=Response, openapi_extra=EXR_BODY,
-         responses={200: EXR_OUT, **_err(400, 404, 408, 409, 413, 415, 429, 503)}, tags=["sessions"])
+@v1.post("/sessions/{session_id}/frames", response_class=Response, openapi_extra=FRAME_BODY,
+         responses={200: EXR_OUT, **_err(400, 404, 406, 408, 409, 413, 415, 429, 503)}, tags=["sessions"])
 async def post_frame(
     session_id: str, request: Request, who: str = Depends(owner),
     frame_index: int | None = Query(None, ge=0, le=2**53, description="Must exceed the last frame's "
@@ -384,8 +447,10 @@ async def post_frame(
     reset: bool = Query(False, description="Drop the history first (a cut); any frame_index is accepted."),
     as_float: bool = _FLOAT_Q, aov: str | None = _AOV_Q, compression: str | None = _COMPRESSION_Q,
     preview: str | None = _PREVIEW_Q, exposure: float = _EXPOSURE_Q, view: str = _VIEW_Q,
+    encoding: str | None = _ENCODING_Q,
 ) -> Response:
-    """Denoise the next frame of a session: EXR in, denoised EXR out (a PNG preview with Accept: image/png).
+    """Denoise the next frame of a session: EXR or raw in, the denoised frame out (EXR unless Accept asks
+    for application/x-svgf-frame, or image/png for a preview).
 
     Headers: ``X-Frame-Index``; ``X-Elapsed-Ms`` (server time after the body arrived: decode, wait for
     the session's previous frame, denoise, encode); ``X-Denoise-Ms`` (the denoiser alone);
@@ -397,8 +462,7 @@ async def post_frame(
     cfg = st.config
     s = st.store.get(session_id, who)
     aovs = _parse_aov(aov)
-    comp = _compression(compression, cfg)
-    png = _png_choice(request, preview, exposure, view)
+    output = _Output(request, cfg, as_float, compression, preview, exposure, view, encoding)
     if s.busy >= cfg.max_queued_frames:
         raise ApiError(429, "too_many_queued", f"session {s.id[:8]}…: {s.busy} requests already in flight "
                        f"(max_queued_frames={cfg.max_queued_frames}, SVGF_MAX_QUEUED_FRAMES); wait for an answer "
@@ -408,12 +472,10 @@ async def post_frame(
     async def prepare():  # overlaps the session's previous frame
         nonlocal t0
         try:
-            data = await read_body(request, cfg.max_body_bytes)
+            data = await read_body(request, cfg.max_body_bytes, FRAME_TYPES, ENCODINGS)
             t0 = time.perf_counter()
             label = frame_index if frame_index is not None else 0
-            return await _run(request, lambda: decode_frame(data, label, max_size=(cfg.max_width, cfg.max_height),
-                                                            expect=(s.width, s.height),
-                                                            max_decoded_bytes=cfg.max_decoded_bytes or None))
+            return await _run(request, _decode, request, data, label, cfg, (s.width, s.height))
         except BaseException:  # (client gone included) frames after it must not wait for it
             if frame_index is not None:
                 s.give_up(frame_index)
@@ -462,26 +524,27 @@ async def post_frame(
                                                         barrier=reset or frame_index is None)
     # encoding runs after the session's turn is passed on: it overlaps the next frame's denoising
     enc: dict = {}
-    body = await _run(request, lambda: _encode(out, extra, as_float, comp, enc, png))
-    resp = _frame_response(body, idx, t0, t_den, hist_mean, enc, PNG_TYPE if png else "image/x-exr")
+    body = await _run(request, output.encode, out, extra, enc)
+    resp = _frame_response(body, idx, t0, t_den, hist_mean, enc, output)
     st.metrics.frame("session", time.perf_counter() - t0)
     return resp
 
 
-@v1.post("/denoise", response_class=Response, openapi_extra=EXR_BODY,
-         responses={200: EXR_OUT, **_err(400, 408, 413, 415, 429, 503)}, tags=["stateless"])
+@v1.post("/denoise", response_class=Response, openapi_extra=FRAME_BODY,
+         responses={200: EXR_OUT, **_err(400, 406, 408, 413, 415, 429, 503)}, tags=["stateless"])
 async def denoise_one(
     request: Request, who: str = Depends(owner),
     settings: str | None = Query(None, description="JSON object of DenoiserSettings fields to override."),
     as_float: bool = _FLOAT_Q, aov: str | None = _AOV_Q, compression: str | None = _COMPRESSION_Q,
     preview: str | None = _PREVIEW_Q, exposure: float = _EXPOSURE_Q, view: str = _VIEW_Q,
+    encoding: str | None = _ENCODING_Q,
 ) -> Response:
-    """One frame without a session: spatial filtering only (no history). A PNG preview with Accept: image/png."""
+    """One frame without a session: spatial filtering only (no history). EXR or raw in; out as Accept
+    prefers (EXR, application/x-svgf-frame, or image/png for a preview)."""
     st = request.app.state
     cfg = st.config
     aovs = _parse_aov(aov)
-    comp = _compression(compression, cfg)
-    png = _png_choice(request, preview, exposure, view)
+    output = _Output(request, cfg, as_float, compression, preview, exposure, view, encoding)
     changes: dict = {}
     if settings:
         try:
@@ -504,8 +567,7 @@ async def denoise_one(
         st.denoise_running -= 1
 
     def work():
-        frame = decode_frame(data, 0, max_size=(cfg.max_width, cfg.max_height),
-                             max_decoded_bytes=cfg.max_decoded_bytes or None)
+        frame = _decode(request, data, 0, cfg)
         t1 = time.perf_counter()
         try:
             den = st.engine.denoiser(frame.width, frame.height, s_eff)
@@ -516,11 +578,11 @@ async def denoise_one(
         t_den = time.perf_counter() - t1
         st.device_error_streak = 0
         enc: dict = {}
-        body = _encode(out, extra, as_float, comp, enc, png)
+        body = output.encode(out, extra, enc)
         return body, t_den, hist_mean, enc
 
     try:
-        data = await read_body(request, cfg.max_body_bytes)
+        data = await read_body(request, cfg.max_body_bytes, FRAME_TYPES, ENCODINGS)
         t0 = time.perf_counter()
         fut = _submit(request, work)
         handed_over = True
@@ -529,7 +591,7 @@ async def denoise_one(
     finally:
         if not handed_over:
             release()
-    resp = _frame_response(body, 0, t0, t_den, hist_mean, enc, PNG_TYPE if png else "image/x-exr")
+    resp = _frame_response(body, 0, t0, t_den, hist_mean, enc, output)
     st.metrics.frame("stateless", time.perf_counter() - t0)
     return resp
 
