@@ -77,6 +77,18 @@ TEMPORAL_PARAMS = ParamStruct("TemporalParams", _image([
     ("clamp_radius", i32, "its window radius (DenoiserSettings.clamp_radius)"),
     ("clamp_k", f32, "its mu +- k sigma box (DenoiserSettings.clamp_k)"),
 ]))
+ALBEDO_PARAMS = ParamStruct("AlbedoParams", _image([
+    ("has_history", i32, "0 on the first frame and after a reset"),
+    ("has_motion", i32, "0: zero motion, the motion buffer is not read"),
+    ("has_ids", i32, "0: no object ids this frame or the last: the id test is skipped"),
+    ("alpha", f32, "albedo blend floor (DenoiserSettings.alpha_albedo)"),
+    ("depth_tol", f32, "depth test: times the depth gradient (DenoiserSettings.reproj_depth_tolerance)"),
+    ("depth_rel", f32, "depth test: times the depth (DenoiserSettings.reproj_depth_relative)"),
+    ("normal_cos", f32, "normal test: least cosine (DenoiserSettings.reproj_normal_cos)"),
+    ("min_weight", f32, "least bilinear weight before the 3x3 fallback (DenoiserSettings.reproj_min_weight)"),
+    ("max_rel_std", f32, "relative albedo deviation of full demodulation (DenoiserSettings.albedo_max_rel_std)"),
+    ("min_luma", f32, "albedo luminance below which demodulation fades out (DenoiserSettings.albedo_min_luminance)"),
+]))
 VARIANCE_PARAMS = ParamStruct("VarianceParams", _image([
     ("min_history", f32, "frames of history below which the estimate is spatial (variance_min_history)"),
     ("radius", i32, "spatial window radius (DenoiserSettings.variance_radius)"),
@@ -112,11 +124,14 @@ OUTLIER = KernelSpec("outlier.cl", "outlier_removal", ("src", "depth", "dst"), O
 TEMPORAL = KernelSpec("temporal.cl", "temporal_accumulate",
                         ("illum", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
                          "prev_color", "prev_moments", "out_color", "moments"), TEMPORAL_PARAMS)
+ALBEDO = KernelSpec("albedo.cl", "albedo_accumulate",
+                      ("albedo", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
+                       "prev_albedo", "prev_moments", "out_albedo"), ALBEDO_PARAMS)
 VARIANCE = KernelSpec("variance.cl", "estimate_variance",
                         ("color", "moments", "depth", "normal", "out_color", "out_var"), VARIANCE_PARAMS)
 ATROUS = KernelSpec("atrous.cl", "atrous", ("color", "variance", "depth", "normal", "out_color", "out_var"),
                     ATROUS_PARAMS)
-KERNELS = (PACK, DEMODULATE, REMODULATE, OUTLIER, TEMPORAL, VARIANCE, ATROUS)
+KERNELS = (PACK, ALBEDO, DEMODULATE, REMODULATE, OUTLIER, TEMPORAL, VARIANCE, ATROUS)
 """The SVGF pipeline's kernels (built by every `Passes`)."""
 
 STABILIZE_PARAMS = ParamStruct("StabilizeParams", _image([

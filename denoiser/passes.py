@@ -67,6 +67,15 @@ class Passes:
         """Interleaved (H,W,3) float32 -> planar half."""
         self._launch(params.PACK, self.grid_1d, locals(), n=self.n)
 
+    def albedo_accumulate(self, albedo, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_albedo,
+                          prev_moments, out_albedo, has_history: bool, s: DenoiserSettings):
+        """The albedo's history and, over `albedo` in place, the albedo to demodulate by (albedo.cl)."""
+        self._launch(params.ALBEDO, self.grid_v, locals(), W=self.W, H=self.H, has_history=has_history,
+                     has_motion=motion is not None, has_ids=ids is not None and prev_ids is not None,
+                     alpha=s.alpha_albedo, depth_tol=s.reproj_depth_tolerance, depth_rel=s.reproj_depth_relative,
+                     normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight,
+                     max_rel_std=s.albedo_max_rel_std, min_luma=s.albedo_min_luminance)
+
     # -- steps 1 and 7 -----------------------------------------------------------------------------
     def demodulate(self, color, albedo, emission, depth, illum, s: DenoiserSettings):
         self._launch(params.DEMODULATE, self.grid_1d, locals(), **self._modulation(albedo, emission, s))

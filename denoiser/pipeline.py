@@ -7,8 +7,9 @@ remodulate -> read back.
 Device memory (planar buffers, n = W*H): two scratch colour buffers (3n float, one doubles as the
 upload staging area), two variance planes that first hold the motion vectors, the colour history
 (3n float), two moment buffers (m1, m2, length), two G-buffers (depth float, normal half3, id uint:
-current and previous) and, once a frame brings them, albedo and emission (half3): 96 bytes per pixel,
-102 with albedo, 108 with albedo and emission.
+current and previous) and, once a frame brings them, albedo and emission (half3) and the albedo's
+history (two buffers of 4 half planes, with albedo_accumulate): 96 bytes per pixel, 118 with albedo
+(102 without albedo_accumulate), 124 with albedo and emission.
 """
 
 from __future__ import annotations
@@ -67,6 +68,8 @@ class Buffers:
       scratch[2]    3n float   illumination, its accumulation, the à-trous ping-pong (with `history`)
       motion        8n bytes   the motion vectors until accumulation has read them
       albedo, emission (half3) this frame's, allocated by the first frame that has them
+    Permanent once a frame has an albedo (with albedo_accumulate):
+      albedo_hist[2] 4n half  accumulated albedo R, G, B and its luminance's second moment (parity rule)
     Aliases (same memory, never live at once):
       staging       = scratch[1]: host uploads land here before packing/demodulation
       variance[0/1] = two 4n sub-regions of `motion`, written only after accumulation
@@ -83,6 +86,7 @@ class Buffers:
     variance: list
     albedo: object = None
     emission: object = None
+    albedo_hist: list | None = None
 
 
 class Denoiser:
@@ -118,6 +122,7 @@ class Denoiser:
         self._parity = 0  # which of the [2] buffers hold this frame's data
         self._has_history = False
         self._had_ids = False
+        self._albedo_hist_ok = False  # the last frame accumulated an albedo (so albedo_hist[prev] is valid)
         self._last_var = None
         self.frames = 0
 
@@ -165,6 +170,7 @@ class Denoiser:
         keep.clear()  # the blocking read in _remodulate finished every queued upload
         self._last_var = f.final_var
         self._had_ids = f.has_ids
+        self._albedo_hist_ok = f.albedo_accumulated
         self._has_history = True
         self._parity = 1 - self._parity
         self.frames += 1
@@ -204,6 +210,16 @@ class Denoiser:
         """Colour (in the staging area) -> illumination in scratch[0], then outlier removal."""
         b, p, s = self.buffers, self.passes, self.settings
         f.illum, f.free = b.scratch
+        if f.albedo is not None and s.albedo_accumulate:
+            if b.albedo_hist is None:
+                b.albedo_hist = [self._alloc(8 * self.n), self._alloc(8 * self.n)]
+            cur, prev = f.cur, f.prev
+            p.albedo_accumulate(
+                f.albedo, b.motion if f.has_motion else None, b.depth[cur], b.normal[cur],
+                b.ids[cur] if f.has_ids else None, b.depth[prev], b.normal[prev],
+                b.ids[prev] if (f.has_ids and self._had_ids) else None, b.albedo_hist[prev], b.moments[prev],
+                b.albedo_hist[cur], self._has_history and s.temporal and self._albedo_hist_ok, s)
+            f.albedo_accumulated = True
         p.demodulate(f.free, f.albedo, f.emission, b.depth[f.cur], f.illum, s)
         if s.outlier_removal:
             p.outlier_removal(f.illum, b.depth[f.cur], f.free, s)
@@ -268,6 +284,7 @@ class _Frame:
     emission: object
     has_ids: bool
     has_motion: bool
+    albedo_accumulated: bool = False
     illum: object = None
     free: object = None
     integ: object = None

@@ -84,6 +84,35 @@ def remodulate(illum, albedo, emission, depth, albedo_eps):
     return v.astype(F)
 
 
+# -- step 0: the albedo to demodulate by -----------------------------------------------------------------
+def albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_albedo,
+                      prev_moments, has_history: bool, s: DenoiserSettings):
+    """albedo.cl: (eff (H,W,3), history (H,W,4)), both half-quantised. The albedo's history (R, G, B and
+    its luminance's second moment) is back projected like the colour's (n = the colour history's length
+    there) and blended with max(alpha_albedo, 1/(n+1)); eff = 1 + w (acc - 1), w = 1 where the
+    accumulated albedo is stable, fading to 0 (no demodulation) at twice albedo_max_rel_std or a black albedo."""
+    h, w = depth.shape
+    lum = luminance(albedo)
+    hit = hit_mask(depth)
+    acc, m2 = albedo.astype(F).copy(), (lum * lum).astype(F)
+    if has_history:
+        pm = np.stack([prev_albedo[..., 3], prev_moments[..., 2], np.zeros((h, w), F)], -1)
+        hc, hm, hl, _, sumw = back_project(motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
+                                           prev_albedo[..., :3], pm, s)
+        ok = hit & (sumw > 0)
+        inv = F(1) / np.where(ok, sumw, F(1))
+        a = np.maximum(F(s.alpha_albedo), F(1) / (hl * inv + F(1)))
+        hc = hc * inv[..., None]
+        acc = np.where(ok[..., None], hc + a[..., None] * (albedo - hc), acc).astype(F)
+        m2 = np.where(ok, hm * inv + a * (lum * lum - hm * inv), m2).astype(F)
+    la = luminance(acc)
+    rel = np.sqrt(np.maximum(m2 - la * la, F(0))) / np.maximum(la, F(s.albedo_min_luminance))
+    wt = (np.clip(F(2) - rel / F(s.albedo_max_rel_std), F(0), F(1)) *
+          np.clip(la / F(s.albedo_min_luminance), F(0), F(1))).astype(F)
+    eff = np.where(hit[..., None], F(1) + wt[..., None] * (acc - F(1)), albedo).astype(F)
+    return to_half(eff), to_half(np.concatenate([acc, m2[..., None]], -1))
+
+
 # -- step 2 ------------------------------------------------------------------------------------------
 def outlier_removal(illum, depth, radius: int, k: float):
     """Clamp luminance to mu +- k sigma of the window (centre and misses excluded), by scaling;
@@ -408,6 +437,7 @@ class ReferenceDenoiser:
         self.reset()
         self._hist = self._mom = None
         self._prev = None
+        self._albedo_hist = None  # (H,W,4) accumulated albedo + its luminance's second moment, or None
         self._last_var = self._last_len = None
 
     def reset(self) -> None:
@@ -438,11 +468,18 @@ class ReferenceDenoiser:
         normal = to_half(g.normal)
         depth = g.depth
         ids = g.object_id
+        has_history = self._has_history and s.temporal
+        prev = self._prev if has_history else (depth, normal, None)
+        if albedo is not None and s.albedo_accumulate:
+            ah = self._albedo_hist is not None and has_history
+            albedo, self._albedo_hist = albedo_accumulate(
+                albedo, g.motion, depth, normal, ids, prev[0], prev[1], prev[2] if ids is not None else None,
+                self._albedo_hist if ah else None, self._mom if ah else None, ah, s)
+        else:
+            self._albedo_hist = None
         illum = demodulate(frame.color, albedo, emission, depth, s.albedo_epsilon)
         if s.outlier_removal:
             illum = outlier_removal(illum, depth, s.outlier_radius, s.outlier_k)
-        has_history = self._has_history and s.temporal
-        prev = self._prev if has_history else (depth, normal, None)
         hist = self._hist if has_history else illum
         pmom = self._mom if has_history else np.zeros(illum.shape, F)
         integ, mom = temporal_accumulate(illum, g.motion, depth, normal, ids, prev[0], prev[1],

@@ -52,6 +52,9 @@ class DenoiserSettings:
     demodulate: bool = field(default=True, metadata={"doc": "Divide out albedo before filtering and multiply it "
                                                             "back after (needs an albedo buffer)."})
     outlier_removal: bool = field(default=True, metadata={"doc": "Clamp fireflies before they enter history."})
+    albedo_accumulate: bool = field(default=True, metadata={"doc": "Accumulate the albedo over time and "
+                                   "demodulate only where it is stable (kernels/denoise/albedo.cl): a 1-spp "
+                                   "albedo that followed a mirror or a jittered edge is not divided by."})
     clamp_history: bool = field(default=True, metadata={"doc": "Clamp reprojected colour history to the current "
                                                                "frame's YCoCg neighbourhood (mu +- k sigma)."})
 
@@ -96,6 +99,14 @@ class DenoiserSettings:
 
     # --- (de)modulation -------------------------------------------------------------------------
     albedo_epsilon: float = _f(1e-3, 1e-6, 0.5, "Albedo floor for demodulation: illum = (c - e) / max(albedo, this).")
+    alpha_albedo: float = _f(0.1, 0.01, 1.0, "Blend factor of the albedo history: acc = lerp(history, albedo, "
+                             "max(this, 1/(n+1))).")
+    albedo_max_rel_std: float = _f(0.15, 1e-3, 10.0, "Relative standard deviation of the accumulated albedo's "
+                                   "luminance up to which a pixel is demodulated fully; demodulation fades out "
+                                   "linearly to none at twice this (a mirror-following or edge-jittered albedo).")
+    albedo_min_luminance: float = _f(0.02, 1e-4, 1.0, "Accumulated albedo luminance below which demodulation fades "
+                                     "out (linearly to none at 0): a black albedo (a metal's diffuse colour) is not "
+                                     "divided by.")
 
     def __post_init__(self):
         validate_fields(self)

@@ -138,6 +138,42 @@ def test_temporal_accumulate(case, settings, with_ids, motion_kind):
         assert (lengths > 1).any() and (lengths == 1).any() and (lengths == 0).any()
 
 
+@pytest.mark.parametrize("has_history", [True, False], ids=["history", "first-frame"])
+def test_albedo_accumulate(case, has_history):
+    """albedo.cl against its twin: the accumulated albedo (4 half planes) and, in place, the albedo to
+    demodulate by. The history mixes stable pixels, noisy ones (a mirror-following 1-spp albedo) and
+    black ones, so full, partial and no demodulation all occur."""
+    hx, rng, depth, normal, ids, motion = case
+    h, w = hx.H, hx.W
+    s = DenoiserSettings()
+    albedo = ref.to_half(rng.random((h, w, 3)).astype(F))
+    albedo[rng.random((h, w)) < 0.1] = 0
+    prev_depth = depth * (1 + 0.01 * rng.random((h, w)).astype(F))
+    prev_depth[rng.random((h, w)) < 0.2] *= 1.5
+    prev_ids = ids.copy()
+    prev_ids[rng.random((h, w)) < 0.1] += 1
+    acc = rng.random((h, w, 3)).astype(F)
+    la = ref.luminance(acc)
+    m2 = la * la * (1 + rng.choice([0.0, 0.01, 0.1, 1.0], (h, w)).astype(F))  # relative std 0 .. 1
+    prev_albedo = ref.to_half(np.concatenate([acc, m2[..., None]], -1))
+    prev_mom = np.stack([la, m2, rng.integers(0, 40, (h, w)).astype(F)], -1)
+    ab = hx.half_planes(albedo)
+    out = hx.buf(nbytes=8 * w * h)
+    hx.passes.albedo_accumulate(ab, hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.buf(ids),
+                                hx.buf(prev_depth.astype(F)), hx.half_planes(normal), hx.buf(prev_ids),
+                                hx.half_planes(prev_albedo), hx.planes(prev_mom), out, has_history, s)
+    want_eff, want_hist = ref.albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth.astype(F), normal,
+                                                prev_ids, prev_albedo, prev_mom, has_history, s)
+    got_eff = hx.read(ab, 3, np.float16).astype(F)
+    got_hist = hx.read(out, 4, np.float16).astype(F)
+    hit = np.isfinite(depth) & (depth < 1e30)
+    close(got_hist[hit], want_hist[hit], rtol=2e-3, atol=2e-3)  # half: one ulp either way
+    close(got_eff, want_eff, rtol=2e-3, atol=2e-3)
+    if has_history and h * w > 100:  # full, partial and no demodulation all occur
+        wt = np.abs(want_eff - 1).sum(-1) / np.maximum(np.abs(want_hist[..., :3] - 1).sum(-1), 1e-6)
+        assert (wt[hit] > 0.999).any() and ((wt[hit] > 0.01) & (wt[hit] < 0.99)).any() and (wt[hit] < 1e-3).any()
+
+
 def test_temporal_without_history_starts_every_pixel_at_one(case):
     hx, rng, depth, normal, ids, motion = case
     s = DenoiserSettings()

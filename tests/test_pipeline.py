@@ -209,7 +209,9 @@ def test_memory_and_sequence_helpers(cl_device):
     assert den.memory_bytes() / (64 * 48) <= 96  # the budget the pipeline's docstring states
     f, _ = synthetic.scene(64, 48, 0)  # albedo, no emission
     den.denoise(f)
-    assert den.memory_bytes() / (64 * 48) <= 102
+    # + albedo (half3) and the albedo's history (2 x 4 half planes), allocated by the first frame with an albedo
+    assert den.memory_bytes() / (64 * 48) <= 96 + 6 + 16
+    assert Denoiser(64, 48, DenoiserSettings(albedo_accumulate=False), device=cl_device).memory_bytes() <= 96 * 64 * 48
     seq = synthetic.sequence(20, 10, 2)
     outs = list(denoise_sequence([f for f, _ in seq], device=cl_device))
     assert len(outs) == 2 and outs[0].shape == (10, 20, 3)

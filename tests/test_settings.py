@@ -38,6 +38,10 @@ CHANGES = {
     "eps_depth": (5.0, {}),
     "eps_luminance": (0.5, {}),
     "albedo_epsilon": (0.2, {}),
+    "albedo_accumulate": (False, {}),
+    "alpha_albedo": (1.0, {"albedo_max_rel_std": 0.01}),
+    "albedo_max_rel_std": (0.001, {}),
+    "albedo_min_luminance": (1.0, {}),
 }
 
 

@@ -1,0 +1,83 @@
+/* Step 0, trustworthy demodulation: the albedo is accumulated over time like the colour, and
+ * each pixel is demodulated only as far as that accumulated albedo is stable.
+ *
+ * A renderer's albedo pass is not always noise-free: Blender Cycles writes it from the frame's
+ * one jittered sample, and its Denoising Albedo follows mirror bounces, so on a metal a 1-spp
+ * albedo can be 0.04 in one pixel and 0.9 in the next. Dividing by such a sample and multiplying
+ * the filtered result back by it leaves black speckles. Here:
+ *   acc   = lerp(history, albedo, max(alpha, 1 / (n + 1)))   (back projected like the colour:
+ *           the 2x2 footprint, else the 3x3 fallback, the same depth / normal / id tests; n is the
+ *           colour history's length there), and the second moment of its luminance the same way;
+ *   rel   = sqrt(max(m2 - l^2, 0)) / max(l, min_luma), l = luminance(acc): the albedo's relative
+ *           standard deviation over its history;
+ *   w     = clamp(2 - rel / max_rel_std, 0, 1) * clamp(l / min_luma, 0, 1): 1 = stable, demodulate
+ *           fully; 0 = do not demodulate (at twice max_rel_std, or a black albedo: a metal's DiffCol);
+ *   eff   = 1 + w * (acc - 1), written over `albedo` in place: demodulation and remodulation divide
+ *           and multiply by the same eff, so the pair stays an exact inverse.
+ * Buffers (planar, n = W*H per plane): albedo half3 (in: this frame's; out: eff); prev_albedo /
+ * out_albedo half, 4 planes: accumulated R, G, B and the luminance's second moment; prev_moments:
+ * the colour's m1, m2, length planes (float) of the last frame. Misses pass through (eff = albedo). */
+#include "common.h"
+
+__kernel void albedo_accumulate(__global half *albedo, const __global float *motion, const __global float *depth,
+                                const __global half *normal, const __global uint *ids, const __global float *prev_depth,
+                                const __global half *prev_normal, const __global uint *prev_ids,
+                                const __global half *prev_albedo, const __global float *prev_moments,
+                                __global half *out_albedo, const AlbedoParams p)
+{
+    const int W = p.W, H = p.H;
+    ROW_PIXELS(x0, y, n, W, H);
+    for (int k = 0; k < VW && x0 + k < W; ++k) {
+        const int x = x0 + k, i = y * W + x;
+        const float3 cur = load3h(albedo, i, n);
+        const float l = luminance(cur.x, cur.y, cur.z);
+        const float z = depth[i];
+        float3 acc = cur;
+        float m2 = l * l;
+        if (p.has_history && !is_miss(z)) {
+            const Reprojection r =
+                reproject(x, y, W, H, depth, normal, ids, motion, p.has_ids, p.has_motion, p.depth_tol, p.depth_rel);
+            float3 hc = (float3)(0.0f);
+            float hm = 0.0f, hl = 0.0f, sumw = 0.0f;
+            for (int pass = 0; pass < 2; ++pass) {
+                if (pass && sumw >= p.min_weight)
+                    break;
+                hc = (float3)(0.0f);
+                hm = hl = sumw = 0.0f;
+                for (int t = 0; t < (pass ? 9 : 4); ++t) {
+                    const int2 q =
+                        pass ? (int2)((int)floor(r.qx) + t % 3 - 1, (int)floor(r.qy) + t / 3 - 1) : footprint_tap(r, t);
+                    if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
+                        continue;
+                    const int j = q.y * W + q.x;
+                    if (!tap_matches(r, j, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos))
+                        continue;
+                    const float w = pass ? 1.0f : footprint_weight(r, t);
+                    hc += w * load3h(prev_albedo, j, n);
+                    hm += w * vload_half(0, prev_albedo + 3 * n + j);
+                    hl += w * prev_moments[2 * n + j];
+                    sumw += w;
+                }
+            }
+            if (sumw > 0.0f) {
+                const float inv = 1.0f / sumw;
+                const float a = fmax(p.alpha, 1.0f / (hl * inv + 1.0f));
+                acc = hc * inv + a * (cur - hc * inv);
+                m2 = hm * inv + a * (l * l - hm * inv);
+            }
+        }
+        vstore_half(acc.x, 0, out_albedo + i);
+        vstore_half(acc.y, 0, out_albedo + n + i);
+        vstore_half(acc.z, 0, out_albedo + 2 * n + i);
+        vstore_half(m2, 0, out_albedo + 3 * n + i);
+        if (is_miss(z))
+            continue;
+        const float la = luminance(acc.x, acc.y, acc.z);
+        const float rel = sqrt(fmax(m2 - la * la, 0.0f)) / fmax(la, p.min_luma);
+        const float w = clamp(2.0f - rel / p.max_rel_std, 0.0f, 1.0f) * clamp(la / p.min_luma, 0.0f, 1.0f);
+        const float3 eff = 1.0f + w * (acc - 1.0f);
+        vstore_half(eff.x, 0, albedo + i);
+        vstore_half(eff.y, 0, albedo + n + i);
+        vstore_half(eff.z, 0, albedo + 2 * n + i);
+    }
+}
