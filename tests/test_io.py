@@ -172,14 +172,16 @@ def test_blender_half_channels_and_bytes(tmp_path):
 
 def test_blender_missing_normal_lists_channels_and_hints(tmp_path):
     ch, _ = blender_channels()
-    for c in "XYZ":
-        del ch[f"ViewLayer.Normal.{c}"]
+    for c in "XYZ":  # no Normal, no Position, no Depth: nothing to rebuild normals from
+        del ch[f"ViewLayer.Normal.{c}"], ch[f"ViewLayer.Position.{c}"]
+    del ch["ViewLayer.Depth.Z"]
     _write(tmp_path / "b.exr", ch)
     with pytest.raises(FrameFormatError) as ei:
         read_frame(tmp_path / "b.exr")
     msg = str(ei.value)
-    assert str(tmp_path / "b.exr") in msg and "missing normal" in msg
+    assert str(tmp_path / "b.exr") in msg and "missing normal" in msg and "; depth (Z, or" in msg
     assert "ViewLayer.Denoising Normal.X" in msg and "the file has:" in msg and "--map" in msg
+    assert "In Blender, enable View Layer Properties > Passes > Data > Normal; Data > Z (or Data > Position" in msg
 
 
 def test_mapping_overrides(tmp_path):
@@ -241,8 +243,11 @@ def test_aov_set_errors(tmp_path):
     _write(tmp_path / "beauty.exr", {c: fr.color[..., i] for i, c in enumerate("RGB")})
     _write(tmp_path / "small.exr", {c: fr.gbuffer.normal[:4, :4, i] for i, c in enumerate("XYZ")})
     _write(tmp_path / "depth.exr", {"Z": fr.gbuffer.depth})
-    with pytest.raises(FrameFormatError, match="no file gives normal"):
-        read_aov_frame({"color": tmp_path / "beauty.exr", "depth": tmp_path / "depth.exr"})
+    with pytest.raises(FrameFormatError, match="no file gives normal, depth"):
+        read_aov_frame({"color": tmp_path / "beauty.exr"})
+    # colour and depth only: a degraded frame, normals rebuilt from depth
+    rebuilt = read_aov_frame({"color": tmp_path / "beauty.exr", "depth": tmp_path / "depth.exr"})
+    assert rebuilt.gbuffer.normal.shape == fr.gbuffer.normal.shape
     with pytest.raises(FrameFormatError, match="differ in resolution"):
         read_aov_frame({"color": tmp_path / "beauty.exr", "normal": tmp_path / "small.exr",
                         "depth": tmp_path / "depth.exr"})
@@ -275,12 +280,16 @@ def test_not_exr_missing_and_empty(tmp_path):
 
 def test_missing_channel_lists_what_file_has(tmp_path):
     fr = make_frame()
+    # Blender's plain (single-layer) OpenEXR: beauty only, nothing to rebuild normals from
     _write(tmp_path / "f.exr", {"R": fr.color[..., 0], "G": fr.color[..., 1], "B": fr.color[..., 2],
-                                "Z": fr.gbuffer.depth})
+                                "A": fr.color[..., 0] * 0 + 1})
     with pytest.raises(FrameFormatError) as ei:
         read_frame(tmp_path / "f.exr")
     msg = str(ei.value)
-    assert "f.exr" in msg and "missing normal (N.X/N.Y/N.Z" in msg and "the file has: B, G, R, Z" in msg
+    assert "f.exr" in msg and "missing normal (N.X/N.Y/N.Z" in msg and "the file has: A, B, G, R" in msg
+    assert ("This is a single-layer EXR (A, B, G, R only): if it comes from Blender, set Output Properties > "
+            "Output > File Format to OpenEXR MultiLayer and enable, in View Layer Properties > Passes: "
+            "Data > Normal; Data > Z") in msg
 
 
 def test_wrong_dtype_channel_named(tmp_path):

@@ -6,11 +6,26 @@ possible). :func:`plan_frame` detects the layout from the channel names alone:
 * **canonical** (docs/design.md §3.5): ``R G B``, ``N.X/Y/Z``, ``Z``, ``albedo.R/G/B``, ``motion.X/Y``, ``id``...
 * **blender** (Cycles multilayer, 3.x to 5.x names): ``<ViewLayer>.<Pass>.<chan>``, split on the
   **last** dot twice, so layer names may hold dots. ``Noisy Image`` (Blender's denoiser on) or
-  ``Combined`` -> color; ``Denoising Albedo`` -> albedo (clamped to 1 by `GBuffer`); world ``Normal``
-  -> normal; ``Depth`` / ``Denoising Depth`` -> depth (1e10 = miss); ``Position``; ``IndexOB`` /
+  ``Combined`` -> color; albedo: see below; world ``Normal`` -> normal; ``Depth`` / ``Denoising Depth``
+  -> depth (1e10 or 0 = miss); ``Position``; ``IndexOB`` /
   ``Object Index`` -> object_id (all 0: no pass indices were set, so no id); ``Vector.X/Y`` ->
   motion as ``(X, -Y)``: Cycles stores raster(prev) - raster(cur) with raster y up, ours is y down;
   ``Emit`` / ``Emission`` -> emission.
+
+**Albedo on Blender input is specular-aware.** ``Denoising Albedo`` follows mirror and glass bounces:
+at 1 spp it is the colour of whatever one sampled reflection hit, far from converged on a metal (median
+0.04, p99 22 on a metal sphere), and demodulating by it leaves speckles. When the file has the Diffuse
+Color pass (``DiffCol``) the albedo is ``clamp(DiffCol + GlossCol, 0, 1)`` (``GlossCol``, Glossy Color,
+when present; DiffCol alone otherwise): first-hit surface colours with no bounce in them. Else
+``Denoising Albedo``. A metal has DiffCol 0; with GlossCol its albedo is its specular colour, without it
+the core pipeline falls back to no demodulation where the albedo is tiny. ``Plan.describe()`` (the
+mapping line) says which was used; ``--map albedo=Denoising Albedo.R,Denoising Albedo.G,Denoising
+Albedo.B`` (or ``albedo=none``) overrides it.
+
+**Missing normals are rebuilt** (:mod:`denoiser.io.reconstruct`): from ``Position`` (world space, as
+good as the pass for the denoiser's tests) or, without it, from depth (view space, an approximation:
+the normal test then fails under camera rotation). The plan names it (``normal <- rebuilt from ...``)
+and :mod:`denoiser.io.checks` warns once per sequence.
 
 A mapping (``{"normal": "N.X,N.Y,N.Z", "motion": "Vector.X,-Vector.Y", "object_id": "none",
 "layer": "RenderLayer"}``, the CLI's ``--map``) overrides single fields; names are tried as given,
@@ -22,7 +37,7 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -52,6 +67,22 @@ BLENDER_PASSES = {
 }
 BLENDER_SIGNS = {"motion": (1.0, -1.0)}  # raster y up (Cycles) -> y down (ours)
 
+# specular-aware albedo: Diffuse Color + Glossy Color (first-hit surface colours, no bounce)
+DIFFUSE_COLOR_PASSES = ("DiffCol", "Diffuse Color")
+GLOSSY_COLOR_PASSES = ("GlossCol", "Glossy Color")
+
+# where each field is switched on in Blender (View Layer Properties > Passes), for the error messages
+BLENDER_UI = {
+    "color": "Data > Combined",
+    "albedo": "Light > Diffuse > Color and Glossy > Color (or Data > Denoising Data)",
+    "normal": "Data > Normal",
+    "depth": "Data > Z",
+    "position": "Data > Position",
+    "object_id": "Data > Indexes > Object Index",
+    "motion": "Data > Vector (with Render Properties > Motion Blur off)",
+    "emission": "Light > Other > Emission",
+}
+
 # channel letters of a lone AOV file (one field per file) when its names are neither canonical nor Blender
 GENERIC_LETTERS = {3: ("RGB", "XYZ"), 2: ("XY", "RG", "UV"), 1: ("Z", "Y", "R", "V", "X", "A")}
 
@@ -72,6 +103,11 @@ class Plan:
     layout: str  # "canonical", "blender", "aov" (one field per file) or any of these + "+map"
     fields: dict[str, tuple[ChannelRef, ...]]
     layer: str | None = None
+    added: dict[str, tuple[ChannelRef, ...]] = field(default_factory=dict)
+    """Channels summed into a field, then clamped to [0, 1]: ``{"albedo": GlossCol}`` (albedo = DiffCol +
+    GlossCol)."""
+    derived: dict[str, str] = field(default_factory=dict)
+    """Fields the file lacks that are rebuilt from others: ``{"normal": "position"}`` (or ``"depth"``)."""
 
     def describe(self) -> str:
         head = self.layout + (f" (layer {self.layer!r})" if self.layer else "")
@@ -79,8 +115,26 @@ class Plan:
         for name in FIELDS:
             refs = self.fields.get(name)
             if refs:
-                parts.append(f"{name} <- {','.join(str(r) for r in refs)}")
+                text = ",".join(str(r) for r in refs)
+                if self.added.get(name):
+                    text = f"clamp({text} + {','.join(str(r) for r in self.added[name])}, 0, 1)"
+                parts.append(f"{name} <- {text}")
+            elif name in self.derived:
+                parts.append(f"{name} <- rebuilt from {self.derived[name]} ({DERIVED_SPACE[self.derived[name]]})")
         return f"{head}: " + "; ".join(parts)
+
+    @property
+    def albedo_source(self) -> str | None:
+        """Which albedo is used, in words: ``"DiffCol + GlossCol"``, ``"Denoising Albedo"``, ... or None."""
+        refs = self.fields.get("albedo")
+        if not refs:
+            return None
+        names = [split_channel(refs[0].name)[1] or refs[0].name]
+        names += [split_channel(r.name)[1] or r.name for r in self.added.get("albedo", ())[:1]]
+        return " + ".join(names)
+
+
+DERIVED_SPACE = {"position": "world space", "depth": "view space, approximate"}
 
 
 def split_channel(name: str) -> tuple[str, str, str]:
@@ -215,13 +269,32 @@ def _blender_fields(names: Iterable[str], layer: str | None, final: bool = False
     return best, best_fields
 
 
+def _color_pass(passes: dict[str, dict[str, str]], names: tuple[str, ...]) -> tuple[ChannelRef, ...] | None:
+    for p in names:
+        chans = passes.get(p, {})
+        if all(c in chans for c in "RGB"):
+            return tuple(ChannelRef(chans[c]) for c in "RGB")
+    return None
+
+
+def _specular_albedo(names: Iterable[str], layer: str | None) -> tuple[tuple[ChannelRef, ...] | None,
+                                                                    tuple[ChannelRef, ...] | None]:
+    """(DiffCol channels, GlossCol channels) of `layer`, each None when absent."""
+    passes = _blender_index(names).get(layer or "", {})
+    diff = _color_pass(passes, DIFFUSE_COLOR_PASSES)
+    return diff, (_color_pass(passes, GLOSSY_COLOR_PASSES) if diff else None)
+
+
 def plan_frame(names: Iterable[str], mapping: Mapping | None = None, source: str = "",
-               required: Iterable[str] = REQUIRED, final: bool = False) -> Plan:
+               required: Iterable[str] = REQUIRED, final: bool = False, rebuild: bool = True) -> Plan:
     """Detect the layout of a file with these channel names and apply `mapping` (see module doc).
 
     `final`: colour from Blender's ``Combined`` even when ``Noisy Image`` exists (for references).
+    `rebuild`: a missing normal is planned as rebuilt from position or depth (``Plan.derived``) when the
+    file has either.
 
-    FrameFormatError (naming `source`, listing the file's channels) when a required field has no channels.
+    FrameFormatError (naming `source`, listing the file's channels and, for Blender or single-layer files,
+    what to enable in Blender) when a required field has no channels.
     """
     names = set(names)
     mapping = dict(mapping or {})
@@ -241,17 +314,31 @@ def plan_frame(names: Iterable[str], mapping: Mapping | None = None, source: str
         if lay == "" and layout == "blender":
             lay = None
     fields = dict(fields)
+    added: dict[str, tuple[ChannelRef, ...]] = {}
+    if layout == "blender" and not final:
+        diff, gloss = _specular_albedo(names, lay)
+        if diff:
+            fields["albedo"] = diff
+            if gloss:
+                added["albedo"] = gloss
     if mapping:
         layout += "+map"
         for f, chans in mapping.items():
+            added.pop(f, None)
             if chans is None:
                 fields.pop(f, None)
                 continue
             fields[f] = tuple(_resolve(c, names, lay, source, f) for c in chans)
-    missing = [f for f in required if f not in fields]
+    derived: dict[str, str] = {}
+    required = tuple(required)
+    if rebuild and "normal" in required and "normal" not in fields and mapping.get("normal", ()) is not None:
+        src = next((f for f in ("position", "depth") if f in fields), None)
+        if src is not None:
+            derived["normal"] = src
+    missing = [f for f in required if f not in fields and f not in derived]
     if missing:
         raise FrameFormatError(_missing_message(source, missing, names, layout))
-    return Plan(layout, fields, lay)
+    return Plan(layout, fields, lay, added, derived)
 
 
 def _resolve(spec: str, names: set[str], layer: str | None, source: str, f: str) -> ChannelRef:
@@ -274,7 +361,16 @@ def _missing_message(source: str, missing: list[str], names: set[str], layout: s
     if "normal" in missing and any(split_channel(n)[1] == "Denoising Normal" for n in names):
         hint = (" (Denoising Normal is not used as it is not in world space; pass --map "
                 "normal=Denoising Normal.X,Denoising Normal.Y,Denoising Normal.Z to use it anyway)")
-    return (f"{source}: missing {'; '.join(want)}{hint}; the file has: {_listing(names)}")
+    enable = "; ".join(BLENDER_UI[f] for f in missing)
+    if "normal" in missing:
+        enable += " (or Data > Position or Z: normals are then rebuilt from them)"
+    if not any("." in n for n in names):
+        hint += (f". This is a single-layer EXR ({_listing(names)} only): if it comes from Blender, set Output "
+                 "Properties > Output > File Format to OpenEXR MultiLayer and enable, in View Layer Properties "
+                 f"> Passes: {enable}")
+    elif layout.startswith("blender"):
+        hint += f". In Blender, enable View Layer Properties > Passes > {enable}"
+    return f"{source}: missing {'; '.join(want)}{hint}; the file has: {_listing(names)}"
 
 
 def plan_field(names: Iterable[str], f: str, mapping_chans: tuple[str, ...] | None = None,
@@ -307,8 +403,13 @@ def plan_field(names: Iterable[str], f: str, mapping_chans: tuple[str, ...] | No
 
 # --- decoding ---------------------------------------------------------------------------------------
 def extract(ch: Mapping[str, np.ndarray], fields: Mapping[str, tuple[ChannelRef, ...]],
-            blender: bool = False) -> dict[str, np.ndarray | None]:
-    """Arrays per field from channels, in `Frame`'s dtypes; Blender conventions applied if `blender`."""
+            blender: bool = False, added: Mapping[str, tuple[ChannelRef, ...]] | None = None
+            ) -> dict[str, np.ndarray | None]:
+    """Arrays per field from channels, in `Frame`'s dtypes; Blender conventions applied if `blender`.
+
+    `added` channels are summed into their field, then clamped to [0, 1] (albedo = DiffCol + GlossCol).
+    Depth 0 or >= 1e9 is a miss (inf): Cycles writes 1e10 in Depth and 0 in Denoising Depth where the
+    camera ray hit nothing, and neither is a bad value."""
     out: dict[str, np.ndarray | None] = {}
     for f, refs in fields.items():
         if f == "object_id":
@@ -328,8 +429,12 @@ def extract(ch: Mapping[str, np.ndarray], fields: Mapping[str, tuple[ChannelRef,
                 np.negative(ch[r.name], out=dst, casting="unsafe")
             else:
                 np.copyto(dst, ch[r.name], casting="unsafe")
+        if added and added.get(f):
+            for c, r in enumerate(added[f]):
+                a[..., c] += np.asarray(ch[r.name], np.float32) * np.float32(r.sign)
+            np.clip(a, 0.0, 1.0, out=a)
         if f == "depth":
-            a[a >= 1e9] = np.inf
+            a[(a >= 1e9) | (a == 0)] = np.inf
         out[f] = a
     return out
 

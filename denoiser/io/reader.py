@@ -5,6 +5,10 @@
     frame = read_aov_frame({"color": "beauty_0001.exr", "normal": "normal_0001.exr",
                             "depth": "depth_0001.exr"}, index=1)
     rgb = read_color("reference/frame_0001.exr")                 # colour only (for metrics)
+
+A file without the Normal pass is read with normals rebuilt from Position or depth
+(:mod:`denoiser.io.reconstruct`); renderer settings that fail silently (motion blur on, a fixed seed,
+no pass indices) are warned about once per sequence (:mod:`denoiser.io.checks`, keyed by `log_key`).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import numpy as np
 
 from denoiser.frame import Frame
 from denoiser.io.canonical import FrameFormatError
+from denoiser.io.checks import run_checks
 from denoiser.io.exr import describe_source, read_exr
 from denoiser.io.header import MAX_DECODED_BYTES
 from denoiser.io.layout import (
@@ -30,7 +35,9 @@ from denoiser.io.layout import (
     parse_mapping,
     plan_field,
     plan_frame,
+    split_channel,
 )
+from denoiser.io.reconstruct import rebuild_normal
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 """Per-AOV files in these formats are read with Pillow (colour, albedo, emission: sRGB; normal: n*0.5+0.5)."""
@@ -51,7 +58,21 @@ def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None,
     ch = read_exr(src, max_decoded_bytes)
     plan = plan_frame(ch, _mapping(mapping, name), source=name)
     log_plan(plan, name, key=log_key)
-    return assemble(extract(ch, plan.fields, blender=plan.layout.startswith("blender")), index, name)
+    arrays = extract(ch, plan.fields, blender=plan.layout.startswith("blender"), added=plan.added)
+    _rebuild(arrays, plan)
+    run_checks(plan, arrays, name, index, log_key, single_layer=_single_layer(ch))
+    return assemble(arrays, index, name)
+
+
+def _single_layer(names) -> bool:
+    """A plain EXR: no channel has a layer or pass prefix (Blender's non-multilayer OpenEXR output)."""
+    return not any(split_channel(n)[1] for n in names)
+
+
+def _rebuild(arrays: dict, plan: Plan) -> None:
+    for f, source in plan.derived.items():
+        if arrays.get(f) is None:
+            arrays[f] = rebuild_normal(arrays, source)
 
 
 def read_color(src, mapping=None, *, final: bool = False, log_key: str | None = None,
@@ -87,13 +108,16 @@ def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None, 
     arrays: dict[str, np.ndarray | None] = {}
     used: dict[str, tuple[ChannelRef, ...]] = {}
     names = []
+    base_layout = "aov"
     base = sources.get("frame")
     if base is not None:
         bname = describe_source(base)
         ch = read_exr(base, max_decoded_bytes)
         want = tuple(f for f in REQUIRED if f not in sources)
-        plan = plan_frame(ch, {k: v for k, v in maps.items() if k not in sources}, bname, required=want)
-        arrays.update(extract(ch, plan.fields, blender=plan.layout.startswith("blender")))
+        plan = plan_frame(ch, {k: v for k, v in maps.items() if k not in sources}, bname, required=want,
+                          rebuild=False)
+        base_layout = plan.layout
+        arrays.update(extract(ch, plan.fields, blender=plan.layout.startswith("blender"), added=plan.added))
         used.update({f: tuple(ChannelRef(f"{bname}:{r.name}", r.sign) for r in refs)
                      for f, refs in plan.fields.items()})
         names.append(bname)
@@ -113,7 +137,12 @@ def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None, 
     for f, chans in maps.items():
         if chans is None:
             arrays.pop(f, None)
-    missing = [f for f in REQUIRED if arrays.get(f) is None]
+    derived = {}
+    if arrays.get("normal") is None and maps.get("normal", ()) is not None:
+        src = next((f for f in ("position", "depth") if arrays.get(f) is not None), None)
+        if src is not None:
+            derived["normal"] = src
+    missing = [f for f in REQUIRED if arrays.get(f) is None and f not in derived]
     if missing:
         raise FrameFormatError(f"{', '.join(names)}: no file gives {', '.join(missing)} "
                                f"(pass --{' --'.join(missing)} or a frame file that has them)")
@@ -121,8 +150,11 @@ def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None, 
     if len({a.shape[:2] for a in arrays.values() if a is not None}) > 1:
         raise FrameFormatError(f"{', '.join(names)}: the AOV files differ in resolution: "
                                f"{', '.join(sorted(shapes))}")
-    plan = Plan("aov", {f: r for f, r in used.items() if arrays.get(f) is not None})
+    plan = Plan("aov", {f: r for f, r in used.items() if arrays.get(f) is not None}, derived=derived)
     log_plan(plan, names[0], key=log_key)
+    _rebuild(arrays, plan)
+    checked = Plan(base_layout, {f: r for f, r in used.items()}, derived=derived)
+    run_checks(checked, arrays, names[0], index, log_key)
     return assemble(arrays, index, ", ".join(names))
 
 
