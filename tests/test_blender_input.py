@@ -387,3 +387,16 @@ def test_real_sequence_pattern_as_blender_names_it(tmp_path):
         resolve({"frame": str(folder / "#.exr")})
     items, _ = resolve({"frame": str(folder / "####.exr")})
     assert [i for i, _ in items] == [1, 2, 3, 4]
+
+
+def test_real_two_view_layers_name_both_and_the_flag(request):
+    path = _real("b34_two_layers") / "0001.exr"
+    fr = read_frame(path, log_key=_key(request))
+    (w,) = issued(_key(request))
+    assert w.code == "several_layers" and "view layers 'Props', 'ViewLayer'" in w.message
+    assert "--map layer=NAME" in w.message
+    main = read_frame(path, mapping="layer=ViewLayer", log_key=_key(request) + "-named")
+    assert issued(_key(request) + "-named") == []  # a layer was named: nothing silent
+    pan = read_frame(_real("b34_pan") / "0001.exr")
+    np.testing.assert_array_equal(main.color, pan.color)  # README: ViewLayer is b34_pan's first frame
+    assert not np.array_equal(fr.color, main.color)

@@ -10,6 +10,7 @@ that do not stop it from being read, so they would otherwise fail silently.
   near 0, a repeated seed near 1;
 * **all-zero IndexOB** (``no_pass_index``): without pass indices every object reads 0 and the
   object-id test is off;
+* **several view layers** (``several_layers``): one is read, the others are named;
 * **normal rebuilt** (``normal_rebuilt``, ``not_multilayer`` for a single-layer EXR): the file lacks
   the Normal pass, so normals come from position or depth (:mod:`denoiser.io.reconstruct`), and what
   that loses is named.
@@ -68,6 +69,8 @@ MESSAGES = {
                      "set Object Properties > Relations > Pass Index on each object (a different number each)",
     "normal_rebuilt": "no Normal pass: normals rebuilt from {source} ({lost}). Fix: enable View Layer "
                       "Properties > Passes > Data > Normal",
+    "several_layers": "the file has view layers {layers}: reading {layer!r} only. Fix: --map layer=NAME for "
+                      "another (one run per layer)",
     "not_multilayer": "a single-layer EXR without the Normal pass: normals rebuilt from {source} ({lost}). "
                       "Fix: in Blender set Output Properties > Output > File Format to OpenEXR MultiLayer and "
                       "enable View Layer Properties > Passes > Data: Normal, Z, Vector and Denoising Data",
@@ -139,6 +142,10 @@ def check_frame(plan, arrays: Mapping[str, np.ndarray | None], source: str,
         ref = plan.fields["object_id"][0].name
         name = split_channel(ref)[1] or ref
         out.append(InputWarning("no_pass_index", source, MESSAGES["no_pass_index"].format(name=name)))
+    if plan.other_layers:
+        layers = ", ".join(repr(x) for x in sorted((plan.layer, *plan.other_layers)))
+        out.append(InputWarning("several_layers", source,
+                                MESSAGES["several_layers"].format(layers=layers, layer=plan.layer)))
     src = plan.derived.get("normal")
     if src is not None:
         code = "not_multilayer" if single_layer else "normal_rebuilt"

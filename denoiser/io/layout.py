@@ -108,6 +108,8 @@ class Plan:
     GlossCol)."""
     derived: dict[str, str] = field(default_factory=dict)
     """Fields the file lacks that are rebuilt from others: ``{"normal": "position"}`` (or ``"depth"``)."""
+    other_layers: tuple[str, ...] = ()
+    """Blender view layers that could have been read instead (none was named): not read."""
 
     def describe(self) -> str:
         head = self.layout + (f" (layer {self.layer!r})" if self.layer else "")
@@ -269,6 +271,12 @@ def _blender_fields(names: Iterable[str], layer: str | None, final: bool = False
     return best, best_fields
 
 
+def readable_layers(names: Iterable[str]) -> list[str]:
+    """The Blender view layers of a file that have a colour pass (each could be denoised)."""
+    idx = _blender_index(names)
+    return sorted(lay for lay in idx if lay and _blender_field(idx[lay], "color") is not None)
+
+
 def _color_pass(passes: dict[str, dict[str, str]], names: tuple[str, ...]) -> tuple[ChannelRef, ...] | None:
     for p in names:
         chans = passes.get(p, {})
@@ -338,7 +346,10 @@ def plan_frame(names: Iterable[str], mapping: Mapping | None = None, source: str
     missing = [f for f in required if f not in fields and f not in derived]
     if missing:
         raise FrameFormatError(_missing_message(source, missing, names, layout))
-    return Plan(layout, fields, lay, added, derived)
+    others = ()
+    if layout.startswith("blender") and layer is None and lay:
+        others = tuple(x for x in readable_layers(names) if x != lay)
+    return Plan(layout, fields, lay, added, derived, others)
 
 
 def _resolve(spec: str, names: set[str], layer: str | None, source: str, f: str) -> ChannelRef:
