@@ -317,8 +317,9 @@ def _aov_options(f):
               "1-10,20,30-40 [default: what is on disk; a gap is a missing frame].")
 @_aov_options
 @click.option("--map", "mapping", multiple=True, metavar="FIELD=CH[,CH..]", help="Override the detected "
-              "channels, e.g. normal=N.X,N.Y,N.Z or motion=Vector.X,-Vector.Y or object_id=none "
-              "(repeatable; layer=NAME picks a Blender view layer).")
+              "channels, e.g. normal=N.X,N.Y,N.Z or motion=Vector.X,-Vector.Y or object_id=none or "
+              "'albedo=Denoising Albedo.R,Denoising Albedo.G,Denoising Albedo.B' (Blender input uses DiffCol + "
+              "GlossCol when present) (repeatable; layer=NAME picks a Blender view layer; docs/blender-input.md).")
 @click.option("--device", default=None, help="OpenCL device spec P:D or name substring [SVGF_DEVICE; auto].")
 @click.option("--reference", is_flag=True, help="Use the numpy reference denoiser (no OpenCL; slow).")
 @click.option("--preset", type=click.Choice(["realtime", "quality"]), default="realtime", show_default=True,

@@ -121,12 +121,11 @@ def test_resolution_change_truncated_and_missing_channel(seq, tmp_path):
 
     fr = scene(W, H, 1)[0]
     hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    chans = {c: fr.color[..., i] for i, c in enumerate("RGB")}
-    chans["Z"] = fr.gbuffer.depth
+    chans = {c: fr.color[..., i] for i, c in enumerate("RGB")}  # no normal, and no depth to rebuild it from
     with OpenEXR.File(hdr, chans) as f:
         f.write(str(tmp_path / "nonormal.exr"))
     code, text = run("denoise", tmp_path / "nonormal.exr", "-o", tmp_path / "x.exr", "--reference")
-    assert code == 2 and "nonormal.exr: missing normal" in text and "the file has: B, G, R, Z" in text
+    assert code == 2 and "nonormal.exr: missing normal" in text and "the file has: B, G, R" in text
 
 
 def _write_blender(path, fr, new_names=False):
