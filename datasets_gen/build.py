@@ -97,6 +97,10 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
     from tracer.pathtracer import PathTracer
 
     ds = get(name) if isinstance(name, str) else name
+    if ds.renderer == "blender":  # Cycles renders it (Blender found via SVGF_BLENDER)
+        from datasets_gen.blender_build import build as build_blender
+
+        return build_blender(ds, root=root, scenes=scenes, progress=progress, echo=echo)
     if scenes:
         unknown = [s for s in scenes if s not in ds.scenes]
         if unknown:

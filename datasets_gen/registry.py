@@ -30,6 +30,7 @@ class Dataset:
     warmup: int = 4  # frames the scoreboard leaves out of its means (history warm-up)
     notes: str = ""
     tags: tuple[str, ...] = field(default_factory=tuple)
+    renderer: str = "tracer"  # "tracer" (the OpenCL path tracer) or "blender" (Cycles, datasets_gen.blender_build)
 
     @property
     def scenes(self) -> list[str]:
@@ -66,6 +67,16 @@ _add(Dataset(
 _add(Dataset("bench-720p", "720p sequences (hours on a CPU: run in the background or on a GPU)", 1280, 720,
              tuple(range(1, 17)), (Sequence("cornell-moving", 256), Sequence("room", 256),
                                    Sequence("fence", 256))))
+_add(Dataset(
+    "blender-small", "Blender Cycles sequences that look like users' shots (needs Blender: SVGF_BLENDER)", 160, 96,
+    tuple(range(1, 17)),
+    (Sequence("mirrors", 256), Sequence("light-sweep", 256), Sequence("pan-thin", 256)),
+    renderer="blender",
+    notes="rendered by Blender's Cycles on the CPU (datasets_gen/blender_scene.py): mirrors = a mirror sphere, a "
+          "gold torus and a glossy cube under a slow pan with a moving sphere; light-sweep = a point light crossing "
+          "static columns, camera still; pan-thin = a pan past a fence of thin posts and sub-pixel wires (constant "
+          "disocclusion). 1-spp frames with animated seed, 256-spp references with another seed; Blender's own "
+          "multilayer files are kept under SCENE/blender/"))
 
 
 def names() -> list[str]:
