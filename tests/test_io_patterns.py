@@ -77,6 +77,8 @@ def test_hash_pattern_on_padded_files_says_which_padding_they_have(tmp_path):
     with pytest.raises(SequenceError, match=r"#\.exr: no files match this pattern; 3 file\(s\) here have "
                                             r"4-digit zero-padded numbers \(0001\.exr\): use ####\.exr"):
         resolve({"frame": str(tmp_path / "#.exr")})
+    with pytest.raises(SequenceError, match=r"1\.exr: frame 1 is missing .*; 3 file\(s\) here have 4-digit .*use ####"):
+        resolve({"frame": str(tmp_path / "#.exr")}, frames=[1, 2])
     items, _ = resolve({"frame": str(tmp_path / "####.exr")})
     assert [i for i, _ in items] == [1, 2, 3]
 

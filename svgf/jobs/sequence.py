@@ -264,8 +264,10 @@ def resolve(patterns: Mapping[str, str], frames: list[int] | None = None,
         gone = [p for p in paths.values() if not p.exists()]
         if gone:
             if not skip_missing:
+                pat = next(q for q in pats.values() if q.path(i) == gone[0])
+                hint = _padding_hint(pat) if pat.is_sequence and not scan(pat) else ""
                 raise SequenceError(f"{gone[0]}: frame {i} is missing "
-                                    "(pass --skip-missing to go on without it)")
+                                    f"(pass --skip-missing to go on without it){hint}")
             missing.extend(gone)
             continue
         out.append((i, paths))
