@@ -181,20 +181,37 @@ def test_depth_zero_and_1e10_on_misses_are_misses_not_bad_values(tmp_path):
 
 # --- albedo ---------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("new_names", [False, True], ids=["3.x", "4.x-5.x"])
-def test_albedo_is_diffcol_plus_glosscol_clamped(tmp_path, new_names):
+def test_albedo_is_diffcol_plus_glosscol(tmp_path, new_names):
     ch = _blender(new_names=new_names)
     d = "Diffuse Color" if new_names else "DiffCol"
-    ch[f"ViewLayer.{d}.R"] = np.full((H, W), 0.9)  # 0.9 + 0.3 > 1: clamped
+    g = "Glossy Color" if new_names else "GlossCol"
+    ch[f"ViewLayer.{g}.R"] = np.full((H, W), 0.04)  # a Fresnel-weighted dielectric reflectance (5.x)
+    for c in "RGB":
+        ch[f"ViewLayer.{d}.{c}"][:, :8] = 0.0  # a metal: no diffuse colour
+    ch[f"ViewLayer.{g}.R"][:, :8] = 1.3  # over 1: clamped
     _write(tmp_path / "a.exr", ch)
     fr = read_frame(tmp_path / "a.exr")
-    np.testing.assert_allclose(fr.gbuffer.albedo[..., 0], 1.0)
-    np.testing.assert_allclose(fr.gbuffer.albedo[..., 1], 0.6 + 0.3, rtol=1e-6)
-    np.testing.assert_allclose(fr.gbuffer.albedo[..., 2], 0.7 + 0.3, rtol=1e-6)
+    np.testing.assert_allclose(fr.gbuffer.albedo[:, 8:, 0], 0.5 + 0.04, rtol=1e-6)
+    np.testing.assert_allclose(fr.gbuffer.albedo[:, 8:, 2], 0.7 + 0.3, rtol=1e-6)
+    np.testing.assert_allclose(fr.gbuffer.albedo[:, :8, 0], 1.0)
     plan = plan_frame(read_exr(tmp_path / "a.exr"))
-    g = "Glossy Color" if new_names else "GlossCol"
     assert plan.albedo_source == f"{d} + {g}"
     assert (f"albedo <- clamp(ViewLayer.{d}.R,ViewLayer.{d}.G,ViewLayer.{d}.B + ViewLayer.{g}.R,"
             f"ViewLayer.{g}.G,ViewLayer.{g}.B, 0, 1)") in plan.describe()
+
+
+def test_albedo_is_diffcol_alone_where_glosscol_is_a_tint(tmp_path):
+    """Blender 3.x writes GlossCol 1.0 on dielectrics (the specular tint): the sum would be white."""
+    ch = _blender()
+    for c in "RGB":
+        ch[f"ViewLayer.GlossCol.{c}"] = np.full((H, W), 1.0)
+    ch["ViewLayer.DiffCol.R"][:, :8] = 0.0  # and a metal, whose GlossCol is its colour
+    ch["ViewLayer.DiffCol.G"][:, :8] = 0.0
+    ch["ViewLayer.DiffCol.B"][:, :8] = 0.0
+    _write(tmp_path / "a.exr", ch)
+    fr = read_frame(tmp_path / "a.exr")
+    np.testing.assert_allclose(fr.gbuffer.albedo[:, 8:], np.broadcast_to([0.5, 0.6, 0.7], (H, W - 8, 3)), rtol=1e-6)
+    np.testing.assert_allclose(fr.gbuffer.albedo[:, :8], 1.0)
 
 
 def test_albedo_falls_back_to_diffcol_then_denoising_albedo(tmp_path):
@@ -400,3 +417,19 @@ def test_real_two_view_layers_name_both_and_the_flag(request):
     pan = read_frame(_real("b34_pan") / "0001.exr")
     np.testing.assert_array_equal(main.color, pan.color)  # README: ViewLayer is b34_pan's first frame
     assert not np.array_equal(fr.color, main.color)
+
+
+@pytest.mark.parametrize("variant, diffuse_only", [("b34_pan", True), ("b50_pan", False)])
+def test_real_albedo_keeps_the_floor_texture(variant, diffuse_only):
+    """3.4's GlossCol is 1.0 on the diffuse floor (a tint): its albedo is DiffCol, not white; 5.0's is a
+    reflectance (about 0.05): its albedo is the sum."""
+    path = _real(variant) / "0001.exr"
+    ch = read_exr(path)
+    fr = read_frame(path)
+    floor = fr.gbuffer.object_id == 1
+    d, g = ("DiffCol", "GlossCol") if variant.startswith("b34") else ("Diffuse Color", "Glossy Color")
+    diff = np.stack([ch[f"ViewLayer.{d}.{c}"] for c in "RGB"], -1).astype(np.float32)
+    gloss = np.stack([ch[f"ViewLayer.{g}.{c}"] for c in "RGB"], -1).astype(np.float32)
+    want = diff if diffuse_only else np.clip(diff + gloss, 0, 1)
+    np.testing.assert_allclose(fr.gbuffer.albedo[floor], want[floor], atol=1e-6)
+    assert fr.gbuffer.albedo[floor].max() < 0.9  # the checker's colours, not a white albedo

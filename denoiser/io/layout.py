@@ -17,8 +17,12 @@ at 1 spp it is the colour of whatever one sampled reflection hit, far from conve
 0.04, p99 22 on a metal sphere), and demodulating by it leaves speckles. When the file has the Diffuse
 Color pass (``DiffCol``) the albedo is ``clamp(DiffCol + GlossCol, 0, 1)`` (``GlossCol``, Glossy Color,
 when present; DiffCol alone otherwise): first-hit surface colours with no bounce in them. Else
-``Denoising Albedo``. A metal has DiffCol 0; with GlossCol its albedo is its specular colour, without it
-the core pipeline falls back to no demodulation where the albedo is tiny. ``Plan.describe()`` (the
+``Denoising Albedo``. Where the sum exceeds :data:`ALBEDO_SUM_LIMIT` on a pixel with some diffuse colour,
+DiffCol alone is used: Blender 3.x writes GlossCol as the specular *tint* (1.0 on every dielectric,
+measured on the 3.4 test renders) rather than a reflectance (0.02-0.2 there in 5.0), and the clamped sum
+would be a white albedo everywhere, so nothing would be demodulated. A metal has DiffCol 0; with
+GlossCol its albedo is its specular colour, without it the core pipeline falls back to no demodulation
+where the albedo is tiny. ``Plan.describe()`` (the
 mapping line) says which was used; ``--map albedo=Denoising Albedo.R,Denoising Albedo.G,Denoising
 Albedo.B`` (or ``albedo=none``) overrides it.
 
@@ -71,6 +75,10 @@ BLENDER_SIGNS = {"motion": (1.0, -1.0)}  # raster y up (Cycles) -> y down (ours)
 DIFFUSE_COLOR_PASSES = ("DiffCol", "Diffuse Color")
 GLOSSY_COLOR_PASSES = ("GlossCol", "Glossy Color")
 
+ALBEDO_SUM_LIMIT = 1.05
+"""A DiffCol + GlossCol above this (any channel) is not a reflectance: there, DiffCol alone is the albedo
+(Blender 3.x's GlossCol is the specular tint, 1.0 on dielectrics; 4.x/5.x's is Fresnel-weighted)."""
+
 # where each field is switched on in Blender (View Layer Properties > Passes), for the error messages
 BLENDER_UI = {
     "color": "Data > Combined",
@@ -119,7 +127,8 @@ class Plan:
             if refs:
                 text = ",".join(str(r) for r in refs)
                 if self.added.get(name):
-                    text = f"clamp({text} + {','.join(str(r) for r in self.added[name])}, 0, 1)"
+                    text = (f"clamp({text} + {','.join(str(r) for r in self.added[name])}, 0, 1) "
+                            f"(the first alone where the sum is over {ALBEDO_SUM_LIMIT})")
                 parts.append(f"{name} <- {text}")
             elif name in self.derived:
                 parts.append(f"{name} <- rebuilt from {self.derived[name]} ({DERIVED_SPACE[self.derived[name]]})")
@@ -418,7 +427,8 @@ def extract(ch: Mapping[str, np.ndarray], fields: Mapping[str, tuple[ChannelRef,
             ) -> dict[str, np.ndarray | None]:
     """Arrays per field from channels, in `Frame`'s dtypes; Blender conventions applied if `blender`.
 
-    `added` channels are summed into their field, then clamped to [0, 1] (albedo = DiffCol + GlossCol).
+    `added` channels are summed into their field, then clamped to [0, 1] (albedo = DiffCol + GlossCol; where
+    that sum is over :data:`ALBEDO_SUM_LIMIT` and DiffCol is not 0, DiffCol alone).
     Depth 0 or >= 1e9 is a miss (inf): Cycles writes 1e10 in Depth and 0 in Denoising Depth where the
     camera ray hit nothing, and neither is a bad value."""
     out: dict[str, np.ndarray | None] = {}
@@ -441,8 +451,12 @@ def extract(ch: Mapping[str, np.ndarray], fields: Mapping[str, tuple[ChannelRef,
             else:
                 np.copyto(dst, ch[r.name], casting="unsafe")
         if added and added.get(f):
+            extra = np.empty_like(a)
             for c, r in enumerate(added[f]):
-                a[..., c] += np.asarray(ch[r.name], np.float32) * np.float32(r.sign)
+                np.multiply(ch[r.name], np.float32(r.sign), out=extra[..., c], casting="unsafe")
+            total = a + extra
+            tint = (total.max(axis=-1) > ALBEDO_SUM_LIMIT) & (a.max(axis=-1) > 0)  # not a reflectance
+            a = np.where(tint[..., None], a, total)
             np.clip(a, 0.0, 1.0, out=a)
         if f == "depth":
             a[(a >= 1e9) | (a == 0)] = np.inf
