@@ -591,6 +591,53 @@ def batch(manifest, output, frames, reset_at, cluster_addr, chunk, warmup, retri
         click.echo(summary.line())
 
 
+@cli.command("blender-setup")
+@click.option("-o", "--output", default="-", show_default=True, help="Where to write the Blender script (.py); "
+              "- for stdout.")
+@click.option("--float", "use_float", is_flag=True, help="32-bit float EXR [default: half].")
+@click.option("--codec", type=click.Choice(["ZIP", "PIZ", "ZIPS", "RLE", "NONE"], case_sensitive=False),
+              default="ZIP", show_default=True, help="EXR codec (lossless ones only).")
+@click.option("--samples", type=int, default=None, help="Also set Cycles samples per pixel (1: svgf's input; "
+              "adaptive sampling off) [default: leave them].")
+@click.option("--render-output", default=None, metavar="PATH", help="Also set the render output path, e.g. "
+              "//render/frame_#### [default: leave it].")
+@click.option("--no-cryptomatte", is_flag=True, help="Leave Cryptomatte Object as it is.")
+@click.option("--no-pass-index", is_flag=True, help="Leave objects without a pass index alone (Object Index "
+              "then stays 0 on them).")
+@click.option("--all-scenes", is_flag=True, help="Configure every scene of the file [default: the active one].")
+@click.option("--denoise-on-complete", default=None, metavar="OUTPUT", help="After an animation render, run "
+              "`svgf denoise` on the rendered frames to OUTPUT (a folder or pattern; // is the .blend's folder).")
+@click.option("--denoise-arg", "denoise_args", multiple=True, metavar="ARG", help="An extra argument for that "
+              "svgf denoise (repeatable), e.g. --denoise-arg=--preset --denoise-arg=quality.")
+@click.option("--force", is_flag=True, help="Overwrite OUTPUT if it exists.")
+def blender_setup(output, use_float, codec, samples, render_output, no_cryptomatte, no_pass_index, all_scenes,
+                  denoise_on_complete, denoise_args, force) -> None:
+    """Write a Blender 3.x-5.x script that configures a scene for svgf.
+
+    Multilayer EXR, the passes svgf reads, animated seed, motion blur off, pass indices; optionally a
+    handler that denoises the frames when an animation render completes. Run it with
+    `blender -b shot.blend --python svgf_setup.py -a`, or in Blender's Text Editor (then save the file).
+    """
+    from svgf.jobs.blender_setup import SetupOptions, make_script, write_script
+
+    opts = SetupOptions(half=not use_float, codec=codec, samples=samples, cryptomatte=not no_cryptomatte,
+                        pass_index=not no_pass_index, render_output=render_output, all_scenes=all_scenes,
+                        denoise_on_complete=denoise_on_complete, denoise_args=list(denoise_args))
+    try:
+        text = make_script(opts)
+    except ValueError as exc:
+        raise click.UsageError(_flagged(exc, {"samples": "--samples", "codec": "--codec",
+                                              "denoise_on_complete": "--denoise-on-complete"})) from exc
+    if output == "-":
+        click.echo(text, nl=False)
+        return
+    try:
+        path = write_script(text, output, force=force)
+    except OSError as exc:
+        raise InputError(str(exc)) from exc
+    click.echo(f"wrote {path}: run it with  blender -b YOUR.blend --python {path} -a", err=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point; exit codes (docs/design.md §10): 0 ok, 1 usage error, 2 input error."""
     try:
