@@ -110,7 +110,7 @@ def run_with_bpy(tmp_path: Path, script: Path) -> subprocess.CompletedProcess:
 
 def check_render(tmp_path: Path, run, version_index: int) -> None:
     script = write_setup(tmp_path, "--samples", "1", "--denoise-on-complete", str(tmp_path / "denoised"),
-                         "--denoise-arg=--reference", "--denoise-arg=--output-mode=rgb")
+                         "--denoise-arg=--reference")
     p = run(tmp_path, script)
     log = p.stdout + p.stderr
     assert p.returncode == 0, log[-3000:]
@@ -142,7 +142,9 @@ def check_render(tmp_path: Path, run, version_index: int) -> None:
     outs = sorted((tmp_path / "denoised").glob("*.exr"))
     assert [o.name for o in outs] == ["frame_0001.exr", "frame_0002.exr"], log[-3000:]
     den = read_exr(outs[1])
-    rgb = np.stack([den[c] for c in "RGB"], axis=-1)
+    # Blender input: by default a copy of the render with a Denoised layer added (R G B when written alone)
+    names = [next((k for k in den if k.endswith(f"Denoised.{c}")), c) for c in "RGB"]
+    rgb = np.stack([den[n] for n in names], axis=-1)
     assert rgb.shape == (32, 48, 3) and np.isfinite(rgb).all()
     # denoising smooths the floor's 1-spp noise
     lap = lambda x: np.abs(np.diff(x.mean(axis=-1), axis=1))[floor[:, 1:]].mean()  # noqa: E731
