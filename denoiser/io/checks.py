@@ -47,6 +47,10 @@ SEED_MIN_NOISE = 2e-3
 noise: a converged or already denoised render has none to compare, and the sparse edges it has (hard
 shadows, texture) do not move the median. Real 1-spp Cycles frames measure 0.009 to 0.14."""
 
+SEED_WINDOW = 256
+"""The noise check looks at the central window of at most this many pixels a side (65k pixels are
+plenty for a correlation; a 4K frame costs no more than a small one)."""
+
 SEED_PAIRS = 2
 """Consecutive pairs measured per sequence (the seed setting is the same for the whole shot)."""
 
@@ -172,15 +176,23 @@ def _flat(normal: np.ndarray | None, depth: np.ndarray | None) -> np.ndarray:
             with np.errstate(invalid="ignore"):
                 inner &= np.abs(nb - c) <= FLAT_DEPTH * c
             if normal is not None:
-                nn = normal[1 + dy:h - 1 + dy, 1 + dx:w - 1 + dx]
-                inner &= np.einsum("...i,...i->...", nn, normal[1:-1, 1:-1]) >= FLAT_NORMAL
+                sl = (slice(1 + dy, h - 1 + dy), slice(1 + dx, w - 1 + dx))
+                dot = sum(normal[sl + (k,)] * normal[1:-1, 1:-1, k] for k in range(3))
+                inner &= dot >= FLAT_NORMAL
     ok[1:-1, 1:-1] = inner
     return ok
 
 
 def noise_residual(color: np.ndarray, normal: np.ndarray | None, depth: np.ndarray | None
                    ) -> tuple[np.ndarray, np.ndarray]:
-    """(residual, mask): tonemapped luminance minus its 3x3 mean, and the flat pixels it is measured on."""
+    """(residual, mask): tonemapped luminance minus its 3x3 mean, and the flat pixels it is measured on,
+    in the central :data:`SEED_WINDOW` square of the frame."""
+    h, w = np.shape(color)[:2]
+    y0, x0 = max(0, (h - SEED_WINDOW) // 2), max(0, (w - SEED_WINDOW) // 2)
+    win = (slice(y0, y0 + SEED_WINDOW), slice(x0, x0 + SEED_WINDOW))
+    color = np.asarray(color)[win]
+    normal = None if normal is None else np.asarray(normal)[win]
+    depth = None if depth is None else np.asarray(depth)[win]
     c = np.nan_to_num(np.asarray(color, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
     lum = 0.2126 * c[..., 0] + 0.7152 * c[..., 1] + 0.0722 * c[..., 2]
     t = lum / (1.0 + np.maximum(lum, 0.0))  # fireflies do not dominate the correlation

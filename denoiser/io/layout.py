@@ -451,12 +451,18 @@ def extract(ch: Mapping[str, np.ndarray], fields: Mapping[str, tuple[ChannelRef,
             else:
                 np.copyto(dst, ch[r.name], casting="unsafe")
         if added and added.get(f):
-            extra = np.empty_like(a)
+            total = np.empty_like(a)
             for c, r in enumerate(added[f]):
-                np.multiply(ch[r.name], np.float32(r.sign), out=extra[..., c], casting="unsafe")
-            total = a + extra
-            tint = (total.max(axis=-1) > ALBEDO_SUM_LIMIT) & (a.max(axis=-1) > 0)  # not a reflectance
-            a = np.where(tint[..., None], a, total)
+                np.copyto(total[..., c], ch[r.name], casting="unsafe")
+                if r.sign < 0:
+                    np.negative(total[..., c], out=total[..., c])
+            total += a
+            tint = np.maximum(np.maximum(total[..., 0], total[..., 1]), total[..., 2]) > ALBEDO_SUM_LIMIT
+            tint &= np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2]) > 0  # the sum is no reflectance
+            if not tint.any():
+                a = total
+            elif not tint.all():
+                a[~tint] = total[~tint]
             np.clip(a, 0.0, 1.0, out=a)
         if f == "depth":
             a[(a >= 1e9) | (a == 0)] = np.inf
