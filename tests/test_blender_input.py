@@ -433,3 +433,19 @@ def test_real_albedo_keeps_the_floor_texture(variant, diffuse_only):
     want = diff if diffuse_only else np.clip(diff + gloss, 0, 1)
     np.testing.assert_allclose(fr.gbuffer.albedo[floor], want[floor], atol=1e-6)
     assert fr.gbuffer.albedo[floor].max() < 0.9  # the checker's colours, not a white albedo
+
+
+def test_real_cli_run_prints_the_fix(tmp_path, caplog):
+    """`svgf denoise` on Blender's default seed: the run goes through and says what to change."""
+    from click.testing import CliRunner
+
+    from svgf.cli import cli
+
+    _real("b34_still_static_seed")
+    with caplog.at_level(logging.WARNING, logger="svgf.io"):
+        r = CliRunner().invoke(cli, ["denoise", str(DATA / "b34_still_static_seed" / "####.exr"), "-o",
+                                     str(tmp_path / "o"), "--reference", "-q"], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["0001.exr", "0002.exr"]
+    seed = [m for m in _warnings(caplog) if "Use Animated Seed" in m]
+    assert len(seed) == 1 and "frames 1 and 2 have the same noise" in seed[0]

@@ -11,6 +11,7 @@ from svgf.jobs.sequence import (
     SequenceError,
     frame_path,
     infer_pattern,
+    output_paths,
     parse_frame_range,
     resolve,
     scan,
@@ -143,3 +144,11 @@ def test_frames_with_steps_pick_files(tmp_path):
     _touch(tmp_path, [f"f_{i:04d}.exr" for i in range(1, 11)])
     items, _ = resolve({"frame": str(tmp_path / "f_$F4.exr")}, frames=parse_frame_range("1-10x4"))
     assert [p["frame"].name for _, p in items] == ["f_0001.exr", "f_0005.exr", "f_0009.exr"]
+
+
+def test_output_patterns_take_every_form(tmp_path):
+    _touch(tmp_path, ["f_0001.exr", "f_0002.exr"])
+    items, _ = resolve({"frame": str(tmp_path / "f_####.exr")})
+    for out, names in (("o/d_$F4.exr", ["d_0001.exr", "d_0002.exr"]), ("o/d_#.exr", ["d_1.exr", "d_2.exr"]),
+                       ("o/d_@@@.exr", ["d_001.exr", "d_002.exr"]), ("o/d_%02d.exr", ["d_01.exr", "d_02.exr"])):
+        assert [p.name for p in output_paths(str(tmp_path / out), items)] == names
