@@ -174,3 +174,24 @@ def test_folder_input_infers_the_pattern(tmp_path):
     write_canonical(tmp_path / "other_01.exr", scene(16, 12, 1)[0])
     with pytest.raises(SequenceError, match=r"several sequences .*frame_####\.exr \(3 files\)"):
         resolve({"frame": str(tmp_path)})
+
+
+@pytest.mark.parametrize("io_threads", [1, 3])
+def test_run_denoise_warns_once_when_every_frame_has_the_same_noise(tmp_path, caplog, io_threads):
+    import logging
+
+    fr = scene(48, 32, 1)[0]
+    for i in range(1, 6):  # the same noisy frame five times: a renderer with a fixed seed, nothing moving
+        write_canonical(tmp_path / f"frame_{i:04d}.exr", fr)
+    with caplog.at_level(logging.WARNING, logger="svgf.io"):
+        run_denoise(plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o")), _Stub,
+                    io_threads=io_threads)
+    seed = [r.getMessage() for r in caplog.records if "same noise" in r.getMessage()]
+    assert len(seed) == 1 and "Use Animated Seed" in seed[0]
+    caplog.clear()
+    (tmp_path / "moving").mkdir()
+    _seq(tmp_path / "moving", range(1, 6))
+    with caplog.at_level(logging.WARNING, logger="svgf.io"):
+        run_denoise(plan_denoise({"frame": str(tmp_path / "moving" / "frame_####.exr")}, str(tmp_path / "o2")),
+                    _Stub, io_threads=io_threads)
+    assert not [r for r in caplog.records if "same noise" in r.getMessage()]  # a new seed each frame
