@@ -235,7 +235,8 @@ _AOV_FIELDS = ("color", "albedo", "normal", "depth", "position", "object_id", "m
 _COMPRESSIONS = ("none", "zip", "zips", "piz", "rle", "dwaa")  # denoiser.io.canonical.COMPRESSIONS
 # what a job's error names (``frames: ...``) -> the flag of each command
 _DENOISE_FLAGS = {"frames": "--frames", "aovs": "--aov", "compression": "--compression", "preview": "--preview",
-                  "reset_at": "--reset-at", "io_threads": "--io-threads"}
+                  "reset_at": "--reset-at", "io_threads": "--io-threads", "output_mode": "--output-mode",
+                  "layers": "--layers"}
 _COMPARE_FLAGS = {"frames": "--frames", "skip": "--skip", "sheet_frames": "--sheet-frames"}
 _RENDER_FLAGS = {"frames": "--frames", "output": "-o", "reference_out": "--reference-out",
                  "reference_spp": "--reference-spp"}
@@ -330,8 +331,18 @@ def _aov_options(f):
               help="Also write a tonemapped PNG per frame.")
 @click.option("--reset-at", default=None, metavar="LIST",
               help="Drop the history at these frames (cuts): 1,50.")
-@click.option("--float", "use_float", is_flag=True, help="Write float32 EXRs (default half).")
-@click.option("--compression", type=click.Choice(_COMPRESSIONS), default="zip", show_default=True)
+@click.option("--output-mode", type=click.Choice(["replace", "layer", "rgb"]), default=None,
+              help="replace: a copy of the source EXR with the colour (Blender Combined) denoised; layer: a copy "
+              "that gains <layer>.Denoised.R/G/B (denoised.R/G/B for canonical input); rgb: the denoised R G B "
+              "only. Copies keep every other channel, the metadata and both windows bit for bit "
+              "(docs/outputs.md) [default: layer for Blender multilayer input, else rgb].")
+@click.option("--layers", default=None, metavar="all|NAME[,NAME..]", help="Blender view layers to denoise, "
+              "each with its own history [default: all that have the needed passes]. rgb mode with several: "
+              "out/<layer>/<file>.")
+@click.option("--float", "use_float", is_flag=True, help="Write the denoised colour as float32 [default: rgb "
+              "half; layer/replace the type of the source's colour].")
+@click.option("--compression", type=click.Choice(_COMPRESSIONS), default=None,
+              help="EXR compression [default: rgb zip; layer/replace the source's, lossy ones (DWA, B44) zip].")
 @click.option("--force", is_flag=True, help="Overwrite existing outputs (inputs are never overwritten).")
 @click.option("--skip-missing", is_flag=True, help="Go on past missing frames (history resets after a gap).")
 @click.option("--io-threads", default=1, show_default=True, help="Frames read ahead (and written behind) in "
@@ -341,8 +352,8 @@ def _aov_options(f):
               f"[SVGF_MAX_DECODED_BYTES in bytes; {_MAX_DECODED_MIB} MiB].")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar, mapping line or summary.")
 @_settings_options
-def denoise(input, output, frames, mapping, device, reference, preset, aov, preview, reset_at, use_float, compression,
-            force, skip_missing, io_threads, max_decoded_mb, quiet, **kw) -> None:
+def denoise(input, output, frames, mapping, device, reference, preset, aov, preview, reset_at, output_mode, layers,
+            use_float, compression, force, skip_missing, io_threads, max_decoded_mb, quiet, **kw) -> None:
     """Denoise an EXR sequence (canonical, Blender Cycles multilayer, or one file per AOV) to OUTPUT.
 
     INPUT: frame_####.exr (each # one digit of padding, as in Blender and Nuke; @ too), frame_%04d.exr,
@@ -374,9 +385,13 @@ def denoise(input, output, frames, mapping, device, reference, preset, aov, prev
     try:
         job = plan_denoise(inputs, output, frames=frames, aovs=aov, preview=preview, half=not use_float,
                            compression=compression, mapping=list(mapping) or None, reset_at=reset_at,
-                           force=force, skip_missing=skip_missing, max_decoded_bytes=budget)
+                           force=force, skip_missing=skip_missing, max_decoded_bytes=budget,
+                           output_mode=output_mode, layers=layers)
         for p in job.skipped:
             click.echo(f"warning: {p}: missing, skipped", err=True)
+        if not quiet:
+            for note in job.notes:
+                click.echo(note, err=True)
         make = make_denoiser_factory(settings, device=device, reference=reference, preset=preset)
         summary = run_denoise(job, make, progress=not quiet and sys.stderr.isatty(), io_threads=io_threads)
     except DecodeBudgetError as exc:

@@ -156,14 +156,21 @@ def test_blender_sequence_matches_canonical(seq, tmp_path, new_names, caplog):
     for t in range(1, N + 1):
         _write_blender(tmp_path / "bl" / f"shot.{t:04d}.exr", scene(W, H, t, speed=1.0)[0], new_names)
     code, text = run("denoise", tmp_path / "bl" / "shot.####.exr", "-o", tmp_path / "ob", "--reference",
-                     "--float")
+                     "--float", "--output-mode", "rgb")
     assert code == 0, text
     assert "blender" in caplog.text and "motion <- ViewLayer.Vector.X,-ViewLayer.Vector.Y" in caplog.text
     code, text = run("denoise", seq / "in" / "frame_####.exr", "-o", tmp_path / "oc", "--reference",
                      "--float")
     assert code == 0, text
-    np.testing.assert_allclose(read_color(tmp_path / "ob" / "shot.0004.exr"),
-                               read_color(tmp_path / "oc" / "frame_0004.exr"), rtol=1e-5, atol=1e-6)
+    canonical = read_color(tmp_path / "oc" / "frame_0004.exr")
+    np.testing.assert_allclose(read_color(tmp_path / "ob" / "shot.0004.exr"), canonical, rtol=1e-5, atol=1e-6)
+    # Blender input's default output is the source with the denoised colour as a layer of its own
+    code, text = run("denoise", tmp_path / "bl" / "shot.####.exr", "-o", tmp_path / "ol", "--reference", "--float")
+    assert code == 0, text
+    ch = read_exr(tmp_path / "ol" / "shot.0004.exr")
+    assert "ViewLayer.Normal.X" in ch
+    np.testing.assert_allclose(np.stack([ch[f"ViewLayer.Denoised.{c}"] for c in "RGB"], -1), canonical,
+                               rtol=1e-5, atol=1e-6)
 
 
 def test_per_aov_set(seq, tmp_path):

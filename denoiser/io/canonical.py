@@ -70,15 +70,30 @@ def remove_part(path: str | os.PathLike) -> None:
         pass
 
 
-def _write(path: str | os.PathLike, channels: dict[str, np.ndarray], compression: str) -> None:
+Window = tuple[int, int, int, int]
+"""An EXR box: xMin, yMin, xMax, yMax (inclusive)."""
+
+
+def _write(path: str | os.PathLike, channels: dict[str, np.ndarray], compression: str,
+           windows: tuple[Window, Window] | None = None, num_threads: int = -1) -> None:
     if compression not in COMPRESSIONS:
         raise ValueError(f"compression: {compression!r} is not one of {', '.join(COMPRESSIONS)}")
     header = {"compression": COMPRESSIONS[compression], "type": OpenEXR.scanlineimage}
+    if windows is not None:
+        (x0, y0, x1, y1), display = windows
+        h, w = next(iter(channels.values())).shape
+        if (x1 - x0 + 1, y1 - y0 + 1) != (w, h):
+            raise ValueError(f"windows: the data window {windows[0]} is {x1 - x0 + 1}x{y1 - y0 + 1}, the image "
+                             f"{w}x{h}")
+        header["dataWindow"] = (np.array([x0, y0], np.int32), np.array([x1, y1], np.int32))
+        header["displayWindow"] = (np.array(display[:2], np.int32), np.array(display[2:], np.int32))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = part_path(path)
     try:
-        with OpenEXR.File(header, {k: np.ascontiguousarray(v) for k, v in channels.items()}) as f:
+        pixels = {k: np.ascontiguousarray(v) for k, v in channels.items()}
+        threads = {} if num_threads < 0 else {"num_threads": num_threads}  # < 0: OpenEXR's global count
+        with OpenEXR.File(header, pixels, **threads) as f:
             f.write(str(tmp))
         os.replace(tmp, path)  # a reader never sees a half-written file
     except BaseException:  # disk full, interrupted...: no half-written .part is left behind
@@ -130,13 +145,16 @@ def image_channels(rgb: np.ndarray, aovs: dict[str, np.ndarray] | None = None,
 
 
 def write_image(path, rgb: np.ndarray, aovs: dict[str, np.ndarray] | None = None, half: bool = True,
-                compression: str = "zip") -> int:
+                compression: str = "zip", windows: tuple[Window, Window] | None = None,
+                num_threads: int = -1) -> int:
     """Write a denoised image: ``R G B`` plus single-channel AOVs as ``<name>.Y`` (e.g. variance.Y).
 
     Half (the default) clamps to ±65504 and sets NaN to 0; returns how many values that changed.
+    `windows` (data window, display window) places the pixels as in the source (overscan, crops); by
+    default both are ``(0, 0)-(w-1, h-1)``. `num_threads`: OpenEXR's encoding threads (-1: its global count).
     """
     ch, clamped = image_channels(rgb, aovs, half)
-    _write(path, ch, compression)
+    _write(path, ch, compression, windows, num_threads)
     return clamped
 
 
