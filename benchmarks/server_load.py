@@ -1,22 +1,28 @@
 """HTTP service load: frames/s and p50/p99 latency with 1, 4 and 16 concurrent sessions, beside the
-library's in-process rate, in the same run on the same device.
+library's in-process rate, in the same run on the same device, with EXR and with raw bodies.
 
-    python benchmarks/server_load.py [--size 640x360] [--seconds 6] [--sessions 1,4,16] [--inflight 2]
+    python benchmarks/server_load.py [--size 640x360] [--seconds 3] [--sessions 1,4,16] [--inflight 2]
+                                     [--codecs zip,raw] [--raw-dtype half]
 
-Starts ``python -m svgf serve`` on a free loopback port. Each session is one client thread that
-streams canonical float EXR frames (the synthetic scene, 8 distinct frames cycled) and waits for
-each half-float result, for `--seconds`. Rows:
+Starts ``python -m svgf serve`` on a free loopback port (the OpenCL work in its worker process, as
+deployed). Each session is one client task that streams frames of the synthetic scene (8 distinct
+frames cycled) and waits for each half-float result, for `--seconds`. Codecs: an EXR compression
+(zip: what write_canonical writes; none: the cheapest EXR) for float EXR requests and half EXR
+answers, or ``raw``: application/x-svgf-frame requests (`--raw-dtype` planes, depth always float32)
+and half raw answers (Accept: application/x-svgf-frame). Rows:
 
 - ``library``: ``Denoiser.denoise`` in process (Frame in, array out);
-- ``library+exr``: the same plus decoding the request EXR and encoding the response EXR in process
-  (what the server does besides HTTP);
+- ``library+<codec>``: the same plus decoding the request body and encoding the answer in process
+  (what the server does besides HTTP and the worker's shared memory);
 - ``http xN <codec>``: N sessions over HTTP, one request in flight each; latency is client-side,
   per frame (request sent to response read);
 - ``http x1 <codec> qK``: one session keeping K requests in flight (a pipelining client: the server
   decodes frame i+1 while it denoises frame i, frames still processed in order).
 
-"overhead" is mean latency over the library's (1 session, 1 in flight), else library fps over fps.
-Target: HTTP + EXR overhead <= 25% at 640x360. Writes benchmarks/results/server_load.json.
+``vs lib`` is fps over the library's fps (goal at 640x360: 1 session >= 75% with EXR, >= 90% with raw).
+CPU time is reported beside wall: ``cpu ms/f`` is the CPU of the process(es) doing the row's work
+per frame (in process: this process; over HTTP: the server and its worker process), ``client``
+this process's (the HTTP client) per frame. Writes benchmarks/results/server_load.json.
 """
 
 from __future__ import annotations
@@ -44,10 +50,38 @@ def _pct(xs, q):
     return float(np.percentile(np.asarray(xs) * 1e3, q)) if xs else float("nan")
 
 
-def _row(name, sessions, frames, wall, lat):
+def _row(name, sessions, frames, wall, lat, cpu_s, client_cpu_s=0.0):
     return {"mode": name, "sessions": sessions, "frames": frames, "seconds": round(wall, 2),
             "fps": round(frames / wall, 2), "mean_ms": round(statistics.fmean(lat) * 1e3, 2),
-            "p50_ms": round(_pct(lat, 50), 2), "p99_ms": round(_pct(lat, 99), 2)}
+            "p50_ms": round(_pct(lat, 50), 2), "p99_ms": round(_pct(lat, 99), 2),
+            "cpu_ms_per_frame": round(cpu_s / frames * 1e3, 2),
+            "client_cpu_ms_per_frame": round(client_cpu_s / frames * 1e3, 2)}
+
+
+_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def _tree_cpu(pid: int) -> float:
+    """CPU seconds (user + system) of process `pid` and its descendants, from /proc (0 where there is none)."""
+    try:
+        stats = {}
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    text = Path(f"/proc/{d}/stat").read_text()
+                except OSError:
+                    continue
+                f = text[text.rindex(")") + 2:].split()  # after "pid (comm) ": state ppid ...
+                stats[int(d)] = (int(f[1]), (int(f[11]) + int(f[12])) / _TICK)
+    except OSError:
+        return 0.0
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        if p in stats:
+            total += stats[p][1]
+        todo += [c for c, (pp, _) in stats.items() if pp == p]
+    return total
 
 
 def _free_port() -> int:
@@ -56,13 +90,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _timed(seconds, fn, min_frames=5):
-    lat, t0 = [], time.perf_counter()
+def _timed(name, seconds, fn, min_frames=5):
+    lat, t0, c0 = [], time.perf_counter(), time.process_time()
     while time.perf_counter() - t0 < seconds or len(lat) < min_frames:
         t1 = time.perf_counter()
         fn(len(lat))
         lat.append(time.perf_counter() - t1)
-    return time.perf_counter() - t0, lat
+    return _row(name, 1, len(lat), time.perf_counter() - t0, lat, time.process_time() - c0)
 
 
 async def _body(data: bytes, sent: asyncio.Event):
@@ -70,9 +104,17 @@ async def _body(data: bytes, sent: asyncio.Event):
     sent.set()
 
 
-async def _http_async(httpx, url, n, w, h, bodies, seconds, codec, inflight):
-    exr = {"Content-Type": "image/x-exr"}
+async def _http_async(httpx, url, n, w, h, bodies, seconds, codec, inflight, server_pid, raw_half):
+    from server.rawframe import MEDIA_TYPE
+
+    if codec == "raw":
+        exr = {"Content-Type": MEDIA_TYPE, "Accept": MEDIA_TYPE}
+        query = {} if raw_half else {"float": "true"}
+    else:
+        exr = {"Content-Type": "image/x-exr"}
+        query = {"compression": codec}
     lat: list[float] = []
+    parts: list[tuple[float, float]] = []  # (X-Denoise-Ms, X-Elapsed-Ms) of each answer
     limits = httpx.Limits(max_connections=inflight + 1, max_keepalive_connections=inflight + 1)
     clients = [httpx.AsyncClient(base_url=url, timeout=120, limits=limits) for _ in range(n)]
     try:
@@ -81,8 +123,10 @@ async def _http_async(httpx, url, n, w, h, bodies, seconds, codec, inflight):
             r = await c.post("/v1/sessions", json={"width": w, "height": h})
             sids.append(r.json()["id"])
             # warm-up frame (untimed): PoCL specialises kernels per size on the first launch
-            await c.post(f"/v1/sessions/{sids[-1]}/frames", content=bodies[0], headers=exr,
-                         params={"frame_index": 0, "compression": codec})
+            r = await c.post(f"/v1/sessions/{sids[-1]}/frames", content=bodies[0], headers=exr,
+                             params={"frame_index": 0, **query})
+            if r.status_code != 200:
+                raise SystemExit(f"http x{n} {codec}: {r.status_code} {r.text}")
 
         async def one_session(c, sid):
             pending: list = []
@@ -93,7 +137,7 @@ async def _http_async(httpx, url, n, w, h, bodies, seconds, codec, inflight):
                     if sent is not None:
                         await sent.wait()  # frames leave in order (one connection per request in flight)
                     sent = asyncio.Event()
-                    q = {"frame_index": i, "compression": codec}
+                    q = {"frame_index": i, **query}
                     req = c.post(f"/v1/sessions/{sid}/frames", content=_body(bodies[i % len(bodies)], sent),
                                  headers=exr, params=q)
                     pending.append((asyncio.ensure_future(req), time.perf_counter()))
@@ -105,30 +149,45 @@ async def _http_async(httpx, url, n, w, h, bodies, seconds, codec, inflight):
                 if r.status_code != 200:
                     raise SystemExit(f"http x{n}: {r.status_code} {r.text}")
                 lat.append(time.perf_counter() - t1)
+                parts.append((float(r.headers["x-denoise-ms"]), float(r.headers["x-elapsed-ms"])))
 
-        t0 = time.perf_counter()
+        t0, c0, s0 = time.perf_counter(), time.process_time(), _tree_cpu(server_pid)
         await asyncio.gather(*(one_session(c, sid) for c, sid in zip(clients, sids, strict=True)))
         wall = time.perf_counter() - t0
+        cpu, client_cpu = _tree_cpu(server_pid) - s0, time.process_time() - c0
         for c, sid in zip(clients, sids, strict=True):
             await c.delete(f"/v1/sessions/{sid}")
     finally:
         for c in clients:
             await c.aclose()
     name = f"http x{n} {codec}" + (f" q{inflight}" if inflight > 1 else "")
-    return _row(name, n, len(lat), wall, lat)
+    row = _row(name, n, len(lat), wall, lat, cpu, client_cpu)
+    # where a frame's latency goes: the worker's denoise call (shared-memory copies and the pipe included),
+    # the rest of the server's time after the body arrived (decode, turn wait, encode), the rest (HTTP)
+    den, elapsed = (statistics.fmean(x) for x in zip(*parts, strict=True))
+    row.update(denoise_ms=round(den, 2), server_other_ms=round(elapsed - den, 2),
+               http_ms=round(row["mean_ms"] - elapsed, 2))
+    return row
 
 
-def _http_row(httpx, url, n, w, h, bodies, seconds, codec, inflight=1):
+def _http_row(httpx, url, n, w, h, bodies, seconds, codec, server_pid, raw_half, inflight=1):
     """`n` sessions streaming for `seconds`, each keeping `inflight` requests in flight."""
-    return asyncio.run(_http_async(httpx, url, n, w, h, bodies, seconds, codec, inflight))
+    return asyncio.run(_http_async(httpx, url, n, w, h, bodies, seconds, codec, inflight, server_pid, raw_half))
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="640x360")
-    ap.add_argument("--seconds", type=float, default=6.0, help="Per row (the run takes ~14x this).")
-    ap.add_argument("--codecs", default="zip,none", help="EXR compression of requests and responses, one "
-                    "set of rows each (zip: what write_canonical writes; none: cheapest to code).")
+    ap.add_argument("--seconds", type=float, default=3.0, help="Per row (the run takes ~15x this).")
+    ap.add_argument("--codecs", default="zip,raw", help="Body formats, one set of rows each: an EXR "
+                    "compression of requests and responses (zip: what write_canonical writes; none: cheapest "
+                    "EXR), or raw (application/x-svgf-frame both ways).")
+    ap.add_argument("--raw-dtype", default="float32", choices=("half", "float32"), help="Raw requests' float "
+                    "planes (depth stays float32: half would turn depths past 65504 into misses). float32: "
+                    "nothing to convert (the fast choice on a local link); half: half the bytes, ~4 ns a value "
+                    "to widen.")
+    ap.add_argument("--raw-answer", default="float32", choices=("half", "float32"),
+                    help="Raw answers' planes (float32 = float=true: nothing to convert).")
     ap.add_argument("--sessions", default="1,4,16")
     ap.add_argument("--inflight", type=int, default=2, help="Also run 1 session keeping this many requests "
                     "in flight (pipelined: decode of frame i+1 overlaps denoising of frame i); 1 = off.")
@@ -143,7 +202,8 @@ def main(argv=None) -> int:
     from denoiser import Denoiser
     from denoiser.device import Device
     from denoiser.io import write_canonical
-    from server.codec import decode_frame, encode_image
+    from server import rawframe
+    from server.codec import decode_frame, decode_raw, encode_image
     from svgf.jobs.args import parse_size
 
     w, h = parse_size(args.size)
@@ -151,10 +211,15 @@ def main(argv=None) -> int:
     frames = [scene(w, h, t, speed=1.0)[0] for t in range(8)]
     codecs = args.codecs.split(",")
     bodies: dict[str, list[bytes]] = {}
+    raw_half = args.raw_answer == "half"
+    raw_dtypes = {k: "float32" if k in ("depth", "object_id") else args.raw_dtype for k in rawframe.FRAME_PLANES}
     with tempfile.TemporaryDirectory() as d:
         for codec in codecs:
             bodies[codec] = []
             for i, f in enumerate(frames):
+                if codec == "raw":
+                    bodies[codec].append(rawframe.encode_frame(f, raw_dtypes))
+                    continue
                 write_canonical(Path(d) / f"{i}.exr", f, compression=codec)
                 bodies[codec].append((Path(d) / f"{i}.exr").read_bytes())
     dev = Device.select(args.device)
@@ -163,17 +228,18 @@ def main(argv=None) -> int:
     # --- in process -------------------------------------------------------------------------------
     den = Denoiser(w, h, device=dev)
     den.denoise(frames[0])  # warm-up: kernel build / PoCL specialisation for this size
-    wall, lat = _timed(args.seconds, lambda i: den.denoise(frames[i % 8]))
-    rows.append(_row("library", 1, len(lat), wall, lat))
+    rows.append(_timed("library", args.seconds, lambda i: den.denoise(frames[i % 8])))
     den.reset()
 
     for codec in codecs:
-        def with_exr(i, codec=codec):
-            f = decode_frame(bodies[codec][i % 8], i, max_size=(w, h))
-            encode_image(den.denoise(f), compression=codec)
+        def with_codec(i, codec=codec):
+            if codec == "raw":
+                rawframe.encode_image(den.denoise(decode_raw(bodies[codec][i % 8], i, max_size=(w, h))),
+                                      half=raw_half)
+            else:
+                encode_image(den.denoise(decode_frame(bodies[codec][i % 8], i, max_size=(w, h))), compression=codec)
 
-        wall, lat = _timed(args.seconds, with_exr)
-        rows.append(_row(f"library+exr {codec}", 1, len(lat), wall, lat))
+        rows.append(_timed(f"library+{codec}", args.seconds, with_codec))
     den = None  # free its device buffers before the server allocates its own
 
     # --- over HTTP --------------------------------------------------------------------------------
@@ -199,9 +265,10 @@ def main(argv=None) -> int:
             time.sleep(0.2)
         for codec in codecs:
             for n in counts:
-                rows.append(_http_row(httpx, url, n, w, h, bodies[codec], args.seconds, codec))
+                rows.append(_http_row(httpx, url, n, w, h, bodies[codec], args.seconds, codec, server.pid, raw_half))
             if args.inflight > 1:
-                rows.append(_http_row(httpx, url, 1, w, h, bodies[codec], args.seconds, codec, args.inflight))
+                rows.append(_http_row(httpx, url, 1, w, h, bodies[codec], args.seconds, codec, server.pid,
+                                      raw_half, args.inflight))
     finally:
         server.terminate()
         server.wait(timeout=20)
@@ -209,21 +276,24 @@ def main(argv=None) -> int:
 
     lib = rows[0]
     for r in rows:
-        if r["sessions"] == 1 and " q" not in r["mode"]:
-            r["overhead_pct"] = round((r["mean_ms"] / lib["mean_ms"] - 1) * 100, 1)
-        else:
-            r["overhead_pct"] = round((lib["fps"] / r["fps"] - 1) * 100, 1)
+        r["vs_library_pct"] = round(r["fps"] / lib["fps"] * 100, 1)
+    sizes = {c: round(statistics.fmean(map(len, b)) / 2**20, 2) for c, b in bodies.items()}
     print(f"device: {dev.describe()}  size {w}x{h}  {args.seconds:g} s per row  server workers {args.workers}"
-          f"  host CPUs {os.cpu_count()}")
-    print(f"{'mode':20s} {'sessions':>8s} {'frames':>7s} {'fps':>7s} {'mean ms':>8s} {'p50 ms':>8s} "
-          f"{'p99 ms':>8s} {'overhead':>9s}")
+          f"  host CPUs {os.cpu_count()}  load {os.getloadavg()[0]:.1f}  request MiB {sizes}  raw: {args.raw_dtype} "
+          f"requests, {args.raw_answer} answers; EXR: float requests, half answers")
+    print(f"{'mode':20s} {'sessions':>8s} {'frames':>7s} {'fps':>7s} {'vs lib':>7s} {'mean ms':>8s} {'p50 ms':>8s} "
+          f"{'p99 ms':>8s} {'cpu ms/f':>9s} {'client':>7s}  {'latency: denoise + server + http (ms)'}")
     for r in rows:
-        print(f"{r['mode']:20s} {r['sessions']:8d} {r['frames']:7d} {r['fps']:7.2f} {r['mean_ms']:8.2f} "
-              f"{r['p50_ms']:8.2f} {r['p99_ms']:8.2f} {r['overhead_pct']:8.1f}%")
+        print(f"{r['mode']:20s} {r['sessions']:8d} {r['frames']:7d} {r['fps']:7.2f} {r['vs_library_pct']:6.1f}% "
+              f"{r['mean_ms']:8.2f} {r['p50_ms']:8.2f} {r['p99_ms']:8.2f} {r['cpu_ms_per_frame']:9.1f} "
+              f"{r['client_cpu_ms_per_frame']:7.1f}" + (f"  {r['denoise_ms']:.1f} + {r['server_other_ms']:.1f} + "
+                                                        f"{r['http_ms']:.1f}" if "http_ms" in r else ""))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"benchmark": "server_load", "device": dev.describe(), "width": w, "height": h,
                                "seconds_per_row": args.seconds, "server_workers": args.workers,
+                               "raw_dtype": args.raw_dtype, "raw_answer": args.raw_answer, "request_mib": sizes,
+                               "load_average": os.getloadavg()[0],
                                "host": platform.node(), "cpus": os.cpu_count(),
                                "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "rows": rows}, indent=2) + "\n")
     print(f"wrote {out}")

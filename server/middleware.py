@@ -50,10 +50,12 @@ def check_token(authorization: str | None, tokens: tuple[str, ...]) -> str:
     return hashlib.sha256(given).hexdigest()
 
 
-async def read_limited(receive, limit: int, too_big: ApiError, chunk_timeout_s: float, total_timeout_s: float) -> bytes:
+async def read_limited(receive, limit: int, too_big: ApiError, chunk_timeout_s: float, total_timeout_s: float,
+                       copy: bool = True) -> bytes | bytearray:
     """The whole body from ASGI `receive`: `too_big` once it passes `limit` bytes (never read to its
     end), ApiError 408 when no data came for `chunk_timeout_s` or the body is not complete after
-    `total_timeout_s`; ClientDisconnect if the client went away."""
+    `total_timeout_s`; ClientDisconnect if the client went away. `copy` False: the bytearray it was
+    gathered in (a frame body: no copy of megabytes), else bytes."""
     loop = asyncio.get_running_loop()
     deadline = loop.time() + total_timeout_s
     buf = bytearray()
@@ -78,7 +80,7 @@ async def read_limited(receive, limit: int, too_big: ApiError, chunk_timeout_s: 
         if len(buf) > limit:
             raise too_big
         if not msg.get("more_body", False):
-            return bytes(buf)
+            return bytes(buf) if copy else buf
 
 
 def _replay(body: bytes, receive):

@@ -92,10 +92,11 @@ def _dtype_name(a: np.ndarray) -> str:
 
 
 def encode_planes(width: int, height: int, planes: Mapping[str, np.ndarray],
-                  dtypes: Mapping[str, str] | None = None) -> bytes:
+                  dtypes: Mapping[str, str] | None = None, *, buffer: bool = False) -> bytes | memoryview:
     """A raw body holding `planes` ({name: (H, W) or (H, W, C) array}) in `dtypes` ({name: half |
     float32 | uint32}; default: each array's own, float64 as float32). Values are cast as they are
-    (a float above 65504 becomes inf in half): see :func:`encode_frame` and :func:`encode_image`."""
+    (a float above 65504 becomes inf in half): see :func:`encode_frame` and :func:`encode_image`.
+    `buffer`: return a memoryview of the body instead of bytes (no final copy; for servers)."""
     dtypes = dict(dtypes or {})
     width, height = int(width), int(height)
     entries, arrays, off = [], [], 0
@@ -108,21 +109,21 @@ def encode_planes(width: int, height: int, planes: Mapping[str, np.ndarray],
         dt = dtypes.get(name) or ("float32" if a.dtype == np.float64 else _dtype_name(a))
         if dt not in DTYPES:
             raise ValueError(f"plane {name!r}: dtype {dt!r}, expected one of {', '.join(DTYPES)}")
-        with np.errstate(over="ignore", invalid="ignore"):
-            arr = np.ascontiguousarray(a, dtype=DTYPES[dt])
         entries.append({"name": name, "dtype": dt, "channels": int(a.shape[2]), "offset": off})
-        arrays.append((off, arr))
-        off = _align(off + arr.nbytes)
+        arrays.append((off, a, DTYPES[dt]))
+        off = _align(off + a.size * DTYPES[dt].itemsize)
     header = json.dumps({"width": width, "height": height, "planes": entries},
                         separators=(",", ":")).encode()
     start = _align(PREFIX.size + len(header))
-    end = max((o + a.nbytes for o, a in arrays), default=0)
-    out = bytearray(start + end)
-    out[:PREFIX.size] = PREFIX.pack(MAGIC, VERSION, 0, len(header))
+    end = max((o + a.size * dt.itemsize for o, a, dt in arrays), default=0)
+    out = bytearray(start + end)  # zeros: the padding
+    PREFIX.pack_into(out, 0, MAGIC, VERSION, 0, len(header))
     out[PREFIX.size:PREFIX.size + len(header)] = header
-    for o, arr in arrays:
-        out[start + o:start + o + arr.nbytes] = arr.tobytes()
-    return bytes(out)
+    for o, a, dt in arrays:  # each plane cast as it is copied in (one pass)
+        view = np.frombuffer(out, dt, a.size, start + o).reshape(a.shape)
+        with np.errstate(over="ignore", invalid="ignore"):
+            np.copyto(view, a, casting="unsafe")
+    return memoryview(out) if buffer else bytes(out)
 
 
 def encode_frame(frame, dtype: str | Mapping[str, str] = "float32") -> bytes:
@@ -147,24 +148,25 @@ def encode_frame(frame, dtype: str | Mapping[str, str] = "float32") -> bytes:
 
 
 def encode_image(rgb: np.ndarray, aovs: Mapping[str, np.ndarray] | None = None, half: bool = True,
-                 stats: dict | None = None) -> bytes:
+                 stats: dict | None = None, *, buffer: bool = False) -> bytes | memoryview:
     """A response body: ``color`` (H, W, 3) plus single-channel AOVs (variance, history), half unless
     `half` is False. Half values are clamped to ±65504 (NaN -> 0) as the EXR answers are; with a
-    `stats` dict, ``stats["clamped"]`` is how many values that changed."""
+    `stats` dict, ``stats["clamped"]`` is how many values that changed. `buffer`: as :func:`encode_planes`."""
     planes = {"color": np.asarray(rgb, np.float32), **{k: np.asarray(v, np.float32) for k, v in (aovs or {}).items()}}
     clamped = 0
     if half:
         for k, a in planes.items():
+            lo, hi = (a.min(), a.max()) if a.size else (0.0, 0.0)
+            if -HALF_MAX <= lo and hi <= HALF_MAX:  # (False when NaN: min/max propagate it)
+                continue
             ok = np.abs(a) <= HALF_MAX  # False for NaN and inf
-            n = a.size - int(np.count_nonzero(ok))
-            if n:
-                planes[k] = np.where(ok, a, np.where(np.isnan(a), 0.0, np.copysign(HALF_MAX, a))).astype(np.float32)
-                clamped += n
+            clamped += a.size - int(np.count_nonzero(ok))
+            planes[k] = np.where(ok, a, np.where(np.isnan(a), 0.0, np.copysign(HALF_MAX, a))).astype(np.float32)
     if stats is not None:
         stats["clamped"] = clamped
     dt = "half" if half else "float32"
     h, w = planes["color"].shape[:2]
-    return encode_planes(w, h, planes, {k: dt for k in planes})
+    return encode_planes(w, h, planes, {k: dt for k in planes}, buffer=buffer)
 
 
 def _int(header: dict, key: str, where: str) -> int:

@@ -159,7 +159,7 @@ async def _in_order(request: Request, s: Session, work, prepare=None, index=None
 
 
 async def read_body(request: Request, limit: int, types: tuple[str, ...] = EXR_TYPES,
-                    encodings: tuple[str, ...] = ("identity",)) -> bytes:
+                    encodings: tuple[str, ...] = ("identity",)) -> bytearray:
     """The body, refused with 413 once it passes `limit` bytes (Content-Length first, then while
     streaming: an oversized body is never read to its end), 408 when it pauses longer than
     ``body_chunk_timeout_s`` or takes longer than ``body_timeout_s`` in all; 415 for a Content-Type
@@ -184,7 +184,8 @@ async def read_body(request: Request, limit: int, types: tuple[str, ...] = EXR_T
         except ValueError as exc:
             raise ApiError(400, "bad_request", f"Content-Length: {declared!r} is not an integer") from exc
     cfg = request.app.state.config
-    buf = await read_limited(request.receive, limit, too_big, cfg.body_chunk_timeout_s, cfg.body_timeout_s)
+    buf = await read_limited(request.receive, limit, too_big, cfg.body_chunk_timeout_s, cfg.body_timeout_s,
+                             copy=False)
     if not buf:
         raise ApiError(400, "empty_body", "body: empty; send one EXR frame")
     return buf
@@ -272,7 +273,7 @@ class _Output:
         if self.kind == "png":
             body = preview_png(out, *self.png)
         elif self.kind == "raw":
-            body = rawframe.encode_image(out, extra, half=self.half, stats=enc)
+            body = rawframe.encode_image(out, extra, half=self.half, stats=enc, buffer=True)
         else:
             body = encode_image(out, extra, half=self.half, compression=self.compression, stats=enc)
         return gzip_bytes(body) if self.encoding == "gzip" else body
