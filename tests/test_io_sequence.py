@@ -195,3 +195,54 @@ def test_run_denoise_warns_once_when_every_frame_has_the_same_noise(tmp_path, ca
         run_denoise(plan_denoise({"frame": str(tmp_path / "moving" / "frame_####.exr")}, str(tmp_path / "o2")),
                     _Stub, io_threads=io_threads)
     assert not [r for r in caplog.records if "same noise" in r.getMessage()]  # a new seed each frame
+
+
+def test_setup_includes_the_first_frames_kernel_build(tmp_path):
+    """A denoiser whose first call is slow (kernels built on first launch): with the factory's warm-up
+    that call is in the setup time and the fps is the steady state's; the warm-up's history is dropped."""
+    _seq(tmp_path, range(1, 5))
+    build_s = 1.0
+
+    class Cold(_Stub):
+        def denoise(self, f):
+            if not self.calls:
+                import time
+
+                time.sleep(build_s)
+            return super().denoise(f)
+
+    made = []
+
+    def make(w, h):
+        made.append(Cold(w, h))
+        return made[-1]
+
+    make.warmup = True
+    job = plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o"), half=False)
+    s = run_denoise(job, make)
+    assert s.setup_s >= build_s and s.run_s < build_s and s.fps > s.frames / build_s
+    assert made[0].calls == [1, 1, 2, 3, 4] and made[0].resets == 1  # warm-up, reset, then every frame
+    assert "setup incl. kernel build and a warm-up frame" in s.line()
+    np.testing.assert_allclose(read_color(tmp_path / "o" / "frame_0002.exr"), scene(16, 12, 2)[0].color * 0.5)
+    made.clear()
+    s = run_denoise(plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "p")), make,
+                    warmup=False)
+    assert made[0].calls == [1, 2, 3, 4] and s.setup_s < build_s <= s.run_s  # without: the build is in the fps
+
+
+def test_warm_up_then_reset_gives_the_same_frames(tmp_path, impl):
+    """The warm-up denoise is dropped with reset(): the outputs are those of a fresh denoiser."""
+    from denoiser import Denoiser, ReferenceDenoiser
+
+    _seq(tmp_path, range(1, 4))
+
+    def make(w, h):
+        return Denoiser(w, h, device=impl) if impl is not None else ReferenceDenoiser(w, h)
+
+    for name, warm in (("warm", True), ("cold", False)):
+        job = plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / name), half=False,
+                           aovs="history")
+        run_denoise(job, make, warmup=warm)
+    for i in (1, 3):
+        a, b = (read_color(tmp_path / d / f"frame_{i:04d}.exr") for d in ("warm", "cold"))
+        np.testing.assert_array_equal(a, b)

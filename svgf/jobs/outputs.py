@@ -135,7 +135,8 @@ def plan_targets(src: Path, mapping: Mapping | None, layers: str | Iterable[str]
     targets, skipped = [], []
     for lay in (wanted or found):
         plan = plan_frame(names, {**mapping, "layer": (lay,)} if lay else mapping, source=str(src), required=())
-        missing = [f for f in REQUIRED if f not in plan.fields]
+        rebuilt = getattr(plan, "derived", {})  # e.g. a normal rebuilt from depth: the reader can
+        missing = [f for f in REQUIRED if f not in plan.fields and f not in rebuilt]
         if missing:
             if wanted:  # asked for by name: the reader's full message
                 plan_frame(names, {**mapping, "layer": (lay,)} if lay else mapping, source=str(src))
