@@ -307,6 +307,12 @@ def test_aov_files_without_normal_rebuild_it(tmp_path, request):
                         log_key=_key(request))
     assert _agreement(fr.gbuffer.normal, nrm, miss)[0] > 0.995
     assert [w.code for w in issued(_key(request))] == ["normal_rebuilt"]
+    _write(tmp_path / "id.exr", {"X": np.zeros((H, W), np.float32)})
+    fr = read_aov_frame({"color": tmp_path / "c.exr", "depth": tmp_path / "d.exr", "position": tmp_path / "p.exr",
+                         "object_id": tmp_path / "id.exr"}, log_key=_key(request) + "-id")
+    assert fr.gbuffer.object_id is None
+    (w,) = [w for w in issued(_key(request) + "-id") if w.code == "no_pass_index"]
+    assert f"the {tmp_path / 'id.exr'}:X pass is all zero" in w.message
 
 
 # --- real Blender renders ---------------------------------------------------------------------------------

@@ -143,8 +143,9 @@ def check_frame(plan, arrays: Mapping[str, np.ndarray | None], source: str,
     if blender and "motion" in plan.fields and motion is not None and not np.any(motion):
         out.append(InputWarning("motion_blur", source, MESSAGES["motion_blur"]))
     if "object_id" in plan.fields and arrays.get("object_id") is None:  # read, all zero, dropped
-        ref = plan.fields["object_id"][0].name
-        name = split_channel(ref)[1] or ref
+        ref = plan.fields["object_id"][0].name  # "<layer>.IndexOB.X", or "<file>:<channel>" (one file per AOV)
+        name = split_channel(ref)[1] if ":" not in ref else ref
+        name = name or ref
         out.append(InputWarning("no_pass_index", source, MESSAGES["no_pass_index"].format(name=name)))
     if plan.other_layers:
         layers = ", ".join(repr(x) for x in sorted((plan.layer, *plan.other_layers)))
