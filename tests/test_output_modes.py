@@ -5,6 +5,7 @@ bit; the denoised pixels land where the source's were (overscan)."""
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 import OpenEXR
@@ -46,22 +47,36 @@ def rgb_per_layer(shot, tmp_path_factory):
 
 def assert_survives(src, dst, changed=(), added=(), compression_changed=False):
     """Every part's header and every channel of `src` is in `dst` unchanged, except `changed` channels
-    (same type, new pixels) and the channel list (plus `added`)."""
+    (same type, new pixels) and the channel lists; `dst` has the `added` channels and no others (in the
+    same parts or, one pass per part, in new parts with their neighbour's header). Returns `dst`'s headers
+    and channels, part by part."""
     hs, cs = exr(src)
     hd, cd = exr(dst)
-    assert len(hs) == len(hd)
-    for a, b, ca, cb in zip(hs, hd, cs, cd, strict=True):
+    by_name = {h.get("name", i): i for i, h in enumerate(hd)}
+    src_of = {}  # dst part -> its src part
+    for i, (a, ca) in enumerate(zip(hs, cs, strict=True)):
+        j = by_name[a.get("name", i)]
+        src_of[j] = i
+        b, cb = hd[j], cd[j]
         skip = {"channels"} | ({"compression"} if compression_changed else set())
         assert set(a) == set(b), (set(a) ^ set(b))
         bad = [k for k in a if k not in skip and not same_header_value(a[k], b[k])]
         assert bad == [], bad
-        assert set(cb) - set(ca) == set(added) & set(cb)
         for k, px in ca.items():
             assert cb[k].dtype == px.dtype, k
             if k in changed:
                 assert cb[k].tobytes() != px.tobytes(), f"{k} was not replaced"
             else:
                 assert cb[k].tobytes() == px.tobytes(), f"{k} changed"
+    new = set()
+    for j, (b, cb) in enumerate(zip(hd, cd, strict=True)):
+        old = cs[src_of[j]] if j in src_of else {}
+        part = b.get("name", "") if len(hd) > 1 else ""
+        new |= {k if not part or k.startswith(part + ".") else f"{part}.{k}" for k in cb if k not in old}
+        if j not in src_of:  # a new part: its neighbour's header, its own name
+            assert any(all(same_header_value(b[k], a[k]) for k in a if k not in ("channels", "name", "chunkCount"))
+                       for a in hs)
+    assert new == set(added), new ^ set(added)
     return hd, cd
 
 
@@ -226,3 +241,30 @@ def test_output_mode_errors(shot, tmp_path):
     assert code == 2 and "--output-mode: layer writes a copy of the source EXR" in text
     code, text = run("denoise", shot, "-o", tmp_path / "o", "--output-mode", "nope")
     assert code != 0 and "nope" in text
+
+
+DATA = Path(__file__).parent / "data" / "blender"
+
+
+@pytest.mark.skipif(not DATA.is_dir(), reason="tests/data/blender is not there")
+@pytest.mark.parametrize("folder,layers", [("b34_pan", ("ViewLayer",)), ("b50_pan", ("ViewLayer",)),
+                                           ("b34_two_layers", ("Props", "ViewLayer"))])
+@pytest.mark.parametrize("mode", ["layer", "replace"])
+def test_real_blender_renders_round_trip_every_channel(folder, layers, mode, tmp_path):
+    """Blender 3.4 (one part) and 5.0 (one part per pass) renders: the copy holds every channel, header,
+    window, type and compression of the render, the denoised colour as asked."""
+    src = DATA / folder / "0001.exr"
+    code, text = run("denoise", DATA / folder / "####.exr", "--frames", "1", "-o", tmp_path / "out", "--reference",
+                     "--output-mode", mode, "--aov", "variance")
+    assert code == 0, text
+    assert f"denoising {', '.join(repr(x) for x in layers)}" in text
+    added = {f"{lay}.variance.Y" for lay in layers}
+    changed = ()
+    if mode == "layer":
+        added |= {f"{lay}.Denoised.{c}" for lay in layers for c in "RGB"}
+    else:
+        changed = [f"{lay}.Combined.{c}" for lay in layers for c in "RGB"]
+    assert_survives(src, tmp_path / "out" / "0001.exr", changed=changed, added=added)
+    ch = read_exr(tmp_path / "out" / "0001.exr")
+    name = "Denoised" if mode == "layer" else "Combined"
+    assert ch[f"ViewLayer.{name}.R"].dtype == np.float16  # Blender wrote half colour: so do we

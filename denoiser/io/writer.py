@@ -12,7 +12,8 @@ the data and display windows, tiling, line order) and its compression, unless th
 is ZIP (lossless), or a compression is asked for. Channel names are those :func:`denoiser.io.read_exr`
 gives (in a multi-part file, prefixed with the part's name where the part's own names do not carry
 it), so the names a layout plan uses can be edited directly; a new channel goes into the part of the
-existing channel it is `near`, named the way that part names its channels.
+existing channel it is `near`, named the way that part names its channels, or, in a file that gives each
+pass a part of its own (Blender 4.x/5.x: part ``ViewLayer.Combined``), into a new part named after its pass.
 
 Why the OpenEXR binding and not OpenImageIO for this copy (measured on a 640x360, 42-channel
 Blender-like frame, one thread each): the binding decodes in 166 ms CPU vs 458 ms and writes in
@@ -97,6 +98,19 @@ def windows(src: str | os.PathLike, part: int = 0) -> tuple[tuple[int, int, int,
     return box(h["dataWindow"]), box(h["displayWindow"])
 
 
+def _own_part(part, nparts: int, name: str) -> str | None:
+    """The part a new channel `name` gets when the file gives each pass a part of its own named after it
+    (``ViewLayer.Combined`` holding ``ViewLayer.Combined.R/G/B/A``): ``ViewLayer.Denoised`` for
+    ``ViewLayer.Denoised.R``. None where the file does not (one part, or parts that hold several passes)."""
+    pname = part.name()
+    if nparts <= 1 or not pname or "." not in name:
+        return None
+    if not all(c.startswith(pname + ".") and "." not in c[len(pname) + 1:] for c in part.channels):
+        return None
+    own = name.rsplit(".", 1)[0]
+    return own if own != pname else None
+
+
 def copy_compression(source: str, asked: str | None = None) -> str:
     """The compression of a copy of a part compressed with `source`: `asked` if given, else `source`
     unless it is lossy (then ``zip``)."""
@@ -130,6 +144,7 @@ def write_edited_copy(src: str | os.PathLike, dst: str | os.PathLike, edits: Map
     for pi, p in enumerate(parts):
         for cname in p.channels:
             index[merged_name(p.name(), cname, len(parts))] = (pi, cname)
+    added: dict[int, dict[str, object]] = {}  # part index -> new parts beside it (name -> Part)
     for name, arr in edits.items():
         arr = np.asarray(arr)
         if arr.dtype not in _DTYPES.values():
@@ -137,26 +152,33 @@ def write_edited_copy(src: str | os.PathLike, dst: str | os.PathLike, edits: Map
                                    f"{arr.dtype.name}")
         if name in index:
             pi, cname = index[name]
+            part = parts[pi]
         else:
             anchor = near.get(name)
             if anchor not in index:
                 raise FrameFormatError(f"{src}: no channel {anchor!r} to put the new channel {name!r} beside")
             pi, acname = index[anchor]
-            pname = parts[pi].name()
-            cname = name
-            if len(parts) > 1 and pname and not acname.startswith(pname + ".") and name.startswith(pname + "."):
+            part, pname, cname = parts[pi], parts[pi].name(), name
+            own = _own_part(part, len(parts), name)
+            if own is not None:  # one pass per part (Blender 4.x/5.x): the new pass gets a part of its own
+                beside = added.setdefault(pi, {})
+                if own not in beside:
+                    header = {k: v for k, v in part.header.items() if k not in ("channels", "chunkCount", "name")}
+                    beside[own] = OpenEXR.Part(header, {}, name=own)
+                part = beside[own]
+            elif len(parts) > 1 and pname and not acname.startswith(pname + ".") and name.startswith(pname + "."):
                 cname = name[len(pname) + 1:]  # the part names its channels without its own prefix
-        part = parts[pi]
-        shape = (part.height(), part.width())
+        shape = (parts[pi].height(), parts[pi].width())  # a new part has the data window of its neighbour
         if arr.shape != shape:
             got = f"{arr.shape[1]}x{arr.shape[0]}" if arr.ndim == 2 else f"of shape {arr.shape}"
             raise FrameFormatError(f"{src}: channel {name}: the new pixels are {got}, the part's data window "
-                                   f"is {part.width()}x{part.height()}")
+                                   f"is {shape[1]}x{shape[0]}")
         pixels = np.ascontiguousarray(arr)
         if cname in part.channels:
             part.channels[cname].pixels = pixels
         else:
             part.channels[cname] = OpenEXR.Channel(cname, pixels)
+    parts = [q for pi, p in enumerate(parts) for q in (p, *added.get(pi, {}).values())]
     written = []
     for p in parts:
         have = _NAMES[int(p.header["compression"])]
@@ -164,6 +186,8 @@ def write_edited_copy(src: str | os.PathLike, dst: str | os.PathLike, edits: Map
         if want != have:
             p.header["compression"] = COMPRESSIONS[want]
         written.append((have, want))
+    if added:
+        f = OpenEXR.File(parts, num_threads=num_threads)
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = part_path(dst)
