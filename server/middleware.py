@@ -50,37 +50,60 @@ def check_token(authorization: str | None, tokens: tuple[str, ...]) -> str:
     return hashlib.sha256(given).hexdigest()
 
 
-async def read_limited(receive, limit: int, too_big: ApiError, chunk_timeout_s: float, total_timeout_s: float,
-                       copy: bool = True) -> bytes | bytearray:
+async def read_limited(receive, limit: int, too_big: ApiError, chunk_timeout_s: float,
+                       total_timeout_s: float) -> bytes:
     """The whole body from ASGI `receive`: `too_big` once it passes `limit` bytes (never read to its
     end), ApiError 408 when no data came for `chunk_timeout_s` or the body is not complete after
-    `total_timeout_s`; ClientDisconnect if the client went away. `copy` False: the bytearray it was
-    gathered in (a frame body: no copy of megabytes), else bytes."""
+    `total_timeout_s`; ClientDisconnect if the client went away.
+
+    The chunks (uvicorn hands over up to 256 KiB at a time) are joined once at the end, and each wait
+    is bounded by one timer that cancels this task, not by a task per chunk (`asyncio.wait_for`):
+    receiving an 11 MiB frame costs a few ms less of CPU that way.
+    """
     loop = asyncio.get_running_loop()
+    task = asyncio.current_task()
     deadline = loop.time() + total_timeout_s
-    buf = bytearray()
+    chunks: list[bytes] = []
+    size = 0
+    expired: list[bool] = []
+
+    def expire():
+        expired.append(True)
+        task.cancel()
+
     while True:
         left = deadline - loop.time()
         wait = min(chunk_timeout_s, left)
+        timer = loop.call_later(wait, expire) if wait > 0 else None
         try:
-            if wait <= 0:
+            if timer is None:
                 raise asyncio.TimeoutError
-            msg = await asyncio.wait_for(receive(), timeout=wait)
-        except asyncio.TimeoutError:
+            msg = await receive()
+        except (asyncio.TimeoutError, asyncio.CancelledError):
+            if timer is not None and not expired:
+                raise  # cancelled from outside (client gone, shutdown): not a timeout
+            if expired and hasattr(task, "uncancel"):
+                task.uncancel()  # (3.11+) the cancellation was ours and is handled here
             if wait < chunk_timeout_s:
                 detail = (f"body: not complete after {total_timeout_s:g} s (body_timeout_s, SVGF_BODY_TIMEOUT; "
-                          f"{len(buf)} bytes arrived)")
+                          f"{size} bytes arrived)")
             else:
                 detail = (f"body: no data for {chunk_timeout_s:g} s (body_chunk_timeout_s, SVGF_BODY_CHUNK_TIMEOUT; "
-                          f"{len(buf)} bytes arrived); send the body without pauses")
+                          f"{size} bytes arrived); send the body without pauses")
             raise ApiError(408, "body_timeout", detail, {"Connection": "close"}) from None
+        finally:
+            if timer is not None:
+                timer.cancel()
         if msg["type"] == "http.disconnect":
             raise ClientDisconnect()
-        buf += msg.get("body", b"")
-        if len(buf) > limit:
+        chunk = msg.get("body", b"")
+        if chunk:
+            chunks.append(chunk)
+            size += len(chunk)
+        if size > limit:
             raise too_big
         if not msg.get("more_body", False):
-            return bytes(buf) if copy else buf
+            return chunks[0] if len(chunks) == 1 else b"".join(chunks)
 
 
 def _replay(body: bytes, receive):

@@ -85,8 +85,8 @@ _AOV_Q = Query(None, description=f"Extra outputs, comma-separated: {', '.join(AO
 _COMPRESSION_Q = Query(None, description=COMPRESSION_DOC)
 _PREVIEW_Q = Query(None, pattern="^png$", description=PREVIEW_DOC)
 _ENCODING_Q = Query(None, description=f"Content-Encoding of the response: {' or '.join(ENCODINGS)}. Default: "
-                    "identity, unless Accept-Encoding refuses it (identity;q=0) and accepts gzip. gzip saves "
-                    "~10-30% of a half frame (noise compresses poorly) for ~15 ms of CPU at 640x360.")
+                    "identity, unless Accept-Encoding refuses it (identity;q=0) and accepts gzip (a mere offer of "
+                    "gzip keeps identity). gzip costs ~8-13 ms of CPU a 640x360 frame: for slow links.")
 _EXPOSURE_Q = Query(1.0, gt=0, le=1e6, description="PNG previews: multiplies the colour first.")
 _VIEW_Q = Query("srgb", description="PNG previews: srgb (Reinhard, then sRGB) or clip (sRGB, clipped).")
 
@@ -159,7 +159,7 @@ async def _in_order(request: Request, s: Session, work, prepare=None, index=None
 
 
 async def read_body(request: Request, limit: int, types: tuple[str, ...] = EXR_TYPES,
-                    encodings: tuple[str, ...] = ("identity",)) -> bytearray:
+                    encodings: tuple[str, ...] = ("identity",)) -> bytes:
     """The body, refused with 413 once it passes `limit` bytes (Content-Length first, then while
     streaming: an oversized body is never read to its end), 408 when it pauses longer than
     ``body_chunk_timeout_s`` or takes longer than ``body_timeout_s`` in all; 415 for a Content-Type
@@ -184,8 +184,7 @@ async def read_body(request: Request, limit: int, types: tuple[str, ...] = EXR_T
         except ValueError as exc:
             raise ApiError(400, "bad_request", f"Content-Length: {declared!r} is not an integer") from exc
     cfg = request.app.state.config
-    buf = await read_limited(request.receive, limit, too_big, cfg.body_chunk_timeout_s, cfg.body_timeout_s,
-                             copy=False)
+    buf = await read_limited(request.receive, limit, too_big, cfg.body_chunk_timeout_s, cfg.body_timeout_s)
     if not buf:
         raise ApiError(400, "empty_body", "body: empty; send one EXR frame")
     return buf

@@ -376,3 +376,49 @@ def test_draining_readyz_503_and_no_new_sessions():
         assert "shutting down" in _err(c.get("/readyz"), 503, "draining")
         _err(c.post("/v1/sessions", json={"width": W, "height": H}), 503, "draining")
         assert c.post(f"/v1/sessions/{sid}/frames", content=frame_bytes(W, H), headers=EXR).status_code == 200
+
+
+def test_read_limited_timeouts_and_cancellation():
+    """The per-chunk and total deadlines give 408 naming the limit and what arrived; a cancellation from
+    outside (client gone, shutdown) is not turned into a 408; the chunks come back joined in order."""
+    from server.errors import ApiError
+    from server.middleware import read_limited
+
+    too_big = ApiError(413, "body_too_large", "too big")
+
+    def chunks(parts, pause_after=None, pause_s=0.0):
+        it = iter(range(len(parts)))
+
+        async def receive():
+            i = next(it, None)
+            if i is None or (pause_after is not None and i >= pause_after):
+                await asyncio.sleep(pause_s if i is not None else 3600)
+            return {"type": "http.request", "body": parts[i], "more_body": i < len(parts) - 1}
+
+        return receive
+
+    async def scenario():
+        got = await read_limited(chunks([b"ab", b"", b"cd"]), 10, too_big, 1.0, 5.0)
+        assert got == b"abcd"
+        with pytest.raises(ApiError) as e:
+            await read_limited(chunks([b"ab", b"cd"], pause_after=1, pause_s=3600), 10, too_big, 0.1, 5.0)
+        assert e.value.status == 408 and "no data for 0.1 s" in e.value.detail and "2 bytes" in e.value.detail
+        with pytest.raises(ApiError) as e:
+            slow = chunks([b"ab", b"cd", b"ef", b"gh"], pause_after=1, pause_s=0.15)  # each wait fits, not the sum
+            await read_limited(slow, 10, too_big, 0.2, 0.25)
+        assert e.value.status == 408 and "not complete after 0.25 s" in e.value.detail
+        with pytest.raises(ApiError) as e:
+            await read_limited(chunks([b"abcdef", b"ghijkl"]), 10, too_big, 1.0, 5.0)
+        assert e.value is too_big
+        t = asyncio.ensure_future(read_limited(chunks([b"ab"], pause_after=0, pause_s=3600), 10, too_big, 5.0, 5.0))
+        await asyncio.sleep(0.05)
+        t.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await t
+        # after a 408 the task is not left cancelled: it goes on awaiting normally
+        with pytest.raises(ApiError):
+            await read_limited(chunks([b"ab"], pause_after=0, pause_s=3600), 10, too_big, 0.05, 5.0)
+        await asyncio.sleep(0.01)
+        return True
+
+    assert asyncio.run(scenario())

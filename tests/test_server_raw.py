@@ -10,6 +10,8 @@ import json
 import struct
 import subprocess
 import sys
+import threading
+import time
 import zlib
 
 import numpy as np
@@ -488,3 +490,37 @@ def test_raw_through_the_worker_process_equals_the_library(cl_device):
                 np.testing.assert_array_equal(aovs["history"], local.history_length())
     finally:
         eng.close()
+
+
+def test_decoding_runs_in_the_pool_and_overlaps(monkeypatch, client):
+    """Two sessions' bodies decode at the same time, off the event loop: /healthz answers meanwhile."""
+    import server.routes as routes
+
+    real, slow_s = routes.decode_raw, 1.0
+
+    def slow(*a, **kw):
+        time.sleep(slow_s)
+        return real(*a, **kw)
+
+    monkeypatch.setattr(routes, "decode_raw", slow)
+    sids = [_session(client), _session(client)]
+    res = {}
+
+    def post(sid):
+        res[sid] = client.post(f"/v1/sessions/{sid}/frames", content=rawframe.encode_frame(minimal_frame()),
+                               headers=RAW)
+
+    threads = [threading.Thread(target=post, args=(sid,)) for sid in sids]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    time.sleep(0.1)
+    t1 = time.perf_counter()
+    assert client.get("/healthz").status_code == 200
+    health_s = time.perf_counter() - t1
+    for t in threads:
+        t.join()
+    total = time.perf_counter() - t0
+    assert all(r.status_code == 200 for r in res.values())
+    assert health_s < slow_s * 0.6, health_s  # the loop was free while both decoded
+    assert total < slow_s * 1.8, total  # the two decodes overlapped (one after the other: >= 2 slow_s)
