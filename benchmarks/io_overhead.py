@@ -1,6 +1,7 @@
-"""I/O share of `svgf denoise` on an EXR sequence on disk (default 1280x720, 8 frames).
+"""I/O share of `svgf denoise` on an EXR sequence on disk (default 640x360, 8 frames).
 
-    python benchmarks/io_overhead.py [--size 1280x720] [--frames 8] [--device P:D] [--half-input]
+    python benchmarks/io_overhead.py [--size 640x360] [--frames 8] [--device P:D] [--half-input]
+                                     [--io-threads N] [--compression zip]
 
 Writes a synthetic noisy sequence in the canonical layout (float32, ZIP: what a renderer writes),
 then measures, on one warm Denoiser (kernels compiled before timing):
@@ -16,8 +17,13 @@ GPU denoiser does from the host's point of view, to show what the overlap buys t
 
 Overhead = streamed wall / denoiser alone - 1; target: <= 30 %. The share columns are of
 each run's own wall time. The three are run `--repeat` times interleaved; the median (or `--best`)
-is shown. Prints a table, writes benchmarks/results/io_overhead.json. The machine may
-be shared: "cpu s" is this process's CPU time over the run.
+is shown. The machine may be shared: "cpu s" is this process's CPU time over the run, and the CPU
+overhead (streamed CPU / denoiser alone CPU - 1) is printed beside the wall one.
+
+**What costs**: each I/O step alone on one frame, in CPU ms (median of `--cost-repeat`): the EXR
+decode (`read_exr`), the rest of `read_frame` (channels to a `Frame`: layout, checks, validation), the
+half conversion of the output and its encode (`write_image`) with the chosen compression and, for
+comparison, with the others. Prints a table, writes benchmarks/results/io_overhead.json.
 """
 
 from __future__ import annotations
@@ -35,8 +41,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def _cpu() -> float:
-    t = os.times()
-    return t.user + t.system
+    return time.process_time()  # every thread of this process, user + system
 
 
 class _IdleDenoiser:
@@ -55,7 +60,7 @@ class _IdleDenoiser:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--size", default="1280x720")
+    ap.add_argument("--size", default="640x360")
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--device", default=None)
     ap.add_argument("--reference", action="store_true", help="numpy ReferenceDenoiser instead of OpenCL")
@@ -64,6 +69,8 @@ def main(argv=None) -> int:
                          "overlap where the denoiser does not compete with EXR decoding for the CPU")
     ap.add_argument("--io-threads", type=int, default=1, help="run_denoise's parallel readers/writers")
     ap.add_argument("--half-input", action="store_true", help="write the input sequence as half floats")
+    ap.add_argument("--compression", default="zip", help="output EXR compression (svgf denoise --compression)")
+    ap.add_argument("--cost-repeat", type=int, default=5, help="runs of each I/O step alone (0: skip)")
     ap.add_argument("--dir", default=None, help="folder for the sequence (default: a temporary one)")
     ap.add_argument("--repeat", type=int, default=3, help="interleaved runs of each configuration")
     ap.add_argument("--best", action="store_true", help="report the fastest run of each, not the median")
@@ -71,7 +78,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from datasets_gen.synthetic import scene
-    from denoiser.io import read_frame, write_canonical, write_image
+    from denoiser.io import read_exr, read_frame, write_canonical, write_image
+    from denoiser.io.canonical import COMPRESSIONS, image_channels
     from svgf.jobs.args import parse_size
     from svgf.jobs.denoise import plan_denoise, run_denoise
 
@@ -123,7 +131,7 @@ def main(argv=None) -> int:
             b = time.perf_counter()
             out = den.denoise(fr)
             c = time.perf_counter()
-            write_image(dst / f"frame_{t:04d}.exr", out)
+            write_image(dst / f"frame_{t:04d}.exr", out, compression=args.compression)
             tr, td, tw = tr + b - a, td + c - b, tw + time.perf_counter() - c
         return {"wall_s": time.perf_counter() - t0, "denoise_s": td, "read_s": tr, "write_s": tw,
                 "cpu_s": _cpu() - c0}
@@ -131,9 +139,9 @@ def main(argv=None) -> int:
     def run_streamed():  # 3. the svgf denoise loop
         den.reset()
         shutil.rmtree(dst, ignore_errors=True)
-        job = plan_denoise({"frame": str(src / "frame_####.exr")}, str(dst))
+        job = plan_denoise({"frame": str(src / "frame_####.exr")}, str(dst), compression=args.compression)
         c0 = _cpu()
-        s = run_denoise(job, lambda _w, _h: den, io_threads=args.io_threads)
+        s = run_denoise(job, lambda _w, _h: den, io_threads=args.io_threads)  # warm already: no warm-up
         return {"wall_s": s.run_s, "denoise_s": s.denoise_s, "read_s": s.read_s, "write_s": s.write_s,
                 "cpu_s": _cpu() - c0, "wait_read_s": s.wait_read_s, "wait_write_s": s.wait_write_s}
 
@@ -142,19 +150,23 @@ def main(argv=None) -> int:
         runs["denoiser alone"].append(run_alone())
         runs["serial r/d/w"].append(run_serial())
         runs["streamed"].append(run_streamed())
+
     def pick(v):
         v = sorted(v, key=lambda r: r["wall_s"])
         return v[0] if args.best else v[len(v) // 2]
 
     med = {k: pick(v) for k, v in runs.items()}
     out_mb = sum(p.stat().st_size for p in dst.glob("*.exr")) / n / 2**20
+    costs = _costs(args, src, dst, frames, den, read_exr, read_frame, write_image, image_channels, COMPRESSIONS)
     if not args.dir:
         shutil.rmtree(root, ignore_errors=True)
     alone, serial, s = med["denoiser alone"]["wall_s"], med["serial r/d/w"]["wall_s"], med["streamed"]
     overhead = s["wall_s"] / alone - 1.0
+    cpu_overhead = s["cpu_s"] / med["denoiser alone"]["cpu_s"] - 1.0 if med["denoiser alone"]["cpu_s"] > 0 else None
     print(f"io_threads={args.io_threads}; {w}x{h}, {n} frames, "
           f"input {in_mb:.1f} MiB/frame ({'half' if args.half_input else 'float'}, "
-          f"zip), output {out_mb:.1f} MiB/frame (half, zip); device: {dev_name}; {os.cpu_count()} cores")
+          f"zip), output {out_mb:.1f} MiB/frame (half, {args.compression}); device: {dev_name}; "
+          f"{os.cpu_count()} cores; load average {os.getloadavg()[0]:.1f}")
     print(f"{'run':16s} {'wall s':>8s} {'ms/frame':>9s} {'denoise s':>10s} {'read s':>8s} {'write s':>8s} "
           f"{'read %':>7s} {'write %':>8s} {'cpu s':>7s}")
     for name, r_ in med.items():
@@ -164,24 +176,67 @@ def main(argv=None) -> int:
     print(f"streamed: main thread waited {s['wait_read_s']:.3f} s for reads, {s['wait_write_s']:.3f} s for "
           f"writes; {'best' if args.best else 'median'} of {args.repeat} interleaved runs each")
     verdict = "meets" if overhead <= 0.30 else "misses"
-    print(f"overhead of streamed over denoiser alone: {overhead:+.1%} (target <= +30%: {verdict}); "
-          f"serial would be {serial / alone - 1:+.1%}")
+    cpu_text = f", CPU {cpu_overhead:+.1%}" if cpu_overhead is not None else ""
+    print(f"overhead of streamed over denoiser alone: wall {overhead:+.1%} (ratio {1 + overhead:.2f}; target "
+          f"<= +30%: {verdict}){cpu_text}; serial would be {serial / alone - 1:+.1%}")
+    if costs:
+        print("what costs, per frame, each step alone (CPU ms, wall ms):")
+        for name, c in costs.items():
+            size = f"  {c['kib']:.0f} KiB" if "kib" in c else ""
+            print(f"  {name:34s} {c['cpu_ms']:7.1f} {c['wall_ms']:7.1f}{size}")
 
     res = {
         "benchmark": "io_overhead", "width": w, "height": h, "frames": n, "device": dev_name,
         "cores": os.cpu_count(), "python": platform.python_version(), "input_mib_per_frame": in_mb,
         "input_half": args.half_input, "io_threads": args.io_threads, "output_mib_per_frame": out_mb,
         "repeat": args.repeat, "statistic": "best" if args.best else "median",
-        "denoiser_alone_s": alone, "serial": med["serial r/d/w"],
+        "compression": args.compression, "load_average": os.getloadavg()[0],
+        "denoiser_alone_s": alone, "denoiser_alone_cpu_s": med["denoiser alone"]["cpu_s"],
+        "serial": med["serial r/d/w"],
         "streamed": {**s, "read_share": s["read_s"] / s["wall_s"], "write_share": s["write_s"] / s["wall_s"]},
         "all_runs": runs,
-        "overhead_vs_denoiser_alone": overhead, "serial_overhead": serial / alone - 1.0,
+        "overhead_vs_denoiser_alone": overhead, "cpu_overhead_vs_denoiser_alone": cpu_overhead,
+        "ratio_vs_denoiser_alone": 1.0 + overhead, "serial_overhead": serial / alone - 1.0, "costs": costs,
         "target_overhead": 0.30, "meets_target": overhead <= 0.30,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {args.out}")
     return 0
+
+
+def _costs(args, src, dst, frames, den, read_exr, read_frame, write_image, image_channels, compressions) -> dict:
+    """CPU and wall ms per frame of each I/O step alone (median of args.cost_repeat runs)."""
+    import statistics
+
+    if args.cost_repeat <= 0:
+        return {}
+    path = src / "frame_0000.exr"
+    den.reset()
+    rgb = den.denoise(frames[0])
+    out = dst / "cost.exr"
+    dst.mkdir(parents=True, exist_ok=True)
+
+    def measure(fn):
+        walls, cpus = [], []
+        for _ in range(args.cost_repeat):
+            t, c = time.perf_counter(), _cpu()
+            fn()
+            walls.append(1000 * (time.perf_counter() - t))
+            cpus.append(1000 * (_cpu() - c))
+        return {"cpu_ms": statistics.median(cpus), "wall_ms": statistics.median(walls)}
+
+    res = {"read: EXR decode (read_exr)": measure(lambda: read_exr(path)),
+           "read: whole read_frame": measure(lambda: read_frame(path, log_key="cost"))}
+    res["read: channels to Frame (the rest)"] = {k: res["read: whole read_frame"][k] -
+                                                  res["read: EXR decode (read_exr)"][k] for k in ("cpu_ms", "wall_ms")}
+    res["write: half conversion"] = measure(lambda: image_channels(rgb, None, True))
+    for comp in dict.fromkeys([args.compression, *compressions]):
+        r = measure(lambda comp=comp: write_image(out, rgb, compression=comp))
+        r["kib"] = out.stat().st_size / 1024
+        res[f"write: write_image, {comp}"] = r
+    out.unlink()
+    return res
 
 
 if __name__ == "__main__":

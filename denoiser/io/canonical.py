@@ -48,6 +48,9 @@ class FrameFormatError(ValueError):
 
 def to_half(a: np.ndarray) -> tuple[np.ndarray, int]:
     """`a` as float16, clamped to ±HALF_MAX with NaN set to 0, and how many values that changed."""
+    a = np.asarray(a)
+    if a.size and a.dtype.kind == "f" and -HALF_MAX <= a.min() and a.max() <= HALF_MAX:  # NaN fails both
+        return a.astype(np.float16), 0  # the common case: two reductions and one cast, no temporaries
     a = np.asarray(a, dtype=np.float32)
     ok = np.abs(a) <= HALF_MAX  # False for NaN and ±inf too
     bad = a.size - int(np.count_nonzero(ok))
@@ -132,9 +135,11 @@ def image_channels(rgb: np.ndarray, aovs: dict[str, np.ndarray] | None = None,
                    half: bool = True) -> tuple[dict[str, np.ndarray], int]:
     """The channels of a denoised image (``R G B`` + ``<aov>.Y``) and how many values were clamped to
     the half range (0 unless `half`)."""
-    planes = {c: rgb[..., i] for i, c in enumerate("RGB")}
-    planes.update({f"{name}.Y": a for name, a in (aovs or {}).items()})
     ch, clamped = {}, 0
+    if half:  # the colour converted at once (a plane of an interleaved array is a slow strided view)
+        rgb, clamped = to_half(rgb)
+    ch.update({c: np.ascontiguousarray(rgb[..., i], dtype=None if half else np.float32) for i, c in enumerate("RGB")})
+    planes = {f"{name}.Y": a for name, a in (aovs or {}).items()}
     for c, a in planes.items():
         if half:
             ch[c], n = to_half(a)

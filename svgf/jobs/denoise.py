@@ -448,7 +448,7 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
             for layer, fr in frs.items():
                 summ.sanitized += fr.sanitized
                 den = dens[layer]
-                results[layer] = (den.denoise(fr), read_aovs(den, job.aovs))
+                results[layer] = (den.denoise(fr), read_aovs(den, job.aovs) if job.aovs else {})
             summ.denoise_s += time.perf_counter() - t
             del frs, fr0
             if write_err:
