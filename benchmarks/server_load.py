@@ -2,7 +2,7 @@
 library's in-process rate, in the same run on the same device, with EXR and with raw bodies.
 
     python benchmarks/server_load.py [--size 640x360] [--seconds 3] [--sessions 1,4,16] [--inflight 2]
-                                     [--codecs zip,raw] [--raw-dtype half]
+                                     [--codecs zip,raw] [--raw-dtype float32] [--raw-answer float32] [--rounds 3]
 
 Starts ``python -m svgf serve`` on a free loopback port (the OpenCL work in its worker process, as
 deployed). Each session is one client task that streams frames of the synthetic scene (8 distinct
@@ -19,6 +19,9 @@ and half raw answers (Accept: application/x-svgf-frame). Rows:
 - ``http x1 <codec> qK``: one session keeping K requests in flight (a pipelining client: the server
   decodes frame i+1 while it denoises frame i, frames still processed in order).
 
+The 1-session rows (library, library+codec, http x1) run interleaved, `--rounds` bursts each, so that
+on a shared machine each sees the same load and their ratios come from one run.
+
 ``vs lib`` is fps over the library's fps (goal at 640x360: 1 session >= 75% with EXR, >= 90% with raw).
 CPU time is reported beside wall: ``cpu ms/f`` is the CPU of the process(es) doing the row's work
 per frame (in process: this process; over HTTP: the server and its worker process), ``client``
@@ -29,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import json
 import os
 import platform
@@ -90,13 +94,71 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _timed(name, seconds, fn, min_frames=5):
-    lat, t0, c0 = [], time.perf_counter(), time.process_time()
-    while time.perf_counter() - t0 < seconds or len(lat) < min_frames:
-        t1 = time.perf_counter()
-        fn(len(lat))
-        lat.append(time.perf_counter() - t1)
-    return _row(name, 1, len(lat), time.perf_counter() - t0, lat, time.process_time() - c0)
+def _frame_query(codec: str, raw_half: bool) -> tuple[dict, dict]:
+    """(headers, query) of a frame request in `codec` (an EXR compression, or raw)."""
+    from server.rawframe import MEDIA_TYPE
+
+    if codec == "raw":
+        return {"Content-Type": MEDIA_TYPE, "Accept": MEDIA_TYPE}, ({} if raw_half else {"float": "true"})
+    return {"Content-Type": "image/x-exr"}, {"compression": codec}
+
+
+class _Stream:
+    """One session over HTTP, one request in flight (a plain client): ``stream(i)`` sends frame i."""
+
+    def __init__(self, client, w, h, bodies, codec, raw_half):
+        self.client, self.bodies = client, bodies
+        self.headers, self.query = _frame_query(codec, raw_half)
+        r = client.post("/v1/sessions", json={"width": w, "height": h})
+        r.raise_for_status()
+        self.sid, self.index, self.parts = r.json()["id"], 0, []
+        self(0)  # warm-up frame (untimed): PoCL specialises kernels per size on the first launch
+        self.parts.clear()
+
+    def __call__(self, _i):
+        i = self.index
+        r = self.client.post(f"/v1/sessions/{self.sid}/frames", content=self.bodies[i % len(self.bodies)],
+                             headers=self.headers, params={"frame_index": i, **self.query})
+        if r.status_code != 200:
+            raise SystemExit(f"http x1: {r.status_code} {r.text}")
+        self.index += 1
+        self.parts.append((float(r.headers["x-denoise-ms"]), float(r.headers["x-elapsed-ms"])))
+
+    def close(self):
+        self.client.delete(f"/v1/sessions/{self.sid}")
+
+
+class _Acc:
+    """Frames, latencies, wall and CPU of one mode over several bursts."""
+
+    def __init__(self):
+        self.lat, self.wall, self.cpu, self.client_cpu, self.fn = [], 0.0, 0.0, 0.0, None
+
+    def run(self, fn, seconds, server_pid=None, min_frames=2):
+        self.fn = fn
+        t0, c0 = time.perf_counter(), time.process_time()
+        s0 = _tree_cpu(server_pid) if server_pid else 0.0
+        n = 0
+        while time.perf_counter() - t0 < seconds or n < min_frames:
+            t1 = time.perf_counter()
+            fn(len(self.lat))
+            self.lat.append(time.perf_counter() - t1)
+            n += 1
+        self.wall += time.perf_counter() - t0
+        own = time.process_time() - c0
+        if server_pid:
+            self.cpu += _tree_cpu(server_pid) - s0
+            self.client_cpu += own
+        else:
+            self.cpu += own
+
+    def row(self, name):
+        r = _row(name, 1, len(self.lat), self.wall, self.lat, self.cpu, self.client_cpu)
+        if isinstance(self.fn, _Stream) and self.fn.parts:
+            den, elapsed = (statistics.fmean(x) for x in zip(*self.fn.parts, strict=True))
+            r.update(denoise_ms=round(den, 2), server_other_ms=round(elapsed - den, 2),
+                     http_ms=round(r["mean_ms"] - elapsed, 2))
+        return r
 
 
 async def _body(data: bytes, sent: asyncio.Event):
@@ -105,14 +167,7 @@ async def _body(data: bytes, sent: asyncio.Event):
 
 
 async def _http_async(httpx, url, n, w, h, bodies, seconds, codec, inflight, server_pid, raw_half):
-    from server.rawframe import MEDIA_TYPE
-
-    if codec == "raw":
-        exr = {"Content-Type": MEDIA_TYPE, "Accept": MEDIA_TYPE}
-        query = {} if raw_half else {"float": "true"}
-    else:
-        exr = {"Content-Type": "image/x-exr"}
-        query = {"compression": codec}
+    exr, query = _frame_query(codec, raw_half)
     lat: list[float] = []
     parts: list[tuple[float, float]] = []  # (X-Denoise-Ms, X-Elapsed-Ms) of each answer
     limits = httpx.Limits(max_connections=inflight + 1, max_keepalive_connections=inflight + 1)
@@ -189,6 +244,8 @@ def main(argv=None) -> int:
     ap.add_argument("--raw-answer", default="float32", choices=("half", "float32"),
                     help="Raw answers' planes (float32 = float=true: nothing to convert).")
     ap.add_argument("--sessions", default="1,4,16")
+    ap.add_argument("--rounds", type=int, default=3, help="The 1-session rows (library, library+codec, http x1) "
+                    "run interleaved in this many rounds of seconds/rounds each, so that each sees the same load.")
     ap.add_argument("--inflight", type=int, default=2, help="Also run 1 session keeping this many requests "
                     "in flight (pipelined: decode of frame i+1 overlaps denoising of frame i); 1 = off.")
     ap.add_argument("--workers", type=int, default=4, help="Server worker threads (svgf serve --workers).")
@@ -223,35 +280,19 @@ def main(argv=None) -> int:
                 write_canonical(Path(d) / f"{i}.exr", f, compression=codec)
                 bodies[codec].append((Path(d) / f"{i}.exr").read_bytes())
     dev = Device.select(args.device)
-    rows = []
 
-    # --- in process -------------------------------------------------------------------------------
-    den = Denoiser(w, h, device=dev)
-    den.denoise(frames[0])  # warm-up: kernel build / PoCL specialisation for this size
-    rows.append(_timed("library", args.seconds, lambda i: den.denoise(frames[i % 8])))
-    den.reset()
-
-    for codec in codecs:
-        def with_codec(i, codec=codec):
-            if codec == "raw":
-                rawframe.encode_image(den.denoise(decode_raw(bodies[codec][i % 8], i, max_size=(w, h))),
-                                      half=raw_half)
-            else:
-                encode_image(den.denoise(decode_frame(bodies[codec][i % 8], i, max_size=(w, h))), compression=codec)
-
-        rows.append(_timed(f"library+{codec}", args.seconds, with_codec))
-    den = None  # free its device buffers before the server allocates its own
-
-    # --- over HTTP --------------------------------------------------------------------------------
+    # --- the server (started first: its worker compiles the kernels meanwhile) ----------------------
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
     env = {**os.environ, "SVGF_DEVICE": dev.info.spec}
     log = tempfile.TemporaryFile(mode="w+")
     cmd = [sys.executable, "-m", "svgf", "serve", "--host", "127.0.0.1", "--port", str(port),
-           "--no-access-log", "--max-sessions", str(max(counts) + 1), "--workers", str(args.workers),
+           "--no-access-log", "--max-sessions", str(max(counts) + len(codecs) + 1), "--workers", str(args.workers),
            "--log-level", "warning"]
     server = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
+        den = Denoiser(w, h, device=dev)
+        den.denoise(frames[0])  # warm-up: kernel build / PoCL specialisation for this size
         deadline = time.monotonic() + 120
         while True:
             try:
@@ -263,9 +304,36 @@ def main(argv=None) -> int:
                 log.seek(0)
                 raise SystemExit(f"server did not start:\n{log.read()}")
             time.sleep(0.2)
+
+        # --- 1 session: in process and over HTTP, interleaved in rounds (each sees the same load) --------
+        def with_codec(i, codec):
+            if codec == "raw":
+                rawframe.encode_image(den.denoise(decode_raw(bodies[codec][i % 8], i, max_size=(w, h))),
+                                      half=raw_half)
+            else:
+                encode_image(den.denoise(decode_frame(bodies[codec][i % 8], i, max_size=(w, h))), compression=codec)
+
+        modes = {"library": lambda i: den.denoise(frames[i % 8])}
+        modes.update({f"library+{c}": functools.partial(with_codec, codec=c) for c in codecs})
+        with httpx.Client(base_url=url, timeout=120) as client:
+            for c in codecs:
+                modes[f"http x1 {c}"] = _Stream(client, w, h, bodies[c], c, raw_half)
+            acc = {m: _Acc() for m in modes}
+            for _ in range(args.rounds):
+                for m, fn in modes.items():
+                    acc[m].run(fn, args.seconds / args.rounds, server.pid if m.startswith("http") else None)
+            for s in modes.values():
+                if isinstance(s, _Stream):
+                    s.close()
+        den = None  # free its device buffers
+        rows = [acc[m].row(m) for m in modes]
+
+        # --- more sessions, and a pipelining client ---------------------------------------------------
         for codec in codecs:
             for n in counts:
-                rows.append(_http_row(httpx, url, n, w, h, bodies[codec], args.seconds, codec, server.pid, raw_half))
+                if n > 1:
+                    rows.append(_http_row(httpx, url, n, w, h, bodies[codec], args.seconds, codec, server.pid,
+                                          raw_half))
             if args.inflight > 1:
                 rows.append(_http_row(httpx, url, 1, w, h, bodies[codec], args.seconds, codec, server.pid,
                                       raw_half, args.inflight))
