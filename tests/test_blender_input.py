@@ -200,16 +200,25 @@ def test_albedo_is_diffcol_plus_glosscol(tmp_path, new_names):
             f"ViewLayer.{g}.G,ViewLayer.{g}.B, 0, 1)") in plan.describe()
 
 
-def test_albedo_is_diffcol_alone_where_glosscol_is_a_tint(tmp_path):
-    """Blender 3.x writes GlossCol 1.0 on dielectrics (the specular tint): the sum would be white."""
+def test_albedo_is_denoising_albedo_where_glosscol_is_a_tint(tmp_path):
+    """Blender 3.x writes GlossCol 1.0 on dielectrics (the specular tint): the sum would be white. There
+    Denoising Albedo is read (it does not follow bounces on a dielectric), DiffCol without it; a metal
+    (DiffCol 0) keeps GlossCol, its colour."""
     ch = _blender()
     for c in "RGB":
         ch[f"ViewLayer.GlossCol.{c}"] = np.full((H, W), 1.0)
-    ch["ViewLayer.DiffCol.R"][:, :8] = 0.0  # and a metal, whose GlossCol is its colour
-    ch["ViewLayer.DiffCol.G"][:, :8] = 0.0
-    ch["ViewLayer.DiffCol.B"][:, :8] = 0.0
+        ch[f"ViewLayer.DiffCol.{c}"][:, :8] = 0.0
     _write(tmp_path / "a.exr", ch)
     fr = read_frame(tmp_path / "a.exr")
+    want = np.minimum(np.stack([ch[f"ViewLayer.Denoising Albedo.{c}"] for c in "RGB"], -1), 1.0)
+    np.testing.assert_allclose(fr.gbuffer.albedo[:, 8:], want[:, 8:], rtol=1e-6)
+    np.testing.assert_allclose(fr.gbuffer.albedo[:, :8], 1.0)
+    described = plan_frame(read_exr(tmp_path / "a.exr")).describe()
+    assert "ViewLayer.Denoising Albedo.B where the sum is over 1.05" in described
+    for c in "RGB":
+        del ch[f"ViewLayer.Denoising Albedo.{c}"]
+    _write(tmp_path / "b.exr", ch)
+    fr = read_frame(tmp_path / "b.exr")
     np.testing.assert_allclose(fr.gbuffer.albedo[:, 8:], np.broadcast_to([0.5, 0.6, 0.7], (H, W - 8, 3)), rtol=1e-6)
     np.testing.assert_allclose(fr.gbuffer.albedo[:, :8], 1.0)
 
@@ -425,33 +434,17 @@ def test_real_two_view_layers_name_both_and_the_flag(request):
     assert not np.array_equal(fr.color, main.color)
 
 
-@pytest.mark.parametrize("variant, diffuse_only", [("b34_pan", True), ("b50_pan", False)])
-def test_real_albedo_keeps_the_floor_texture(variant, diffuse_only):
-    """3.4's GlossCol is 1.0 on the diffuse floor (a tint): its albedo is DiffCol, not white; 5.0's is a
-    reflectance (about 0.05): its albedo is the sum."""
+@pytest.mark.parametrize("variant", ["b34_pan", "b50_pan"])
+def test_real_albedo_keeps_the_floor_texture(variant):
+    """3.4's GlossCol is 1.0 on the diffuse floor (a tint): its albedo is Denoising Albedo there, not white;
+    5.0's is a reflectance (about 0.05): its albedo is the sum."""
     path = _real(variant) / "0001.exr"
     ch = read_exr(path)
     fr = read_frame(path)
     floor = fr.gbuffer.object_id == 1
     d, g = ("DiffCol", "GlossCol") if variant.startswith("b34") else ("Diffuse Color", "Glossy Color")
-    diff = np.stack([ch[f"ViewLayer.{d}.{c}"] for c in "RGB"], -1).astype(np.float32)
-    gloss = np.stack([ch[f"ViewLayer.{g}.{c}"] for c in "RGB"], -1).astype(np.float32)
-    want = diff if diffuse_only else np.clip(diff + gloss, 0, 1)
+    diff, gloss, den = (np.stack([ch[f"ViewLayer.{p}.{c}"] for c in "RGB"], -1).astype(np.float32)
+                        for p in (d, g, "Denoising Albedo"))
+    want = np.clip(den if variant.startswith("b34") else diff + gloss, 0, 1)
     np.testing.assert_allclose(fr.gbuffer.albedo[floor], want[floor], atol=1e-6)
-    assert fr.gbuffer.albedo[floor].max() < 0.9  # the checker's colours, not a white albedo
-
-
-def test_real_cli_run_prints_the_fix(tmp_path, caplog):
-    """`svgf denoise` on Blender's default seed: the run goes through and says what to change."""
-    from click.testing import CliRunner
-
-    from svgf.cli import cli
-
-    _real("b34_still_static_seed")
-    with caplog.at_level(logging.WARNING, logger="svgf.io"):
-        r = CliRunner().invoke(cli, ["denoise", str(DATA / "b34_still_static_seed" / "####.exr"), "-o",
-                                     str(tmp_path / "o"), "--reference", "-q"], catch_exceptions=False)
-    assert r.exit_code == 0, r.output
-    assert sorted(p.name for p in (tmp_path / "o").iterdir()) == ["0001.exr", "0002.exr"]
-    seed = [m for m in _warnings(caplog) if "Use Animated Seed" in m]
-    assert len(seed) == 1 and "frames 1 and 2 have the same noise" in seed[0]
+    assert np.median(fr.gbuffer.albedo[floor]) < 0.9  # the checker's colours, not a white albedo

@@ -18,9 +18,11 @@ at 1 spp it is the colour of whatever one sampled reflection hit, far from conve
 Color pass (``DiffCol``) the albedo is ``clamp(DiffCol + GlossCol, 0, 1)`` (``GlossCol``, Glossy Color,
 when present; DiffCol alone otherwise): first-hit surface colours with no bounce in them. Else
 ``Denoising Albedo``. Where the sum exceeds :data:`ALBEDO_SUM_LIMIT` on a pixel with some diffuse colour,
-DiffCol alone is used: Blender 3.x writes GlossCol as the specular *tint* (1.0 on every dielectric,
-measured on the 3.4 test renders) rather than a reflectance (0.02-0.2 there in 5.0), and the clamped sum
-would be a white albedo everywhere, so nothing would be demodulated. A metal has DiffCol 0; with
+``Denoising Albedo`` is used there (DiffCol alone if the file has none): Blender 3.x writes GlossCol as
+the specular *tint* (1.0 on every dielectric, measured on the 3.4 test renders) rather than a
+reflectance (0.02-0.2 there in 5.0), so the clamped sum would be a white albedo everywhere; on a
+dielectric Denoising Albedo does not follow mirror bounces and holds its specular part, which DiffCol
+lacks (measured in docs/blender-input.md). A metal has DiffCol 0; with
 GlossCol its albedo is its specular colour, without it the core pipeline falls back to no demodulation
 where the albedo is tiny. ``Plan.describe()`` (the
 mapping line) says which was used; ``--map albedo=Denoising Albedo.R,Denoising Albedo.G,Denoising
@@ -76,8 +78,9 @@ DIFFUSE_COLOR_PASSES = ("DiffCol", "Diffuse Color")
 GLOSSY_COLOR_PASSES = ("GlossCol", "Glossy Color")
 
 ALBEDO_SUM_LIMIT = 1.05
-"""A DiffCol + GlossCol above this (any channel) is not a reflectance: there, DiffCol alone is the albedo
-(Blender 3.x's GlossCol is the specular tint, 1.0 on dielectrics; 4.x/5.x's is Fresnel-weighted)."""
+"""A DiffCol + GlossCol above this (any channel) is not a reflectance: there, Denoising Albedo (else
+DiffCol) is the albedo (Blender 3.x's GlossCol is the specular tint, 1.0 on dielectrics; 5.x's is
+Fresnel-weighted)."""
 
 # where each field is switched on in Blender (View Layer Properties > Passes), for the error messages
 BLENDER_UI = {
@@ -118,6 +121,9 @@ class Plan:
     """Fields the file lacks that are rebuilt from others: ``{"normal": "position"}`` (or ``"depth"``)."""
     other_layers: tuple[str, ...] = ()
     """Blender view layers that could have been read instead (none was named): not read."""
+    instead: dict[str, tuple[ChannelRef, ...]] = field(default_factory=dict)
+    """Channels read where a field's sum with `added` is no reflectance (over :data:`ALBEDO_SUM_LIMIT`):
+    ``{"albedo": Denoising Albedo}``."""
 
     def describe(self) -> str:
         head = self.layout + (f" (layer {self.layer!r})" if self.layer else "")
@@ -127,8 +133,10 @@ class Plan:
             if refs:
                 text = ",".join(str(r) for r in refs)
                 if self.added.get(name):
-                    text = (f"clamp({text} + {','.join(str(r) for r in self.added[name])}, 0, 1) "
-                            f"(the first alone where the sum is over {ALBEDO_SUM_LIMIT})")
+                    alt = self.instead.get(name)
+                    alt = ",".join(str(r) for r in alt) if alt else "the first"
+                    text = (f"clamp({text} + {','.join(str(r) for r in self.added[name])}, 0, 1), {alt} where "
+                            f"the sum is over {ALBEDO_SUM_LIMIT}")
                 parts.append(f"{name} <- {text}")
             elif name in self.derived:
                 parts.append(f"{name} <- rebuilt from {self.derived[name]} ({DERIVED_SPACE[self.derived[name]]})")
@@ -332,16 +340,20 @@ def plan_frame(names: Iterable[str], mapping: Mapping | None = None, source: str
             lay = None
     fields = dict(fields)
     added: dict[str, tuple[ChannelRef, ...]] = {}
+    instead: dict[str, tuple[ChannelRef, ...]] = {}
     if layout == "blender" and not final:
         diff, gloss = _specular_albedo(names, lay)
         if diff:
-            fields["albedo"] = diff
             if gloss:
                 added["albedo"] = gloss
+                if fields.get("albedo"):
+                    instead["albedo"] = fields["albedo"]  # Denoising Albedo, where the sum is a tint
+            fields["albedo"] = diff
     if mapping:
         layout += "+map"
         for f, chans in mapping.items():
             added.pop(f, None)
+            instead.pop(f, None)
             if chans is None:
                 fields.pop(f, None)
                 continue
@@ -358,7 +370,7 @@ def plan_frame(names: Iterable[str], mapping: Mapping | None = None, source: str
     others = ()
     if layout.startswith("blender") and layer is None and lay:
         others = tuple(x for x in readable_layers(names) if x != lay)
-    return Plan(layout, fields, lay, added, derived, others)
+    return Plan(layout, fields, lay, added, derived, others, instead)
 
 
 def _resolve(spec: str, names: set[str], layer: str | None, source: str, f: str) -> ChannelRef:
@@ -423,12 +435,13 @@ def plan_field(names: Iterable[str], f: str, mapping_chans: tuple[str, ...] | No
 
 # --- decoding ---------------------------------------------------------------------------------------
 def extract(ch: Mapping[str, np.ndarray], fields: Mapping[str, tuple[ChannelRef, ...]],
-            blender: bool = False, added: Mapping[str, tuple[ChannelRef, ...]] | None = None
-            ) -> dict[str, np.ndarray | None]:
+            blender: bool = False, added: Mapping[str, tuple[ChannelRef, ...]] | None = None,
+            instead: Mapping[str, tuple[ChannelRef, ...]] | None = None) -> dict[str, np.ndarray | None]:
     """Arrays per field from channels, in `Frame`'s dtypes; Blender conventions applied if `blender`.
 
     `added` channels are summed into their field, then clamped to [0, 1] (albedo = DiffCol + GlossCol; where
-    that sum is over :data:`ALBEDO_SUM_LIMIT` and DiffCol is not 0, DiffCol alone).
+    that sum is over :data:`ALBEDO_SUM_LIMIT` and DiffCol is not 0, the `instead` channels, else DiffCol
+    alone).
     Depth 0 or >= 1e9 is a miss (inf): Cycles writes 1e10 in Depth and 0 in Denoising Depth where the
     camera ray hit nothing, and neither is a bad value."""
     out: dict[str, np.ndarray | None] = {}
@@ -459,6 +472,9 @@ def extract(ch: Mapping[str, np.ndarray], fields: Mapping[str, tuple[ChannelRef,
             total += a
             tint = np.maximum(np.maximum(total[..., 0], total[..., 1]), total[..., 2]) > ALBEDO_SUM_LIMIT
             tint &= np.maximum(np.maximum(a[..., 0], a[..., 1]), a[..., 2]) > 0  # the sum is no reflectance
+            if instead and instead.get(f) and tint.any():
+                for c, r in enumerate(instead[f]):
+                    np.copyto(a[..., c], ch[r.name], casting="unsafe", where=tint)
             if not tint.any():
                 a = total
             elif not tint.all():

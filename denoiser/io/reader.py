@@ -58,10 +58,15 @@ def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None,
     ch = read_exr(src, max_decoded_bytes)
     plan = plan_frame(ch, _mapping(mapping, name), source=name)
     log_plan(plan, name, key=log_key)
-    arrays = extract(ch, plan.fields, blender=plan.layout.startswith("blender"), added=plan.added)
+    arrays = _extract(ch, plan)
     _rebuild(arrays, plan)
     run_checks(plan, arrays, name, index, log_key, single_layer=_single_layer(ch))
     return assemble(arrays, index, name)
+
+
+def _extract(ch, plan: Plan) -> dict:
+    return extract(ch, plan.fields, blender=plan.layout.startswith("blender"), added=plan.added,
+                   instead=plan.instead)
 
 
 def _single_layer(names) -> bool:
@@ -80,16 +85,36 @@ def read_color(src, mapping=None, *, final: bool = False, log_key: str | None = 
     """Only the colour (H,W,3) float32 of an EXR (canonical ``R G B``, Blender ``Combined``...) or PNG.
 
     Blender files: ``Noisy Image`` (the raw render when Blender's denoiser was on) is preferred to
-    ``Combined``, unless `final` (a reference: Blender's final image).
+    ``Combined``, unless `final` (a reference: Blender's final image). A denoised output that kept its
+    source's channels (``svgf denoise --output-mode layer``: ``<layer>.Denoised.R/G/B``, or
+    ``denoised.R/G/B`` beside a canonical source's ``R G B``) is read for its denoised colour, unless
+    `final` or a mapping names the colour.
     """
     name = describe_source(src)
     if not isinstance(src, (bytes, bytearray, memoryview)) and Path(src).suffix.lower() in IMAGE_SUFFIXES:
         return _read_image(src, "color")
     ch = read_exr(src, max_decoded_bytes)
-    plan = plan_frame(ch, _mapping(mapping, name), source=name, required=("color",), final=final)
+    maps = _mapping(mapping, name)
+    plan = plan_frame(ch, maps, source=name, required=("color",), final=final)
+    if not final and "color" not in maps:
+        denoised = _denoised_color(ch, plan.layer)
+        if denoised:
+            plan = Plan(plan.layout, {"color": denoised}, plan.layer)
     log_plan(plan, name, key=log_key)
     c = extract(ch, {"color": plan.fields["color"]})["color"]
     return np.where(np.isfinite(c), c, 0.0).astype(np.float32)
+
+
+DENOISED_PASS = "Denoised"
+"""The pass (Blender layout; ``denoised`` in the canonical one) that `--output-mode layer` adds."""
+
+
+def _denoised_color(names, layer: str | None) -> tuple[ChannelRef, ...] | None:
+    for prefix in ((f"{layer}.{DENOISED_PASS}.",) if layer else (f"{DENOISED_PASS}.", f"{DENOISED_PASS.lower()}.")):
+        chans = tuple(prefix + c for c in "RGB")
+        if all(c in names for c in chans):
+            return tuple(ChannelRef(c) for c in chans)
+    return None
 
 
 def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None, *,
@@ -117,7 +142,7 @@ def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None, 
         plan = plan_frame(ch, {k: v for k, v in maps.items() if k not in sources}, bname, required=want,
                           rebuild=False)
         base_layout = plan.layout
-        arrays.update(extract(ch, plan.fields, blender=plan.layout.startswith("blender"), added=plan.added))
+        arrays.update(_extract(ch, plan))
         used.update({f: tuple(ChannelRef(f"{bname}:{r.name}", r.sign) for r in refs)
                      for f, refs in plan.fields.items()})
         names.append(bname)
