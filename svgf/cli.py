@@ -236,7 +236,7 @@ _COMPRESSIONS = ("none", "zip", "zips", "piz", "rle", "dwaa")  # denoiser.io.can
 # what a job's error names (``frames: ...``) -> the flag of each command
 _DENOISE_FLAGS = {"frames": "--frames", "aovs": "--aov", "compression": "--compression", "preview": "--preview",
                   "reset_at": "--reset-at", "io_threads": "--io-threads", "output_mode": "--output-mode",
-                  "layers": "--layers"}
+                  "layers": "--layers", "ocio_config": "--ocio-config", "view": "--view"}
 _COMPARE_FLAGS = {"frames": "--frames", "skip": "--skip", "sheet_frames": "--sheet-frames"}
 _RENDER_FLAGS = {"frames": "--frames", "output": "-o", "reference_out": "--reference-out",
                  "reference_spp": "--reference-spp"}
@@ -329,6 +329,10 @@ def _aov_options(f):
 @click.option("--aov", default="", metavar="LIST", help=f"Extra output channels: {','.join(_aov_names())}.")
 @click.option("--preview", type=click.Choice(["png"]), default=None,
               help="Also write a tonemapped PNG per frame.")
+@click.option("--ocio-config", default=None, metavar="CONFIG.OCIO", help="Previews through this OCIO config "
+              "[default: Blender input: Blender's config.ocio when installed; else Reinhard + sRGB].")
+@click.option("--view", default=None, help="The OCIO view of the previews [default: AgX, else Filmic, else the "
+              "config's default].")
 @click.option("--reset-at", default=None, metavar="LIST",
               help="Drop the history at these frames (cuts): 1,50.")
 @click.option("--output-mode", type=click.Choice(["replace", "layer", "rgb"]), default=None,
@@ -352,8 +356,9 @@ def _aov_options(f):
               f"[SVGF_MAX_DECODED_BYTES in bytes; {_MAX_DECODED_MIB} MiB].")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar, mapping line or summary.")
 @_settings_options
-def denoise(input, output, frames, mapping, device, reference, preset, aov, preview, reset_at, output_mode, layers,
-            use_float, compression, force, skip_missing, io_threads, max_decoded_mb, quiet, **kw) -> None:
+def denoise(input, output, frames, mapping, device, reference, preset, aov, preview, ocio_config, view, reset_at,
+            output_mode, layers, use_float, compression, force, skip_missing, io_threads, max_decoded_mb, quiet,
+            **kw) -> None:
     """Denoise an EXR sequence (canonical, Blender Cycles multilayer, or one file per AOV) to OUTPUT.
 
     INPUT: frame_####.exr (each # one digit of padding, as in Blender and Nuke; @ too), frame_%04d.exr,
@@ -386,7 +391,7 @@ def denoise(input, output, frames, mapping, device, reference, preset, aov, prev
         job = plan_denoise(inputs, output, frames=frames, aovs=aov, preview=preview, half=not use_float,
                            compression=compression, mapping=list(mapping) or None, reset_at=reset_at,
                            force=force, skip_missing=skip_missing, max_decoded_bytes=budget,
-                           output_mode=output_mode, layers=layers)
+                           output_mode=output_mode, layers=layers, ocio_config=ocio_config, view=view)
         for p in job.skipped:
             click.echo(f"warning: {p}: missing, skipped", err=True)
         if not quiet:

@@ -35,7 +35,7 @@ import numpy as np
 from denoiser.io.canonical import COMPRESSIONS, remove_part, to_half, write_image
 from denoiser.io.header import MAX_DECODED_BYTES, check_decode_budget
 from denoiser.io.layout import parse_mapping
-from denoiser.io.preview import write_png
+from denoiser.io.preview import PreviewLook, resolve_look, write_png
 from denoiser.io.reader import read_aov_frame, read_frame
 from denoiser.io.writer import source_channels, windows, write_edited_copy
 from denoiser.pipeline import AOVS, read_aovs
@@ -124,6 +124,7 @@ class DenoiseJob:
     layer_outputs: dict | None = None  # rgb mode: layer -> its EXR per frame
     layer_previews: dict | None = None  # layer -> its PNG per frame
     notes: list[str] = field(default_factory=list)  # what was found (view layers), for the user
+    look: PreviewLook | None = None  # the previews' OCIO view (None: Reinhard + sRGB)
 
     def layer_names(self) -> list[str | None]:
         return [t.layer for t in self.targets] if self.targets else [None]
@@ -148,13 +149,16 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
                  aovs: str | Iterable[str] = (), preview: str | None = None, half: bool = True,
                  compression: str | None = None, mapping=None, reset_at=None, force: bool = False,
                  skip_missing: bool = False, max_decoded_bytes: int | None = MAX_DECODED_BYTES,
-                 output_mode: str | None = None, layers: str | Iterable[str] | None = None) -> DenoiseJob:
+                 output_mode: str | None = None, layers: str | Iterable[str] | None = None,
+                 ocio_config: str | None = None, view: str | None = None) -> DenoiseJob:
     """Resolve inputs and outputs and check them all before any work starts (SequenceError if bad).
 
     `output_mode`: ``rgb``, ``layer`` or ``replace`` (None: ``layer`` for Blender multilayer input, else
     ``rgb``). `layers`: ``all`` or None (every Blender view layer that has the needed passes) or names.
     `compression` None: ZIP for rgb, the source's for copies. `max_decoded_bytes` limits each input EXR's
-    decoded size (from its header, before decoding)."""
+    decoded size (from its header, before decoding). Previews: `ocio_config` and `view` name an OCIO
+    view; without them Blender input uses Blender's config (AgX, else Filmic) when one is installed, and
+    anything else Reinhard + sRGB."""
     if isinstance(aovs, str):
         aovs = [a.strip() for a in aovs.split(",") if a.strip()]
     bad = [a for a in aovs if a not in AOVS]
@@ -182,6 +186,15 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
     elif layers is not None and str(layers).strip().lower() != "all":
         raise SequenceError(f"layers: {first or 'the input'} is not a Blender multilayer EXR")
     mode = output_mode or ("layer" if blender else "rgb")
+    look = None
+    if preview:
+        try:
+            look = resolve_look(ocio_config, view, blender=blender)
+        except ValueError as exc:
+            raise SequenceError(str(exc)) from exc
+        notes.append(f"previews: {look.describe() if look else 'Reinhard + sRGB (no OCIO config)'}")
+    elif ocio_config or view:
+        raise SequenceError(f"{'view' if view else 'ocio_config'}: previews are off (add --preview png)")
     if mode != "rgb":
         check_copy_source(first if first is not None else lead_path(items[0][1]), mode)
     names = [t.layer for t in targets] if targets else [None]
@@ -194,7 +207,7 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
         layer_previews, previews = per_layer_paths(previews, targets), None
     job = DenoiseJob(items, outs if not layer_outputs else layer_outputs[names[0]], previews, tuple(aovs), half,
                      compression, mapping, parse_index_list(reset_at, "reset_at"), skipped, max_decoded_bytes,
-                     mode, targets, colour_key or "frame", layer_outputs, layer_previews, notes)
+                     mode, targets, colour_key or "frame", layer_outputs, layer_previews, notes, look)
     all_inputs = [p for _, paths in items for p in paths.values()]
     check_output_dirs(job.files(), output)
     check_outputs(job.files(), all_inputs, force)
@@ -301,7 +314,7 @@ class _FrameWriter:
         for layer, (rgb, _) in results.items():
             p = job.layer_previews[layer][k] if job.layer_previews else job.previews[k] if job.previews else None
             if p is not None:
-                write_png(p, rgb)
+                write_png(p, rgb, look=job.look)
                 files.append(p)
         return files
 
