@@ -316,3 +316,20 @@ def test_blender_several_view_layers(tmp_path):
         read_frame(tmp_path / "b.exr", mapping="layer=Fg")
     with pytest.raises(FrameFormatError, match="layer 'Nope' not found"):
         read_frame(tmp_path / "b.exr", mapping="layer=Nope")
+
+
+def test_read_color_of_a_layer_mode_output_is_the_denoised_colour(tmp_path):
+    """`svgf denoise --output-mode layer` keeps the source's channels and adds the denoised colour: a
+    comparison of that output must see the denoised pass, not the noisy Combined it kept."""
+    ch, ex = blender_channels()
+    den = np.full((H, W), 0.25, np.float32)
+    _write(tmp_path / "b.exr", {**ch, **{f"ViewLayer.Denoised.{c}": den * (i + 1) for i, c in enumerate("RGB")}})
+    np.testing.assert_array_equal(read_color(tmp_path / "b.exr")[..., 2], den * 3)
+    np.testing.assert_array_equal(read_color(tmp_path / "b.exr", final=True), ex["color"])  # a reference
+    np.testing.assert_array_equal(read_color(tmp_path / "b.exr", mapping="color=Combined.R,Combined.G,Combined.B"),
+                                  ex["color"])
+    fr = make_frame()
+    _write(tmp_path / "c.exr", {**{c: fr.color[..., i] for i, c in enumerate("RGB")},
+                                **{f"denoised.{c}": den for c in "RGB"}})
+    np.testing.assert_array_equal(read_color(tmp_path / "c.exr"), np.stack([den] * 3, -1))
+    np.testing.assert_array_equal(read_color(tmp_path / "c.exr", final=True), fr.color)  # its R G B
