@@ -74,7 +74,7 @@ MESSAGES = {
     "normal_rebuilt": "no Normal pass: normals rebuilt from {source} ({lost}). Fix: enable View Layer "
                       "Properties > Passes > Data > Normal",
     "several_layers": "the file has view layers {layers}: reading {layer!r} only. Fix: --map layer=NAME for "
-                      "another (one run per layer)",
+                      "another (svgf denoise reads every layer unless --layers names some)",
     "not_multilayer": "a single-layer EXR without the Normal pass: normals rebuilt from {source} ({lost}). "
                       "Fix: in Blender set Output Properties > Output > File Format to OpenEXR MultiLayer and "
                       "enable View Layer Properties > Passes > Data: Normal, Z, Vector and Denoising Data",
