@@ -182,7 +182,7 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
     if first is not None and first.suffix.lower() == ".exr":
         check_decode_budget(first, max_decoded_bytes)  # before its layout is looked at, as the reader does
         targets, notes = plan_targets(first, parsed, layers, colour_file=colour_key == "color")
-        blender = any(not t.add[0].startswith("denoised.") for t in targets)
+        blender = any(t.blender for t in targets)
     elif layers is not None and str(layers).strip().lower() != "all":
         raise SequenceError(f"layers: {first or 'the input'} is not a Blender multilayer EXR")
     mode = output_mode or ("layer" if blender else "rgb")
@@ -291,8 +291,8 @@ class _FrameWriter:
             rgb, aovs = results[layer]
             win = None
             if src is not None and src.suffix.lower() == ".exr":
-                part = source_channels(src)[t.read[0]].part if t else 0
-                win = windows(src, part)
+                chans = source_channels(src) if t else {}
+                win = windows(src, chans[t.read[0]].part if t and t.read[0] in chans else 0)
             out = job.layer_outputs[layer][k] if job.layer_outputs else job.outputs[k]
             clamped += write_image(out, rgb, aovs, half=job.half, compression=job.compression or "zip",
                                    windows=win)

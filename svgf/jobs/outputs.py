@@ -46,6 +46,7 @@ class LayerTarget:
     prefix: str  # before AOV channel names in a copy: "<layer>." or ""
     read_type: str  # pixel type of the colour read ("half", "float", "uint"): that of the added channels
     replace_type: str  # pixel type of the replaced channels (kept)
+    blender: bool = False  # a view layer of a Blender multilayer file (its default output mode is layer)
 
     @property
     def label(self) -> str:
@@ -171,7 +172,7 @@ def _target(layer: str | None, read: tuple[str, ...], chans: Mapping[str, Source
         if _pass_of(read[0]) == "Noisy Image" and all(c in chans for c in combined):
             replace = combined  # Blender's denoiser was on: the comp reads Combined, so that is replaced
     return LayerTarget(layer, read, replace, add, prefix, chans[read[0]].pixel_type,
-                       chans[replace[0]].pixel_type)
+                       chans[replace[0]].pixel_type, blender=not canonical)
 
 
 _UNSAFE = re.compile(r"[\\/\0]")
