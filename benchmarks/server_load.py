@@ -19,6 +19,9 @@ and half raw answers (Accept: application/x-svgf-frame). Rows:
 - ``http x1 <codec> qK``: one session keeping K requests in flight (a pipelining client: the server
   decodes frame i+1 while it denoises frame i, frames still processed in order).
 
+``raw`` sends float32 planes and asks float32 answers (``--raw-dtype``/``--raw-answer``): nothing to
+convert, the most bytes; ``raw-half`` sends half planes (depth float32) and gets half answers.
+
 The 1-session rows (library, library+codec, http x1) run interleaved, `--rounds` bursts each, so that
 on a shared machine each sees the same load and their ratios come from one run.
 
@@ -98,8 +101,9 @@ def _frame_query(codec: str, raw_half: bool) -> tuple[dict, dict]:
     """(headers, query) of a frame request in `codec` (an EXR compression, or raw)."""
     from server.rawframe import MEDIA_TYPE
 
-    if codec == "raw":
-        return {"Content-Type": MEDIA_TYPE, "Accept": MEDIA_TYPE}, ({} if raw_half else {"float": "true"})
+    if codec.startswith("raw"):
+        half = raw_half or codec == "raw-half"
+        return {"Content-Type": MEDIA_TYPE, "Accept": MEDIA_TYPE}, ({} if half else {"float": "true"})
     return {"Content-Type": "image/x-exr"}, {"compression": codec}
 
 
@@ -234,9 +238,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="640x360")
     ap.add_argument("--seconds", type=float, default=3.0, help="Per row (the run takes ~15x this).")
-    ap.add_argument("--codecs", default="zip,raw", help="Body formats, one set of rows each: an EXR "
+    ap.add_argument("--codecs", default="zip,raw,raw-half", help="Body formats, one set of rows each: an EXR "
                     "compression of requests and responses (zip: what write_canonical writes; none: cheapest "
-                    "EXR), or raw (application/x-svgf-frame both ways).")
+                    "EXR), raw (application/x-svgf-frame both ways, --raw-dtype / --raw-answer planes) or "
+                    "raw-half (half planes both ways, depth float32).")
     ap.add_argument("--raw-dtype", default="float32", choices=("half", "float32"), help="Raw requests' float "
                     "planes (depth stays float32: half would turn depths past 65504 into misses). float32: "
                     "nothing to convert (the fast choice on a local link); half: half the bytes, ~4 ns a value "
@@ -270,12 +275,16 @@ def main(argv=None) -> int:
     bodies: dict[str, list[bytes]] = {}
     raw_half = args.raw_answer == "half"
     raw_dtypes = {k: "float32" if k in ("depth", "object_id") else args.raw_dtype for k in rawframe.FRAME_PLANES}
+    half_dtypes = {k: "float32" if k in ("depth", "object_id") else "half" for k in rawframe.FRAME_PLANES}
     with tempfile.TemporaryDirectory() as d:
         for codec in codecs:
             bodies[codec] = []
             for i, f in enumerate(frames):
                 if codec == "raw":
                     bodies[codec].append(rawframe.encode_frame(f, raw_dtypes))
+                    continue
+                if codec == "raw-half":
+                    bodies[codec].append(rawframe.encode_frame(f, half_dtypes))
                     continue
                 write_canonical(Path(d) / f"{i}.exr", f, compression=codec)
                 bodies[codec].append((Path(d) / f"{i}.exr").read_bytes())
@@ -307,9 +316,9 @@ def main(argv=None) -> int:
 
         # --- 1 session: in process and over HTTP, interleaved in rounds (each sees the same load) --------
         def with_codec(i, codec):
-            if codec == "raw":
+            if codec.startswith("raw"):
                 rawframe.encode_image(den.denoise(decode_raw(bodies[codec][i % 8], i, max_size=(w, h))),
-                                      half=raw_half)
+                                      half=raw_half or codec == "raw-half")
             else:
                 encode_image(den.denoise(decode_frame(bodies[codec][i % 8], i, max_size=(w, h))), compression=codec)
 
