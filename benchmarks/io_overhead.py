@@ -162,7 +162,9 @@ def main(argv=None) -> int:
         shutil.rmtree(root, ignore_errors=True)
     alone, serial, s = med["denoiser alone"]["wall_s"], med["serial r/d/w"]["wall_s"], med["streamed"]
     overhead = s["wall_s"] / alone - 1.0
-    cpu_overhead = s["cpu_s"] / med["denoiser alone"]["cpu_s"] - 1.0 if med["denoiser alone"]["cpu_s"] > 0 else None
+    a = med["denoiser alone"]
+    # a stand-in that sleeps uses no CPU: no CPU ratio then
+    cpu_overhead = s["cpu_s"] / a["cpu_s"] - 1.0 if a["cpu_s"] > 0.05 * a["wall_s"] else None
     print(f"io_threads={args.io_threads}; {w}x{h}, {n} frames, "
           f"input {in_mb:.1f} MiB/frame ({'half' if args.half_input else 'float'}, "
           f"zip), output {out_mb:.1f} MiB/frame (half, {args.compression}); device: {dev_name}; "
