@@ -83,7 +83,11 @@ class DenoiseSummary:
         return 1.0 - self.denoise_s / self.run_s if self.run_s > 0 else 0.0
 
     def line(self) -> str:
-        where = (os.path.dirname(self.outputs[0]) or ".") if self.outputs else "-"
+        where = "-"
+        if self.outputs:  # the folder that holds them all (several layers' folders: their parent)
+            where = os.path.commonpath([os.path.dirname(os.path.abspath(p)) for p in self.outputs])
+            rel = os.path.relpath(where)
+            where = rel if not rel.startswith("..") else where
         extra = ""
         if self.skipped:
             extra += f"; skipped {len(self.skipped)} missing"
