@@ -47,7 +47,7 @@ from server.codec import (
 from server.engine import WorkerLost, dummy_frame, is_device_error
 from server.errors import ApiError
 from server.middleware import check_token, read_limited, request_id
-from server.preview import PNG_TYPE, VIEWS, preview_png, wants_png
+from server.preview import PNG_TYPE, VIEWS, preview_png
 from server.schemas import DeviceOut, ErrorOut, HealthOut, ReadyOut, SessionCreate, SessionOut
 from server.sessions import Session
 
@@ -261,7 +261,7 @@ class _Output:
             raise ApiError(422, "validation_error", f"view: {view!r} not one of {', '.join(VIEWS)}")
         self.compression = _compression(compression, cfg)
         accept = request.headers.get("accept")
-        self.kind = response_format(accept, preview == "png" or (preview is None and wants_png(accept, None)))
+        self.kind = response_format(accept, preview == "png")
         self.png = (exposure, view)
         self.half = not as_float
         self.encoding = response_encoding(encoding, request.headers.get("accept-encoding"))

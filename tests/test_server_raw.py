@@ -470,11 +470,14 @@ def test_raw_over_http_with_gzip_both_ways():
 
 
 @pytest.mark.skipif(have_opencl_pipeline() is not None, reason=str(have_opencl_pipeline()))
-def test_raw_through_the_worker_process_equals_the_library(cl_device):
+@pytest.mark.parametrize("where", ["worker process", "in process"])
+def test_raw_through_the_opencl_engine_equals_the_library(cl_device, where):
+    """Read-only planes straight from the body (in process) or copied to shared memory (worker)."""
     from denoiser import Denoiser, DenoiserSettings
+    from server.engine import Engine
     from server.worker import WorkerEngine
 
-    eng = WorkerEngine(None, threads=2, deadline_s=60.0)
+    eng = WorkerEngine(None, threads=2, deadline_s=60.0) if where == "worker process" else Engine(cl_device)
     try:
         with TestClient(create_app(ServerConfig(warmup=False), engine=eng)) as c:
             sid = _session(c)
@@ -489,7 +492,8 @@ def test_raw_through_the_worker_process_equals_the_library(cl_device):
                 np.testing.assert_array_equal(rgb, local.denoise(sent))
                 np.testing.assert_array_equal(aovs["history"], local.history_length())
     finally:
-        eng.close()
+        if hasattr(eng, "close"):
+            eng.close()
 
 
 def test_decoding_runs_in_the_pool_and_overlaps(monkeypatch, client):
