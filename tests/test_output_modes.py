@@ -268,3 +268,18 @@ def test_real_blender_renders_round_trip_every_channel(folder, layers, mode, tmp
     ch = read_exr(tmp_path / "out" / "0001.exr")
     name = "Denoised" if mode == "layer" else "Combined"
     assert ch[f"ViewLayer.{name}.R"].dtype == np.float16  # Blender wrote half colour: so do we
+
+
+def test_windows_are_those_of_the_colours_part(tmp_path):
+    from denoiser.io.writer import windows
+
+    def part(name, x0):
+        hdr = {"type": OpenEXR.scanlineimage, "compression": OpenEXR.ZIP_COMPRESSION,
+               "dataWindow": (np.array([x0, 0], np.int32), np.array([x0 + 7, 3], np.int32)),
+               "displayWindow": (np.array([0, 0], np.int32), np.array([9, 3], np.int32))}
+        return OpenEXR.Part(hdr, {f"{name}.Combined.R": np.zeros((4, 8), np.float32)}, name=name)
+
+    OpenEXR.File([part("A", 0), part("B", 2)]).write(str(tmp_path / "mp.exr"))
+    assert windows(tmp_path / "mp.exr", "B.Combined.R") == ((2, 0, 9, 3), (0, 0, 9, 3))
+    assert windows(tmp_path / "mp.exr", "A.Combined.R")[0] == (0, 0, 7, 3)
+    assert windows(tmp_path / "mp.exr")[0] == (0, 0, 7, 3)

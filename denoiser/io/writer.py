@@ -83,11 +83,18 @@ def source_channels(src: str | os.PathLike) -> dict[str, SourceChannel]:
     return out
 
 
-def windows(src: str | os.PathLike, part: int = 0) -> tuple[tuple[int, int, int, int], tuple[int, int, int, int]]:
-    """The data window and the display window (xMin, yMin, xMax, yMax, inclusive) of a part of `src`."""
+def windows(src: str | os.PathLike, channel: str | None = None) -> tuple[tuple[int, int, int, int],
+                                                                       tuple[int, int, int, int]]:
+    """The data window and the display window (xMin, yMin, xMax, yMax, inclusive) of the part of `src`
+    that holds `channel` (a merged name, see the module doc; None or not found: the first part)."""
     try:
-        f = OpenEXR.File(os.fspath(src), header_only=True)
-        h = f.parts[part].header
+        parts = OpenEXR.File(os.fspath(src), header_only=True).parts
+        h = parts[0].header
+        if channel is not None and len(parts) > 1:
+            for p in parts:
+                if any(merged_name(p.name(), c.name, len(parts)) == channel for c in p.header["channels"]):
+                    h = p.header
+                    break
     except Exception as exc:  # OpenEXR raises RuntimeError/IOError with varying texts
         raise FrameFormatError(f"{src}: not a readable EXR file ({exc})") from exc
 

@@ -37,7 +37,7 @@ from denoiser.io.header import MAX_DECODED_BYTES, check_decode_budget
 from denoiser.io.layout import parse_mapping
 from denoiser.io.preview import PreviewLook, resolve_look, write_png
 from denoiser.io.reader import read_aov_frame, read_frame
-from denoiser.io.writer import source_channels, windows, write_edited_copy
+from denoiser.io.writer import windows, write_edited_copy
 from denoiser.pipeline import AOVS, read_aovs
 from svgf.jobs.args import parse_frames, parse_index_list
 from svgf.jobs.outputs import OUTPUT_MODES, LayerTarget, check_copy_source, per_layer_paths, plan_targets
@@ -295,8 +295,7 @@ class _FrameWriter:
             rgb, aovs = results[layer]
             win = None
             if src is not None and src.suffix.lower() == ".exr":
-                chans = source_channels(src) if t else {}
-                win = windows(src, chans[t.read[0]].part if t and t.read[0] in chans else 0)
+                win = windows(src, t.read[0] if t else None)  # of the colour's part
             out = job.layer_outputs[layer][k] if job.layer_outputs else job.outputs[k]
             clamped += write_image(out, rgb, aovs, half=job.half, compression=job.compression or "zip",
                                    windows=win)
