@@ -3,7 +3,7 @@
 
 Methods: the noisy input; temporal accumulation only; à-trous spatial only; SVGF with the current
 `DenoiserSettings` defaults; SVGF ablations (outlier removal off, history clamping flipped, no
-demodulation, the other à-trous iteration count of 4/5, the other feedback taps of -1/0/1); Intel OIDN
+demodulation, albedo accumulation and the temporal gradient flipped, the other à-trous iteration count of 4/5, the other feedback taps of -1/0/1); Intel OIDN
 per frame (pyoidn, quality high, albedo + normal), when installed.
 
     python benchmarks/quality.py                          # bench-small, build it first: svgf datasets build bench-small
@@ -80,6 +80,9 @@ def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
         ("svgf, history clamping off" if d.clamp_history else "svgf, history clamping on",
          d.replace(clamp_history=not d.clamp_history)),
         ("svgf, no demodulation" if d.demodulate else "svgf, demodulation on", d.replace(demodulate=not d.demodulate)),
+        ("svgf, albedo accumulation off" if d.albedo_accumulate else "svgf, albedo accumulation on",
+         d.replace(albedo_accumulate=not d.albedo_accumulate)),
+        ("svgf, temporal gradient off" if d.antilag else "svgf, temporal gradient on", d.replace(antilag=not d.antilag)),
     ]
     other_iter = 4 if d.atrous_iterations != 4 else 5
     out.append((f"svgf, {other_iter} iterations", d.replace(atrous_iterations=other_iter)))
@@ -243,7 +246,7 @@ def _metrics_no_flip(test, ref, prev) -> dict:
     if prev is not None:
         temporal = metrics.temporal_error(tt, tonemap(prev[0]), tr, tonemap(prev[1]))
     return {"psnr": metrics.psnr(tt, tr), "ssim": metrics.ssim(tt, tr), "flip": None,
-            "relmse": metrics.relmse(test, ref), "temporal": temporal}
+            "relmse": metrics.relmse(test, ref), "temporal": temporal, "brightness": metrics.brightness(test, ref)}
 
 
 def _f(v, nd=2):
@@ -288,11 +291,11 @@ def markdown(result: dict) -> str:
     for s in seqs:
         lines += ["", f"### {s['scene']}: {len(s['scored'])} scored frames ({s['scored'][0]}-{s['scored'][-1]}), "
                       f"reference {s['reference_spp']} spp, mean motion {_f(s['mean_motion_px'])} px/frame", "",
-                  "| method | PSNR dB | SSIM | FLIP | relMSE | temporal err | ms/frame |",
-                  "|---|---|---|---|---|---|---|"]
+                  "| method | PSNR dB | SSIM | FLIP | relMSE | temporal err | brightness | ms/frame |",
+                  "|---|---|---|---|---|---|---|---|"]
         for n, m in s["mean"].items():
             lines.append(f"| {n} | {_f(m['psnr'])} | {_f(m['ssim'], 4)} | {_f(m['flip'], 4)} | {_f(m['relmse'], 4)} "
-                         f"| {_f(m['temporal'], 4)} | {_f(m['ms_per_frame'], 1)} |")
+                         f"| {_f(m['temporal'], 4)} | {_f(m.get('brightness'), 3)} | {_f(m['ms_per_frame'], 1)} |")
         lines.append("")
         lines += [f"- {t}" for t in targets(s)]
         a = s["analysis"]

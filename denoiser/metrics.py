@@ -16,6 +16,7 @@ import math
 import numpy as np
 
 from denoiser.io.preview import tonemap
+from denoiser.settings import LUMINANCE_WEIGHTS
 
 RELMSE_EPS = 1e-2
 SSIM_SIGMA = 1.5  # Wang et al. 2004: 11x11 Gaussian window, sigma 1.5, K1 = 0.01, K2 = 0.03
@@ -75,6 +76,15 @@ def relmse(test: np.ndarray, ref: np.ndarray, eps: float = RELMSE_EPS) -> float:
     return float(np.mean((t - r) ** 2 / (r * r + eps)))
 
 
+def brightness(test: np.ndarray, ref: np.ndarray) -> float:
+    """Mean luminance of `test` over that of `ref` (linear HDR): 1 = no overall darkening or brightening,
+    what a biased history (a clamp toward a darker-than-mean 1-spp neighbourhood) gets wrong."""
+    t, r = _pair(test, ref)
+    w = np.asarray(LUMINANCE_WEIGHTS, np.float64)
+    lt, lr = float(np.mean(t @ w)), float(np.mean(r @ w))
+    return lt / lr if lr > 0 else float("nan")
+
+
 def flip(test: np.ndarray, ref: np.ndarray, heatmap: bool = False,
          error_map: bool = False) -> tuple[float, np.ndarray | None]:
     """HDR-FLIP of linear (H,W,3) images: (mean error, magma heatmap (H,W,3) in [0,1] if `heatmap`;
@@ -127,6 +137,7 @@ def frame_metrics(test_hdr: np.ndarray, ref_hdr: np.ndarray,
         "flip": fl,
         "relmse": relmse(test_hdr, ref_hdr),
         "temporal": temporal,
+        "brightness": brightness(test_hdr, ref_hdr),
     }
     if error_map:
         out["flip_error"] = fmap

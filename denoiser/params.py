@@ -76,6 +76,20 @@ TEMPORAL_PARAMS = ParamStruct("TemporalParams", _image([
     ("clamp_history", i32, "1: clamp the history to the current neighbourhood (DenoiserSettings.clamp_history)"),
     ("clamp_radius", i32, "its window radius (DenoiserSettings.clamp_radius)"),
     ("clamp_k", f32, "its mu +- k sigma box (DenoiserSettings.clamp_k)"),
+    ("has_antilag", i32, "1: raise the blend by the temporal gradient's lambda (the antilag buffer)"),
+    ("clamp_gated", i32, "1: clamp only as far as lambda (0 without the gradient) (DenoiserSettings.clamp_gated)"),
+    ("block", i32, "the gradient's block size in pixels (DenoiserSettings.antilag_block)"),
+]))
+GRADIENT_PARAMS = ParamStruct("GradientParams", _image([
+    ("has_motion", i32, "0: zero motion, the motion buffer is not read"),
+    ("has_ids", i32, "0: no object ids this frame or the last: the id test is skipped"),
+    ("depth_tol", f32, "depth test: times the depth gradient (DenoiserSettings.reproj_depth_tolerance)"),
+    ("depth_rel", f32, "depth test: times the depth (DenoiserSettings.reproj_depth_relative)"),
+    ("normal_cos", f32, "normal test: least cosine (DenoiserSettings.reproj_normal_cos)"),
+    ("min_weight", f32, "least bilinear weight of a pixel's passing taps (DenoiserSettings.reproj_min_weight)"),
+    ("block", i32, "block size in pixels (DenoiserSettings.antilag_block)"),
+    ("noise_k", f32, "change ignored up to this many standard errors (DenoiserSettings.antilag_noise_k)"),
+    ("gain", f32, "lambda per unit of relative change (DenoiserSettings.antilag_gain)"),
 ]))
 ALBEDO_PARAMS = ParamStruct("AlbedoParams", _image([
     ("has_history", i32, "0 on the first frame and after a reset"),
@@ -123,7 +137,10 @@ REMODULATE = KernelSpec("remodulate.cl", "remodulate", ("illum", "albedo", "emis
 OUTLIER = KernelSpec("outlier.cl", "outlier_removal", ("src", "depth", "dst"), OUTLIER_PARAMS)
 TEMPORAL = KernelSpec("temporal.cl", "temporal_accumulate",
                         ("illum", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
-                         "prev_color", "prev_moments", "out_color", "moments"), TEMPORAL_PARAMS)
+                         "prev_color", "prev_moments", "antilag", "out_color", "moments"), TEMPORAL_PARAMS)
+GRADIENT = KernelSpec("gradient.cl", "temporal_gradient",
+                      ("illum", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
+                       "prev_moments", "grad"), GRADIENT_PARAMS)
 ALBEDO = KernelSpec("albedo.cl", "albedo_accumulate",
                       ("albedo", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
                        "prev_albedo", "prev_moments", "out_albedo"), ALBEDO_PARAMS)
@@ -131,7 +148,7 @@ VARIANCE = KernelSpec("variance.cl", "estimate_variance",
                         ("color", "moments", "depth", "normal", "out_color", "out_var"), VARIANCE_PARAMS)
 ATROUS = KernelSpec("atrous.cl", "atrous", ("color", "variance", "depth", "normal", "out_color", "out_var"),
                     ATROUS_PARAMS)
-KERNELS = (PACK, ALBEDO, DEMODULATE, REMODULATE, OUTLIER, TEMPORAL, VARIANCE, ATROUS)
+KERNELS = (PACK, ALBEDO, DEMODULATE, REMODULATE, OUTLIER, GRADIENT, TEMPORAL, VARIANCE, ATROUS)
 """The SVGF pipeline's kernels (built by every `Passes`)."""
 
 STABILIZE_PARAMS = ParamStruct("StabilizeParams", _image([

@@ -93,15 +93,31 @@ class Passes:
                      k=s.outlier_k)
 
     # -- steps 3-4 -----------------------------------------------------------------------------------
+    def gradient_grid(self, s: DenoiserSettings) -> tuple[int, int]:
+        """(blocks across, blocks down) of the temporal gradient."""
+        b = int(s.antilag_block)
+        return -(-self.W // b), -(-self.H // b)
+
+    def temporal_gradient(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_moments,
+                          grad, s: DenoiserSettings):
+        """lambda per block (gradient.cl) into `grad` (gradient_grid floats)."""
+        self._launch(params.GRADIENT, self.gradient_grid(s), locals(), W=self.W, H=self.H,
+                     has_motion=motion is not None, has_ids=ids is not None and prev_ids is not None,
+                     depth_tol=s.reproj_depth_tolerance, depth_rel=s.reproj_depth_relative,
+                     normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight, block=s.antilag_block,
+                     noise_k=s.antilag_noise_k, gain=s.antilag_gain)
+
     def temporal_accumulate(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
                             prev_color, prev_moments, out_color, moments, has_history: bool,
-                            s: DenoiserSettings):
+                            s: DenoiserSettings, antilag=None):
         self._launch(params.TEMPORAL, self.grid_v, locals(), W=self.W, H=self.H, has_history=has_history,
                      has_motion=motion is not None, has_ids=ids is not None and prev_ids is not None,
                      alpha=s.alpha, alpha_moments=s.alpha_moments, cap=s.history_cap,
                      depth_tol=s.reproj_depth_tolerance, depth_rel=s.reproj_depth_relative,
                      normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight, clamp_history=s.clamp_history,
-                     clamp_radius=s.clamp_radius, clamp_k=s.clamp_k)
+                     clamp_radius=s.clamp_radius, clamp_k=s.clamp_k, has_antilag=antilag is not None,
+                     clamp_gated=s.clamp_gated,
+                     block=s.antilag_block)
 
     # -- step 5 --------------------------------------------------------------------------------------
     def _check_sigma_normal(self, s: DenoiserSettings):

@@ -70,6 +70,7 @@ class Buffers:
       albedo, emission (half3) this frame's, allocated by the first frame that has them
     Permanent once a frame has an albedo (with albedo_accumulate):
       albedo_hist[2] 4n half  accumulated albedo R, G, B and its luminance's second moment (parity rule)
+    Once history exists (with antilag): antilag, one float per antilag_block^2 pixels (the gradient's lambda)
     Aliases (same memory, never live at once):
       staging       = scratch[1]: host uploads land here before packing/demodulation
       variance[0/1] = two 4n sub-regions of `motion`, written only after accumulation
@@ -87,6 +88,7 @@ class Buffers:
     albedo: object = None
     emission: object = None
     albedo_hist: list | None = None
+    antilag: object = None
 
 
 class Denoiser:
@@ -230,10 +232,21 @@ class Denoiser:
         feedback_tap -1 the accumulated colour becomes the history at once (roles swap, no copy)."""
         b, s = self.buffers, self.settings
         cur, prev = f.cur, f.prev
+        has_history = self._has_history and s.temporal
+        antilag = None
+        if has_history and s.antilag:
+            if b.antilag is None:
+                gw, gh = self.passes.gradient_grid(s)
+                b.antilag = self._alloc(4 * gw * gh)
+            antilag = b.antilag
+            self.passes.temporal_gradient(
+                f.illum, b.motion if f.has_motion else None, b.depth[cur], b.normal[cur],
+                b.ids[cur] if f.has_ids else None, b.depth[prev], b.normal[prev],
+                b.ids[prev] if (f.has_ids and self._had_ids) else None, b.moments[prev], antilag, s)
         self.passes.temporal_accumulate(
             f.illum, b.motion if f.has_motion else None, b.depth[cur], b.normal[cur], b.ids[cur] if f.has_ids else None,
             b.depth[prev], b.normal[prev], b.ids[prev] if (f.has_ids and self._had_ids) else None, b.history,
-            b.moments[prev], f.free, b.moments[cur], self._has_history and s.temporal, s)
+            b.moments[prev], f.free, b.moments[cur], has_history, s, antilag=antilag)
         f.integ, f.other = f.free, f.illum  # the current illumination is dead from here on
         if s.effective_feedback_tap < 0:
             b.scratch[b.scratch.index(f.integ)] = b.history

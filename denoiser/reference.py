@@ -89,8 +89,9 @@ def albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth, prev_norma
                       prev_moments, has_history: bool, s: DenoiserSettings):
     """albedo.cl: (eff (H,W,3), history (H,W,4)), both half-quantised. The albedo's history (R, G, B and
     its luminance's second moment) is back projected like the colour's (n = the colour history's length
-    there) and blended with max(alpha_albedo, 1/(n+1)); eff = 1 + w (acc - 1), w = 1 where the
-    accumulated albedo is stable, fading to 0 (no demodulation) at twice albedo_max_rel_std or a black albedo."""
+    there) and blended with max(alpha_albedo, 1/(n+1)); eff = g + w (acc - g), g = max(l(acc), min_luma) (grey),
+    w = 1 where the accumulated albedo is stable, fading to 0 (a grey of the same luminance) at twice
+    albedo_max_rel_std or a black albedo."""
     h, w = depth.shape
     lum = luminance(albedo)
     hit = hit_mask(depth)
@@ -109,7 +110,8 @@ def albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth, prev_norma
     rel = np.sqrt(np.maximum(m2 - la * la, F(0))) / np.maximum(la, F(s.albedo_min_luminance))
     wt = (np.clip(F(2) - rel / F(s.albedo_max_rel_std), F(0), F(1)) *
           np.clip(la / F(s.albedo_min_luminance), F(0), F(1))).astype(F)
-    eff = np.where(hit[..., None], F(1) + wt[..., None] * (acc - F(1)), albedo).astype(F)
+    g = np.maximum(la, F(s.albedo_min_luminance))[..., None]
+    eff = np.where(hit[..., None], g + wt[..., None] * (acc - g), albedo).astype(F)
     return to_half(eff), to_half(np.concatenate([acc, m2[..., None]], -1))
 
 
@@ -229,8 +231,52 @@ def clamp_history(hcol, illum, depth, acc, s: DenoiserSettings):
     return np.where(lit[..., None], _rgb(np.clip(_ycocg(hcol), lo, hi)), hcol)
 
 
+def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_moments,
+                      s: DenoiserSettings):
+    """gradient.cl: lambda per block of antilag_block^2 pixels, (ceil(H/B), ceil(W/B)). Over a block's pixels
+    whose 2x2 footprint passes the back-projection tests: C, H = means of this frame's luminance and of
+    the reprojected m1, se = sqrt(mean reprojected variance m2 - m1^2 / count);
+    lambda = clamp(gain * max(|C - H| - noise_k * se, 0) / max(C, H), 0, 1)."""
+    h, w = depth.shape
+    b = int(s.antilag_block)
+    gh, gw = -(-h // b), -(-w // b)
+    _, hm1, hm2, _, sumw = back_project(motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
+                                      np.zeros((h, w, 3), F), prev_moments, s, fallback=False)
+    ok = hit_mask(depth) & (sumw > 0) & ~(sumw < F(s.reproj_min_weight))
+    lum = luminance(illum)
+    sw = np.where(ok, sumw, F(1))
+    hist = np.where(ok, hm1 / sw, F(0)).astype(F)
+    hvar = np.where(ok, np.maximum(hm2 / sw - hist * hist, F(0)), F(0)).astype(F)
+
+    def blocks(a):
+        p = np.zeros((gh * b, gw * b), F)
+        p[:h, :w] = np.where(ok, a, F(0))
+        return p.reshape(gh, b, gw, b).sum(axis=(1, 3), dtype=F)
+
+    cnt, sc, sv, sh = blocks(np.ones((h, w), F)), blocks(lum), blocks(hvar), blocks(hist)
+    inv = F(1) / np.maximum(cnt, F(1))
+    c, hh = sc * inv, sh * inv
+    se = np.sqrt(sv * inv * inv)
+    excess = np.maximum(np.abs(c - hh) - F(s.antilag_noise_k) * se, F(0))
+    lam = np.clip(F(s.antilag_gain) * excess / np.maximum(np.maximum(c, hh), FLT_MIN), F(0), F(1))
+    return np.where(cnt > 0, lam, F(0)).astype(F)
+
+
+def antilag_at(grad, h: int, w: int, b: int):
+    """temporal.cl's antilag_at: lambda at every pixel, bilinear between block centres. (H,W)."""
+    gh, gw = grad.shape
+    u = np.clip((np.arange(w, dtype=F) + F(0.5)) / F(b) - F(0.5), F(0), F(gw - 1))
+    v = np.clip((np.arange(h, dtype=F) + F(0.5)) / F(b) - F(0.5), F(0), F(gh - 1))
+    u0, v0 = u.astype(np.int64), v.astype(np.int64)
+    u1, v1 = np.minimum(u0 + 1, gw - 1), np.minimum(v0 + 1, gh - 1)
+    fu, fv = (u - u0.astype(F))[None, :], (v - v0.astype(F))[:, None]
+    top = grad[v0][:, u0] + fu * (grad[v0][:, u1] - grad[v0][:, u0])
+    bottom = grad[v1][:, u0] + fu * (grad[v1][:, u1] - grad[v1][:, u0])
+    return (top + fv * (bottom - top)).astype(F)
+
+
 def temporal_accumulate(illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color,
-                        prev_moments, has_history: bool, s: DenoiserSettings):
+                        prev_moments, has_history: bool, s: DenoiserSettings, antilag=None):
     """Steps 3-4, back projection + accumulation. Returns (colour (H,W,3), moments (H,W,3): m1, m2,
     length). normal/prev_normal: the half-quantised normals; prev_moments: (H,W,3) m1, m2, length.
     alpha_eff = max(alpha, 1 / (n + 1)) on colour (alpha_moments on the moments), n = history length."""
@@ -246,14 +292,19 @@ def temporal_accumulate(illum, motion, depth, normal, ids, prev_depth, prev_norm
     inv = F(1) / np.where(acc, sumw, F(1))
     hcol = hc * inv[..., None]
     hlen = hl * inv
+    lam = antilag_at(antilag, h, w, int(s.antilag_block)) if antilag is not None else np.zeros((h, w), F)
     if s.clamp_history and acc.any():
-        hcol = clamp_history(hcol, illum, depth, acc, s)
+        clamped = clamp_history(hcol, illum, depth, acc, s)
+        hcol = (hcol + lam[..., None] * (clamped - hcol)).astype(F) if s.clamp_gated else clamped
     a = np.maximum(F(s.alpha), F(1) / (hlen + F(1)))
     am = np.maximum(F(s.alpha_moments), F(1) / (hlen + F(1)))
+    keep = hlen
+    if antilag is not None:
+        a, am, keep = a + lam * (F(1) - a), am + lam * (F(1) - am), hlen * (F(1) - lam)
     col = np.where(acc[..., None], hcol + a[..., None] * (illum - hcol), illum.astype(F))
     m1 = np.where(acc, hm1 * inv + am * (lum - hm1 * inv), lum)
     m2 = np.where(acc, hm2 * inv + am * (lum * lum - hm2 * inv), (lum * lum).astype(F))
-    length = np.where(acc, np.minimum(hlen + F(1), F(s.history_cap)), np.where(hit, F(1), F(0)))
+    length = np.where(acc, np.minimum(keep + F(1), F(s.history_cap)), np.where(hit, F(1), F(0)))
     return col.astype(F), np.stack([m1, m2, length], -1).astype(F)
 
 
@@ -482,8 +533,12 @@ class ReferenceDenoiser:
             illum = outlier_removal(illum, depth, s.outlier_radius, s.outlier_k)
         hist = self._hist if has_history else illum
         pmom = self._mom if has_history else np.zeros(illum.shape, F)
+        grad = None
+        if has_history and s.antilag:
+            grad = temporal_gradient(illum, g.motion, depth, normal, ids, prev[0], prev[1],
+                                     prev[2] if ids is not None else None, pmom, s)
         integ, mom = temporal_accumulate(illum, g.motion, depth, normal, ids, prev[0], prev[1],
-                                         prev[2] if ids is not None else None, hist, pmom, has_history, s)
+                                         prev[2] if ids is not None else None, hist, pmom, has_history, s, grad)
         tap = s.effective_feedback_tap
         new_hist = integ if tap < 0 else None
         final, final_var = integ, None

@@ -55,6 +55,9 @@ class DenoiserSettings:
     albedo_accumulate: bool = field(default=True, metadata={"doc": "Accumulate the albedo over time and "
                                    "demodulate only where it is stable (kernels/denoise/albedo.cl): a 1-spp "
                                    "albedo that followed a mirror or a jittered edge is not divided by."})
+    antilag: bool = field(default=True, metadata={"doc": "Temporal gradient (kernels/denoise/gradient.cl): where "
+                          "a block's mean changed by more than noise explains, raise the blend factor and shorten "
+                          "the history (a moving light, a sweeping shadow converge in a frame or two)."})
     clamp_history: bool = field(default=True, metadata={"doc": "Clamp reprojected colour history to the current "
                                                                "frame's YCoCg neighbourhood (mu +- k sigma)."})
 
@@ -72,12 +75,23 @@ class DenoiserSettings:
     reproj_min_weight: float = _f(0.01, 0.0, 1.0, "Bilinear weight sum of the passing taps below which the 2x2 "
                                   "footprint counts as failed (then the 3x3 fallback is tried).")
 
+    # --- temporal gradient (anti-lag) ---------------------------------------------------------------
+    antilag_block: int = _f(4, 2, 16, "Block size (pixels per side) of the temporal gradient: its means of this "
+                            "frame's and the reprojected history's luminance are compared per block.")
+    antilag_noise_k: float = _f(2.0, 0.0, 100.0, "A block's change is ignored up to this many standard errors of "
+                                "its current mean (what 1-spp noise alone would give).")
+    antilag_gain: float = _f(1.0, 0.0, 100.0, "lambda = clamp(gain * excess / max(C, H), 0, 1): the blend factor "
+                             "goes toward 1 by lambda, the history length shrinks by (1 - lambda).")
+
     # --- outlier removal and history clamping ---------------------------------------------------
     outlier_radius: int = _f(3, 1, 3, "Window radius of outlier removal: 1 = 3x3, 3 = 7x7 (centre excluded).")
     outlier_k: float = _f(20.0, 0.0, 100.0, "Luminance is clamped to mu +- k sigma of the window. 1-spp noise is so "
                           "skewed that a small k clips the ordinary tail (k = 3 on 3x3 darkened a synthetic test "
                           "scene by 32%): this only catches fireflies.")
     clamp_radius: int = _f(1, 1, 3, "Window radius of history clamping (1 = 3x3).")
+    clamp_gated: bool = field(default=False, metadata={"doc": "Clamp the history only as far as the temporal "
+                              "gradient's lambda says the signal changed (no clamp without it): the 3x3 box of a "
+                              "1-spp frame is darker than its mean, so an always-on clamp darkens static scenes."})
     clamp_k: float = _f(1.5, 0.0, 100.0, "History is clamped to mu +- k sigma of the current window (YCoCg).")
 
     # --- variance -------------------------------------------------------------------------------
@@ -99,14 +113,15 @@ class DenoiserSettings:
 
     # --- (de)modulation -------------------------------------------------------------------------
     albedo_epsilon: float = _f(1e-3, 1e-6, 0.5, "Albedo floor for demodulation: illum = (c - e) / max(albedo, this).")
-    alpha_albedo: float = _f(0.1, 0.01, 1.0, "Blend factor of the albedo history: acc = lerp(history, albedo, "
+    alpha_albedo: float = _f(0.3, 0.01, 1.0, "Blend factor of the albedo history: acc = lerp(history, albedo, "
                              "max(this, 1/(n+1))).")
-    albedo_max_rel_std: float = _f(0.15, 1e-3, 10.0, "Relative standard deviation of the accumulated albedo's "
-                                   "luminance up to which a pixel is demodulated fully; demodulation fades out "
-                                   "linearly to none at twice this (a mirror-following or edge-jittered albedo).")
-    albedo_min_luminance: float = _f(0.02, 1e-4, 1.0, "Accumulated albedo luminance below which demodulation fades "
-                                     "out (linearly to none at 0): a black albedo (a metal's diffuse colour) is not "
-                                     "divided by.")
+    albedo_max_rel_std: float = _f(0.3, 1e-3, 10.0, "Relative standard deviation of the accumulated albedo's "
+                                   "luminance up to which a pixel is demodulated by it fully; past it the albedo "
+                                   "fades linearly to a grey of its mean luminance, reached at twice this (a "
+                                   "mirror-following or edge-jittered albedo keeps its magnitude, not its colour).")
+    albedo_min_luminance: float = _f(0.02, 1e-4, 1.0, "Accumulated albedo luminance below which the albedo fades "
+                                     "(linearly) to a grey of this luminance: a black albedo (a metal's diffuse "
+                                     "colour) is not divided by.")
 
     def __post_init__(self):
         validate_fields(self)

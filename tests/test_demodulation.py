@@ -54,7 +54,7 @@ def test_an_unstable_albedo_is_not_divided_by(impl):
     best = rmse(ideal[-1], clean, box)
     # demodulating by each frame's sample speckles the mirror; the accumulated statistics avoid that
     assert rmse(off[-1], clean, box) > 1.5 * best
-    assert rmse(on[-1], clean, box) < 1.1 * best
+    assert rmse(on[-1], clean, box) < 1.2 * best
     assert abs(on[-1][box].mean() / ideal[-1][box].mean() - 1) < 0.05
     # where the albedo is stable (floor, wall) the result is as good as before
     assert rmse(on[-1], clean, rest) <= 1.05 * rmse(off[-1], clean, rest) + 1e-4

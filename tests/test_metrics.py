@@ -65,8 +65,11 @@ def test_temporal_error_known_values():
 
 def test_frame_metrics_and_shape_mismatch():
     m = metrics.frame_metrics(HDR, HDR, prev=(HDR, HDR))
-    assert m == {"psnr": math.inf, "ssim": pytest.approx(1.0), "flip": 0.0, "relmse": 0.0, "temporal": 0.0}
+    assert m == {"psnr": math.inf, "ssim": pytest.approx(1.0), "flip": 0.0, "relmse": 0.0, "temporal": 0.0,
+                 "brightness": pytest.approx(1.0)}
     assert metrics.frame_metrics(HDR * 1.1, HDR)["temporal"] is None
+    assert metrics.frame_metrics(HDR * 1.1, HDR)["brightness"] == pytest.approx(1.1)
+    assert metrics.brightness(HDR * [1.0, 1.0, 0.0], HDR * [1.0, 1.0, 1.0]) < 1
     assert metrics.frame_metrics(HDR * 1.1, HDR)["psnr"] == pytest.approx(
         metrics.psnr(tonemap(HDR * 1.1), tonemap(HDR)))
     with pytest.raises(ValueError, match="differ in shape"):

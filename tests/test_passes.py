@@ -169,9 +169,46 @@ def test_albedo_accumulate(case, has_history):
     hit = np.isfinite(depth) & (depth < 1e30)
     close(got_hist[hit], want_hist[hit], rtol=2e-3, atol=2e-3)  # half: one ulp either way
     close(got_eff, want_eff, rtol=2e-3, atol=2e-3)
-    if has_history and h * w > 100:  # full, partial and no demodulation all occur
-        wt = np.abs(want_eff - 1).sum(-1) / np.maximum(np.abs(want_hist[..., :3] - 1).sum(-1), 1e-6)
-        assert (wt[hit] > 0.999).any() and ((wt[hit] > 0.01) & (wt[hit] < 0.99)).any() and (wt[hit] < 1e-3).any()
+    if has_history and h * w > 100:  # demodulation by the albedo, by a grey of its luminance, and between
+        acc = want_hist[..., :3]
+        grey = np.maximum(ref.luminance(acc), s.albedo_min_luminance)[..., None]
+        d_acc, d_grey = np.abs(want_eff - acc).max(-1)[hit], np.abs(want_eff - grey).max(-1)[hit]
+        colourful = (np.abs(acc - grey).max(-1) > 0.05)[hit]
+        assert (colourful & (d_acc < 2e-3)).any() and (colourful & (d_grey < 2e-3)).any()
+        assert (colourful & (d_acc > 0.01) & (d_grey > 0.01)).any()
+
+
+@pytest.mark.parametrize("block,gated", [(2, False), (4, True), (7, True)])
+def test_temporal_gradient_and_antilag(case, block, gated):
+    """gradient.cl (lambda per block) and temporal.cl reading it, against their twins. Half the previous
+    frame's history is darker than the current frame (a light came on there), so lambda is 0 in some
+    blocks and large in others."""
+    hx, rng, depth, normal, ids, motion = case
+    h, w = hx.H, hx.W
+    s = DenoiserSettings(antilag_block=block, clamp_gated=gated)
+    illum = heavy_tailed(rng, (h, w, 3))
+    prev_depth = depth * (1 + 0.01 * rng.random((h, w)).astype(F))
+    m1 = ref.luminance(illum) * np.where(np.arange(w)[None, :] < w // 2, F(1), F(0.2))
+    prev_mom = np.stack([m1, m1 * m1, rng.integers(0, 40, (h, w)).astype(F)], -1).astype(F)
+    gw, gh = hx.passes.gradient_grid(s)
+    grad = hx.buf(nbytes=4 * gw * gh)
+    args = (hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.buf(ids), hx.buf(prev_depth.astype(F)),
+            hx.half_planes(normal), hx.buf(ids))
+    il = hx.planes(illum)
+    hx.passes.temporal_gradient(il, *args, hx.planes(prev_mom), grad, s)
+    want = ref.temporal_gradient(illum, motion, depth, normal, ids, prev_depth.astype(F), normal, ids, prev_mom, s)
+    got = hx.read_raw(grad, (gh, gw))
+    close(got, want, rtol=1e-3, atol=1e-4)
+    prev_color = rng.random((h, w, 3)).astype(F)
+    out_c, out_m = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=12 * w * h)
+    hx.passes.temporal_accumulate(il, *args, hx.planes(prev_color), hx.planes(prev_mom), out_c, out_m, True, s,
+                                  antilag=grad)
+    want_c, want_m = ref.temporal_accumulate(illum, motion, depth, normal, ids, prev_depth.astype(F), normal, ids,
+                                             prev_color, prev_mom, True, s, want)
+    close(hx.read(out_c, 3), want_c, rtol=1e-3, atol=1e-4)
+    close(hx.read(out_m, 3), want_m, rtol=1e-3, atol=1e-4)
+    if h * w > 1000:
+        assert (want == 0).any() and (want > 0.3).any()
 
 
 def test_temporal_without_history_starts_every_pixel_at_one(case):

@@ -11,9 +11,13 @@
  *   rel   = sqrt(max(m2 - l^2, 0)) / max(l, min_luma), l = luminance(acc): the albedo's relative
  *           standard deviation over its history;
  *   w     = clamp(2 - rel / max_rel_std, 0, 1) * clamp(l / min_luma, 0, 1): 1 = stable, demodulate
- *           fully; 0 = do not demodulate (at twice max_rel_std, or a black albedo: a metal's DiffCol);
- *   eff   = 1 + w * (acc - 1), written over `albedo` in place: demodulation and remodulation divide
- *           and multiply by the same eff, so the pair stays an exact inverse.
+ *           by it fully; 0 = demodulate by a grey of its mean luminance only (at twice max_rel_std), or
+ *           by min_luma (a black albedo: a metal's DiffCol);
+ *   eff   = g + w * (acc - g), g = max(l, min_luma) (grey), written over `albedo` in place:
+ *           demodulation and remodulation divide and multiply by the same eff, so the pair stays an
+ *           exact inverse. The fallback keeps the albedo's magnitude: falling back to "no
+ *           demodulation" (eff = 1) put neighbouring pixels in different units, which the filter
+ *           then mixed (measured: 3-4 dB lost on real Blender renders).
  * Buffers (planar, n = W*H per plane): albedo half3 (in: this frame's; out: eff); prev_albedo /
  * out_albedo half, 4 planes: accumulated R, G, B and the luminance's second moment; prev_moments:
  * the colour's m1, m2, length planes (float) of the last frame. Misses pass through (eff = albedo). */
@@ -75,7 +79,8 @@ __kernel void albedo_accumulate(__global half *albedo, const __global float *mot
         const float la = luminance(acc.x, acc.y, acc.z);
         const float rel = sqrt(fmax(m2 - la * la, 0.0f)) / fmax(la, p.min_luma);
         const float w = clamp(2.0f - rel / p.max_rel_std, 0.0f, 1.0f) * clamp(la / p.min_luma, 0.0f, 1.0f);
-        const float3 eff = 1.0f + w * (acc - 1.0f);
+        const float g = fmax(la, p.min_luma);
+        const float3 eff = g + w * (acc - g);
         vstore_half(eff.x, 0, albedo + i);
         vstore_half(eff.y, 0, albedo + n + i);
         vstore_half(eff.z, 0, albedo + 2 * n + i);

@@ -10,9 +10,13 @@
  * weights; if none passes, the pixel is disoccluded (history length 0).
  *
  * Accumulation: alpha_eff = max(alpha, 1/(n+1)) on colour and (alpha_moments) on the first and
- * second luminance moments; the new history length is min(n+1, cap). Optionally the history
- * colour is first clamped to mu +- k sigma (YCoCg) of the current (2r+1)^2 neighbourhood, except
- * where that neighbourhood is black (mean luma 0: 1-spp windows often are), which says nothing.
+ * second luminance moments; the new history length is min(n+1, cap). With the temporal gradient
+ * (gradient.cl: lambda per block, read bilinearly) both blend factors are raised toward 1 by lambda,
+ * a += lambda (1 - a), and the history length shrinks to n (1 - lambda) before the +1. Optionally the history
+ * colour is first clamped (with clamp_gated: only as far as lambda says the signal changed, so a static
+ * scene is not pulled toward its noisy 1-spp neighbourhood, which is darker than its mean) to mu +- k sigma (YCoCg) of
+ * the current (2r+1)^2 neighbourhood, except where that neighbourhood is black (mean luma 0: 1-spp windows often are),
+ * which says nothing.
  *
  * Buffers (planar, n = W*H per plane): illum 3 planes; motion interleaved (x, y) per pixel;
  * prev_color 3 planes; prev_moments / moments: m1, m2, length planes; normals planar half. */
@@ -29,10 +33,24 @@ inline float3 load3(const __global float *p, int i, int n) { return (float3)(p[i
     const __global float *illum, const __global float *motion, const __global float *depth,                \
         const __global half *normal, const __global uint *ids, const __global float *prev_depth,           \
         const __global half *prev_normal, const __global uint *prev_ids, const __global float *prev_color, \
-        const __global float *prev_moments, __global float *out_color, __global float *moments, const TemporalParams p
-#define TEMPORAL_PASS                                                                                          \
-    illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color, prev_moments, out_color, \
-        moments, p
+        const __global float *prev_moments, const __global float *antilag, __global float *out_color,      \
+        __global float *moments, const TemporalParams p
+#define TEMPORAL_PASS                                                                                        \
+    illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color, prev_moments, antilag, \
+        out_color, moments, p
+
+/* lambda of the temporal gradient at pixel (x, y): bilinear between the centres of the blocks. */
+inline float antilag_at(const __global float *g, int x, int y, int W, int H, int B)
+{
+    const int GW = (W + B - 1) / B, GH = (H + B - 1) / B;
+    const float u = clamp(((float)x + 0.5f) / (float)B - 0.5f, 0.0f, (float)(GW - 1));
+    const float v = clamp(((float)y + 0.5f) / (float)B - 0.5f, 0.0f, (float)(GH - 1));
+    const int u0 = (int)u, v0 = (int)v, u1 = min(u0 + 1, GW - 1), v1 = min(v0 + 1, GH - 1);
+    const float fu = u - (float)u0, fv = v - (float)v0;
+    const float top = g[v0 * GW + u0] + fu * (g[v0 * GW + u1] - g[v0 * GW + u0]);
+    const float bottom = g[v1 * GW + u0] + fu * (g[v1 * GW + u1] - g[v1 * GW + u0]);
+    return top + fv * (bottom - top);
+}
 
 /* The whole step for one pixel: used where the vector path below does not apply (incoherent
  * motion, a failed 2x2 footprint). `box` is this pixel's clamp box, computed with its neighbours'. */
@@ -78,14 +96,23 @@ inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
         len = 1.0f;
         if (sumw > 0.0f) {
             const float inv = 1.0f / sumw;
-            const float3 hc = p.clamp_history ? clamp_to_box(h.c * inv, box) : h.c * inv;
+            const float lam = p.has_antilag ? antilag_at(antilag, x, y, W, H, p.block) : 0.0f;
+            float3 hc = h.c * inv;
+            if (p.clamp_history)
+                hc = p.clamp_gated ? hc + lam * (clamp_to_box(hc, box) - hc) : clamp_to_box(hc, box);
             const float hl = h.len * inv;
-            const float a = fmax(p.alpha, 1.0f / (hl + 1.0f));
-            const float am = fmax(p.alpha_moments, 1.0f / (hl + 1.0f));
+            float a = fmax(p.alpha, 1.0f / (hl + 1.0f));
+            float am = fmax(p.alpha_moments, 1.0f / (hl + 1.0f));
+            float keep = hl;
+            if (p.has_antilag) {
+                a += lam * (1.0f - a);
+                am += lam * (1.0f - am);
+                keep = hl * (1.0f - lam);
+            }
             col = hc + a * (cur - hc);
             m1 = h.m1 * inv + am * (l - h.m1 * inv);
             m2 = h.m2 * inv + am * (l * l - h.m2 * inv);
-            len = fmin(hl + 1.0f, p.cap);
+            len = fmin(keep + 1.0f, p.cap);
         }
     }
     out_color[i] = col.x;
@@ -182,18 +209,41 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
     const intV acc = hit & (sumw >= p.min_weight) & (sumw > 0.0f); /* min_weight may be 0 */
     const floatV inv = 1.0f / select((floatV)(1.0f), sumw, acc);
     floatV pr = hr * inv, pg = hg * inv, pb = hb * inv;
-    if (p.clamp_history)
-        clamp_to_box_v(&pr, &pg, &pb, box);
+    floatV lv = 0.0f;
+    if (p.has_antilag) {
+        float lam[VW];
+        for (int k = 0; k < VW; ++k)
+            lam[k] = antilag_at(antilag, min(x0 + k, W - 1), y, W, H, p.block);
+        lv = VLOAD(lam);
+    }
+    if (p.clamp_history) {
+        floatV qr = pr, qg = pg, qb = pb;
+        clamp_to_box_v(&qr, &qg, &qb, box);
+        if (p.clamp_gated) {
+            qr = pr + lv * (qr - pr);
+            qg = pg + lv * (qg - pg);
+            qb = pb + lv * (qb - pb);
+        }
+        pr = qr;
+        pg = qg;
+        pb = qb;
+    }
     const floatV plen = hl * inv;
     const floatV l = luminance_v(cr, cg, cb);
-    const floatV a = fmax(p.alpha, 1.0f / (plen + 1.0f)), am = fmax(p.alpha_moments, 1.0f / (plen + 1.0f));
+    floatV a = fmax(p.alpha, 1.0f / (plen + 1.0f)), am = fmax(p.alpha_moments, 1.0f / (plen + 1.0f));
+    floatV keep = plen;
+    if (p.has_antilag) {
+        a += lv * (1.0f - a);
+        am += lv * (1.0f - am);
+        keep = plen * (1.0f - lv);
+    }
     const floatV m1 = h1 * inv, m2 = h2 * inv;
     store_row3(out_color, n, x0, y, W, select(cr, pr + a * (cr - pr), acc), select(cg, pg + a * (cg - pg), acc),
                select(cb, pb + a * (cb - pb), acc));
     store_row(moments, x0, y, W, select(l, m1 + am * (l - m1), acc));
     store_row(moments + n, x0, y, W, select(l * l, m2 + am * (l * l - m2), acc));
     store_row(moments + 2 * n, x0, y, W,
-              select(select((floatV)(0.0f), (floatV)(1.0f), hit), fmin(plen + 1.0f, p.cap), acc));
+              select(select((floatV)(0.0f), (floatV)(1.0f), hit), fmin(keep + 1.0f, p.cap), acc));
     /* lanes whose 2x2 footprint failed: the 3x3 fallback, per pixel */
     const intV redo = hit & (sumw < p.min_weight);
     if (ANY(redo)) {

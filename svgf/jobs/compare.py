@@ -22,8 +22,8 @@ from svgf.jobs.plots import heatmap, heatmap_legend, metrics_plot
 from svgf.jobs.sequence import SequenceError, resolve
 from svgf.jobs.sheet import tile, write_sheet
 
-METRICS = ("psnr", "ssim", "flip", "relmse", "temporal")
-UNITS = {"psnr": "dB", "ssim": "", "flip": "", "relmse": "", "temporal": ""}
+METRICS = ("psnr", "ssim", "flip", "relmse", "temporal", "brightness")
+UNITS = {"psnr": "dB", "ssim": "", "flip": "", "relmse": "", "temporal": "", "brightness": ""}
 
 
 def finite_mean(vals: list[float | None]) -> float | None:

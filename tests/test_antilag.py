@@ -1,0 +1,76 @@
+"""The temporal gradient (kernels/denoise/gradient.cl): history must follow a change of the lighting
+within a few frames, and on a static scene it must change (almost) nothing: the block test ignores what
+1-spp noise alone explains. Scenario tests, on both implementations."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from datasets_gen import synthetic
+from denoiser import Denoiser, DenoiserSettings, Frame, ReferenceDenoiser
+
+F = np.float32
+W, H, N, SWITCH = 64, 48, 20, 10
+
+
+def light_switch(gain: float = 2.0, seed: int = 3):
+    """The static synthetic scene; from frame SWITCH on its light is `gain` times brighter."""
+    out = []
+    for t in range(N):
+        f, clean = synthetic.scene(W, H, t, seed=seed, firefly_rate=0)
+        hit = np.isfinite(f.gbuffer.depth)
+        k = F(gain) if t >= SWITCH else F(1)
+        color, clean = f.color.copy(), clean.copy()
+        color[hit] *= k
+        clean[hit] *= k
+        out.append((Frame(color, f.gbuffer, index=t), clean, hit))
+    return out
+
+
+def run(impl, settings, seq):
+    den = Denoiser(W, H, settings, device=impl) if impl is not None else ReferenceDenoiser(W, H, settings)
+    return [den.denoise(f) for f, _, _ in seq]
+
+
+def brightness(outs, seq, t):
+    _, clean, hit = seq[t]
+    return float(outs[t][hit].mean() / clean[hit].mean())
+
+
+def test_history_follows_a_light_change(impl):
+    seq = light_switch()
+    base = DenoiserSettings(clamp_history=False)
+    on, off = run(impl, base, seq), run(impl, base.replace(antilag=False), seq)
+    for t in (SWITCH + 1, SWITCH + 3):
+        lag_on, lag_off = abs(1 - brightness(on, seq, t)), abs(1 - brightness(off, seq, t))
+        assert lag_on < 0.8 * lag_off, (t, lag_on, lag_off)
+
+
+def test_a_static_scene_is_left_alone(impl):
+    seq = light_switch(gain=1.0)
+    base = DenoiserSettings(clamp_history=False)
+    on, off = run(impl, base, seq), run(impl, base.replace(antilag=False), seq)
+    for t in range(4, N):
+        assert abs(brightness(on, seq, t) - brightness(off, seq, t)) < 0.05
+    hit = seq[-1][2]
+    err_on = np.sqrt(np.mean((on[-1][hit] - seq[-1][1][hit]) ** 2))
+    err_off = np.sqrt(np.mean((off[-1][hit] - seq[-1][1][hit]) ** 2))
+    assert err_on < 1.15 * err_off
+
+
+def test_the_gated_clamp_does_not_darken_a_static_scene(impl):
+    """Unbiased history: with clamp_gated a static scene converges to its mean brightness; the always-on
+    clamp toward each frame's 3x3 1-spp neighbourhood (darker than its mean at 1 spp) settles darker."""
+    seq = light_switch(gain=1.0)
+    gated = run(impl, DenoiserSettings(clamp_gated=True), seq)
+    always = run(impl, DenoiserSettings(clamp_gated=False), seq)
+    assert abs(brightness(gated, seq, N - 1) - 1) < 0.06
+    assert brightness(gated, seq, N - 1) > brightness(always, seq, N - 1) + 0.1
+
+
+def test_the_gated_clamp_still_follows_a_light_change(impl):
+    seq = light_switch()
+    gated = run(impl, DenoiserSettings(clamp_gated=True), seq)
+    none = run(impl, DenoiserSettings(clamp_history=False, antilag=False), seq)
+    t = SWITCH + 2
+    assert abs(1 - brightness(gated, seq, t)) < 0.8 * abs(1 - brightness(none, seq, t))
