@@ -136,13 +136,6 @@ def decode_raw(data: bytes, index: int, *, max_size: tuple[int, int], expect: tu
         raise ApiError(422, "invalid_frame", f"body: {exc}") from exc
 
 
-def decode_body(data: bytes, content_type: str | None, index: int, **limits) -> Frame:
-    """The Frame of a request body in either format (`limits`: as :func:`decode_frame`)."""
-    if body_format(content_type, data) == "raw":
-        return decode_raw(data, index, **limits)
-    return decode_frame(data, index, **limits)
-
-
 def inflate(data: bytes, limit: int) -> bytes:
     """A gzip (or zlib) request body, inflated; ApiError 413 once the result passes `limit` bytes (never
     inflated further), 400 when it is not valid gzip."""
