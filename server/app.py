@@ -89,8 +89,9 @@ def create_app(config: ServerConfig | None = None, *, engine: Engine | None = No
             st.pool.shutdown(wait=True, cancel_futures=True)
 
     app = _App(title="SVGF denoise service", version="1", lifespan=lifespan,
-                  description="Temporal (SVGF) denoising of 1-spp path-traced EXR sequences. A session per "
-                              "stream holds its history on the OpenCL device. Errors are JSON "
+                  description="Temporal (SVGF) denoising of 1-spp path-traced sequences, frames as EXR or as "
+                              "the raw format application/x-svgf-frame (docs/service-raw-format.md). A session "
+                              "per stream holds its history on the OpenCL device. Errors are JSON "
                               '`{"error": kind, "detail": text}`.')
     app.state.config = config
     app.state.instance_id = secrets.token_hex(8)  # X-Server-Instance: a new one tells a client of a restart
