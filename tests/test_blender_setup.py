@@ -174,6 +174,30 @@ def test_float_and_codec_options_reach_the_file(tmp_path):
     assert not any("CryptoObject" in n for n in types)
 
 
+@needs_blender
+def test_a_registered_text_block_runs_when_the_file_loads(tmp_path):
+    """The script kept in the .blend as a registered text block: with auto-run allowed, loading the file
+    configures it and installs the handlers, and an animation render is denoised."""
+    script = write_setup(tmp_path, "--samples", "1", "--denoise-on-complete", "//denoised/",
+                         "--denoise-arg=--reference")
+    blend = tmp_path / "shot.blend"
+    save = BAD_SCENE.format(render="//render/frame_") + textwrap.dedent(f"""
+        t = bpy.data.texts.load({str(script)!r})
+        t.use_module = True
+        bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})
+    """)
+    p = subprocess.run([blender_exe(), "-b", "--factory-startup", "--python-expr", save], capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == 0 and blend.exists(), (p.stdout + p.stderr)[-2000:]
+    p = subprocess.run([blender_exe(), "-b", str(blend), "--enable-autoexec", "-a"], capture_output=True, text=True,
+                       timeout=600)
+    log = p.stdout + p.stderr
+    assert "svgf denoise exited with 0" in log, log[-3000:]
+    assert sorted(o.name for o in (tmp_path / "denoised").glob("*.exr")) == ["frame_0001.exr", "frame_0002.exr"]
+    ch = read_exr(tmp_path / "render" / "frame_0002.exr")
+    assert plan_frame(ch, {}, source="frame_0002").layout.startswith("blender")
+
+
 # --- without Blender (CI) ------------------------------------------------------------------------------------
 
 def test_the_script_is_python_and_carries_the_options():
