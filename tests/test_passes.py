@@ -138,13 +138,18 @@ def test_temporal_accumulate(case, settings, with_ids, motion_kind):
         assert (lengths > 1).any() and (lengths == 1).any() and (lengths == 0).any()
 
 
-@pytest.mark.parametrize("has_history", [True, False], ids=["history", "first-frame"])
-def test_albedo_accumulate(case, has_history):
+@pytest.mark.parametrize("has_history,motion_kind", [(True, "random"), (True, "smooth"), (False, "random")],
+                         ids=["history", "history-smooth", "first-frame"])
+def test_albedo_accumulate(case, has_history, motion_kind):
     """albedo.cl against its twin: the accumulated albedo (4 half planes) and, in place, the albedo to
     demodulate by. The history mixes stable pixels, noisy ones (a mirror-following 1-spp albedo) and
-    black ones, so full, partial and no demodulation all occur."""
+    black ones, so full, partial and no demodulation all occur. Random motion takes the per-pixel path,
+    smooth motion (a pan's constant fractional shift) the vectorised one."""
     hx, rng, depth, normal, ids, motion = case
     h, w = hx.H, hx.W
+    if motion_kind == "smooth":
+        motion = np.empty((h, w, 2), F)
+        motion[...] = (0.37, -0.61)
     s = DenoiserSettings()
     albedo = ref.to_half(rng.random((h, w, 3)).astype(F))
     albedo[rng.random((h, w)) < 0.1] = 0

@@ -23,66 +23,150 @@
  * the colour's m1, m2, length planes (float) of the last frame. Misses pass through (eff = albedo). */
 #include "common.h"
 
-__kernel void albedo_accumulate(__global half *albedo, const __global float *motion, const __global float *depth,
-                                const __global half *normal, const __global uint *ids, const __global float *prev_depth,
-                                const __global half *prev_normal, const __global uint *prev_ids,
-                                const __global half *prev_albedo, const __global float *prev_moments,
-                                __global half *out_albedo, const AlbedoParams p)
+#define ALBEDO_ARGS                                                                                                \
+    __global half *albedo, const __global float *motion, const __global float *depth, const __global half *normal, \
+        const __global uint *ids, const __global float *prev_depth, const __global half *prev_normal,              \
+        const __global uint *prev_ids, const __global half *prev_albedo, const __global float *prev_moments,       \
+        __global half *out_albedo, const AlbedoParams p
+#define ALBEDO_PASS \
+    albedo, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_albedo, prev_moments, out_albedo, p
+
+/* One pixel: where the vector path below does not apply (incoherent motion, a failed 2x2 footprint). */
+inline void albedo_pixel(const int x, const int y, ALBEDO_ARGS)
+{
+    const int W = p.W, H = p.H, n = W * H, i = y * W + x;
+    const float3 cur = load3h(albedo, i, n);
+    const float l = luminance(cur.x, cur.y, cur.z);
+    const float z = depth[i];
+    float3 acc = cur;
+    float m2 = l * l;
+    if (p.has_history && !is_miss(z)) {
+        const Reprojection r =
+            reproject(x, y, W, H, depth, normal, ids, motion, p.has_ids, p.has_motion, p.depth_tol, p.depth_rel);
+        float3 hc = (float3)(0.0f);
+        float hm = 0.0f, hl = 0.0f, sumw = 0.0f;
+        for (int pass = 0; pass < 2; ++pass) {
+            if (pass && sumw >= p.min_weight)
+                break;
+            hc = (float3)(0.0f);
+            hm = hl = sumw = 0.0f;
+            for (int t = 0; t < (pass ? 9 : 4); ++t) {
+                const int2 q =
+                    pass ? (int2)((int)floor(r.qx) + t % 3 - 1, (int)floor(r.qy) + t / 3 - 1) : footprint_tap(r, t);
+                if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
+                    continue;
+                const int j = q.y * W + q.x;
+                if (!tap_matches(r, j, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos))
+                    continue;
+                const float w = pass ? 1.0f : footprint_weight(r, t);
+                hc += w * load3h(prev_albedo, j, n);
+                hm += w * vload_half(0, prev_albedo + 3 * n + j);
+                hl += w * prev_moments[2 * n + j];
+                sumw += w;
+            }
+        }
+        if (sumw > 0.0f) {
+            const float inv = 1.0f / sumw;
+            const float a = fmax(p.alpha, 1.0f / (hl * inv + 1.0f));
+            acc = hc * inv + a * (cur - hc * inv);
+            m2 = hm * inv + a * (l * l - hm * inv);
+        }
+    }
+    vstore_half(acc.x, 0, out_albedo + i);
+    vstore_half(acc.y, 0, out_albedo + n + i);
+    vstore_half(acc.z, 0, out_albedo + 2 * n + i);
+    vstore_half(m2, 0, out_albedo + 3 * n + i);
+    if (is_miss(z))
+        return;
+    const float la = luminance(acc.x, acc.y, acc.z);
+    const float rel = sqrt(fmax(m2 - la * la, 0.0f)) / fmax(la, p.min_luma);
+    const float w = clamp(2.0f - rel / p.max_rel_std, 0.0f, 1.0f) * clamp(la / p.min_luma, 0.0f, 1.0f);
+    const float g = fmax(la, p.min_luma);
+    const float3 eff = g + w * (acc - g);
+    vstore_half(eff.x, 0, albedo + i);
+    vstore_half(eff.y, 0, albedo + n + i);
+    vstore_half(eff.z, 0, albedo + 2 * n + i);
+}
+
+/* VW adjacent pixels per work-item. Where their 2x2 footprints are VW adjacent columns of one row
+ * (motion locally constant to within a pixel: the usual case) every fetch is a vector load and the
+ * maths is albedo_pixel's, lane-wise; other work-items, and lanes whose footprint fails, take
+ * albedo_pixel. */
+__kernel void albedo_accumulate(ALBEDO_ARGS)
 {
     const int W = p.W, H = p.H;
     ROW_PIXELS(x0, y, n, W, H);
-    for (int k = 0; k < VW && x0 + k < W; ++k) {
-        const int x = x0 + k, i = y * W + x;
-        const float3 cur = load3h(albedo, i, n);
-        const float l = luminance(cur.x, cur.y, cur.z);
-        const float z = depth[i];
-        float3 acc = cur;
-        float m2 = l * l;
-        if (p.has_history && !is_miss(z)) {
-            const Reprojection r =
-                reproject(x, y, W, H, depth, normal, ids, motion, p.has_ids, p.has_motion, p.depth_tol, p.depth_rel);
-            float3 hc = (float3)(0.0f);
-            float hm = 0.0f, hl = 0.0f, sumw = 0.0f;
-            for (int pass = 0; pass < 2; ++pass) {
-                if (pass && sumw >= p.min_weight)
-                    break;
-                hc = (float3)(0.0f);
-                hm = hl = sumw = 0.0f;
-                for (int t = 0; t < (pass ? 9 : 4); ++t) {
-                    const int2 q =
-                        pass ? (int2)((int)floor(r.qx) + t % 3 - 1, (int)floor(r.qy) + t / 3 - 1) : footprint_tap(r, t);
-                    if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
-                        continue;
-                    const int j = q.y * W + q.x;
-                    if (!tap_matches(r, j, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos))
-                        continue;
-                    const float w = pass ? 1.0f : footprint_weight(r, t);
-                    hc += w * load3h(prev_albedo, j, n);
-                    hm += w * vload_half(0, prev_albedo + 3 * n + j);
-                    hl += w * prev_moments[2 * n + j];
-                    sumw += w;
-                }
-            }
-            if (sumw > 0.0f) {
-                const float inv = 1.0f / sumw;
-                const float a = fmax(p.alpha, 1.0f / (hl * inv + 1.0f));
-                acc = hc * inv + a * (cur - hc * inv);
-                m2 = hm * inv + a * (l * l - hm * inv);
-            }
-        }
-        vstore_half(acc.x, 0, out_albedo + i);
-        vstore_half(acc.y, 0, out_albedo + n + i);
-        vstore_half(acc.z, 0, out_albedo + 2 * n + i);
-        vstore_half(m2, 0, out_albedo + 3 * n + i);
-        if (is_miss(z))
+    intV in_c;
+    const floatV z = load_row(depth, x0, y, W, &in_c);
+    const intV hit = in_c & (z < MISS_DEPTH);
+    floatV mx = 0.0f, my = 0.0f;
+    if (p.has_motion)
+        load_motion(motion, x0, y, W, &mx, &my);
+    const floatV qx = CONVERT_FLOATV((intV)(x0) + LANES) + 0.5f + mx, qy = (float)y + 0.5f + my;
+    const floatV bx = floor(qx - 0.5f), by = floor(qy - 0.5f);
+    const floatV fx = qx - 0.5f - bx, fy = qy - 0.5f - by;
+    const intV ix = CONVERT_INTV(bx), iy = CONVERT_INTV(by);
+    const int ix0 = LANE0(ix), iy0 = LANE0(iy);
+    if (!p.has_history || !ANY(hit) || !ALL((ix == (intV)(ix0) + LANES) & (iy == (intV)(iy0)))) {
+        for (int k = 0; k < VW && x0 + k < W; ++k)
+            albedo_pixel(x0 + k, y, ALBEDO_PASS);
+        return;
+    }
+    const floatV cr = load_row_half(albedo, x0, y, W), cg = load_row_half(albedo + n, x0, y, W),
+                 cb = load_row_half(albedo + 2 * n, x0, y, W);
+    const floatV ncx = load_row_half(normal, x0, y, W), ncy = load_row_half(normal + n, x0, y, W),
+                 ncz = load_row_half(normal + 2 * n, x0, y, W);
+    const intV idc = p.has_ids ? load_row_int((const __global int *)ids, x0, y, W) : (intV)(0);
+    floatV gx, gy;
+    depth_gradient_v(depth, x0, y, W, H, z, &gx, &gy);
+    const floatV ztol = p.depth_tol * (fabs(gx) + fabs(gy)) + p.depth_rel * z;
+    floatV hr = 0.0f, hg = 0.0f, hb = 0.0f, hm = 0.0f, hl = 0.0f, sumw = 0.0f;
+    for (int t = 0; t < 4; ++t) {
+        const int tx = ix0 + (t & 1), ty = iy0 + (t >> 1);
+        if (ty < 0 || ty >= H)
             continue;
-        const float la = luminance(acc.x, acc.y, acc.z);
-        const float rel = sqrt(fmax(m2 - la * la, 0.0f)) / fmax(la, p.min_luma);
-        const float w = clamp(2.0f - rel / p.max_rel_std, 0.0f, 1.0f) * clamp(la / p.min_luma, 0.0f, 1.0f);
-        const float g = fmax(la, p.min_luma);
-        const float3 eff = g + w * (acc - g);
-        vstore_half(eff.x, 0, albedo + i);
-        vstore_half(eff.y, 0, albedo + n + i);
-        vstore_half(eff.z, 0, albedo + 2 * n + i);
+        intV inside;
+        const floatV zp = load_row(prev_depth, tx, ty, W, &inside);
+        const floatV nd = ncx * load_row_half(prev_normal, tx, ty, W) +
+                          ncy * load_row_half(prev_normal + n, tx, ty, W) +
+                          ncz * load_row_half(prev_normal + 2 * n, tx, ty, W);
+        intV ok = hit & inside & TAP_CONSISTENT(zp, z, ztol, nd, p.normal_cos);
+        if (p.has_ids)
+            ok &= load_row_int((const __global int *)prev_ids, tx, ty, W) == idc;
+        const floatV w = select((floatV)(0.0f), ((t & 1) ? fx : 1.0f - fx) * ((t >> 1) ? fy : 1.0f - fy), ok);
+        hr += w * load_row_half(prev_albedo, tx, ty, W);
+        hg += w * load_row_half(prev_albedo + n, tx, ty, W);
+        hb += w * load_row_half(prev_albedo + 2 * n, tx, ty, W);
+        hm += w * load_row_half(prev_albedo + 3 * n, tx, ty, W);
+        hl += w * load_row(prev_moments + 2 * n, tx, ty, W, &inside);
+        sumw += w;
+    }
+    const intV acc = hit & (sumw >= p.min_weight) & (sumw > 0.0f); /* min_weight may be 0 */
+    const floatV inv = 1.0f / select((floatV)(1.0f), sumw, acc);
+    const floatV l = luminance_v(cr, cg, cb);
+    const floatV a = fmax(p.alpha, 1.0f / (hl * inv + 1.0f));
+    const floatV ar = select(cr, hr * inv + a * (cr - hr * inv), acc),
+                 ag = select(cg, hg * inv + a * (cg - hg * inv), acc),
+                 ab = select(cb, hb * inv + a * (cb - hb * inv), acc);
+    const floatV m2 = select(l * l, hm * inv + a * (l * l - hm * inv), acc);
+    store_row_half(out_albedo, x0, y, W, ar);
+    store_row_half(out_albedo + n, x0, y, W, ag);
+    store_row_half(out_albedo + 2 * n, x0, y, W, ab);
+    store_row_half(out_albedo + 3 * n, x0, y, W, m2);
+    const floatV la = luminance_v(ar, ag, ab);
+    const floatV rel = sqrt(fmax(m2 - la * la, 0.0f)) / fmax(la, p.min_luma);
+    const floatV w = clamp(2.0f - rel / p.max_rel_std, 0.0f, 1.0f) * clamp(la / p.min_luma, 0.0f, 1.0f);
+    const floatV g = fmax(la, p.min_luma);
+    /* lanes whose 2x2 footprint failed keep this frame's albedo for the per-pixel 3x3 fallback below */
+    const intV redo = hit & (sumw < p.min_weight), done = hit & ~redo;
+    store_row_half(albedo, x0, y, W, select(cr, g + w * (ar - g), done));
+    store_row_half(albedo + n, x0, y, W, select(cg, g + w * (ag - g), done));
+    store_row_half(albedo + 2 * n, x0, y, W, select(cb, g + w * (ab - g), done));
+    if (ANY(redo)) {
+        int rr[VW];
+        VSTORE(redo, rr);
+        for (int k = 0; k < VW && x0 + k < W; ++k)
+            if (rr[k])
+                albedo_pixel(x0 + k, y, ALBEDO_PASS);
     }
 }

@@ -513,4 +513,31 @@ inline int tap_matches(const Reprojection r, int j, int n, const __global float 
            !(has_ids && prev_ids[j] != r.idc);
 }
 
+/* --- motion, per row (temporal.cl, albedo.cl) -------------------------------------------------- */
+
+/* Motion of the VW pixels at (x0.., y): interleaved (x, y) pairs, split with even/odd swizzles. */
+inline void load_motion(const __global float *motion, int x0, int y, int W, floatV *mx, floatV *my)
+{
+    const __global float *p = motion + 2 * ((size_t)y * W + x0);
+#if VW == 1
+    *mx = p[0];
+    *my = p[1];
+#else
+    if (x0 + VW <= W) {
+        const floatV a = VLOAD(p), b = VLOAD(p + VW);
+        *mx = (floatV)(a.even, b.even);
+        *my = (floatV)(a.odd, b.odd);
+    } else {
+        float tx[VW], ty[VW];
+        for (int k = 0; k < VW; ++k) {
+            const int c = min(k, W - 1 - x0);
+            tx[k] = p[2 * c];
+            ty[k] = p[2 * c + 1];
+        }
+        *mx = VLOAD(tx);
+        *my = VLOAD(ty);
+    }
+#endif
+}
+
 #endif

@@ -123,31 +123,6 @@ inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
     moments[2 * n + i] = len;
 }
 
-/* Motion of the VW pixels at (x0.., y): interleaved (x, y) pairs, split with even/odd swizzles. */
-inline void load_motion(const __global float *motion, int x0, int y, int W, floatV *mx, floatV *my)
-{
-    const __global float *p = motion + 2 * ((size_t)y * W + x0);
-#if VW == 1
-    *mx = p[0];
-    *my = p[1];
-#else
-    if (x0 + VW <= W) {
-        const floatV a = VLOAD(p), b = VLOAD(p + VW);
-        *mx = (floatV)(a.even, b.even);
-        *my = (floatV)(a.odd, b.odd);
-    } else {
-        float tx[VW], ty[VW];
-        for (int k = 0; k < VW; ++k) {
-            const int c = min(k, W - 1 - x0);
-            tx[k] = p[2 * c];
-            ty[k] = p[2 * c + 1];
-        }
-        *mx = VLOAD(tx);
-        *my = VLOAD(ty);
-    }
-#endif
-}
-
 /* VW adjacent pixels per work-item. Where their 2x2 footprints are VW adjacent columns of one row
  * (the usual case: motion locally constant to within a pixel) every fetch is a vector load and the
  * maths is the per-pixel path's, lane-wise; other work-items, and lanes whose footprint fails,
