@@ -101,7 +101,9 @@ class Passes:
     def temporal_gradient(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_moments,
                           grad, s: DenoiserSettings):
         """lambda per block (gradient.cl) into `grad` (gradient_grid floats)."""
-        self._launch(params.GRADIENT, self.gradient_grid(s), locals(), W=self.W, H=self.H,
+        vw, b = self.device.vector_width, int(s.antilag_block)
+        grid = (-(-self.W // vw), -(-self.H // b)) if vw > 1 and vw % b == 0 else self.gradient_grid(s)
+        self._launch(params.GRADIENT, grid, locals(), W=self.W, H=self.H,
                      has_motion=motion is not None, has_ids=ids is not None and prev_ids is not None,
                      depth_tol=s.reproj_depth_tolerance, depth_rel=s.reproj_depth_relative,
                      normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight, block=s.antilag_block,

@@ -183,14 +183,18 @@ def test_albedo_accumulate(case, has_history, motion_kind):
         assert (colourful & (d_acc > 0.01) & (d_grey > 0.01)).any()
 
 
-@pytest.mark.parametrize("block,gated", [(2, False), (4, True), (7, True)])
-def test_temporal_gradient_and_antilag(case, block, gated):
+@pytest.mark.parametrize("block,gated,motion_kind", [(2, False, "random"), (4, True, "smooth"), (4, False, "random"),
+                                                     (7, True, "smooth")])
+def test_temporal_gradient_and_antilag(case, block, gated, motion_kind):
     """gradient.cl (lambda per block) and temporal.cl reading it, against their twins. Half the previous
     frame's history is darker than the current frame (a light came on there), so lambda is 0 in some
     blocks and large in others."""
     hx, rng, depth, normal, ids, motion = case
     h, w = hx.H, hx.W
     s = DenoiserSettings(antilag_block=block, clamp_gated=gated)
+    if motion_kind == "smooth":  # the vectorised path (block 2 and 4 divide VW = 16); random: per pixel
+        motion = np.empty((h, w, 2), F)
+        motion[...] = (0.37, -0.61)
     illum = heavy_tailed(rng, (h, w, 3))
     prev_depth = depth * (1 + 0.01 * rng.random((h, w)).astype(F))
     m1 = ref.luminance(illum) * np.where(np.arange(w)[None, :] < w // 2, F(1), F(0.2))

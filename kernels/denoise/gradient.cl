@@ -14,59 +14,177 @@
  * shortens the history length by it (A-SVGF's use of the gradient, Schied et al. 2018), so a
  * changed region converges to the new signal in a frame or two instead of 1 / alpha frames.
  * Buffers: illum 3 planes (n = W*H); prev_moments m1, m2, length planes; grad one float per block,
- * row-major over ceil(W / block) x ceil(H / block). */
+ * row-major over ceil(W / block) x ceil(H / block).
+ * Launch: where block divides VW (> 1) a work-item owns VW / block blocks side by side (VW adjacent
+ * pixels of each of the block's rows: vector loads where their footprints are adjacent), grid
+ * ceil(W / VW) x ceil(H / block); else one block per work-item, grid ceil(W / block) x ceil(H / block). */
 #include "common.h"
 
-__kernel void temporal_gradient(const __global float *illum, const __global float *motion, const __global float *depth,
-                                const __global half *normal, const __global uint *ids, const __global float *prev_depth,
-                                const __global half *prev_normal, const __global uint *prev_ids,
-                                const __global float *prev_moments, __global float *grad, const GradientParams p)
+#define GRADIENT_ARGS                                                                                        \
+    const __global float *illum, const __global float *motion, const __global float *depth,                  \
+        const __global half *normal, const __global uint *ids, const __global float *prev_depth,             \
+        const __global half *prev_normal, const __global uint *prev_ids, const __global float *prev_moments, \
+        __global float *grad, const GradientParams p
+
+/* Pixel (x, y): 1 if its 2x2 footprint passes (then its luminance, reprojected m1 and variance), else 0. */
+inline int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIENT_ARGS)
+{
+    const int W = p.W, H = p.H, n = W * H, i = y * W + x;
+    if (is_miss(depth[i]))
+        return 0;
+    const Reprojection r =
+        reproject(x, y, W, H, depth, normal, ids, motion, p.has_ids, p.has_motion, p.depth_tol, p.depth_rel);
+    float h = 0.0f, h2 = 0.0f, sumw = 0.0f;
+    for (int t = 0; t < 4; ++t) {
+        const int2 q = footprint_tap(r, t);
+        if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
+            continue;
+        const int j = q.y * W + q.x;
+        if (!tap_matches(r, j, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos))
+            continue;
+        const float w = footprint_weight(r, t);
+        h += w * prev_moments[j];
+        h2 += w * prev_moments[n + j];
+        sumw += w;
+    }
+    if (!(sumw > 0.0f) || sumw < p.min_weight)
+        return 0;
+    *m1 = h / sumw;
+    *var = fmax(h2 / sumw - *m1 * *m1, 0.0f);
+    *l = luminance(illum[i], illum[n + i], illum[2 * n + i]);
+    return 1;
+}
+
+/* lambda of one block from its sums (count, sum of l, of m1, of the variances). */
+inline float block_lambda(float cnt, float sc, float sh, float sv, const GradientParams p)
+{
+    if (!(cnt > 0.0f))
+        return 0.0f;
+    const float c = sc / cnt, h = sh / cnt;
+    const float se = sqrt(sv / cnt / cnt);
+    const float excess = fmax(fabs(c - h) - p.noise_k * se, 0.0f);
+    return clamp(p.gain * excess / fmax(fmax(c, h), FLT_MIN), 0.0f, 1.0f);
+}
+
+__kernel void temporal_gradient(GRADIENT_ARGS)
 {
     const int W = p.W, H = p.H, B = p.block, n = W * H;
     const int GW = (W + B - 1) / B, GH = (H + B - 1) / B;
-    const int bx = get_global_id(0), by = get_global_id(1);
+    const int by = get_global_id(1);
+#if VW > 1
+    if (VW % B == 0) {
+        const int x0 = get_global_id(0) * VW;
+        if (x0 >= W || by >= GH)
+            return;
+        floatV sc = 0.0f, sv = 0.0f, sh = 0.0f, cnt = 0.0f;
+        for (int dy = 0; dy < B; ++dy) {
+            const int y = by * B + dy;
+            if (y >= H)
+                break;
+            intV in_c;
+            const floatV z = load_row(depth, x0, y, W, &in_c);
+            const intV hit = in_c & (z < MISS_DEPTH);
+            if (!ANY(hit))
+                continue;
+            floatV mx = 0.0f, my = 0.0f;
+            if (p.has_motion)
+                load_motion(motion, x0, y, W, &mx, &my);
+            const floatV qx = CONVERT_FLOATV((intV)(x0) + LANES) + 0.5f + mx, qy = (float)y + 0.5f + my;
+            const floatV bx = floor(qx - 0.5f), bqy = floor(qy - 0.5f);
+            const floatV fx = qx - 0.5f - bx, fy = qy - 0.5f - bqy;
+            const intV ix = CONVERT_INTV(bx), iy = CONVERT_INTV(bqy);
+            const int ix0 = LANE0(ix), iy0 = LANE0(iy);
+            if (!ALL((ix == (intV)(ix0) + LANES) & (iy == (intV)(iy0)))) {
+                float al[VW], am[VW], av[VW], ac[VW];
+                for (int k = 0; k < VW; ++k) {
+                    float l = 0.0f, m1 = 0.0f, var = 0.0f;
+                    const int ok =
+                        x0 + k < W && gradient_pixel(x0 + k, y, &l, &m1, &var, illum, motion, depth, normal, ids,
+                                                     prev_depth, prev_normal, prev_ids, prev_moments, grad, p);
+                    al[k] = ok ? l : 0.0f;
+                    am[k] = ok ? m1 : 0.0f;
+                    av[k] = ok ? var : 0.0f;
+                    ac[k] = ok ? 1.0f : 0.0f;
+                }
+                sc += VLOAD(al);
+                sh += VLOAD(am);
+                sv += VLOAD(av);
+                cnt += VLOAD(ac);
+                continue;
+            }
+            const floatV ncx = load_row_half(normal, x0, y, W), ncy = load_row_half(normal + n, x0, y, W),
+                         ncz = load_row_half(normal + 2 * n, x0, y, W);
+            const intV idc = p.has_ids ? load_row_int((const __global int *)ids, x0, y, W) : (intV)(0);
+            floatV gx, gy;
+            depth_gradient_v(depth, x0, y, W, H, z, &gx, &gy);
+            const floatV ztol = p.depth_tol * (fabs(gx) + fabs(gy)) + p.depth_rel * z;
+            floatV h1 = 0.0f, h2 = 0.0f, sumw = 0.0f;
+            for (int t = 0; t < 4; ++t) {
+                const int tx = ix0 + (t & 1), ty = iy0 + (t >> 1);
+                if (ty < 0 || ty >= H)
+                    continue;
+                intV inside;
+                const floatV zp = load_row(prev_depth, tx, ty, W, &inside);
+                const floatV nd = ncx * load_row_half(prev_normal, tx, ty, W) +
+                                  ncy * load_row_half(prev_normal + n, tx, ty, W) +
+                                  ncz * load_row_half(prev_normal + 2 * n, tx, ty, W);
+                intV ok = hit & inside & TAP_CONSISTENT(zp, z, ztol, nd, p.normal_cos);
+                if (p.has_ids)
+                    ok &= load_row_int((const __global int *)prev_ids, tx, ty, W) == idc;
+                const floatV w = select((floatV)(0.0f), ((t & 1) ? fx : 1.0f - fx) * ((t >> 1) ? fy : 1.0f - fy), ok);
+                h1 += w * load_row(prev_moments, tx, ty, W, &inside);
+                h2 += w * load_row(prev_moments + n, tx, ty, W, &inside);
+                sumw += w;
+            }
+            const intV valid = hit & (sumw >= p.min_weight) & (sumw > 0.0f);
+            const floatV inv = 1.0f / select((floatV)(1.0f), sumw, valid);
+            const floatV m1 = h1 * inv, var = fmax(h2 * inv - m1 * m1, 0.0f);
+            floatV cr, cg, cb;
+            intV in_i;
+            load_row3(illum, n, x0, y, W, &cr, &cg, &cb, &in_i);
+            sc += select((floatV)(0.0f), luminance_v(cr, cg, cb), valid);
+            sh += select((floatV)(0.0f), m1, valid);
+            sv += select((floatV)(0.0f), var, valid);
+            cnt += select((floatV)(0.0f), (floatV)(1.0f), valid);
+        }
+        float a_c[VW], a_l[VW], a_h[VW], a_v[VW];
+        VSTORE(cnt, a_c);
+        VSTORE(sc, a_l);
+        VSTORE(sh, a_h);
+        VSTORE(sv, a_v);
+        for (int b = 0; b < VW / B; ++b) {
+            const int bx = x0 / B + b;
+            if (bx >= GW)
+                break;
+            float c = 0.0f, l = 0.0f, h = 0.0f, v = 0.0f;
+            for (int k = b * B; k < (b + 1) * B; ++k) {
+                c += a_c[k];
+                l += a_l[k];
+                h += a_h[k];
+                v += a_v[k];
+            }
+            grad[by * GW + bx] = block_lambda(c, l, h, v, p);
+        }
+        return;
+    }
+#endif
+    const int bx = get_global_id(0);
     if (bx >= GW || by >= GH)
         return;
     float sc = 0.0f, sv = 0.0f, sh = 0.0f, cnt = 0.0f;
     for (int dy = 0; dy < B; ++dy) {
-        const int y = by * B + dy;
         for (int dx = 0; dx < B; ++dx) {
-            const int x = bx * B + dx;
-            if (x >= W || y >= H)
-                continue;
-            const int i = y * W + x;
-            if (is_miss(depth[i]))
-                continue;
-            const Reprojection r =
-                reproject(x, y, W, H, depth, normal, ids, motion, p.has_ids, p.has_motion, p.depth_tol, p.depth_rel);
-            float h = 0.0f, h2 = 0.0f, sumw = 0.0f;
-            for (int t = 0; t < 4; ++t) {
-                const int2 q = footprint_tap(r, t);
-                if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
-                    continue;
-                const int j = q.y * W + q.x;
-                if (!tap_matches(r, j, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos))
-                    continue;
-                const float w = footprint_weight(r, t);
-                h += w * prev_moments[j];
-                h2 += w * prev_moments[n + j];
-                sumw += w;
+            const int x = bx * B + dx, y = by * B + dy;
+            float l, m1, var;
+            if (x < W && y < H &&
+                gradient_pixel(x, y, &l, &m1, &var, illum, motion, depth, normal, ids, prev_depth, prev_normal,
+                               prev_ids, prev_moments, grad, p)) {
+                sc += l;
+                sh += m1;
+                sv += var;
+                cnt += 1.0f;
             }
-            if (!(sumw > 0.0f) || sumw < p.min_weight)
-                continue;
-            const float m1 = h / sumw;
-            sc += luminance(illum[i], illum[n + i], illum[2 * n + i]);
-            sv += fmax(h2 / sumw - m1 * m1, 0.0f);
-            sh += m1;
-            cnt += 1.0f;
         }
     }
-    float lambda = 0.0f;
-    if (cnt > 0.0f) {
-        const float c = sc / cnt, h = sh / cnt;
-        const float se = sqrt(sv / cnt / cnt);
-        const float excess = fmax(fabs(c - h) - p.noise_k * se, 0.0f);
-        lambda = clamp(p.gain * excess / fmax(fmax(c, h), FLT_MIN), 0.0f, 1.0f);
-    }
-    grad[by * GW + bx] = lambda;
+    grad[by * GW + bx] = block_lambda(cnt, sc, sh, sv, p);
 }
