@@ -3,8 +3,9 @@
 
 Methods: the noisy input; temporal accumulation only; à-trous spatial only; SVGF with the current
 `DenoiserSettings` defaults; SVGF ablations (outlier removal off, history clamping flipped, no
-demodulation, albedo accumulation and the temporal gradient flipped, the other à-trous iteration count of 4/5, the other feedback taps of -1/0/1); Intel OIDN
-per frame (pyoidn, quality high, albedo + normal), when installed.
+demodulation, albedo accumulation and the temporal gradient flipped, the other à-trous iteration
+count of 4/5, the other feedback taps of -1/0/1); Intel OIDN per frame (pyoidn, quality high,
+albedo + normal), when installed.
 
     python benchmarks/quality.py                          # bench-small, build it first: svgf datasets build bench-small
     python benchmarks/quality.py --dataset ci-tiny --root /tmp/ds --out /tmp/q
@@ -82,7 +83,8 @@ def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
         ("svgf, no demodulation" if d.demodulate else "svgf, demodulation on", d.replace(demodulate=not d.demodulate)),
         ("svgf, albedo accumulation off" if d.albedo_accumulate else "svgf, albedo accumulation on",
          d.replace(albedo_accumulate=not d.albedo_accumulate)),
-        ("svgf, temporal gradient off" if d.antilag else "svgf, temporal gradient on", d.replace(antilag=not d.antilag)),
+        ("svgf, temporal gradient off" if d.antilag else "svgf, temporal gradient on",
+         d.replace(antilag=not d.antilag)),
     ]
     other_iter = 4 if d.atrous_iterations != 4 else 5
     out.append((f"svgf, {other_iter} iterations", d.replace(atrous_iterations=other_iter)))

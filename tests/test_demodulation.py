@@ -65,7 +65,7 @@ def test_a_stable_albedo_is_demodulated_as_before(impl):
     seq = [(f, c, None) for f, c in synthetic.sequence(W, H, 6, speed=0.5)]
     on = run(impl, DenoiserSettings(), seq)
     off = run(impl, DenoiserSettings(albedo_accumulate=False), seq)
-    for a, b in zip(on, off):
+    for a, b in zip(on, off, strict=True):
         assert np.abs(a - b).mean() < 0.02 * np.abs(b).mean()
 
 
@@ -73,7 +73,7 @@ def test_opencl_matches_numpy_on_the_mirror_sequence(cl_device):
     seq = mirror_sequence()
     got = run(cl_device, DenoiserSettings(), seq)
     want = run(None, DenoiserSettings(), seq)
-    for g, w in zip(got, want):
+    for g, w in zip(got, want, strict=True):
         np.testing.assert_allclose(g, w, rtol=2e-2, atol=2e-2)
         assert np.abs(g - w).mean() < 1e-3 * max(np.abs(w).mean(), 1)
 
