@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from svgf.jobs.args import parse_frames, parse_index_list
-from svgf.jobs.sequence import SequenceError, check_output_dirs, check_outputs, output_paths, resolve
+from svgf.jobs.sequence import SequenceError, check_output_dirs, check_outputs, frame_path, output_paths, resolve
 
 ALL = "all"
 _SHOT_KEYS = {"name", "input", "inputs", "output", "frames", "reset_at", "aovs", "float", "compression", "map"}
@@ -100,9 +100,48 @@ class Unit:
         return [f.output for f in self.frames if f.output is not None]
 
 
+@dataclass(frozen=True)
+class RenderUnit:
+    """Frames of one render (``svgf render``, or a dataset's sequence), each traced on its own: a
+    frame's pixels depend on the scene, the seed and its index only, so any split writes the same
+    files. `frames[k].output` is frame k's noisy EXR, `references[k]` its reference (when
+    `reference_spp`), traced with ``tracer.reference_seed(seed)``."""
+
+    shot: str
+    scene: str
+    frames: tuple[UnitFrame, ...]
+    size: tuple[int, int]
+    spp: int = 1
+    reference_spp: int | None = None
+    references: tuple[str, ...] = ()
+    seed: int = 0
+    max_depth: int = 4
+    half: bool = False
+
+    @property
+    def id(self) -> str:
+        return f"{self.shot}:{self.frames[0].index}-{self.frames[-1].index}"
+
+    @property
+    def span(self) -> tuple[int, int]:
+        return self.frames[0].index, self.frames[-1].index
+
+    @property
+    def written(self) -> list[UnitFrame]:
+        return list(self.frames)
+
+    @property
+    def warmup(self) -> int:
+        return 0
+
+    @property
+    def outputs(self) -> list[str]:
+        return [f.output for f in self.frames] + list(self.references)
+
+
 @dataclass
 class Plan:
-    units: list[Unit]
+    units: list[Unit] | list[RenderUnit]
     shots: list[Shot]
     frames_total: int = 0  # output frames of all shots
     frames_done: int = 0  # outputs that exist already (not scheduled)
@@ -160,6 +199,17 @@ def shot(inputs: str | Mapping[str, str], output: str, *, name: str = "shot", fr
     return Shot(name, dict(inputs), str(output), tuple(frame_list) if frame_list is not None else None,
                 frozenset(parse_index_list(reset_at, "reset_at")), tuple(aovs), bool(half), compression,
                 tuple(mapping) if mapping else None)
+
+
+def shot_from_job(job, inputs: Mapping[str, str], output: str, name: str = "shot") -> Shot:
+    """The shot of a planned ``svgf denoise`` (a `svgf.jobs.denoise.DenoiseJob` in rgb mode, planned
+    from the patterns `inputs` and `output`): its frames as resolved (missing ones skipped), its cuts
+    and, after each skipped frame, a cut (``svgf denoise`` drops the history after a gap)."""
+    idx = [i for i, _ in job.items]
+    gaps = {b for a, b in zip(idx, idx[1:], strict=False) if b != a + 1} if job.skipped else set()
+    return Shot(name, dict(inputs), str(output), tuple(idx), frozenset(set(job.reset_at) | gaps), tuple(job.aovs),
+                bool(job.half), job.compression or "zip",
+                tuple(job.mapping) if isinstance(job.mapping, (list, tuple)) and job.mapping else None)
 
 
 def load_manifest(path: str | os.PathLike) -> list[Shot]:
@@ -275,6 +325,35 @@ def _spans(items, reset_at: Iterable[int], chunk: int | None, warmup: int | str)
             yield a, min(a + step, e), w
 
 
-__all__ = ["ALL", "PlanError", "Shot", "Unit", "UnitFrame", "Plan", "parse_warmup", "shot", "load_manifest",
-           "shots_from_data", "plan"]
+# --- renders ----------------------------------------------------------------------------------------------
+RENDER_CHUNK = 8  # frames a render unit traces when no chunk is given: a tracer's setup is amortised over them
 
+
+def render_units(name: str, scene: str, frames: Iterable[int], output: str, *, size: tuple[int, int],
+                 spp: int = 1, reference_spp: int | None = None, reference_out: str | None = None, seed: int = 0,
+                 max_depth: int = 4, half: bool = False, chunk: int | None = None) -> list[RenderUnit]:
+    """`frames` of `scene` as units of `chunk` frames (default `RENDER_CHUNK`), writing to the patterns
+    `output` (and `reference_out`). PlanError naming the argument for a bad pattern or chunk."""
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+        raise PlanError(f"chunk: expected a number of frames >= 1, got {chunk!r}")
+    frames = list(frames)
+    if not frames:
+        raise PlanError("frames: nothing to render")
+    if (reference_spp is None) != (reference_out is None):
+        raise PlanError("reference_spp: goes with reference_out")
+    try:
+        outs = [str(frame_path(output, f, "output")) for f in frames]
+        refs = [str(frame_path(reference_out, f, "reference_out")) for f in frames] if reference_out else []
+    except SequenceError as exc:
+        raise PlanError(str(exc)) from exc
+    step = chunk or RENDER_CHUNK
+    units = []
+    for a in range(0, len(frames), step):
+        b = min(a + step, len(frames))
+        units.append(RenderUnit(name, scene, tuple(UnitFrame(frames[k], {}, outs[k]) for k in range(a, b)),
+                                tuple(size), spp, reference_spp, tuple(refs[a:b]), seed, max_depth, half))
+    return units
+
+
+__all__ = ["ALL", "PlanError", "Shot", "Unit", "UnitFrame", "Plan", "RenderUnit", "RENDER_CHUNK", "render_units",
+           "parse_warmup", "shot", "shot_from_job", "load_manifest", "shots_from_data", "plan"]

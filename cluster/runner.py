@@ -85,13 +85,15 @@ def log_path(log_dir: str | os.PathLike, unit: Unit) -> Path:
 
 
 def run_batch(plan: Plan, cluster: str = "local", *, settings=None, device: str | None = None,
-              reference: bool = False, cpus_per_unit: float = 1, gpus_per_unit: float = 0, retries: int = 2,
-              log_dir: str | os.PathLike | None = None, progress: bool = False,
+              reference: bool = False, preset: str = "realtime", cpus_per_unit: float = 1,
+              gpus_per_unit: float = 0, retries: int = 2, log_dir: str | os.PathLike | None = None,
+              progress: bool = False,
               on_unit: Callable[[UnitResult], None] | None = None,
               unit_fn: Callable[..., UnitResult] = run_unit) -> BatchSummary:
     """Run `plan`'s units (see the module docstring). BatchError if any unit failed after its retries.
 
-    `unit_fn(unit, settings=, device=, reference=, cpus=, gpu_ids=)` runs one unit (default `run_unit`)."""
+    `unit_fn(unit, settings=, device=, reference=, cpus=, gpu_ids=)` runs one unit (default `run_unit`;
+    `cluster.unit.run_render_unit` for `RenderUnit`s); a `preset` other than realtime is passed to it too."""
     if retries < 0:
         raise ValueError(f"retries: expected >= 0, got {retries}")
     if cpus_per_unit < 0 or gpus_per_unit < 0:
@@ -138,6 +140,8 @@ def run_batch(plan: Plan, cluster: str = "local", *, settings=None, device: str 
         return again
 
     kw = {"settings": settings, "device": device, "reference": reference}
+    if preset != "realtime":
+        kw["preset"] = preset
     t0 = time.perf_counter()
     try:
         if cluster == "local":

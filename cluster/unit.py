@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
-from cluster.plan import Unit
+from cluster.plan import RenderUnit, Unit
 
 THREAD_VARS = ("POCL_MAX_PTHREAD_COUNT", "POCL_CPU_MAX_CU_COUNT")
 
@@ -37,6 +37,8 @@ class UnitResult:
     pid: int = 0
     clamped: int = 0
     log: list[str] = field(default_factory=list)
+    tracer: str = ""  # render units: the tracer's description
+    stats: dict = field(default_factory=dict)  # render units: frame -> {mean_motion_px, noisy_s, reference_s}
 
 
 def thread_env(cpus: float | int | None) -> dict[str, str]:
@@ -76,13 +78,16 @@ class _Capture(logging.Handler):
 
 
 def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bool = False,
-             cpus: float | int | None = None, gpu_ids: Sequence = ()) -> UnitResult:
+             cpus: float | int | None = None, gpu_ids: Sequence = (), preset: str = "realtime") -> UnitResult:
     """Denoise `unit` here; a `UnitResult` with its log lines. Errors propagate (OSError for I/O:
-    worth a retry; FrameFormatError / SequenceError for bad input: not)."""
+    worth a retry; FrameFormatError / SequenceError for bad input: not). The outputs are placed in
+    their source's data and display windows, as ``svgf denoise`` places rgb outputs."""
     import socket
+    from pathlib import Path
 
     from denoiser.io.canonical import remove_part, write_image
     from denoiser.io.reader import read_aov_frame, read_frame
+    from denoiser.io.writer import windows
     from denoiser.pipeline import read_aovs
     from svgf.jobs.denoise import make_denoiser_factory
 
@@ -112,8 +117,10 @@ def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bo
             return read_frame(f.inputs["frame"], index=f.index, mapping=unit.mapping, log_key=log_key)
         return read_aov_frame(f.inputs, index=f.index, mapping=unit.mapping, log_key=log_key)
 
-    def write(out, rgb, aov):
-        return write_image(out, rgb, aov, half=unit.half, compression=unit.compression)
+    def write(f, rgb, aov):
+        src = f.inputs.get("color") or f.inputs.get("frame")
+        win = windows(src) if src is not None and Path(src).suffix.lower() == ".exr" else None
+        return write_image(f.output, rgb, aov, half=unit.half, compression=unit.compression, windows=win)
 
     den = None
     size = (0, 0)
@@ -128,7 +135,8 @@ def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bo
                     nxt = rd.submit(read, k + 1)
                 if den is None:
                     t = time.perf_counter()
-                    den = make_denoiser_factory(settings, device=device, reference=reference)(fr.width, fr.height)
+                    den = make_denoiser_factory(settings, device=device, reference=reference,
+                                               preset=preset)(fr.width, fr.height)
                     res.setup_s = time.perf_counter() - t
                     dev = getattr(den, "device", None)
                     res.device = (f"{dev.describe()}, {dev.info.compute_units} compute units" if dev is not None
@@ -148,7 +156,7 @@ def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bo
                 if f.output is not None:
                     if pending is not None:
                         res.clamped += pending.result()
-                    pending = wr.submit(write, f.output, rgb, aov)
+                    pending = wr.submit(write, f, rgb, aov)
                     res.written += 1
             if pending is not None:
                 res.clamped += pending.result()
@@ -164,4 +172,63 @@ def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bo
     return res
 
 
-__all__ = ["UnitResult", "run_unit", "thread_env", "limit_threads", "gpu_device_spec", "THREAD_VARS"]
+def run_render_unit(unit: RenderUnit, settings=None, device: str | None = None, reference: bool = False,
+                    cpus: float | int | None = None, gpu_ids: Sequence = (), preset: str = "realtime") -> UnitResult:
+    """Trace `unit`'s frames here (as ``svgf render`` does: same tracer, seeds and writer, so the same
+    bytes) and write each noisy frame (and its reference) atomically. `settings`, `reference` and
+    `preset` are the denoiser's and not used. Errors propagate (OSError: worth a retry)."""
+    import socket
+
+    from datasets_gen.build import mean_motion
+    from denoiser.device import Device, list_devices
+    from denoiser.io.canonical import remove_part, write_canonical
+    from tracer import reference_seed, scenes
+    from tracer.pathtracer import PathTracer
+
+    limit_threads(cpus)
+    res = UnitResult(unit.id, host=socket.gethostname(), pid=os.getpid())
+    lines = res.log
+    t0 = time.perf_counter()
+    lines.append(f"render unit {unit.id} on {res.host} pid {res.pid}: {len(unit.frames)} frames of {unit.scene} "
+                 f"at {unit.size[0]}x{unit.size[1]}, {unit.spp} spp"
+                 + (f", reference {unit.reference_spp} spp" if unit.reference_spp else "")
+                 + f", cpus {cpus}, gpus {list(gpu_ids)}, "
+                 + ", ".join(f"{k}={os.environ.get(k)}" for k in THREAD_VARS))
+    if device is None and gpu_ids:
+        device = gpu_device_spec(gpu_ids, list_devices())
+    try:
+        dev = Device.select(device) if device else Device.default()
+        sc = scenes.get(unit.scene)
+        w, h = unit.size
+        pt = PathTracer(sc, w, h, max_depth=unit.max_depth, seed=unit.seed, device=dev)
+        ref = (PathTracer(sc, w, h, max_depth=unit.max_depth, seed=reference_seed(unit.seed), device=dev)
+               if unit.reference_spp else None)
+        res.setup_s = time.perf_counter() - t0
+        res.device = dev.describe()
+        res.tracer = pt.describe()
+        lines.append(f"{res.tracer} on {res.device}, {dev.info.compute_units} compute units; setup "
+                     f"{res.setup_s:.3f} s")
+        for k, f in enumerate(unit.frames):
+            t = time.perf_counter()
+            frame = pt.render(f.index, spp=unit.spp)
+            t1 = time.perf_counter()
+            write_canonical(f.output, frame, half=unit.half)
+            stat = {"mean_motion_px": mean_motion(frame), "noisy_s": round(t1 - t, 3)}
+            if ref is not None:
+                t2 = time.perf_counter()
+                rf = ref.render(f.index, spp=unit.reference_spp)
+                stat["reference_s"] = round(time.perf_counter() - t2, 3)
+                write_canonical(unit.references[k], rf, half=unit.half)
+            res.denoise_s += time.perf_counter() - t
+            res.stats[f.index] = stat
+            res.frames += 1
+            res.written += 1
+    finally:
+        for out in unit.outputs:
+            remove_part(out)
+    res.wall_s = time.perf_counter() - t0
+    lines.append(f"done: {res.written} frames traced in {res.wall_s:.3f} s (setup {res.setup_s:.3f} s)")
+    return res
+
+
+__all__ = ["UnitResult", "run_unit", "run_render_unit", "thread_env", "limit_threads", "gpu_device_spec", "THREAD_VARS"]

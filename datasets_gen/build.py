@@ -86,10 +86,16 @@ def _write_manifest(path: Path, manifest: dict) -> None:
 
 
 def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None = None,
-          progress: bool | None = None, echo: Callable[[str], None] | None = None) -> dict:
+          progress: bool | None = None, echo: Callable[[str], None] | None = None,
+          render_elsewhere: Callable[[list[dict]], dict] | None = None) -> dict:
     """Render what is missing of dataset `name` (or only its `scenes`); returns the manifest dict.
 
-    `device`: a `denoiser.device.Device`, a spec string or None (default device)."""
+    `device`: a `denoiser.device.Device`, a spec string or None (default device). `render_elsewhere`
+    (``svgf datasets build --cluster``) renders the missing frames instead of this process: it is
+    called once with a job per sequence (``scene``, ``seed``, ``spp``, ``reference_spp``, ``width``,
+    ``height``, ``frames``, ``noisy`` and ``reference``: the paths per frame), must write those files
+    as this function would and returns ``{"device": str, "sequences": {scene: {"tracer": str,
+    "per_frame": {frame: {"mean_motion_px", "noisy_s", "reference_s"}}}}}``."""
     from denoiser.device import Device
     from denoiser.io import read_canonical, write_canonical
     from tracer import reference_seed
@@ -140,11 +146,11 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
         }
         manifest["sequences"].append(entry)
     _write_manifest(mpath, manifest)
+    todos: dict[str, list[int]] = {}
     for seq, entry in zip(ds.sequences, manifest["sequences"], strict=True):
         if scenes and seq.scene not in scenes:
-            _refresh(entry, out, ds, read_canonical)
             continue
-        todo = [f for f in ds.frames if not _rendered(out, seq.scene, f)]
+        todo = todos[seq.scene] = [f for f in ds.frames if not _rendered(out, seq.scene, f)]
         if todo:
             if entry["tracer_fingerprint"] != fp and len(todo) < len(ds.frames):
                 if echo:
@@ -154,6 +160,31 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
                 entry["tracer_fingerprint"] = f"{entry['tracer_fingerprint']}+{fp}"
             elif not _path(out, entry["scene"], "noisy", ds.frames[0]).exists() and len(todo) == len(ds.frames):
                 entry["tracer_fingerprint"] = fp
+    elsewhere = None
+    if render_elsewhere is not None and any(todos.values()):
+        elsewhere = render_elsewhere([
+            {"scene": seq.scene, "seed": seq.seed, "spp": ds.spp, "reference_spp": seq.reference_spp,
+             "width": ds.width, "height": ds.height, "frames": todos[seq.scene],
+             **{kind: [str(_path(out, seq.scene, kind, f)) for f in todos[seq.scene]] for kind in KINDS}}
+            for seq in ds.sequences if todos.get(seq.scene)])
+        manifest["device"] = elsewhere["device"]
+    for seq, entry in zip(ds.sequences, manifest["sequences"], strict=True):
+        if scenes and seq.scene not in scenes:
+            _refresh(entry, out, ds, read_canonical)
+            continue
+        todo = todos[seq.scene]
+        if todo and elsewhere is not None:
+            done = elsewhere["sequences"][seq.scene]
+            entry["tracer"] = done["tracer"]
+            for f in todo:
+                st = done["per_frame"][f]
+                entry["render_seconds"]["noisy"] += st["noisy_s"]
+                entry["render_seconds"]["reference"] += st["reference_s"]
+                entry["per_frame"][f] = st
+            if echo:
+                echo(f"{ds.name}/{seq.scene}: rendered {len(todo)} frames elsewhere, reference {seq.reference_spp} "
+                     f"spp; {entry['tracer']}")
+        elif todo:
             if dev is None:
                 dev = device if isinstance(device, Device) else (Device.select(device) if device
                                                                   else Device.default())

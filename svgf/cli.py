@@ -112,6 +112,83 @@ def demo(output: str, device: str | None, frames: int, size: str, scene: str, re
         raise InputError(str(exc)) from exc
 
 
+# --- --cluster on denoise / render / datasets build (units and runner in cluster/) -----------------
+_CLUSTER_FLAGS = {"c_chunk": "--chunk", "c_warmup": "--warmup", "c_retries": "--retries",
+                  "c_cpus": "--cpus-per-unit", "c_gpus": "--gpus-per-unit"}
+
+
+def _cluster_options(warmup: bool):
+    """--cluster and the flags of its units (values in the command's **kw as c_*)."""
+
+    def deco(f):
+        opts = [click.option("--cluster", "c_cluster", default=None, metavar="local|auto|ray://HOST:PORT",
+                             help="Run as units (cluster/): local: this process, one after the other; auto: the "
+                             "running Ray cluster (ray start --head, RAY_ADDRESS); ray://HOST:PORT: through the Ray "
+                             "client. Every path must be the same on every node."),
+                click.option("--chunk", "c_chunk", type=int, default=None, metavar="N",
+                             help="With --cluster: frames a unit " + ("denoises [the whole shot, or to its next "
+                                                                      "--reset-at cut]." if warmup else
+                                                                      "traces [8].")),
+                click.option("--retries", "c_retries", type=int, default=None, metavar="N",
+                             help="With --cluster: tries again after a worker died or an I/O error [2]."),
+                click.option("--cpus-per-unit", "c_cpus", type=float, default=None,
+                             help="With --cluster: CPUs a unit asks for (its OpenCL threads on a CPU node) [1]."),
+                click.option("--gpus-per-unit", "c_gpus", type=float, default=None,
+                             help="With --cluster: GPUs a unit asks for (fractions share one) [0].")]
+        if warmup:
+            opts.insert(2, click.option("--warmup", "c_warmup", default=None, metavar="N|all",
+                                        help="With --cluster --chunk: frames before a chunk denoised but not "
+                                        "written (never across a cut); all: from the shot's start, exact [0]."))
+        for o in reversed(opts):
+            f = o(f)
+        return f
+
+    return deco
+
+
+def _cluster_args(kw: dict) -> dict | None:
+    """The --cluster flags of a command (None without --cluster; a usage error for a unit flag without it)."""
+    given = {k: kw.pop(k, None) for k in ("c_cluster", *_CLUSTER_FLAGS)}
+    if given["c_cluster"] is None:
+        extra = [_CLUSTER_FLAGS[k] for k in _CLUSTER_FLAGS if given[k] is not None]
+        if extra:
+            raise click.UsageError(f"{', '.join(extra)}: only with --cluster")
+        return None
+    if given["c_cluster"] != "local":
+        _require("cluster", "ray")
+    from cluster.plan import PlanError, parse_warmup
+
+    try:
+        warmup = parse_warmup(given["c_warmup"])
+    except PlanError as exc:
+        raise _bad_parameter(exc, "--warmup") from exc
+    if given["c_chunk"] is not None and given["c_chunk"] < 1:
+        raise click.BadParameter(f"expected a number of frames >= 1, got {given['c_chunk']}", param_hint="--chunk")
+    if given["c_warmup"] is not None and given["c_chunk"] is None:
+        raise click.UsageError("--warmup: only with --chunk (a unit without chunks starts at the shot's start)")
+    return {"cluster": given["c_cluster"], "chunk": given["c_chunk"], "warmup": warmup,
+            "retries": 2 if given["c_retries"] is None else given["c_retries"],
+            "cpus_per_unit": 1 if given["c_cpus"] is None else given["c_cpus"],
+            "gpus_per_unit": 0 if given["c_gpus"] is None else given["c_gpus"]}
+
+
+def _run_units(p, cl: dict, quiet: bool, **kw):
+    """Run plan `p`'s units with the --cluster flags `cl`; the summary (errors as batch reports them)."""
+    from cluster.runner import BatchError, run_batch
+
+    try:
+        return run_batch(p, cl["cluster"], retries=cl["retries"], cpus_per_unit=cl["cpus_per_unit"],
+                         gpus_per_unit=cl["gpus_per_unit"], progress=not quiet and sys.stderr.isatty(), **kw)
+    except ValueError as exc:
+        raise click.UsageError(_flagged(exc, {"retries": "--retries", "cpus_per_unit": "--cpus-per-unit",
+                                              "gpus_per_unit": "--gpus-per-unit"})) from exc
+    except BatchError as exc:
+        click.echo(exc.summary.line(), err=True)
+        raise InputError(str(exc)) from exc
+    except RuntimeError as exc:  # no Ray cluster there, no OpenCL device
+        raise InputError(str(exc)) from exc
+
+
 # --- datasets (logic in datasets_gen) -------------------------------------------------------------
 @cli.group()
 def datasets() -> None:
@@ -138,23 +215,54 @@ def datasets_list(root: str | None) -> None:
         click.echo(f"{'':12s} {d.description}")
 
 
+def _dataset_renderer(cl: dict, device: str | None, quiet: bool):
+    """`datasets_gen.build`'s render_elsewhere for --cluster: the missing frames as render units."""
+    from cluster.datasets import collect, dataset_units
+    from cluster.plan import Plan, PlanError
+    from cluster.unit import run_render_unit
+
+    def render(jobs: list[dict]) -> dict:
+        try:
+            units = dataset_units(jobs, chunk=cl["chunk"])
+        except PlanError as exc:
+            raise click.UsageError(_flagged(exc, {"chunk": "--chunk"})) from exc
+        summary = _run_units(Plan(units, [], frames_total=sum(len(j["frames"]) for j in jobs)), cl, quiet,
+                             device=device, unit_fn=run_render_unit)
+        if not quiet:
+            click.echo(f"{summary.frames_written} frames traced (noisy + reference) in {summary.done} units on "
+                       f"{len(summary.processes)} processes, {len(summary.nodes)} nodes ({summary.mode}, "
+                       f"{summary.retries} retries) in {summary.wall_s:.2f} s")
+        return collect(units, summary.results)
+
+    return render
+
+
 @datasets.command("build")
 @click.argument("name")
 @click.option("--root", default=None, help="Datasets folder [SVGF_DATASETS; ./datasets].")
 @click.option("--scenes", default=None, metavar="LIST", help="Only these of the dataset's scenes (comma-separated).")
 @click.option("--device", default=None, help="Device spec (P:D or name substring); default SVGF_DEVICE/auto.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress or summary.")
-def datasets_build(name: str, root: str | None, scenes: str | None, device: str | None, quiet: bool) -> None:
+@_cluster_options(warmup=False)
+def datasets_build(name: str, root: str | None, scenes: str | None, device: str | None, quiet: bool, **kw) -> None:
     """Render dataset NAME (what is missing: building again skips finished frames) and write its manifest."""
     _require("tracer", "tqdm")
     from datasets_gen import build as build_dataset
-    from datasets_gen import dataset_dir, names
+    from datasets_gen import dataset_dir, get, names
 
     if name not in names():
         raise click.BadParameter(f"unknown dataset {name!r}; have: {', '.join(names())}", param_hint="NAME")
+    cl = _cluster_args(kw)
+    elsewhere = None
+    if cl is not None:
+        if get(name).renderer != "tracer":
+            raise click.UsageError(f"--cluster: dataset {name} is rendered by {get(name).renderer}, not the path "
+                                   "tracer; only tracer datasets build on a cluster (build it without --cluster)")
+        elsewhere = _dataset_renderer(cl, device, quiet)
     try:
         m = build_dataset(name, root=root, device=device, scenes=scenes.split(",") if scenes else None,
-                          progress=False if quiet else None, echo=None if quiet else click.echo)
+                          progress=False if quiet else None, echo=None if quiet else click.echo,
+                          render_elsewhere=elsewhere)
     except KeyError as exc:
         raise click.BadParameter(str(exc.args[0]), param_hint="--scenes") from exc
     except RuntimeError as exc:
@@ -310,6 +418,36 @@ def _aov_options(f):
     return f
 
 
+def _denoise_units(cl, inputs, output, frames, mapping, reset_at, aov, use_float, compression, force, skip_missing,
+                   budget, settings, device, reference, preset, quiet) -> None:
+    """`svgf denoise --cluster`: the shot, planned and checked as without it, as units of cluster/."""
+    from cluster.plan import PlanError, plan, shot_from_job
+    from svgf.jobs.denoise import plan_denoise
+
+    # existing outputs are finished frames (written atomically): skipped unless --force, so a run resumes
+    job = plan_denoise(inputs, output, frames=frames, aovs=aov, half=not use_float, compression=compression,
+                       mapping=list(mapping) or None, reset_at=reset_at, force=True, skip_missing=skip_missing,
+                       max_decoded_bytes=budget)
+    if any(t.blender for t in job.targets or ()):
+        raise click.UsageError("--cluster: Blender multilayer input (view layers, layer/replace outputs) is not "
+                               "supported on a cluster yet; denoise it without --cluster")
+    if job.output_mode != "rgb":
+        raise click.UsageError(f"--output-mode: {job.output_mode} is not supported with --cluster yet (rgb only)")
+    for p in job.skipped:
+        click.echo(f"warning: {p}: missing, skipped", err=True)
+    try:
+        p = plan([shot_from_job(job, inputs, output)], chunk=cl["chunk"], warmup=cl["warmup"], force=force)
+    except PlanError as exc:
+        raise InputError(_flagged(exc, _DENOISE_FLAGS)) from exc
+    if not p.units:
+        if not quiet:
+            click.echo(f"nothing to do: all {p.frames_total} outputs exist (--force writes them again)")
+        return
+    summary = _run_units(p, cl, quiet, settings=settings, device=device, reference=reference, preset=preset)
+    if not quiet:
+        click.echo(summary.line())
+
+
 @cli.command()
 @click.argument("input", required=False)
 @click.option("-o", "--output", required=True, help="Output pattern (out/frame_####.exr), folder (input "
@@ -355,6 +493,7 @@ def _aov_options(f):
               "channels would take more than this decoded (read from its header, before decoding) "
               f"[SVGF_MAX_DECODED_BYTES in bytes; {_MAX_DECODED_MIB} MiB].")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar, mapping line or summary.")
+@_cluster_options(warmup=True)
 @_settings_options
 def denoise(input, output, frames, mapping, device, reference, preset, aov, preview, ocio_config, view, reset_at,
             output_mode, layers, use_float, compression, force, skip_missing, io_threads, max_decoded_mb, quiet,
@@ -387,7 +526,21 @@ def denoise(input, output, frames, mapping, device, reference, preset, aov, prev
         raise click.UsageError("give INPUT (frame_####.exr) or per-AOV patterns (--color ... --normal ...)")
     if not quiet:
         _logging.getLogger("svgf.io").setLevel(_logging.INFO)
+    cl = _cluster_args(kw)
+    if cl is not None:
+        custom_budget = budget_hint[0] != "--max-decoded-mb default"  # the flag or SVGF_MAX_DECODED_BYTES
+        refused = [("--preview", preview), ("--ocio-config", ocio_config), ("--view", view), ("--layers", layers),
+                   ("--io-threads", io_threads != 1), ("--output-mode", output_mode not in (None, "rgb")),
+                   (budget_hint[0], custom_budget)]
+        for flag, on in refused:
+            if on:
+                raise click.UsageError(f"{flag}: not with --cluster yet (its units write the denoised R G B and the "
+                                       "--aov channels only, with the default decode limit)")
     try:
+        if cl is not None:
+            _denoise_units(cl, inputs, output, frames, mapping, reset_at, aov, use_float, compression, force,
+                           skip_missing, budget, settings, device, reference, preset, quiet)
+            return
         job = plan_denoise(inputs, output, frames=frames, aovs=aov, preview=preview, half=not use_float,
                            compression=compression, mapping=list(mapping) or None, reset_at=reset_at,
                            force=force, skip_missing=skip_missing, max_decoded_bytes=budget,
@@ -487,8 +640,9 @@ def compare(test, ref, frames, skip, noisy, sheet, plot, sheet_frames, json_path
 @click.option("--half", is_flag=True, help="Write colour and G-buffer as half floats.")
 @click.option("--device", default=None, help="Device spec (P:D or name substring); default SVGF_DEVICE/auto.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar or summary.")
+@_cluster_options(warmup=False)
 def render(scene, list_scenes, frames, spp, size, output, reference_spp, reference_out, max_depth, seed, half,
-           device, quiet) -> None:
+           device, quiet, **kw) -> None:
     """Path-trace built-in SCENE (OpenCL, noisy + G-buffer + motion) to canonical EXRs."""
     _require("tracer", "tqdm")
     from svgf.jobs.args import parse_frames, parse_size
@@ -516,6 +670,11 @@ def render(scene, list_scenes, frames, spp, size, output, reference_spp, referen
         raise click.BadParameter("expected >= 1", param_hint="--spp/--reference-spp")
     if (reference_spp is None) != (reference_out is None):
         raise click.UsageError("--reference-spp and --reference-out go together")
+    cl = _cluster_args(kw)
+    if cl is not None:
+        _render_units(cl, scene, frame_list, output, spp, (w, h), reference_spp, reference_out, seed, max_depth,
+                      half, device, quiet)
+        return
     try:
         written = render_sequence(scene, frame_list, output, spp=spp, size=(w, h),
                                   reference_spp=reference_spp, reference_out=reference_out, device=device,
@@ -526,6 +685,26 @@ def render(scene, list_scenes, frames, spp, size, output, reference_spp, referen
         raise click.UsageError(_flagged(exc, _RENDER_FLAGS)) from exc
     if not quiet:
         click.echo(f"wrote {len(written)} files ({written[0]} ... {written[-1]})")
+
+
+def _render_units(cl, scene, frames, output, spp, size, reference_spp, reference_out, seed, max_depth, half, device,
+                  quiet) -> None:
+    """`svgf render --cluster`: the frames as units of cluster/ (each traces its frames as svgf render does)."""
+    from cluster.plan import Plan, PlanError, render_units
+    from cluster.unit import run_render_unit
+
+    try:
+        units = render_units(scene, scene, frames, output, size=size, spp=spp, reference_spp=reference_spp,
+                             reference_out=reference_out, seed=seed, max_depth=max_depth, half=half,
+                             chunk=cl["chunk"])
+    except PlanError as exc:
+        raise click.UsageError(_flagged(exc, {**_RENDER_FLAGS, "chunk": "--chunk"})) from exc
+    summary = _run_units(Plan(units, [], frames_total=len(frames)), cl, quiet, device=device, unit_fn=run_render_unit)
+    if not quiet:
+        files = [f for u in units for f in u.outputs]
+        click.echo(f"wrote {len(files)} files ({files[0]} ... {files[-1]}) in {summary.done} units on "
+                   f"{len(summary.processes)} processes, {len(summary.nodes)} nodes ({summary.mode}, "
+                   f"{summary.retries} retries) in {summary.wall_s:.2f} s")
 
 
 _BATCH_FLAGS = {"frames": "--frames", "reset_at": "--reset-at", "chunk": "--chunk", "warmup": "--warmup",

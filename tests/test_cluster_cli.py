@@ -1,0 +1,199 @@
+"""``--cluster`` on ``svgf denoise``, ``svgf render`` and ``svgf datasets build``: on a real local Ray
+cluster of two raylets (the fixture of test_cluster_ray.py, one per module) each writes the bytes the
+command writes without ``--cluster``; what the units cannot do yet is refused naming the flag; without
+Ray the error is the one ``svgf batch`` gives. The refusals and the in-process (``--cluster local``)
+checks need no Ray."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_cluster_local import outputs_of, run_cli, same_bytes
+
+W, H, N = 32, 24, 6
+needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                               reason="ray is not installed (pip install 'svgf-denoiser[cluster]')")
+if importlib.util.find_spec("ray") is not None:
+    from test_cluster_ray import ray_cluster  # noqa: F401  (the module's cluster: a fixture)
+
+
+def _write_shot(d: Path, seed: int = 3, overscan: int = 0) -> str:
+    """A 32x24 synthetic shot of 6 frames (a sliding box); with `overscan`, its data window is that
+    many pixels inside a larger display window (as a crop or an overscan render)."""
+    import OpenEXR
+
+    from datasets_gen.synthetic import scene
+    from denoiser.io.canonical import read_channels, write_canonical
+
+    d.mkdir(parents=True)
+    for t in range(1, N + 1):
+        fr, _ = scene(W, H, t, speed=1.0, seed=seed)
+        p = d / f"f_{t:04d}.exr"
+        write_canonical(p, fr)
+        if overscan:
+            ch = read_channels(p)
+            o = overscan
+            header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+                      "dataWindow": (np.array([o, o], np.int32), np.array([o + W - 1, o + H - 1], np.int32)),
+                      "displayWindow": (np.array([0, 0], np.int32), np.array([W + 2 * o - 1, H + 2 * o - 1],
+                                                                             np.int32))}
+            with OpenEXR.File(header, {k: np.ascontiguousarray(v) for k, v in ch.items()}) as f:
+                f.write(str(p))
+    return str(d / "f_####.exr")
+
+
+@pytest.fixture(scope="module")
+def shot(tmp_path_factory, cl_device) -> str:
+    return _write_shot(tmp_path_factory.mktemp("cluster-cli") / "shot")
+
+
+def _ok(args, capsys) -> str:
+    code, out, err = run_cli(args, capsys)
+    assert code == 0, err
+    return out
+
+
+# --- on the cluster -----------------------------------------------------------------------------------
+@needs_ray
+def test_denoise_on_the_cluster_writes_the_cli_bytes(ray_cluster, shot, tmp_path, capsys):  # noqa: F811
+    frames = range(1, N + 1)
+    ref, cut = str(tmp_path / "ref/f_####.exr"), str(tmp_path / "refcut/f_####.exr")
+    _ok(["denoise", shot, "-o", ref, "-q"], capsys)
+    _ok(["denoise", shot, "-o", cut, "--reset-at", "4", "-q"], capsys)
+    out = str(tmp_path / "out/f_####.exr")
+    line = _ok(["denoise", shot, "-o", out, "--cluster", "auto", "--chunk", "2", "--warmup", "all"], capsys)
+    assert line.startswith("batch (auto): 3/3 units, 6 frames written (12 denoised with warm-up"), line
+    assert "2 nodes" in line, line
+    assert same_bytes(outputs_of(out, frames), outputs_of(ref, frames))
+    # no chunks: the cut makes two units, each exact
+    outcut = str(tmp_path / "outcut/f_####.exr")
+    line = _ok(["denoise", shot, "-o", outcut, "--reset-at", "4", "--cluster", "auto"], capsys)
+    assert line.startswith("batch (auto): 2/2 units, 6 frames written (6 denoised"), line
+    assert same_bytes(outputs_of(outcut, frames), outputs_of(cut, frames))
+    # an output that exists is finished: a second run writes only the missing frame, the same bytes
+    gone = outputs_of(out, [5])[0]
+    gone.unlink()
+    kept = {p: p.stat().st_mtime_ns for p in outputs_of(out, [1, 2, 3, 4, 6])}
+    line = _ok(["denoise", shot, "-o", out, "--cluster", "auto", "--chunk", "2", "--warmup", "all"], capsys)
+    assert "1/1 units, 1 frames written (5 denoised with warm-up, 5 done already)" in line, line
+    assert gone.read_bytes() == outputs_of(ref, [5])[0].read_bytes()
+    assert {p: p.stat().st_mtime_ns for p in kept} == kept
+
+
+@needs_ray
+def test_render_on_the_cluster_is_svgf_render(ray_cluster, tmp_path, capsys):  # noqa: F811
+    common = ["render", "cornell-moving", "--frames", "1-5", "--size", f"{W}x{H}", "--reference-spp", "4",
+              "--seed", "7"]
+    _ok(common + ["-o", str(tmp_path / "a/f_####.exr"), "--reference-out", str(tmp_path / "a/r_####.exr"), "-q"],
+        capsys)
+    line = _ok(common + ["-o", str(tmp_path / "b/f_####.exr"), "--reference-out", str(tmp_path / "b/r_####.exr"),
+                         "--cluster", "auto", "--chunk", "2"], capsys)
+    assert "wrote 10 files" in line and "in 3 units" in line and "2 nodes" in line, line
+    names = sorted(p.name for p in (tmp_path / "a").iterdir())
+    assert names == sorted(p.name for p in (tmp_path / "b").iterdir()) and len(names) == 10
+    assert all((tmp_path / "a" / n).read_bytes() == (tmp_path / "b" / n).read_bytes() for n in names)
+
+
+@needs_ray
+def test_datasets_build_on_the_cluster_writes_the_local_files(ray_cluster, tmp_path, capsys):  # noqa: F811
+    import json
+
+    _ok(["datasets", "build", "ci-tiny", "--root", str(tmp_path / "a"), "-q"], capsys)
+    out = _ok(["datasets", "build", "ci-tiny", "--root", str(tmp_path / "b"), "--cluster", "auto", "--chunk", "4"],
+              capsys)
+    assert "8 frames traced (noisy + reference) in 2 units" in out and "2 nodes" in out, out
+    a, b = tmp_path / "a/ci-tiny", tmp_path / "b/ci-tiny"
+    files = sorted(p.relative_to(a) for p in a.rglob("*.exr"))
+    assert len(files) == 16 and files == sorted(p.relative_to(b) for p in b.rglob("*.exr"))
+    assert all((a / f).read_bytes() == (b / f).read_bytes() for f in files)
+    ma, mb = (json.loads((d / "manifest.json").read_text()) for d in (a, b))
+    sa, sb = ma["sequences"][0], mb["sequences"][0]
+    assert mb["complete"] and sb["frames_done"] == 8 and sb["tracer"] == sa["tracer"]
+    assert sb["mean_motion_px"] == pytest.approx(sa["mean_motion_px"])
+    assert sorted(sb["per_frame"]) == sorted(sa["per_frame"]) and all("noisy_s" in v for v in sb["per_frame"].values())
+    again = _ok(["datasets", "build", "ci-tiny", "--root", str(tmp_path / "b"), "--cluster", "auto"], capsys)
+    assert "units" not in again and "8/8 frames" in again, again  # nothing missing: no unit runs
+
+
+# --- in this process, no Ray --------------------------------------------------------------------------
+def test_units_keep_the_source_windows(tmp_path, capsys, cl_device):
+    """An input whose data window lies inside a larger display window: the units place the outputs as
+    svgf denoise does (the header's windows, so the bytes)."""
+    src = _write_shot(tmp_path / "over", overscan=3)
+    _ok(["denoise", src, "-o", str(tmp_path / "a/f_####.exr"), "-q"], capsys)
+    _ok(["denoise", src, "-o", str(tmp_path / "b/f_####.exr"), "--cluster", "local", "--chunk", "3", "--warmup",
+         "all", "-q"], capsys)
+    a, b = outputs_of(str(tmp_path / "a/f_####.exr"), range(1, N + 1)), outputs_of(str(tmp_path / "b/f_####.exr"),
+                                                                                   range(1, N + 1))
+    from denoiser.io.writer import windows
+
+    assert windows(b[0]) == ((3, 3, W + 2, H + 2), (0, 0, W + 5, H + 5))
+    assert same_bytes(b, a)
+
+
+@pytest.mark.parametrize("extra, flag", [
+    (["--preview", "png"], "--preview"),
+    (["--output-mode", "layer"], "--output-mode"),
+    (["--layers", "ViewLayer"], "--layers"),
+    (["--io-threads", "2"], "--io-threads"),
+    (["--max-decoded-mb", "100"], "--max-decoded-mb"),
+    (["--view", "AgX"], "--view"),
+])
+def test_denoise_options_the_units_cannot_honour_are_refused(shot, tmp_path, capsys, extra, flag):
+    code, out, err = run_cli(["denoise", shot, "-o", str(tmp_path / "o/f_####.exr"), "--cluster", "local", *extra],
+                             capsys)
+    assert code == 1 and f"Error: {flag}: not with --cluster yet" in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_blender_input_is_refused_on_a_cluster(tmp_path, capsys, cl_device):
+    from blender_like import write_sequence
+
+    src = write_sequence(tmp_path / "bl", 2, 16, 12)
+    code, out, err = run_cli(["denoise", src, "-o", str(tmp_path / "o/f_####.exr"), "--cluster", "local",
+                              "--output-mode", "rgb"], capsys)
+    assert code == 1 and "--cluster: Blender multilayer input" in err and "without --cluster" in err, err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["denoise", "SHOT", "-o", "OUT", "--chunk", "2"], "--chunk: only with --cluster"),
+    (["denoise", "SHOT", "-o", "OUT", "--retries", "1", "--gpus-per-unit", "1"],
+     "--retries, --gpus-per-unit: only with --cluster"),
+    (["denoise", "SHOT", "-o", "OUT", "--cluster", "local", "--warmup", "2"], "--warmup: only with --chunk"),
+    (["denoise", "SHOT", "-o", "OUT", "--cluster", "local", "--chunk", "2", "--warmup", "some"],
+     "--warmup"),
+    (["render", "cornell-moving", "-o", "OUT", "--chunk", "0", "--cluster", "local"], "--chunk"),
+    (["render", "cornell-moving", "-o", "OUT", "--cpus-per-unit", "2"], "--cpus-per-unit: only with --cluster"),
+    (["datasets", "build", "blender-small", "--root", "ROOT", "--cluster", "local"],
+     "dataset blender-small is rendered by blender"),
+])
+def test_bad_cluster_flags_are_usage_errors(shot, tmp_path, capsys, args, message):
+    args = [str(tmp_path / "o/f_####.exr") if a == "OUT" else shot if a == "SHOT" else
+            str(tmp_path / "root") if a == "ROOT" else a for a in args]
+    code, out, err = run_cli(args, capsys)
+    assert code == 1 and message in err, err
+    assert not (tmp_path / "o").exists() and not (tmp_path / "root").exists()
+
+
+@pytest.mark.parametrize("args", [
+    ["denoise", "SHOT", "-o", "OUT"],
+    ["render", "cornell-moving", "-o", "OUT"],
+    ["datasets", "build", "ci-tiny", "--root", "OUT"],
+])
+def test_without_ray_the_error_is_the_one_batch_gives(shot, tmp_path, capsys, monkeypatch, args):
+    import importlib.util as iu
+
+    real = iu.find_spec
+    monkeypatch.setattr(iu, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
+    out_pat = str(tmp_path / "o/f_####.exr")
+    code, _, batch_err = run_cli(["batch", shot, "-o", out_pat, "--cluster", "auto"], capsys)
+    assert code == 1 and "pip install 'svgf-denoiser[cluster]'" in batch_err, batch_err
+    args = [out_pat if a == "OUT" else shot if a == "SHOT" else a for a in args]
+    code, _, err = run_cli([*args, "--cluster", "auto"], capsys)
+    command = "svgf " + " ".join(args[:2] if args[0] == "datasets" else args[:1])
+    assert code == 1 and err == batch_err.replace("svgf batch", command), err
+    assert not (tmp_path / "o").exists()
