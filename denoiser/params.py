@@ -101,6 +101,7 @@ ALBEDO_PARAMS = ParamStruct("AlbedoParams", _image([
     ("normal_cos", f32, "normal test: least cosine (DenoiserSettings.reproj_normal_cos)"),
     ("min_weight", f32, "least bilinear weight before the 3x3 fallback (DenoiserSettings.reproj_min_weight)"),
     ("max_rel_std", f32, "relative albedo deviation of full demodulation (DenoiserSettings.albedo_max_rel_std)"),
+    ("fade", f32, "width of the fade past it, in units of max_rel_std (DenoiserSettings.albedo_fade)"),
     ("min_luma", f32, "albedo luminance below which demodulation fades out (DenoiserSettings.albedo_min_luminance)"),
 ]))
 VARIANCE_PARAMS = ParamStruct("VarianceParams", _image([

@@ -74,7 +74,8 @@ class Passes:
                      has_motion=motion is not None, has_ids=ids is not None and prev_ids is not None,
                      alpha=s.alpha_albedo, depth_tol=s.reproj_depth_tolerance, depth_rel=s.reproj_depth_relative,
                      normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight,
-                     max_rel_std=s.albedo_max_rel_std, min_luma=s.albedo_min_luminance)
+                     max_rel_std=s.albedo_max_rel_std, fade=s.albedo_fade,
+                     min_luma=s.albedo_min_luminance)
 
     # -- steps 1 and 7 -----------------------------------------------------------------------------
     def demodulate(self, color, albedo, emission, depth, illum, s: DenoiserSettings):

@@ -90,8 +90,8 @@ def albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth, prev_norma
     """albedo.cl: (eff (H,W,3), history (H,W,4)), both half-quantised. The albedo's history (R, G, B and
     its luminance's second moment) is back projected like the colour's (n = the colour history's length
     there) and blended with max(alpha_albedo, 1/(n+1)); eff = g + w (acc - g), g = max(l(acc), min_luma) (grey),
-    w = 1 where the accumulated albedo is stable, fading to 0 (a grey of the same luminance) at twice
-    albedo_max_rel_std or a black albedo."""
+    w = 1 where the accumulated albedo is stable, fading to 0 (a grey of the same luminance) at
+    (1 + albedo_fade) albedo_max_rel_std, or a black albedo."""
     h, w = depth.shape
     lum = luminance(albedo)
     hit = hit_mask(depth)
@@ -108,7 +108,7 @@ def albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth, prev_norma
         m2 = np.where(ok, hm * inv + a * (lum * lum - hm * inv), m2).astype(F)
     la = luminance(acc)
     rel = np.sqrt(np.maximum(m2 - la * la, F(0))) / np.maximum(la, F(s.albedo_min_luminance))
-    wt = (np.clip(F(2) - rel / F(s.albedo_max_rel_std), F(0), F(1)) *
+    wt = (np.clip(F(1) - (rel / F(s.albedo_max_rel_std) - F(1)) / F(s.albedo_fade), F(0), F(1)) *
           np.clip(la / F(s.albedo_min_luminance), F(0), F(1))).astype(F)
     g = np.maximum(la, F(s.albedo_min_luminance))[..., None]
     eff = np.where(hit[..., None], g + wt[..., None] * (acc - g), albedo).astype(F)

@@ -117,8 +117,10 @@ class DenoiserSettings:
                              "max(this, 1/(n+1))).")
     albedo_max_rel_std: float = _f(0.3, 1e-3, 10.0, "Relative standard deviation of the accumulated albedo's "
                                    "luminance up to which a pixel is demodulated by it fully; past it the albedo "
-                                   "fades linearly to a grey of its mean luminance, reached at twice this (a "
+                                   "fades linearly to a grey of its mean luminance (over albedo_fade times this: a "
                                    "mirror-following or edge-jittered albedo keeps its magnitude, not its colour).")
+    albedo_fade: float = _f(1.0, 0.01, 100.0, "Width of that fade, in units of albedo_max_rel_std: full "
+                            "demodulation up to albedo_max_rel_std, a grey from (1 + this) albedo_max_rel_std on.")
     albedo_min_luminance: float = _f(0.02, 1e-4, 1.0, "Accumulated albedo luminance below which the albedo fades "
                                      "(linearly) to a grey of this luminance: a black albedo (a metal's diffuse "
                                      "colour) is not divided by.")

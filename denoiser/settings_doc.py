@@ -47,6 +47,7 @@ GROUPS: dict[str, str] = {
     "albedo_epsilon": "demodulation",
     "alpha_albedo": "demodulation",
     "albedo_max_rel_std": "demodulation",
+    "albedo_fade": "demodulation",
     "albedo_min_luminance": "demodulation",
     "outlier_radius": "outlier",
     "outlier_k": "outlier",

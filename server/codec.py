@@ -139,17 +139,25 @@ def decode_raw(data: bytes, index: int, *, max_size: tuple[int, int], expect: tu
 def inflate(data: bytes, limit: int) -> bytes:
     """A gzip (or zlib) request body, inflated; ApiError 413 once the result passes `limit` bytes (never
     inflated further), 400 when it is not valid gzip."""
-    d = zlib.decompressobj(wbits=47)  # 32 + 15: gzip or zlib header, detected
-    try:
-        out = d.decompress(data, limit + 1)
-    except zlib.error as exc:
-        raise ApiError(400, "invalid_encoding", f"body: Content-Encoding gzip, but not gzip data ({exc})") from exc
-    if len(out) > limit or d.unconsumed_tail:
-        raise ApiError(413, "body_too_large", f"body: inflates to more than max_body_bytes={limit} "
-                       "(SVGF_MAX_BODY_BYTES)")
-    if not d.eof:
-        raise ApiError(400, "invalid_encoding", "body: Content-Encoding gzip, but the gzip stream is truncated")
-    return out
+    parts: list[bytes] = []
+    size = 0
+    rest = data
+    while True:  # a gzip body may hold several members (concatenated gzip files): inflate each in turn
+        d = zlib.decompressobj(wbits=47)  # 32 + 15: gzip or zlib header, detected
+        try:
+            out = d.decompress(rest, limit - size + 1)
+        except zlib.error as exc:
+            raise ApiError(400, "invalid_encoding", f"body: Content-Encoding gzip, but not gzip data ({exc})") from exc
+        size += len(out)
+        if size > limit or d.unconsumed_tail:
+            raise ApiError(413, "body_too_large", f"body: inflates to more than max_body_bytes={limit} "
+                           "(SVGF_MAX_BODY_BYTES)")
+        if not d.eof:
+            raise ApiError(400, "invalid_encoding", "body: Content-Encoding gzip, but the gzip stream is truncated")
+        parts.append(out)
+        rest = d.unused_data
+        if not rest:
+            return b"".join(parts)
 
 
 def gzip_bytes(data: bytes) -> bytes:

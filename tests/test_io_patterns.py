@@ -152,3 +152,18 @@ def test_output_patterns_take_every_form(tmp_path):
     for out, names in (("o/d_$F4.exr", ["d_0001.exr", "d_0002.exr"]), ("o/d_#.exr", ["d_1.exr", "d_2.exr"]),
                        ("o/d_@@@.exr", ["d_001.exr", "d_002.exr"]), ("o/d_%02d.exr", ["d_01.exr", "d_02.exr"])):
         assert [p.name for p in output_paths(str(tmp_path / out), items)] == names
+
+
+def test_at_signs_in_folders_and_existing_file_names_are_not_placeholders(tmp_path):
+    """``me@corp/`` is a folder and ``beauty@2x.exr`` (an existing file) is one file, not a sequence."""
+    folder = tmp_path / "me@corp"
+    folder.mkdir()
+    pat = FramePattern(str(folder / "frame_####.exr"))
+    assert pat.path(7) == folder / "frame_0007.exr"
+    single = folder / "beauty@2x.exr"
+    single.write_bytes(b"")
+    assert not FramePattern(str(single)).is_sequence
+    assert FramePattern(str(single)).path(7) == single
+    assert FramePattern(str(folder / "missing@.exr")).is_sequence  # no such file: @ is the placeholder
+    with pytest.raises(SequenceError, match="must be in the file name"):
+        FramePattern(str(tmp_path / "shot_####" / "f_####.exr"))

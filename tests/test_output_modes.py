@@ -246,7 +246,6 @@ def test_output_mode_errors(shot, tmp_path):
 DATA = Path(__file__).parent / "data" / "blender"
 
 
-@pytest.mark.skipif(not DATA.is_dir(), reason="tests/data/blender is not there")
 @pytest.mark.parametrize("folder,layers", [("b34_pan", ("ViewLayer",)), ("b50_pan", ("ViewLayer",)),
                                            ("b34_two_layers", ("Props", "ViewLayer"))])
 @pytest.mark.parametrize("mode", ["layer", "replace"])

@@ -198,22 +198,32 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind):
     illum = heavy_tailed(rng, (h, w, 3))
     prev_depth = depth * (1 + 0.01 * rng.random((h, w)).astype(F))
     m1 = ref.luminance(illum) * np.where(np.arange(w)[None, :] < w // 2, F(1), F(0.2))
-    prev_mom = np.stack([m1, m1 * m1, rng.integers(0, 40, (h, w)).astype(F)], -1).astype(F)
+    # the history's variance (the noise allowance) varies: m2 = m1^2 (1 + noise)
+    prev_mom = np.stack([m1, m1 * m1 * (1 + rng.random((h, w)).astype(F)), rng.integers(0, 40, (h, w)).astype(F)],
+                        -1).astype(F)
+    prev_normal = normal.copy()
+    turned = rng.random((h, w)) < 0.15  # some taps fail the normal test
+    prev_normal[turned] = ref.to_half(-normal[turned])
+    use_ids = block != 4 or gated  # one case without ids
+    prev_ids = ids.copy()
+    prev_ids[rng.random((h, w)) < 0.1] += 1
     gw, gh = hx.passes.gradient_grid(s)
     grad = hx.buf(nbytes=4 * gw * gh)
-    args = (hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.buf(ids), hx.buf(prev_depth.astype(F)),
-            hx.half_planes(normal), hx.buf(ids))
+    args = (hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.buf(ids) if use_ids else None,
+            hx.buf(prev_depth.astype(F)), hx.half_planes(prev_normal), hx.buf(prev_ids) if use_ids else None)
     il = hx.planes(illum)
     hx.passes.temporal_gradient(il, *args, hx.planes(prev_mom), grad, s)
-    want = ref.temporal_gradient(illum, motion, depth, normal, ids, prev_depth.astype(F), normal, ids, prev_mom, s)
+    ids_t, prev_ids_t = (ids, prev_ids) if use_ids else (None, None)
+    want = ref.temporal_gradient(illum, motion, depth, normal, ids_t, prev_depth.astype(F), prev_normal, prev_ids_t,
+                                 prev_mom, s)
     got = hx.read_raw(grad, (gh, gw))
     close(got, want, rtol=1e-3, atol=1e-4)
     prev_color = rng.random((h, w, 3)).astype(F)
     out_c, out_m = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=12 * w * h)
     hx.passes.temporal_accumulate(il, *args, hx.planes(prev_color), hx.planes(prev_mom), out_c, out_m, True, s,
                                   antilag=grad)
-    want_c, want_m = ref.temporal_accumulate(illum, motion, depth, normal, ids, prev_depth.astype(F), normal, ids,
-                                             prev_color, prev_mom, True, s, want)
+    want_c, want_m = ref.temporal_accumulate(illum, motion, depth, normal, ids_t, prev_depth.astype(F), prev_normal,
+                                             prev_ids_t, prev_color, prev_mom, True, s, want)
     close(hx.read(out_c, 3), want_c, rtol=1e-3, atol=1e-4)
     close(hx.read(out_m, 3), want_m, rtol=1e-3, atol=1e-4)
     if h * w > 1000:

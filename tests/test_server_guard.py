@@ -404,9 +404,10 @@ def test_read_limited_timeouts_and_cancellation():
             await read_limited(chunks([b"ab", b"cd"], pause_after=1, pause_s=3600), 10, too_big, 0.1, 5.0)
         assert e.value.status == 408 and "no data for 0.1 s" in e.value.detail and "2 bytes" in e.value.detail
         with pytest.raises(ApiError) as e:
-            slow = chunks([b"ab", b"cd", b"ef", b"gh"], pause_after=1, pause_s=0.15)  # each wait fits, not the sum
-            await read_limited(slow, 10, too_big, 0.2, 0.25)
-        assert e.value.status == 408 and "not complete after 0.25 s" in e.value.detail
+            # each wait (0.05 s) fits the 0.5 s per chunk with a wide margin, their sum not the 0.12 s in all
+            slow = chunks([b"ab", b"cd", b"ef", b"gh"], pause_after=1, pause_s=0.05)
+            await read_limited(slow, 10, too_big, 0.5, 0.12)
+        assert e.value.status == 408 and "not complete after 0.12 s" in e.value.detail
         with pytest.raises(ApiError) as e:
             await read_limited(chunks([b"abcdef", b"ghijkl"]), 10, too_big, 1.0, 5.0)
         assert e.value is too_big

@@ -11,7 +11,6 @@ import struct
 import subprocess
 import sys
 import threading
-import time
 import zlib
 
 import numpy as np
@@ -423,6 +422,13 @@ def test_gzip_request_bodies(client, rec):
                     headers={**RAW, "Content-Encoding": "gzip"})
     assert r.status_code == 200, r.text
     np.testing.assert_array_equal(rec.frames[-1].gbuffer.position, f.gbuffer.position)
+    body = rawframe.encode_frame(full_frame(seed=9))  # two gzip members (concatenated gzip files): one body
+    half = len(body) // 2
+    r = client.post(f"/v1/sessions/{sid}/frames?frame_index=1",
+                    content=gzip.compress(body[:half]) + gzip.compress(body[half:]),
+                    headers={**RAW, "Content-Encoding": "gzip"})
+    assert r.status_code == 200, r.text
+    np.testing.assert_array_equal(rec.frames[-1].color, full_frame(seed=9).color)
     _err(client.post("/v1/denoise", content=b"not gzip at all", headers={**RAW, "Content-Encoding": "gzip"}),
          400, "invalid_encoding", "gzip")
     _err(client.post("/v1/denoise", content=gzip.compress(GOOD)[:-30], headers={**RAW, "Content-Encoding": "gzip"}),
@@ -497,13 +503,18 @@ def test_raw_through_the_opencl_engine_equals_the_library(cl_device, where):
 
 
 def test_decoding_runs_in_the_pool_and_overlaps(monkeypatch, client):
-    """Two sessions' bodies decode at the same time, off the event loop: /healthz answers meanwhile."""
+    """Two sessions' bodies decode at the same time, off the event loop: /healthz answers meanwhile. No
+    clock: both decodes must be inside the decoder at once (a barrier), and /healthz must answer while
+    both are still held there; decoding on the loop, or one decode at a time, breaks the barrier."""
     import server.routes as routes
 
-    real, slow_s = routes.decode_raw, 1.0
+    real = routes.decode_raw
+    inside = threading.Barrier(3, timeout=30)  # the two decodes and this thread
+    release = threading.Event()
 
     def slow(*a, **kw):
-        time.sleep(slow_s)
+        inside.wait()
+        release.wait(30)
         return real(*a, **kw)
 
     monkeypatch.setattr(routes, "decode_raw", slow)
@@ -515,16 +526,13 @@ def test_decoding_runs_in_the_pool_and_overlaps(monkeypatch, client):
                                headers=RAW)
 
     threads = [threading.Thread(target=post, args=(sid,)) for sid in sids]
-    t0 = time.perf_counter()
     for t in threads:
         t.start()
-    time.sleep(0.1)
-    t1 = time.perf_counter()
-    assert client.get("/healthz").status_code == 200
-    health_s = time.perf_counter() - t1
+    inside.wait()  # both bodies are being decoded now
+    try:
+        assert client.get("/healthz").status_code == 200  # while both decodes are held
+    finally:
+        release.set()
     for t in threads:
         t.join()
-    total = time.perf_counter() - t0
     assert all(r.status_code == 200 for r in res.values())
-    assert health_s < slow_s * 0.6, health_s  # the loop was free while both decoded
-    assert total < slow_s * 1.8, total  # the two decodes overlapped (one after the other: >= 2 slow_s)

@@ -42,6 +42,7 @@ CHANGES = {
     "alpha_albedo": (1.0, {"albedo_max_rel_std": 0.01}),
     "albedo_max_rel_std": (0.001, {}),
     "albedo_min_luminance": (1.0, {}),
+    "albedo_fade": (100.0, {"albedo_max_rel_std": 0.001}),
     "antilag": (False, {}),
     "antilag_block": (8, {"antilag_noise_k": 0.0}),
     "antilag_noise_k": (0.0, {}),

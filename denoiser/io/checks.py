@@ -243,19 +243,21 @@ def _seed_check(st: _State, arrays, source: str, index: int) -> list[InputWarnin
     with _lock:
         st.residuals[index] = res
         pairs = [(i, index) if i < index else (index, i) for i in (index - 1, index + 1) if i in st.residuals]
-        measure = []
-        for a, b in pairs:
-            if st.pairs < SEED_PAIRS:
-                st.pairs += 1
-                measure.append((a, b, st.residuals[a], st.residuals[b]))
-        if st.pairs >= SEED_PAIRS:
-            st.residuals.clear()
-        elif len(st.residuals) > 2 * SEED_PAIRS + 2:  # frames read far apart: keep the newest
+        measure = [(a, b, st.residuals[a], st.residuals[b]) for a, b in pairs] if st.pairs < SEED_PAIRS else []
+        if len(st.residuals) > 2 * SEED_PAIRS + 2:  # frames read far apart: keep the newest
             for k in sorted(st.residuals)[: -(2 * SEED_PAIRS + 2)]:
                 del st.residuals[k]
     for a, b, ra, rb in measure:
         corr = noise_correlation(ra, rb)
-        if corr is not None and corr > SEED_CORRELATION:
+        if corr is None:  # too little flat, noisy surface in this pair (black or converged frames): no verdict
+            continue
+        with _lock:
+            if st.pairs >= SEED_PAIRS:
+                break
+            st.pairs += 1
+            if st.pairs >= SEED_PAIRS:
+                st.residuals.clear()
+        if corr > SEED_CORRELATION:
             out.append(InputWarning("static_seed", source, MESSAGES["static_seed"].format(a=a, b=b, corr=corr)))
     return out
 

@@ -23,8 +23,8 @@ the specular *tint* (1.0 on every dielectric, measured on the 3.4 test renders) 
 reflectance (0.02-0.2 there in 5.0), so the clamped sum would be a white albedo everywhere; on a
 dielectric Denoising Albedo does not follow mirror bounces and holds its specular part, which DiffCol
 lacks (measured in docs/blender-input.md). A metal has DiffCol 0; with
-GlossCol its albedo is its specular colour, without it the core pipeline falls back to no demodulation
-where the albedo is tiny. ``Plan.describe()`` (the
+GlossCol its albedo is its specular colour, without it the core pipeline demodulates by a grey of
+``albedo_min_luminance`` where the albedo is tiny. ``Plan.describe()`` (the
 mapping line) says which was used; ``--map albedo=Denoising Albedo.R,Denoising Albedo.G,Denoising
 Albedo.B`` (or ``albedo=none``) overrides it.
 

@@ -13,11 +13,14 @@ from __future__ import annotations
 
 import glob
 import importlib.util
+import logging
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+log = logging.getLogger("svgf.io")
 
 BLENDER_VIEWS = ("AgX", "Filmic")
 """The view Blender's new scenes use (4.x and later: AgX; 2.80-3.6: Filmic), tried in this order."""
@@ -92,6 +95,10 @@ def resolve_look(config: str | os.PathLike | None = None, view: str | None = Non
     err = cc.geterror()
     display = cc.getDefaultDisplayName() if not err else ""
     if err or not display:
+        if not named:  # a config found on its own (Blender's) that this OpenImageIO cannot use: the default
+            log.warning("previews: %s: not usable by this OpenImageIO (%s); Reinhard + sRGB instead", config,
+                        err or "no display")
+            return None
         raise ValueError(f"ocio_config: {config}: not a usable OCIO config ({err or 'no display'})")
     views = list(cc.getViewNames(display))
     if view is None:

@@ -10,8 +10,8 @@
  *           colour history's length there), and the second moment of its luminance the same way;
  *   rel   = sqrt(max(m2 - l^2, 0)) / max(l, min_luma), l = luminance(acc): the albedo's relative
  *           standard deviation over its history;
- *   w     = clamp(2 - rel / max_rel_std, 0, 1) * clamp(l / min_luma, 0, 1): 1 = stable, demodulate
- *           by it fully; 0 = demodulate by a grey of its mean luminance only (at twice max_rel_std), or
+ *   w     = clamp(1 - (rel / max_rel_std - 1) / fade, 0, 1) * clamp(l / min_luma, 0, 1): 1 = stable,
+ *           demodulate by it fully; 0 = by a grey of its mean luminance only (from (1 + fade) max_rel_std), or
  *           by min_luma (a black albedo: a metal's DiffCol);
  *   eff   = g + w * (acc - g), g = max(l, min_luma) (grey), written over `albedo` in place:
  *           demodulation and remodulation divide and multiply by the same eff, so the pair stays an
@@ -80,7 +80,8 @@ inline void albedo_pixel(const int x, const int y, ALBEDO_ARGS)
         return;
     const float la = luminance(acc.x, acc.y, acc.z);
     const float rel = sqrt(fmax(m2 - la * la, 0.0f)) / fmax(la, p.min_luma);
-    const float w = clamp(2.0f - rel / p.max_rel_std, 0.0f, 1.0f) * clamp(la / p.min_luma, 0.0f, 1.0f);
+    const float w =
+        clamp(1.0f - (rel / p.max_rel_std - 1.0f) / p.fade, 0.0f, 1.0f) * clamp(la / p.min_luma, 0.0f, 1.0f);
     const float g = fmax(la, p.min_luma);
     const float3 eff = g + w * (acc - g);
     vstore_half(eff.x, 0, albedo + i);
@@ -155,7 +156,8 @@ __kernel void albedo_accumulate(ALBEDO_ARGS)
     store_row_half(out_albedo + 3 * n, x0, y, W, m2);
     const floatV la = luminance_v(ar, ag, ab);
     const floatV rel = sqrt(fmax(m2 - la * la, 0.0f)) / fmax(la, p.min_luma);
-    const floatV w = clamp(2.0f - rel / p.max_rel_std, 0.0f, 1.0f) * clamp(la / p.min_luma, 0.0f, 1.0f);
+    const floatV w =
+        clamp(1.0f - (rel / p.max_rel_std - 1.0f) / p.fade, 0.0f, 1.0f) * clamp(la / p.min_luma, 0.0f, 1.0f);
     const floatV g = fmax(la, p.min_luma);
     /* lanes whose 2x2 footprint failed keep this frame's albedo for the per-pixel 3x3 fallback below */
     const intV redo = hit & (sumw < p.min_weight), done = hit & ~redo;

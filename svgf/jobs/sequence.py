@@ -30,6 +30,9 @@ PLACEHOLDER = re.compile(r"[#@]+|%(\d*)d|\$\{F(\d*)\}|\$F(\d*)(?![A-Za-z_])")
 
 PLACEHOLDER_FORMS = "frame_####.exr, frame_%04d.exr or frame_$F4.exr"
 
+FOLDER_PLACEHOLDER = re.compile(r"#+|%(\d*)d|\$\{F(\d*)\}|\$F(\d*)(?![A-Za-z_])")
+"""What reads as a misplaced placeholder in a folder name (``@`` does not: ``me@corp/`` is a folder)."""
+
 MAX_FRAMES = 1_000_000
 """Most frames one frame list may name (a typo such as ``1-1000000000`` is refused, not expanded)."""
 
@@ -69,21 +72,23 @@ class FramePattern:
     text: str
 
     def __post_init__(self):
+        if os.path.isfile(self.text):  # an existing file is itself, whatever its name holds (beauty@2x.exr)
+            return
         name = os.path.basename(self.text)
         found = list(PLACEHOLDER.finditer(name))
         if len(found) > 1:
             raise SequenceError(f"{self.text}: more than one frame-number placeholder "
                                 f"({', '.join(m.group(0) for m in found)}); expected one, as in {PLACEHOLDER_FORMS}")
-        if PLACEHOLDER.search(os.path.dirname(self.text)):
+        if FOLDER_PLACEHOLDER.search(os.path.dirname(self.text)):
             raise SequenceError(f"{self.text}: the frame-number placeholder must be in the file name, not the "
                                 "folder")
         if found:
             _placeholder_width(found[0], self.text)
 
     def _match(self) -> re.Match | None:
-        name = os.path.basename(self.text)
-        m = PLACEHOLDER.search(name)
-        return m
+        if os.path.isfile(self.text):
+            return None
+        return PLACEHOLDER.search(os.path.basename(self.text))
 
     @property
     def is_sequence(self) -> bool:
