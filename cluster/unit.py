@@ -69,12 +69,24 @@ def gpu_device_spec(gpu_ids: Sequence, devices: Sequence) -> str | None:
 
 
 class _Capture(logging.Handler):
-    def __init__(self, lines: list[str]):
+    """The unit's log lines (INFO and up). The loggers it listens on stop propagating meanwhile; a
+    record is handed on to the root's handlers only when its logger would have passed it before
+    (`shown`: top logger name -> the level it had), so INFO lines the user did not ask for stay in the
+    unit's log."""
+
+    def __init__(self, lines: list[str], shown: dict[str, int]):
         super().__init__(logging.INFO)
         self.lines = lines
+        self.shown = shown
 
     def emit(self, record):
         self.lines.append(f"{record.name}: {record.getMessage()}")
+        lg = logging.getLogger(record.name)  # its own level, else the nearest one set below the top logger
+        while lg.level == logging.NOTSET and lg.parent is not None and lg.name not in self.shown:
+            lg = lg.parent
+        level = self.shown[lg.name] if lg.name in self.shown else lg.level
+        if record.levelno >= level:
+            logging.getLogger().handle(record)
 
 
 def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bool = False,
@@ -94,11 +106,13 @@ def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bo
     limit_threads(cpus)
     res = UnitResult(unit.id, host=socket.gethostname(), pid=os.getpid())
     lines = res.log
-    cap = _Capture(lines)
     loggers = [logging.getLogger(n) for n in ("svgf", "denoiser")]
-    old = [(lg, lg.level) for lg in loggers]
+    old = [(lg, lg.level, lg.propagate) for lg in loggers]
+    cap = _Capture(lines, {lg.name: lg.getEffectiveLevel() if lg.propagate else logging.CRITICAL + 1
+                           for lg in loggers})
     for lg in loggers:
         lg.addHandler(cap)
+        lg.propagate = False
         if lg.getEffectiveLevel() > logging.INFO:
             lg.setLevel(logging.INFO)
     t0 = time.perf_counter()
@@ -163,9 +177,10 @@ def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bo
     finally:
         for out in unit.outputs:
             remove_part(out)
-        for lg, lvl in old:
+        for lg, lvl, prop in old:
             lg.removeHandler(cap)
             lg.setLevel(lvl)
+            lg.propagate = prop
     res.wall_s = time.perf_counter() - t0
     lines.append(f"done: {res.frames} denoised, {res.written} written in {res.wall_s:.3f} s "
                  f"(setup {res.setup_s:.3f} s, denoise {res.denoise_s:.3f} s)")

@@ -7,6 +7,7 @@ checks need no Ray."""
 from __future__ import annotations
 
 import importlib.util
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -132,6 +133,31 @@ def test_units_keep_the_source_windows(tmp_path, capsys, cl_device):
 
     assert windows(b[0]) == ((3, 3, W + 2, H + 2), (0, 0, W + 5, H + 5))
     assert same_bytes(b, a)
+
+
+@pytest.mark.parametrize("extra", [
+    ["--aov", "variance", "--reference"],
+    pytest.param(["--preset", "quality"], marks=pytest.mark.skipif(importlib.util.find_spec("pyoidn") is None,
+                                                                   reason="pyoidn is not installed")),
+    ["--float", "--compression", "piz", "--sigma-luminance", "2", "--frames", "2-6", "--reset-at", "4"],
+])
+def test_units_honour_the_denoise_options(shot, tmp_path, capsys, extra):
+    _ok(["denoise", shot, "-o", str(tmp_path / "a/f_####.exr"), "-q", *extra], capsys)
+    _ok(["denoise", shot, "-o", str(tmp_path / "b/f_####.exr"), "--cluster", "local", "--chunk", "2", "--warmup",
+         "all", "-q", *extra], capsys)
+    a = sorted((tmp_path / "a").iterdir())
+    assert [p.name for p in a] == [p.name for p in sorted((tmp_path / "b").iterdir())] and a
+    assert same_bytes(sorted((tmp_path / "b").iterdir()), a)
+
+
+def test_quiet_units_keep_their_info_lines_to_themselves(shot, tmp_path, capsys, caplog):
+    """-q: the reader's INFO lines go to the unit's log, not to the user (as svgf denoise -q); at INFO
+    (-v) they are shown."""
+    _ok(["denoise", shot, "-o", str(tmp_path / "q/f_####.exr"), "--cluster", "local", "-q"], capsys)
+    assert not [r for r in caplog.records if r.name.startswith(("svgf", "denoiser")) and r.levelno < logging.WARNING]
+    caplog.set_level(logging.INFO, logger="svgf")  # as -v does
+    _ok(["denoise", shot, "-o", str(tmp_path / "v/f_####.exr"), "--cluster", "local", "-q"], capsys)
+    assert any("canonical: color <- R,G,B" in r.getMessage() for r in caplog.records)
 
 
 @pytest.mark.parametrize("extra, flag", [
