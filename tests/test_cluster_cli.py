@@ -150,9 +150,26 @@ def test_units_honour_the_denoise_options(shot, tmp_path, capsys, extra):
     assert same_bytes(sorted((tmp_path / "b").iterdir()), a)
 
 
-def test_quiet_units_keep_their_info_lines_to_themselves(shot, tmp_path, capsys, caplog):
+def test_a_skipped_frame_is_a_cut_on_the_cluster(tmp_path, capsys, cl_device):
+    """--skip-missing: svgf denoise drops the history after the gap; the units start there."""
+    src = _write_shot(tmp_path / "gap")
+    (tmp_path / "gap/f_0003.exr").unlink()
+    _ok(["denoise", src, "-o", str(tmp_path / "a/f_####.exr"), "--frames", "1-6", "--skip-missing", "-q"], capsys)
+    line = _ok(["denoise", src, "-o", str(tmp_path / "b/f_####.exr"), "--frames", "1-6", "--skip-missing",
+                "--cluster", "local"], capsys)
+    assert "2/2 units, 5 frames written" in line, line
+    a = outputs_of(str(tmp_path / "a/f_####.exr"), [1, 2, 4, 5, 6])
+    assert same_bytes(outputs_of(str(tmp_path / "b/f_####.exr"), [1, 2, 4, 5, 6]), a)
+    assert not outputs_of(str(tmp_path / "b/f_####.exr"), [3])[0].exists()
+
+
+def test_quiet_units_keep_their_info_lines_to_themselves(shot, tmp_path, capsys, caplog, request):
     """-q: the reader's INFO lines go to the unit's log, not to the user (as svgf denoise -q); at INFO
     (-v) they are shown."""
+    io = logging.getLogger("svgf.io")
+    level = io.level
+    io.setLevel(logging.NOTSET)  # a svgf denoise without -q in this process set it to INFO
+    request.addfinalizer(lambda: io.setLevel(level))
     _ok(["denoise", shot, "-o", str(tmp_path / "q/f_####.exr"), "--cluster", "local", "-q"], capsys)
     assert not [r for r in caplog.records if r.name.startswith(("svgf", "denoiser")) and r.levelno < logging.WARNING]
     caplog.set_level(logging.INFO, logger="svgf")  # as -v does
