@@ -150,6 +150,34 @@ def test_units_honour_the_denoise_options(shot, tmp_path, capsys, extra):
     assert same_bytes(sorted((tmp_path / "b").iterdir()), a)
 
 
+def test_per_aov_files_to_a_folder_on_the_cluster(tmp_path, capsys, cl_device):
+    """One file per AOV (--color, --normal ...) and a folder as output (the colour's names kept)."""
+    import OpenEXR
+
+    from datasets_gen.synthetic import scene
+
+    a = tmp_path / "aov"
+    a.mkdir()
+    hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    for t in range(1, N + 1):
+        fr = scene(W, H, t, speed=1.0, seed=5)[0]
+        g = fr.gbuffer
+        for name, chans in (("beauty", {c: fr.color[..., i] for i, c in enumerate("RGB")}),
+                            ("albedo", {c: g.albedo[..., i] for i, c in enumerate("RGB")}),
+                            ("normal", {c: g.normal[..., i] for i, c in enumerate("XYZ")}),
+                            ("depth", {"Z": g.depth}),
+                            ("motion", {"X": g.motion[..., 0], "Y": g.motion[..., 1]})):
+            with OpenEXR.File(hdr, {k: np.ascontiguousarray(v) for k, v in chans.items()}) as f:
+                f.write(str(a / f"{name}_{t:04d}.exr"))
+    args = ["denoise", *[x for k in ("color", "albedo", "normal", "depth", "motion")
+                         for x in (f"--{k}", str(a / f"{'beauty' if k == 'color' else k}_####.exr"))], "-q"]
+    _ok([*args, "-o", str(tmp_path / "o1")], capsys)
+    _ok([*args, "-o", str(tmp_path / "o2"), "--cluster", "local", "--chunk", "3", "--warmup", "all"], capsys)
+    one = sorted((tmp_path / "o1").iterdir())
+    assert [p.name for p in one] == [f"beauty_{t:04d}.exr" for t in range(1, N + 1)]
+    assert same_bytes(sorted((tmp_path / "o2").iterdir()), one)
+
+
 def test_a_skipped_frame_is_a_cut_on_the_cluster(tmp_path, capsys, cl_device):
     """--skip-missing: svgf denoise drops the history after the gap; the units start there."""
     src = _write_shot(tmp_path / "gap")
