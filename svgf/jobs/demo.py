@@ -84,7 +84,7 @@ def run_demo(output="demo", width: int = 320, height: int = 180, frames: int = 1
                     tt, tr = tonemap(img), tonemap(ref)
                     p = prev.get(name)
                     m = {"psnr": metrics.psnr(tt, tr), "ssim": metrics.ssim(tt, tr), "flip": None,
-                         "relmse": metrics.relmse(img, ref),
+                         "relmse": metrics.relmse(img, ref), "brightness": metrics.brightness(img, ref),
                          "temporal": None if p is None else metrics.temporal_error(tt, tonemap(p[0]), tr,
                                                                                    tonemap(p[1]))}
                 rows[name].append({"frame": i, **m})
