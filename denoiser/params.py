@@ -88,6 +88,7 @@ GRADIENT_PARAMS = ParamStruct("GradientParams", _image([
     ("normal_cos", f32, "normal test: least cosine (DenoiserSettings.reproj_normal_cos)"),
     ("min_weight", f32, "least bilinear weight of a pixel's passing taps (DenoiserSettings.reproj_min_weight)"),
     ("block", i32, "block size in pixels (DenoiserSettings.antilag_block)"),
+    ("min_history", f32, "least history length of a counted pixel (DenoiserSettings.variance_min_history)"),
     ("noise_k", f32, "change ignored up to this many standard errors (DenoiserSettings.antilag_noise_k)"),
     ("gain", f32, "lambda per unit of relative change (DenoiserSettings.antilag_gain)"),
 ]))

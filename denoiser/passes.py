@@ -108,7 +108,7 @@ class Passes:
                      has_motion=motion is not None, has_ids=ids is not None and prev_ids is not None,
                      depth_tol=s.reproj_depth_tolerance, depth_rel=s.reproj_depth_relative,
                      normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight, block=s.antilag_block,
-                     noise_k=s.antilag_noise_k, gain=s.antilag_gain)
+                     min_history=s.variance_min_history, noise_k=s.antilag_noise_k, gain=s.antilag_gain)
 
     def temporal_accumulate(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
                             prev_color, prev_moments, out_color, moments, has_history: bool,

@@ -234,17 +234,19 @@ def clamp_history(hcol, illum, depth, acc, s: DenoiserSettings):
 def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_moments,
                       s: DenoiserSettings):
     """gradient.cl: lambda per block of antilag_block^2 pixels, (ceil(H/B), ceil(W/B)). Over a block's pixels
-    whose 2x2 footprint passes the back-projection tests: C, H = means of this frame's luminance and of
+    whose 2x2 footprint passes the back-projection tests and whose history is at least variance_min_history
+    frames long: C, H = means of this frame's luminance and of
     the reprojected m1, se = sqrt(mean reprojected variance m2 - m1^2 / count);
     lambda = clamp(gain * max(|C - H| - noise_k * se, 0) / max(C, H), 0, 1)."""
     h, w = depth.shape
     b = int(s.antilag_block)
     gh, gw = -(-h // b), -(-w // b)
-    _, hm1, hm2, _, sumw = back_project(motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
+    _, hm1, hm2, hn, sumw = back_project(motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
                                       np.zeros((h, w, 3), F), prev_moments, s, fallback=False)
     ok = hit_mask(depth) & (sumw > 0) & ~(sumw < F(s.reproj_min_weight))
     lum = luminance(illum)
     sw = np.where(ok, sumw, F(1))
+    ok &= hn * (F(1) / sw) >= F(s.variance_min_history)  # a young history has no variance to judge the noise by
     hist = np.where(ok, hm1 / sw, F(0)).astype(F)
     hvar = np.where(ok, np.maximum(hm2 / sw - hist * hist, F(0)), F(0)).astype(F)
 

@@ -325,8 +325,9 @@ def test_kernel_specs_match_the_kernel_signatures():
         m = re.search(r"__kernel\s+void\s+" + spec.name + r"\s*\(([^)]*)\)", src)
         assert m, f"{spec.file}: no kernel {spec.name}"
         args = m.group(1)
-        if "TEMPORAL_ARGS" in args:  # the macro holds the list
-            args = re.search(r"#define TEMPORAL_ARGS((?:.*\\\n)*.*)", src).group(1).replace("\\\n", " ")
+        macro = re.fullmatch(r"\s*(\w+_ARGS)\s*", args)
+        if macro:  # the macro holds the list
+            args = re.search(r"#define " + macro.group(1) + r"((?:.*\\\n)*.*)", src).group(1).replace("\\\n", " ")
         names = [re.findall(r"\w+", a)[-1] for a in args.split(",")]
         assert names[:-1] == list(spec.buffers), spec.name
         assert re.search(r"const\s+" + spec.params.name + r"\s+p\s*$", args.split(",")[-1].strip()), spec.name

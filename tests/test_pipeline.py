@@ -236,7 +236,8 @@ def test_other_vector_widths_match_numpy(cl_device, vw):
         for f, _ in seq:
             x, y = a.denoise(f), b.denoise(f)
             np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5 * float(np.abs(y).max()))
-            np.testing.assert_array_equal(a.history_length(), b.history_length())
+            # lengths are fractional where the temporal gradient shortened them: equal to float rounding
+            np.testing.assert_allclose(a.history_length(), b.history_length(), rtol=1e-5, atol=1e-5)
 
 
 def test_emitter_darker_than_its_emission_does_not_spread_negative_light(make):

@@ -3,7 +3,8 @@
  * History lags wherever the signal changed: a light moved, a shadow swept, an object's shading
  * changed. One 1-spp pixel cannot tell such a change from noise, a block of pixels can: per block
  * of block x block pixels (one work-item each), over the pixels whose 2x2 history footprint passes
- * the back-projection tests,
+ * the back-projection tests and whose history is at least min_history frames long (the frames from
+ * which the variance below is trusted, as in variance.cl: a one-frame history has none),
  *   C = mean luminance of this frame's illumination, H = mean of the reprojected history's first
  *   luminance moment (m1), s = the standard error of C: sqrt(V / count), V the mean of the
  *   history's per-pixel variance (m2 - m1^2, reprojected; a 1-spp block's own spread says little:
@@ -34,7 +35,7 @@ inline int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIEN
         return 0;
     const Reprojection r =
         reproject(x, y, W, H, depth, normal, ids, motion, p.has_ids, p.has_motion, p.depth_tol, p.depth_rel);
-    float h = 0.0f, h2 = 0.0f, sumw = 0.0f;
+    float h = 0.0f, h2 = 0.0f, hn = 0.0f, sumw = 0.0f;
     for (int t = 0; t < 4; ++t) {
         const int2 q = footprint_tap(r, t);
         if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
@@ -45,9 +46,10 @@ inline int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIEN
         const float w = footprint_weight(r, t);
         h += w * prev_moments[j];
         h2 += w * prev_moments[n + j];
+        hn += w * prev_moments[2 * n + j];
         sumw += w;
     }
-    if (!(sumw > 0.0f) || sumw < p.min_weight)
+    if (!(sumw > 0.0f) || sumw < p.min_weight || hn * (1.0f / sumw) < p.min_history)
         return 0;
     *m1 = h / sumw;
     *var = fmax(h2 / sumw - *m1 * *m1, 0.0f);
@@ -118,7 +120,7 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
             floatV gx, gy;
             depth_gradient_v(depth, x0, y, W, H, z, &gx, &gy);
             const floatV ztol = p.depth_tol * (fabs(gx) + fabs(gy)) + p.depth_rel * z;
-            floatV h1 = 0.0f, h2 = 0.0f, sumw = 0.0f;
+            floatV h1 = 0.0f, h2 = 0.0f, hn = 0.0f, sumw = 0.0f;
             for (int t = 0; t < 4; ++t) {
                 const int tx = ix0 + (t & 1), ty = iy0 + (t >> 1);
                 if (ty < 0 || ty >= H)
@@ -134,10 +136,12 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
                 const floatV w = select((floatV)(0.0f), ((t & 1) ? fx : 1.0f - fx) * ((t >> 1) ? fy : 1.0f - fy), ok);
                 h1 += w * load_row(prev_moments, tx, ty, W, &inside);
                 h2 += w * load_row(prev_moments + n, tx, ty, W, &inside);
+                hn += w * load_row(prev_moments + 2 * n, tx, ty, W, &inside);
                 sumw += w;
             }
-            const intV valid = hit & (sumw >= p.min_weight) & (sumw > 0.0f);
+            intV valid = hit & (sumw >= p.min_weight) & (sumw > 0.0f);
             const floatV inv = 1.0f / select((floatV)(1.0f), sumw, valid);
+            valid &= hn * inv >= p.min_history;
             const floatV m1 = h1 * inv, var = fmax(h2 * inv - m1 * m1, 0.0f);
             floatV cr, cg, cb;
             intV in_i;
