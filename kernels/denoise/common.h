@@ -540,4 +540,71 @@ inline void load_motion(const __global float *motion, int x0, int y, int W, floa
 #endif
 }
 
+/* --- back projection, per row of VW pixels (temporal.cl, albedo.cl, gradient.cl) ---------------- */
+
+/* Where the VW pixels of row y from x0 were in the previous frame: the top-left taps of their 2x2
+ * footprints are (ix0 + lane, iy0) when the footprints are VW adjacent columns of one row
+ * (`coherent`: every fetch is then a vector load), with the bilinear weights fx, fy. */
+typedef struct {
+    floatV fx, fy;
+    int ix0, iy0, coherent;
+} RowFootprint;
+
+inline RowFootprint row_footprint(const __global float *motion, int has_motion, int x0, int y, int W)
+{
+    floatV mx = 0.0f, my = 0.0f;
+    if (has_motion)
+        load_motion(motion, x0, y, W, &mx, &my);
+    const floatV qx = CONVERT_FLOATV((intV)(x0) + LANES) + 0.5f + mx, qy = (float)y + 0.5f + my;
+    const floatV bx = floor(qx - 0.5f), by = floor(qy - 0.5f);
+    const intV ix = CONVERT_INTV(bx), iy = CONVERT_INTV(by);
+    RowFootprint f;
+    f.fx = qx - 0.5f - bx;
+    f.fy = qy - 0.5f - by;
+    f.ix0 = LANE0(ix);
+    f.iy0 = LANE0(iy);
+    f.coherent = ALL((ix == (intV)(f.ix0) + LANES) & (iy == (intV)(f.iy0)));
+    return f;
+}
+
+/* This row's surface as the back-projection tests see it: hits, depth and its tolerance, normal, id. */
+typedef struct {
+    floatV z, ztol, nx, ny, nz;
+    intV hit, id;
+} RowSurface;
+
+inline RowSurface row_surface(const __global float *depth, const __global half *normal, const __global uint *ids,
+                              int has_ids, int x0, int y, int W, int H, floatV z, intV hit, float depth_tol,
+                              float depth_rel)
+{
+    const int n = W * H;
+    RowSurface s;
+    s.z = z;
+    s.hit = hit;
+    s.nx = load_row_half(normal, x0, y, W);
+    s.ny = load_row_half(normal + n, x0, y, W);
+    s.nz = load_row_half(normal + 2 * n, x0, y, W);
+    s.id = has_ids ? load_row_int((const __global int *)ids, x0, y, W) : (intV)(0);
+    floatV gx, gy;
+    depth_gradient_v(depth, x0, y, W, H, z, &gx, &gy);
+    s.ztol = depth_tol * (fabs(gx) + fabs(gy)) + depth_rel * z;
+    return s;
+}
+
+/* The bilinear weight of tap t (0..3) at (tx, ty) of every lane's footprint, 0 where the tap is
+ * outside or not the same surface (TAP_CONSISTENT and, with ids, the same object). */
+inline floatV row_tap_weight(const RowSurface s, const RowFootprint f, int t, int tx, int ty,
+                             const __global float *prev_depth, const __global half *prev_normal,
+                             const __global uint *prev_ids, int has_ids, float normal_cos, int W, int n)
+{
+    intV inside;
+    const floatV zp = load_row(prev_depth, tx, ty, W, &inside);
+    const floatV nd = s.nx * load_row_half(prev_normal, tx, ty, W) + s.ny * load_row_half(prev_normal + n, tx, ty, W) +
+                      s.nz * load_row_half(prev_normal + 2 * n, tx, ty, W);
+    intV ok = s.hit & inside & TAP_CONSISTENT(zp, s.z, s.ztol, nd, normal_cos);
+    if (has_ids)
+        ok &= load_row_int((const __global int *)prev_ids, tx, ty, W) == s.id;
+    return select((floatV)(0.0f), ((t & 1) ? f.fx : 1.0f - f.fx) * ((t >> 1) ? f.fy : 1.0f - f.fy), ok);
+}
+
 #endif

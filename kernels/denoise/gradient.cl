@@ -88,15 +88,8 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
             const intV hit = in_c & (z < MISS_DEPTH);
             if (!ANY(hit))
                 continue;
-            floatV mx = 0.0f, my = 0.0f;
-            if (p.has_motion)
-                load_motion(motion, x0, y, W, &mx, &my);
-            const floatV qx = CONVERT_FLOATV((intV)(x0) + LANES) + 0.5f + mx, qy = (float)y + 0.5f + my;
-            const floatV bx = floor(qx - 0.5f), bqy = floor(qy - 0.5f);
-            const floatV fx = qx - 0.5f - bx, fy = qy - 0.5f - bqy;
-            const intV ix = CONVERT_INTV(bx), iy = CONVERT_INTV(bqy);
-            const int ix0 = LANE0(ix), iy0 = LANE0(iy);
-            if (!ALL((ix == (intV)(ix0) + LANES) & (iy == (intV)(iy0)))) {
+            const RowFootprint fp = row_footprint(motion, p.has_motion, x0, y, W);
+            if (!fp.coherent) {
                 float al[VW], am[VW], av[VW], ac[VW];
                 for (int k = 0; k < VW; ++k) {
                     float l = 0.0f, m1 = 0.0f, var = 0.0f;
@@ -114,26 +107,16 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
                 cnt += VLOAD(ac);
                 continue;
             }
-            const floatV ncx = load_row_half(normal, x0, y, W), ncy = load_row_half(normal + n, x0, y, W),
-                         ncz = load_row_half(normal + 2 * n, x0, y, W);
-            const intV idc = p.has_ids ? load_row_int((const __global int *)ids, x0, y, W) : (intV)(0);
-            floatV gx, gy;
-            depth_gradient_v(depth, x0, y, W, H, z, &gx, &gy);
-            const floatV ztol = p.depth_tol * (fabs(gx) + fabs(gy)) + p.depth_rel * z;
+            const RowSurface sf =
+                row_surface(depth, normal, ids, p.has_ids, x0, y, W, H, z, hit, p.depth_tol, p.depth_rel);
             floatV h1 = 0.0f, h2 = 0.0f, hn = 0.0f, sumw = 0.0f;
             for (int t = 0; t < 4; ++t) {
-                const int tx = ix0 + (t & 1), ty = iy0 + (t >> 1);
+                const int tx = fp.ix0 + (t & 1), ty = fp.iy0 + (t >> 1);
                 if (ty < 0 || ty >= H)
                     continue;
                 intV inside;
-                const floatV zp = load_row(prev_depth, tx, ty, W, &inside);
-                const floatV nd = ncx * load_row_half(prev_normal, tx, ty, W) +
-                                  ncy * load_row_half(prev_normal + n, tx, ty, W) +
-                                  ncz * load_row_half(prev_normal + 2 * n, tx, ty, W);
-                intV ok = hit & inside & TAP_CONSISTENT(zp, z, ztol, nd, p.normal_cos);
-                if (p.has_ids)
-                    ok &= load_row_int((const __global int *)prev_ids, tx, ty, W) == idc;
-                const floatV w = select((floatV)(0.0f), ((t & 1) ? fx : 1.0f - fx) * ((t >> 1) ? fy : 1.0f - fy), ok);
+                const floatV w =
+                    row_tap_weight(sf, fp, t, tx, ty, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos, W, n);
                 h1 += w * load_row(prev_moments, tx, ty, W, &inside);
                 h2 += w * load_row(prev_moments + n, tx, ty, W, &inside);
                 hn += w * load_row(prev_moments + 2 * n, tx, ty, W, &inside);
