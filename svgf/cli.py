@@ -433,6 +433,8 @@ def _denoise_units(cl, inputs, output, frames, mapping, reset_at, aov, use_float
                                "supported on a cluster yet; denoise it without --cluster")
     if job.output_mode != "rgb":
         raise click.UsageError(f"--output-mode: {job.output_mode} is not supported with --cluster yet (rgb only)")
+    if job.image_format is not None:
+        raise click.UsageError(f"-o: {job.image_format.upper()} outputs: not with --cluster yet (.exr only)")
     for p in job.skipped:
         click.echo(f"warning: {p}: missing, skipped", err=True)
     try:
@@ -451,7 +453,8 @@ def _denoise_units(cl, inputs, output, frames, mapping, reset_at, aov, use_float
 @cli.command()
 @click.argument("input", required=False)
 @click.option("-o", "--output", required=True, help="Output pattern (out/frame_####.exr), folder (input "
-              "names kept) or, for one frame, file.")
+              "names kept) or, for one frame, file. .tif/.tiff: float32 linear TIFF; .hdr: Radiance RGBE; .png: "
+              "16-bit through the preview look (rgb mode only; docs/outputs.md).")
 @click.option("--frames", default=None, help="Frames to process: 1-100, 1-100x2 (or 1-100:2, every 2nd), "
               "1-10,20,30-40 [default: what is on disk; a gap is a missing frame].")
 @_aov_options

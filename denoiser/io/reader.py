@@ -13,7 +13,6 @@ no pass indices) are warned about once per sequence (:mod:`denoiser.io.checks`, 
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from denoiser.io.canonical import FrameFormatError
 from denoiser.io.checks import run_checks
 from denoiser.io.exr import describe_source, read_exr
 from denoiser.io.header import MAX_DECODED_BYTES
+from denoiser.io.images import INPUT_SUFFIXES, read_aov_image
 from denoiser.io.layout import (
     FIELDS,
     REQUIRED,
@@ -39,8 +39,10 @@ from denoiser.io.layout import (
 )
 from denoiser.io.reconstruct import rebuild_normal
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
-"""Per-AOV files in these formats are read with Pillow (colour, albedo, emission: sRGB; normal: n*0.5+0.5)."""
+IMAGE_SUFFIXES = INPUT_SUFFIXES
+"""Per-AOV files in these formats are read through OpenImageIO at full precision (:mod:`denoiser.io.images`:
+colours linear or decoded as the file says, normals n*0.5+0.5 from integer files; depth, position, motion
+from float TIFF)."""
 
 
 def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None,
@@ -82,7 +84,8 @@ def _rebuild(arrays: dict, plan: Plan) -> None:
 
 def read_color(src, mapping=None, *, final: bool = False, log_key: str | None = None,
                max_decoded_bytes: int | None = MAX_DECODED_BYTES) -> np.ndarray:
-    """Only the colour (H,W,3) float32 of an EXR (canonical ``R G B``, Blender ``Combined``...) or PNG.
+    """Only the colour (H,W,3) float32 of an EXR (canonical ``R G B``, Blender ``Combined``...) or an image
+    file (PNG, TIFF, .hdr...: linear, see :mod:`denoiser.io.images`).
 
     Blender files: ``Noisy Image`` (the raw render when Blender's denoiser was on) is preferred to
     ``Combined``, unless `final` (a reference: Blender's final image). A denoised output that kept its
@@ -123,7 +126,9 @@ def read_aov_frame(sources: Mapping[str, object], index: int = 0, mapping=None, 
 
     A source may also be the key ``"frame"``: a full frame file (canonical or Blender) that the other
     files add to or override. EXR files may use canonical, Blender or plain (``R G B``, ``X Y Z``, one
-    channel) names; PNG/JPEG/TIFF work for colour, albedo, emission (sRGB) and normal (n * 0.5 + 0.5).
+    channel) names; PNG/JPEG/TIFF/BMP/.hdr files (OpenImageIO, full precision) work for colour, albedo,
+    emission (linear or decoded as the file says) and normal (n * 0.5 + 0.5 in integer files), float TIFF
+    also for depth, position and motion.
     `max_decoded_bytes` limits each EXR, as in :func:`read_frame`.
     """
     unknown = set(sources) - set(FIELDS) - {"frame"}
@@ -190,31 +195,6 @@ def _mapping(mapping, name: str) -> dict:
         raise FrameFormatError(f"{name}: {exc}") from exc
 
 
-def _srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
 def _read_image(path, f: str) -> np.ndarray:
-    """A PNG/JPEG/TIFF AOV as float32: sRGB decoded for colours, [0,1] -> [-1,1] for normals."""
-    if f not in ("color", "albedo", "emission", "normal"):
-        raise FrameFormatError(f"{path}: {f} cannot be read from an 8/16-bit image (no scale); use an EXR")
-    if not Path(path).is_file():
-        raise FrameFormatError(f"{path}: no such file")
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(os.fspath(path)) as im:
-            im.load()
-            mode = im.mode
-            if mode in ("I;16", "I;16B", "I;16L", "I"):
-                a = np.asarray(im, dtype=np.float32) / 65535.0
-                a = np.repeat(a[..., None], 3, axis=-1)
-            else:
-                a = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
-    except (OSError, UnidentifiedImageError) as exc:
-        raise FrameFormatError(f"{path}: not a readable image ({exc})") from exc
-    if f == "normal":
-        n = a * 2.0 - 1.0
-        length = np.linalg.norm(n, axis=-1, keepdims=True)
-        return np.where(length > 0.5, n / np.maximum(length, 1e-6), 0.0).astype(np.float32)
-    return _srgb_to_linear(a)
+    """A PNG/JPEG/TIFF/BMP/.hdr AOV as float32, at the file's precision (:func:`denoiser.io.images.read_aov_image`)."""
+    return read_aov_image(path, f)

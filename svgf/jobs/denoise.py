@@ -9,6 +9,8 @@ frames ahead (and writes N behind) in parallel, for fast GPU denoisers.
 Output modes (docs/outputs.md): ``rgb`` writes the denoised ``R G B`` (+ AOVs) in the source's data and
 display windows; ``layer`` and ``replace`` write a copy of the source EXR (every other channel, attribute
 and window kept bit for bit) that gains ``<layer>.Denoised.R/G/B`` or whose colour is replaced.
+An ``-o`` ending in ``.tif``/``.tiff``, ``.hdr`` or ``.png`` writes the denoised colour in that format
+instead (:func:`denoiser.io.images.write_output`: float32 TIFF, RGBE, 16-bit display-referred PNG; rgb only).
 
 Outputs are written to ``<name>.part`` and renamed when complete; after the run, also after any error,
 no ``.part`` of the job's outputs is left. Half outputs are clamped to ±65504 (a warning per frame says
@@ -34,6 +36,7 @@ import numpy as np
 
 from denoiser.io.canonical import COMPRESSIONS, remove_part, to_half, write_image
 from denoiser.io.header import MAX_DECODED_BYTES, check_decode_budget
+from denoiser.io.images import INSTALL_HINT, output_format, write_output
 from denoiser.io.layout import parse_mapping
 from denoiser.io.preview import PreviewLook, resolve_look, write_png
 from denoiser.io.reader import read_aov_frame, read_frame
@@ -128,7 +131,8 @@ class DenoiseJob:
     layer_outputs: dict | None = None  # rgb mode: layer -> its EXR per frame
     layer_previews: dict | None = None  # layer -> its PNG per frame
     notes: list[str] = field(default_factory=list)  # what was found (view layers), for the user
-    look: PreviewLook | None = None  # the previews' OCIO view (None: Reinhard + sRGB)
+    look: PreviewLook | None = None  # the previews' (and PNG outputs') OCIO view (None: Reinhard + sRGB)
+    image_format: str | None = None  # "tiff", "hdr", "png": outputs written through OpenImageIO; None: EXR
 
     def layer_names(self) -> list[str | None]:
         return [t.layer for t in self.targets] if self.targets else [None]
@@ -162,7 +166,11 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
     `compression` None: ZIP for rgb, the source's for copies. `max_decoded_bytes` limits each input EXR's
     decoded size (from its header, before decoding). Previews: `ocio_config` and `view` name an OCIO
     view; without them Blender input uses Blender's config (AgX, else Filmic) when one is installed, and
-    anything else Reinhard + sRGB."""
+    anything else Reinhard + sRGB.
+
+    An `output` ending in ``.tif``/``.tiff`` (32-bit float, linear), ``.hdr`` (RGBE, linear) or ``.png``
+    (16-bit, display-referred through the previews' look) writes that format (rgb mode only, no AOVs;
+    docs/outputs.md)."""
     if isinstance(aovs, str):
         aovs = [a.strip() for a in aovs.split(",") if a.strip()]
     bad = [a for a in aovs if a not in AOVS]
@@ -178,8 +186,11 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
         parsed = parse_mapping(mapping)
     except ValueError as exc:
         raise SequenceError(str(exc)) from exc
+    image_format = _image_format(output)
+    if image_format is not None:
+        _check_image_output(output, image_format, output_mode, aovs, compression, preview)
     items, skipped = resolve(inputs, parse_frames(frames), skip_missing)
-    outs = output_paths(output, items)
+    outs = output_paths(output, items, Path(output).suffix.lower() if image_format else ".exr")
     colour_key = "color" if "color" in items[0][1] else ("frame" if "frame" in items[0][1] else None)
     first = items[0][1].get(colour_key) if colour_key else None
     targets, notes, blender = None, [], False
@@ -189,16 +200,18 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
         blender = any(t.blender for t in targets)
     elif layers is not None and str(layers).strip().lower() != "all":
         raise SequenceError(f"layers: {first or 'the input'} is not a Blender multilayer EXR")
-    mode = output_mode or ("layer" if blender else "rgb")
+    mode = output_mode or ("layer" if blender and image_format is None else "rgb")
     look = None
-    if preview:
+    if preview or image_format == "png":
         try:
             look = resolve_look(ocio_config, view, blender=blender)
         except ValueError as exc:
             raise SequenceError(str(exc)) from exc
-        notes.append(f"previews: {look.describe() if look else 'Reinhard + sRGB (no OCIO config)'}")
+        what = "previews" if preview else "PNG outputs"
+        notes.append(f"{what}: {look.describe() if look else 'Reinhard + sRGB (no OCIO config)'}")
     elif ocio_config or view:
-        raise SequenceError(f"{'view' if view else 'ocio_config'}: previews are off (add --preview png)")
+        raise SequenceError(f"{'view' if view else 'ocio_config'}: previews are off (add --preview png); "
+                            ".png outputs (-o out/####.png) use it too")
     if mode != "rgb":
         check_copy_source(first if first is not None else lead_path(items[0][1]), mode)
     names = [t.layer for t in targets] if targets else [None]
@@ -211,11 +224,45 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
         layer_previews, previews = per_layer_paths(previews, targets), None
     job = DenoiseJob(items, outs if not layer_outputs else layer_outputs[names[0]], previews, tuple(aovs), half,
                      compression, mapping, parse_index_list(reset_at, "reset_at"), skipped, max_decoded_bytes,
-                     mode, targets, colour_key or "frame", layer_outputs, layer_previews, notes, look)
+                     mode, targets, colour_key or "frame", layer_outputs, layer_previews, notes, look,
+                     image_format)
     all_inputs = [p for _, paths in items for p in paths.values()]
     check_output_dirs(job.files(), output)
     check_outputs(job.files(), all_inputs, force)
     return job
+
+
+def _image_format(output: str) -> str | None:
+    """The image format an ``-o`` names by its suffix (a pattern or one file), None for EXR or a folder."""
+    if os.path.isdir(output):
+        return None  # a folder keeps the input's names (.exr)
+    return output_format(output)
+
+
+TIFF_COMPRESSIONS = ("none", "zip")
+"""--compression values a TIFF output takes (both lossless)."""
+
+
+def _check_image_output(output: str, fmt: str, output_mode: str | None, aovs, compression: str | None,
+                        preview: str | None) -> None:
+    """What an image output (TIFF, .hdr, PNG) cannot do, refused by the argument's name."""
+    try:
+        import OpenImageIO  # noqa: F401
+    except ImportError:
+        raise SequenceError(f"output: -o {output}: {fmt.upper()} outputs are written with OpenImageIO "
+                            f"({INSTALL_HINT}); .exr outputs need only the core install") from None
+    if output_mode in ("layer", "replace"):
+        raise SequenceError(f"output_mode: {output_mode} writes a copy of the source EXR, so it needs an .exr output "
+                            f"(-o {output}; or --output-mode rgb for a {fmt.upper()} of the denoised colour)")
+    if aovs:
+        raise SequenceError(f"aovs: {', '.join(aovs)}: AOV channels need an EXR output (-o {output} is "
+                            f"{fmt.upper()}: the denoised R G B only)")
+    if compression is not None and (fmt != "tiff" or compression not in TIFF_COMPRESSIONS):
+        allowed = f"TIFF takes {' or '.join(TIFF_COMPRESSIONS)}" if fmt == "tiff" else f"{fmt.upper()} has its own"
+        raise SequenceError(f"compression: {compression!r} is for EXR outputs ({allowed}; -o {output})")
+    if preview and fmt == "png":
+        raise SequenceError(f"preview: -o {output} already writes display-referred PNGs (drop --preview, or "
+                            "write .exr/.tif outputs beside PNG previews)")
 
 
 _END = object()
@@ -297,9 +344,12 @@ class _FrameWriter:
             if src is not None and src.suffix.lower() == ".exr":
                 win = windows(src, t.read[0] if t else None)  # of the colour's part
             out = job.layer_outputs[layer][k] if job.layer_outputs else job.outputs[k]
+            files.append(out)
+            if job.image_format is not None:  # TIFF float32 / .hdr / PNG 16-bit: no AOVs, no windows
+                write_output(out, rgb, look=job.look, compression=job.compression or "zip")
+                continue
             clamped += write_image(out, rgb, aovs, half=job.half, compression=job.compression or "zip",
                                    windows=win)
-            files.append(out)
         return clamped, files
 
     def _tell_compression(self, src: Path, used: list[tuple[str, str]]) -> None:
@@ -394,7 +444,7 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
             try:
                 clamped, files = frame_writer.write(k, results)
                 target = job.previews[k] if job.previews else target
-                files += frame_writer.previews(k, results)
+                frame_writer.previews(k, results)
             except OSError as exc:  # disk full, permissions...: an error naming the file, not a traceback
                 name = os.fspath(exc.filename) if exc.filename else str(target)
                 name = name.removesuffix(".part")  # the output, as the user named it
@@ -409,7 +459,7 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
             with lock:
                 times["write"] += time.perf_counter() - t
                 summ.clamped += clamped
-                summ.outputs.extend(str(f) for f in files if f.suffix.lower() == ".exr")
+                summ.outputs.extend(str(f) for f in files)
 
     readers = [threading.Thread(target=reader, name=f"svgf-reader-{j}", daemon=True)
                for j in range(io_threads)]
