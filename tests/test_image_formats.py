@@ -297,6 +297,30 @@ def test_image_outputs_refuse_what_needs_an_exr(shot, tmp_path):
     assert not any(tmp_path.iterdir())  # refused before anything was written
 
 
+def test_blender_layers_to_tiff_are_rgb_per_layer(tmp_path):
+    """Blender input defaults to layer mode, but a .tif output is rgb: one TIFF per view layer, each the
+    float32 colour an rgb --float EXR of that layer holds."""
+    from pathlib import Path
+
+    src = Path(__file__).parent / "data" / "blender" / "b34_two_layers" / "####.exr"
+    code, text = run("denoise", src, "--frames", "1", "-o", tmp_path / "t" / "####.tif", "--reference", "-q")
+    assert code == 0, text
+    code, text = run("denoise", src, "--frames", "1", "-o", tmp_path / "e" / "####.exr", "--reference", "-q",
+                     "--output-mode", "rgb", "--float")
+    assert code == 0, text
+    for layer in ("Props", "ViewLayer"):
+        px, spec = oiio_read(tmp_path / "t" / layer / "0001.tif")
+        assert str(spec.format) == "float"
+        np.testing.assert_array_equal(px, rgb_of(read_exr(tmp_path / "e" / layer / "0001.exr")))
+
+
+def test_image_outputs_not_on_a_cluster_yet(shot, tmp_path):
+    code, text = run("denoise", shot / "in" / "frame_####.exr", "-o", tmp_path / "d_####.tif", "--reference",
+                     "--cluster", "local")
+    assert code != 0 and "TIFF outputs: not with --cluster yet (.exr only)" in text
+    assert not any(tmp_path.iterdir())
+
+
 def test_a_failed_write_leaves_no_part_file(tmp_path, monkeypatch):
     def fail(src, dst):
         raise OSError(28, "No space left on device", str(dst))
