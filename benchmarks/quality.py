@@ -109,6 +109,242 @@ def _psnr_of(mse: float) -> float | None:
     return float("inf") if mse == 0 else float(-10.0 * np.log10(mse))
 
 
+# --- pixel classes: where each method loses (analysis["psnr_by_class"]) -----------------------------------------
+#
+# Every scored frame's pixels are sorted into five classes, each scored with the pooled tonemapped squared error
+# of `_tm_sqerr` (as psnr_by_region / psnr_by_object are). Classes may overlap (a metal pixel on a silhouette is
+# both metal and edges; a miss beside a hit is both misses and edges), except `static`, which is what is left:
+#
+# * metal: hit pixels of a conductor (mirror, polished or rough metal). Tracer scenes: the object id (the
+#   reference's G-buffer, the pixel centre's ray) names an object whose `tracer.scenes` material kind is "metal"
+#   (glossy dielectrics are not metal). Blender datasets: Blender's own multilayer file of the reference (256 spp,
+#   so the pass is averaged over the pixel) has a diffuse colour (DiffCol) of at most METAL_MAX_DIFFUSE in
+#   luminance: a metallic Principled BSDF has no diffuse lobe. Blender 3.4 writes GlossCol 1.0 on every surface,
+#   so it cannot tell metal from dielectric; the canonical albedo is "Denoising Albedo", which follows mirror
+#   bounces. Emitting pixels are left out (a black emitter has no DiffCol either); so would be a black diffuse
+#   surface, which blender-small does not have. Without Blender's files the class is unavailable (share None).
+# * edges: pixels within 1 px (their 3x3 neighbourhood) of a depth or normal discontinuity of the reference's
+#   G-buffer, or of a hit/miss boundary.
+# * misses: the noisy frame's G-buffer miss mask (the sky).
+# * changed_lighting: hit pixels on a still surface (see `still_mask`) whose reference luminance, averaged over
+#   the still pixels of a (2 LIGHT_CHANGE_RADIUS + 1)^2 window, changed against the previous frame's reference by
+#   more than LIGHT_CHANGE_REL of the larger of the two (floored at LIGHT_CHANGE_FLOOR): the light moved or changed.
+# * static: hit pixels on a still surface that are none of the above.
+
+EDGE_DEPTH_REL = 0.1
+"""Neighbouring depths differing by more than this fraction of the nearer one are a discontinuity. A plane seen at
+10 degrees' grazing angle changes ~3% per pixel at 160x96 (60 degrees' field of view), so planes do not fire."""
+EDGE_NORMAL_DEG = 25.0
+"""Neighbouring normals more than this many degrees apart are a crease. A sphere 10 px across turns ~6 degrees per
+pixel away from its silhouette; its silhouette is a depth step as well."""
+STILL_MOTION_PX = 0.05
+"""A pixel whose motion vector is at most this long (pixels) did not move."""
+SAME_SURFACE_DEPTH_REL = 0.01
+"""...and it shows the same surface as last frame if its object id is the same and its depth changed by at most
+this fraction."""
+LIGHT_CHANGE_REL = 0.1
+"""A still pixel's lighting changed if its local mean reference luminance changed by more than this fraction. The
+references' own noise is below it: on bench-quick's cornell-moving (256 spp) 90% of still pixels change by less
+than 6% between frames once averaged over 3x3; light-sweep's moving point light changes half its pixels by more."""
+LIGHT_CHANGE_FLOOR = 0.02
+"""Linear luminance below which a change is measured against this instead (dark pixels: noise, not light)."""
+LIGHT_CHANGE_RADIUS = 1
+"""The reference luminance is averaged over the still pixels of a (2r+1)^2 window first (its noise over ~3x)."""
+METAL_MAX_DIFFUSE = 0.05
+"""Blender: a pixel is metal if its averaged DiffCol luminance is at most this (0 on a metal; a pixel that is 10%
+a diffuse surface of albedo 0.5 reaches it)."""
+CLASSES = ("metal", "edges", "misses", "changed_lighting", "static")
+_LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    return np.asarray(rgb, np.float32) @ _LUMA
+
+
+def _neighbours(a: np.ndarray, dy: int, dx: int) -> np.ndarray:
+    """`a` shifted so that out[y, x] = a[y + dy, x + dx]; outside the image, the pixel itself (no discontinuity)."""
+    h, w = a.shape[:2]
+    out = a.copy()
+    ys, yd = (slice(dy, h), slice(0, h - dy)) if dy >= 0 else (slice(0, h + dy), slice(-dy, h))
+    xs, xd = (slice(dx, w), slice(0, w - dx)) if dx >= 0 else (slice(0, w + dx), slice(-dx, w))
+    out[yd, xd] = a[ys, xs]
+    return out
+
+
+def edge_mask(depth: np.ndarray, normal: np.ndarray, depth_rel: float = EDGE_DEPTH_REL,
+              normal_deg: float = EDGE_NORMAL_DEG, miss: np.ndarray | None = None) -> np.ndarray:
+    """(H,W) bool: pixels with a neighbour in their 3x3 window across a depth step (relative to the nearer
+    depth), a crease (normals more than `normal_deg` apart; normals are normalised first, so averaged reference
+    normals work) or a hit/miss boundary. `miss` defaults to depth >= 1e9 or not finite."""
+    depth = np.asarray(depth, np.float32)
+    if depth.ndim != 2 or normal.shape != (*depth.shape, 3):
+        raise ValueError(f"edge_mask: expected depth (H,W) and normal (H,W,3), got {depth.shape} and {normal.shape}")
+    miss = ~(np.isfinite(depth) & (depth < 1e9)) if miss is None else miss
+    z = np.where(miss, np.float32(1.0), depth)
+    n = np.asarray(normal, np.float32)
+    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), np.float32(1e-12))
+    cos_min = np.float32(np.cos(np.radians(normal_deg)))
+    out = np.zeros(depth.shape, bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy == dx == 0:
+                continue
+            zq, mq, nq = _neighbours(z, dy, dx), _neighbours(miss, dy, dx), _neighbours(n, dy, dx)
+            both = ~miss & ~mq
+            step = np.abs(z - zq) > depth_rel * np.minimum(z, zq)
+            crease = np.sum(n * nq, axis=-1) < cos_min
+            out |= (miss != mq) | (both & (step | crease))
+    return out
+
+
+def same_surface_mask(depth: np.ndarray, prev_depth: np.ndarray, ids: np.ndarray | None = None,
+                      prev_ids: np.ndarray | None = None, depth_rel: float = SAME_SURFACE_DEPTH_REL) -> np.ndarray:
+    """(H,W) bool: a hit in both frames at this pixel, the same object id (when both frames have ids) and a depth
+    within `depth_rel` of last frame's."""
+    hit = np.isfinite(depth) & (depth < 1e9) & np.isfinite(prev_depth) & (prev_depth < 1e9)
+    zc, zp = np.where(hit, depth, 1.0), np.where(hit, prev_depth, 1.0)
+    out = hit & (np.abs(zc - zp) <= depth_rel * np.minimum(zc, zp))
+    if ids is not None and prev_ids is not None:
+        out &= ids == prev_ids
+    return out
+
+
+def still_mask(motion: np.ndarray | None, same_surface: np.ndarray, max_px: float = STILL_MOTION_PX) -> np.ndarray:
+    """(H,W) bool: the surface did not move (motion at most `max_px` long; None is no motion) and is the one that
+    was there last frame."""
+    if motion is None:
+        return same_surface.copy()
+    return same_surface & (np.hypot(motion[..., 0], motion[..., 1]) <= max_px)
+
+
+def _window_mean(a: np.ndarray, weight: np.ndarray, r: int) -> np.ndarray:
+    """Mean of `a` over the pixels with `weight` in each (2r+1)^2 window (0 where the window has none)."""
+    if r == 0:
+        return np.where(weight, a, 0.0).astype(np.float32)
+    pa, pw = np.pad(np.where(weight, a, 0.0), r), np.pad(weight.astype(np.float32), r)
+    h, w = a.shape
+    s, c = np.zeros((h, w), np.float64), np.zeros((h, w), np.float64)
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            s += pa[dy:dy + h, dx:dx + w]
+            c += pw[dy:dy + h, dx:dx + w]
+    return np.where(c > 0, s / np.maximum(c, 1), 0.0).astype(np.float32)
+
+
+def changed_lighting_mask(ref: np.ndarray, prev_ref: np.ndarray, still: np.ndarray, rel: float = LIGHT_CHANGE_REL,
+                          floor: float = LIGHT_CHANGE_FLOOR, radius: int = LIGHT_CHANGE_RADIUS) -> np.ndarray:
+    """(H,W) bool: `still` pixels whose reference luminance (averaged over the still pixels of their window, in
+    both frames) changed by more than `rel` of max(current, previous, `floor`)."""
+    a = _window_mean(luminance(ref), still, radius)
+    b = _window_mean(luminance(prev_ref), still, radius)
+    return still & (np.abs(a - b) > rel * np.maximum(np.maximum(a, b), floor))
+
+
+def metal_mask_from_ids(ids: np.ndarray | None, metal_ids) -> np.ndarray | None:
+    """(H,W) bool: pixels whose object id is one of `metal_ids`; None without ids."""
+    if ids is None:
+        return None
+    return np.isin(ids, np.fromiter(metal_ids, np.uint32)) if metal_ids else np.zeros(ids.shape, bool)
+
+
+def metal_mask_from_diffuse(diffuse_color: np.ndarray, hit: np.ndarray, emission: np.ndarray | None = None,
+                            max_diffuse: float = METAL_MAX_DIFFUSE) -> np.ndarray:
+    """(H,W) bool: hit pixels whose diffuse colour (Blender's DiffCol) has a luminance of at most `max_diffuse`
+    and that do not emit."""
+    out = hit & (luminance(diffuse_color) <= max_diffuse)
+    if emission is not None:
+        out &= ~(np.asarray(emission).max(axis=-1) > 0)
+    return out
+
+
+def pixel_classes(misses: np.ndarray, edges: np.ndarray, still: np.ndarray, changed: np.ndarray,
+                  metal: np.ndarray | None) -> dict[str, np.ndarray | None]:
+    """The five class masks (`metal` None when unknown). `static`: hit, still, and none of the others."""
+    hit = ~misses
+    other = edges | changed | (metal if metal is not None else False)
+    return {"metal": None if metal is None else metal & hit, "edges": edges, "misses": misses,
+            "changed_lighting": changed & hit, "static": hit & still & ~other}
+
+
+def blender_diffuse_color(path: Path, shape: tuple[int, int]) -> np.ndarray | None:
+    """Blender's DiffCol ("Diffuse Color" from 4.x) pass of a multilayer file as (H,W,3) float32; None if the
+    file is absent or has no such pass. ValueError if its size is not `shape` (H,W)."""
+    from denoiser.io.exr import read_exr
+
+    if not path.is_file():
+        return None
+    ch = read_exr(path)
+    for name in ("DiffCol", "Diffuse Color"):
+        layers = sorted(k[:-len(f"{name}.R")] for k in ch if k.endswith(f"{name}.R"))
+        if layers:
+            p = layers[0] + name
+            d = np.stack([ch[f"{p}.{c}"].astype(np.float32) for c in "RGB"], axis=-1)
+            if d.shape[:2] != tuple(shape):
+                raise ValueError(f"{path}: {p} is {d.shape[1]}x{d.shape[0]}, the dataset's frames are "
+                                 f"{shape[1]}x{shape[0]} (W x H)")
+            return d
+    return None
+
+
+CLASS_DEFINITIONS = {
+    "edges": f"within 1 px (3x3) of a depth step > {EDGE_DEPTH_REL:g} relative, a crease > {EDGE_NORMAL_DEG:g} "
+             "degrees or a hit/miss boundary of the reference's G-buffer",
+    "misses": "the noisy frame's G-buffer miss mask",
+    "changed_lighting": f"hit, still (motion <= {STILL_MOTION_PX:g} px, same object id, depth within "
+                        f"{SAME_SURFACE_DEPTH_REL:g}), reference luminance ({2 * LIGHT_CHANGE_RADIUS + 1}x"
+                        f"{2 * LIGHT_CHANGE_RADIUS + 1} mean over still pixels) changed by > {LIGHT_CHANGE_REL:g} of "
+                        f"max(now, before, {LIGHT_CHANGE_FLOOR:g}) against the previous frame's reference",
+    "static": "hit and still, none of metal, edges, changed_lighting",
+}
+"""What each class of analysis["psnr_by_class"] is, written into the JSON beside it (metal: per sequence)."""
+
+
+def frame_classes(frame, ref_frame, prev_ref, metal_ids=None, diffuse=None) -> dict[str, np.ndarray | None]:
+    """The class masks of one frame: `frame` the noisy input (its miss mask and motion), `ref_frame` the
+    reference (its colour and G-buffer), `prev_ref` the previous frame's (reference colour, reference G-buffer)
+    or None (first frame: nothing is still). Metal from `metal_ids` (tracer objects) if given, else from
+    `diffuse` (Blender's DiffCol), else None (unknown)."""
+    g = ref_frame.gbuffer
+    misses = frame.gbuffer.miss_mask()
+    edges = edge_mask(g.depth, g.normal)
+    if prev_ref is None:
+        still = np.zeros(misses.shape, bool)
+        changed = still
+    else:
+        prev_color, pg = prev_ref
+        same = same_surface_mask(g.depth, pg.depth, g.object_id, pg.object_id)
+        still = still_mask(frame.gbuffer.motion, same)
+        changed = changed_lighting_mask(ref_frame.color, prev_color, still)
+    if metal_ids is not None:
+        metal = metal_mask_from_ids(g.object_id, metal_ids)
+    elif diffuse is not None:
+        metal = metal_mask_from_diffuse(diffuse, ~misses, g.emission)
+    else:
+        metal = None
+    return pixel_classes(misses, edges, still, changed, metal)
+
+
+def _metal_source(manifest: dict, seq: dict, obj_names: dict) -> tuple[set[int] | None, str | None]:
+    """Tracer datasets: (the object ids of metal materials, the definition); otherwise (None, None): Blender's
+    DiffCol decides per frame (`_blender_diffuse`)."""
+    if manifest.get("renderer", "tracer") != "tracer" or not obj_names:
+        return None, None
+    metal = {i: n for i, (n, kind) in obj_names.items() if kind == "metal"}
+    return set(metal), ("object id (the reference's G-buffer) of a tracer material of kind 'metal': "
+                        + (", ".join(metal.values()) or "none in this scene"))
+
+
+def _blender_diffuse(ds_root: Path, seq: dict, f: int, shape: tuple[int, int]) -> np.ndarray | None:
+    """DiffCol of frame `f` from the reference's Blender file, else the noisy one's (manifest layout keys
+    ``blender_reference`` / ``blender_noisy``); None where neither is there."""
+    for key in ("blender_reference", "blender_noisy"):
+        if seq.get(key):
+            d = blender_diffuse_color(ds_root / frame_path(seq[key], f), shape)
+            if d is not None:
+                return d
+    return None
+
+
 def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every: int = 4, oidn: bool = True,
                    sheet: Path | None = None, echo=print) -> dict:
     """Run every method over one sequence of a built dataset; returns means, per-frame rows, analysis."""
@@ -141,10 +377,16 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
     ref_flicker = []  # mean |tm(r_t) - tm(r_t-1)| on still frames: the temporal error of a perfect output
     per_object: dict[str, dict[int, list[float]]] = {m: {} for m, _ in ms}
     fresh_share = []
+    metal_ids, metal_def = _metal_source(manifest, seq, obj_names)
+    by_class: dict[str, dict[str, list[tuple[float, int]]]] = {m: {c: [] for c in CLASSES} for m, _ in ms}
+    class_pixels = {c: 0 for c in CLASSES}
+    metal_frames = 0
+    prev_ref = None  # (colour, G-buffer) of the previous frame's reference, for changed_lighting and still
     t_seq = time.perf_counter()
     for k, f in enumerate(frames):
         frame = read_canonical(ds_root / frame_path(seq["noisy"], f), index=f)
-        ref = read_canonical(ds_root / frame_path(seq["reference"], f), index=f).color
+        ref_frame = read_canonical(ds_root / frame_path(seq["reference"], f), index=f)
+        ref = ref_frame.color
         outs: dict[str, np.ndarray] = {}
         for name, s in ms:
             t0 = time.perf_counter()
@@ -172,8 +414,16 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
             fresh = hit & (hist < FRESH_HISTORY)
             fresh_share.append(float(fresh.sum() / max(1, hit.sum())))
             ids = frame.gbuffer.object_id
+            cls = frame_classes(frame, ref_frame, prev_ref, metal_ids,
+                                _blender_diffuse(ds_root, seq, f, (h, w)) if metal_ids is None else None)
+            cls = {c: mask for c, mask in cls.items() if mask is not None}
+            metal_frames += "metal" in cls
+            for c, mask in cls.items():
+                class_pixels[c] += int(mask.sum())
             for name in outs:
                 err = _tm_sqerr(outs[name], ref)
+                for c, mask in cls.items():
+                    by_class[name][c].append((float(err[mask].sum()), int(mask.sum())))
                 for key, mask in (("fresh", fresh), ("history", hit & ~fresh)):
                     region[name][key].append((float(err[mask].sum()), int(mask.sum())))
                 if ids is not None:
@@ -191,6 +441,7 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
             ref_flicker.append(float(np.mean(np.abs(tonemap(ref) - tonemap(prev["noisy"][1])))))
         for name in outs:
             prev[name] = (outs[name], ref)
+        prev_ref = (ref, ref_frame.gbuffer)
         echo(f"  {seq['scene']} frame {f} ({k + 1}/{len(frames)}){' [warm-up]' if k < warmup else ''}: "
              f"{time.perf_counter() - t_seq:.0f} s")
     if sheet is not None and sheet_rows:
@@ -220,6 +471,13 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
         analysis["frames_oidn_better_psnr"] = [a["frame"] for a, b in zip(sv, oi, strict=True) if b["psnr"] > a["psnr"]]
         analysis["frames_oidn_better_flip"] = [a["frame"] for a, b in zip(sv, oi, strict=True)
                                                if a["flip"] is not None and b["flip"] < a["flip"]]
+    analysis["class_definitions"] = {**CLASS_DEFINITIONS, "metal": metal_def or (
+        f"Blender DiffCol luminance <= {METAL_MAX_DIFFUSE} (the reference's multilayer file, else the noisy one's), "
+        f"not emitting; available on {metal_frames}/{n_scored} scored frames")}
+    analysis["psnr_by_class"] = {
+        c: {"pixel_share": None if c == "metal" and not metal_frames else class_pixels[c] / (n_scored * w * h),
+            **{m: pooled(by_class[m][c]) for m in by_class}}
+        for c in CLASSES}
     for oid in sorted(per_object["svgf"]):
         name, kind = obj_names.get(oid, (f"id {oid}", "?"))
         analysis["psnr_by_object"][name] = {
@@ -334,7 +592,38 @@ def markdown(result: dict) -> str:
                              + "; ".join(
                     f"{k} ({v['material']}) {_f(v['svgf'])} vs {_f(v['oidn'])}, {100 * v['pixel_share']:.0f}%"
                     for k, v in worse))
+        lines += class_table(s)
     return "\n".join(lines)
+
+
+def class_table(seq_result: dict) -> list[str]:
+    """Markdown lines: PSNR by pixel class for SVGF, OIDN and the quality preset (those scored), SVGF - OIDN, and
+    the class where SVGF is furthest behind OIDN. Empty for a result without psnr_by_class (older JSON)."""
+    pc = seq_result["analysis"].get("psnr_by_class")
+    if not pc:
+        return []
+    cols = [c for c in ("svgf", "oidn", "quality preset") if c in seq_result["mean"]]
+    diff = "svgf" in cols and "oidn" in cols
+    lines = ["", "PSNR dB by pixel class (pooled over the scored frames; classes overlap except static; "
+                 "definitions: benchmarks/quality.py and the JSON's analysis.class_definitions):", "",
+             "| class (share of pixels) | " + " | ".join(cols) + (" | SVGF - OIDN |" if diff else " |"),
+             "|---" * (1 + len(cols) + diff) + "|"]
+    gaps = {}
+    for c, v in pc.items():
+        share = "n/a" if v["pixel_share"] is None else f"{100 * v['pixel_share']:.1f}%"
+        cells = [_f(v.get(m)) for m in cols]
+        if diff:
+            a, b = v.get("svgf"), v.get("oidn")
+            ok = a is not None and b is not None and np.isfinite(a) and np.isfinite(b)
+            if ok:
+                gaps[c] = a - b
+            cells.append(f"{a - b:+.2f}" if ok else "-")
+        lines.append(f"| {c} ({share}) | " + " | ".join(cells) + " |")
+    if gaps:
+        worst = min(gaps, key=gaps.get)
+        lines += ["", f"- SVGF's largest deficit against OIDN by class: {worst} ({gaps[worst]:+.2f} dB)"
+                  if gaps[worst] < 0 else "- SVGF is at or above OIDN in every class"]
+    return lines
 
 
 def _git_describe() -> str | None:

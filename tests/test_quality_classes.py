@@ -1,0 +1,345 @@
+"""The scoreboard's pixel classes (benchmarks/quality.py, analysis["psnr_by_class"]): each mask on tiny synthetic
+frames picks what it should and nothing else; metal from Blender's DiffCol on real Blender files; the classes
+pooled over a tiny dataset scored end to end."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+import pytest
+
+from denoiser import Frame, GBuffer
+from denoiser.io import read_frame, tonemap, write_canonical
+
+ROOT = Path(__file__).resolve().parents[1]
+F = np.float32
+
+
+@pytest.fixture(scope="module")
+def q():
+    spec = importlib.util.spec_from_file_location("quality_bench_classes", ROOT / "benchmarks" / "quality.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _flat_normal(h, w):
+    n = np.zeros((h, w, 3), F)
+    n[..., 2] = 1.0
+    return n
+
+
+def _cols(mask):
+    return sorted(set(np.nonzero(mask)[1].tolist()))
+
+
+# --- edges -----------------------------------------------------------------------------------------------------
+
+def test_depth_step_gives_edges_only_along_the_step(q):
+    h, w = 12, 16
+    depth = np.full((h, w), 2.0, F)
+    depth[:, 8:] = 3.0  # a 50% step between columns 7 and 8
+    e = q.edge_mask(depth, _flat_normal(h, w))
+    assert e[:, 7].all() and e[:, 8].all()
+    assert _cols(e) == [7, 8]
+
+
+def test_planes_and_gentle_ramps_are_not_edges(q):
+    h, w = 12, 16
+    ramp = (2.0 * 1.03 ** np.arange(w, dtype=F))[None, :].repeat(h, 0)  # 3% per pixel: a plane at a grazing angle
+    assert not q.edge_mask(ramp, _flat_normal(h, w)).any()
+    steep = (2.0 * 1.2 ** np.arange(w, dtype=F))[None, :].repeat(h, 0)  # 20% per pixel: every pixel is an edge
+    assert q.edge_mask(steep, _flat_normal(h, w)).all()
+
+
+def test_normal_crease_is_an_edge_a_curve_is_not(q):
+    h, w = 10, 12
+    depth = np.full((h, w), 2.0, F)
+    n = _flat_normal(h, w)
+    a = np.radians(45.0)
+    n[:, 6:] = (np.sin(a), 0.0, np.cos(a))
+    assert _cols(q.edge_mask(depth, n)) == [5, 6]
+    # a curved surface: 8 degrees per pixel (a sphere ~10 px across), and normals averaged to half length
+    curve = np.zeros((h, w, 3), F)
+    ang = np.radians(8.0) * np.arange(w)
+    curve[..., 0], curve[..., 2] = np.sin(ang)[None], np.cos(ang)[None]
+    assert not q.edge_mask(depth, curve * F(0.5)).any()
+
+
+def test_miss_boundary_is_an_edge_on_both_sides_and_misses_are_the_miss_mask(q):
+    h, w = 10, 12
+    depth = np.full((h, w), 3.0, F)
+    depth[:4] = np.inf  # sky in rows 0-3
+    n = _flat_normal(h, w)
+    n[:4] = 0.0
+    e = q.edge_mask(depth, n)
+    rows = sorted(set(np.nonzero(e)[0].tolist()))
+    assert rows == [3, 4] and e[3].all() and e[4].all()
+    gb = GBuffer(normal=n, depth=depth)
+    cls = q.pixel_classes(gb.miss_mask(), e, np.ones((h, w), bool), np.zeros((h, w), bool), None)
+    assert cls["misses"][:4].all() and not cls["misses"][4:].any()
+    assert cls["metal"] is None
+    assert not (cls["static"] & cls["misses"]).any()
+
+
+# --- still surfaces and changed lighting --------------------------------------------------------------------------
+
+def test_same_surface_needs_same_id_and_depth(q):
+    h, w = 6, 8
+    z = np.full((h, w), 2.0, F)
+    ids = np.ones((h, w), np.uint32)
+    zp, idp = z.copy(), ids.copy()
+    zp[0, 0] = 2.1  # 5% deeper: another surface
+    idp[1, 1] = 7  # another object
+    zp[2, 2] = np.inf  # was sky
+    s = q.same_surface_mask(z, zp, ids, idp)
+    assert not s[0, 0] and not s[1, 1] and not s[2, 2]
+    assert s.sum() == h * w - 3
+    zp[3, 3] = 2.0 * 1.005  # within 1%: the same surface
+    assert q.same_surface_mask(z, zp, ids, idp)[3, 3]
+
+
+def test_still_needs_no_motion(q):
+    h, w = 6, 8
+    mv = np.zeros((h, w, 2), F)
+    mv[2, 3] = (0.3, 0.0)
+    mv[4, 5] = (0.0, -0.02)  # sub-threshold jitter
+    st = q.still_mask(mv, np.ones((h, w), bool))
+    assert not st[2, 3] and st[4, 5] and st.sum() == h * w - 1
+    assert q.still_mask(None, np.ones((h, w), bool)).all()
+
+
+def _lit(h, w, rng, noise=0.05):
+    return (0.5 * (1 + noise * rng.uniform(-1, 1, (h, w, 1)))).repeat(3, -1).astype(F)
+
+
+def test_brightened_patch_on_a_still_surface_is_changed_lighting(q):
+    h, w = 16, 20
+    rng = np.random.default_rng(3)
+    prev, cur = _lit(h, w, rng), _lit(h, w, rng)  # independent 5% noise: a reference's own noise
+    cur[5:10, 6:12] *= 1.5  # the light brightened this patch
+    still = np.ones((h, w), bool)
+    ch = q.changed_lighting_mask(cur, prev, still)
+    assert ch[5:10, 6:12].all()
+    grown = np.zeros((h, w), bool)
+    grown[4:11, 5:13] = True  # within the 3x3 window of the patch
+    assert not (ch & ~grown).any()
+
+
+def test_reference_noise_alone_is_not_changed_lighting(q):
+    h, w = 16, 20
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        assert not q.changed_lighting_mask(_lit(h, w, rng), _lit(h, w, rng), np.ones((h, w), bool)).any()
+
+
+def test_dark_pixels_use_the_floor(q):
+    h, w = 8, 8
+    prev = np.full((h, w, 3), 0.001, F)
+    cur = prev * 3  # three times as bright, but far below LIGHT_CHANGE_FLOOR: noise in the dark
+    assert not q.changed_lighting_mask(cur, prev, np.ones((h, w), bool)).any()
+    assert q.changed_lighting_mask(cur * 100, prev * 100, np.ones((h, w), bool)).all()
+
+
+def test_a_moving_or_new_surface_is_not_changed_lighting(q):
+    h, w = 12, 12
+    rng = np.random.default_rng(5)
+    prev, cur = _lit(h, w, rng, 0.0), _lit(h, w, rng, 0.0)
+    cur[4:8, 4:8] *= 3.0  # brighter, but an object moved in: not still there
+    still = np.ones((h, w), bool)
+    still[4:8, 4:8] = False
+    ch = q.changed_lighting_mask(cur, prev, still)
+    assert not ch.any()  # and the window mean leaves the moved pixels out of their neighbours' means
+
+
+# --- metal ---------------------------------------------------------------------------------------------------------
+
+def test_metal_from_object_ids(q):
+    ids = np.array([[0, 1, 2], [3, 2, 1]], np.uint32)
+    assert (q.metal_mask_from_ids(ids, {2}) == (ids == 2)).all()
+    assert not q.metal_mask_from_ids(ids, set()).any()
+    assert q.metal_mask_from_ids(None, {2}) is None
+
+
+def test_metal_from_diffuse_colour(q):
+    h, w = 4, 6
+    d = np.full((h, w, 3), 0.5, F)
+    d[:, :2] = 0.0  # a metal: no diffuse lobe
+    d[:, 2] = 0.2  # a pixel 40% covered by a diffuse surface: not metal
+    emit = np.zeros((h, w, 3), F)
+    emit[0, 0] = 3.0  # an emitter with a black base colour: not metal
+    hit = np.ones((h, w), bool)
+    hit[3, 1] = False  # the sky has no DiffCol either
+    m = q.metal_mask_from_diffuse(d, hit, emit)
+    want = np.zeros((h, w), bool)
+    want[:, :2] = True
+    want[0, 0] = want[3, 1] = False
+    assert (m == want).all()
+
+
+@pytest.mark.parametrize("variant", ["b34_pan", "b50_pan"])
+def test_metal_from_real_blender_files_is_the_mirror_sphere(q, variant):
+    """tests/data/blender: the `test` scene's mirror sphere is object index 3 and the emissive panel 5 (README
+    there); DiffCol (3.4) or Diffuse Color (5.0) marks exactly the sphere."""
+    for f in ("0001.exr", "0004.exr"):
+        p = ROOT / "tests" / "data" / "blender" / variant / f
+        fr = read_frame(p)
+        d = q.blender_diffuse_color(p, fr.color.shape[:2])
+        m = q.metal_mask_from_diffuse(d, ~fr.gbuffer.miss_mask(), fr.gbuffer.emission)
+        ids = fr.gbuffer.object_id
+        assert (ids == 3).sum() > 50 and (m == (ids == 3)).all()
+
+
+def test_blender_diffuse_colour_absent_or_wrong_size(q, tmp_path):
+    assert q.blender_diffuse_color(tmp_path / "none.exr", (4, 4)) is None
+    p = ROOT / "tests" / "data" / "blender" / "b34_pan" / "0001.exr"
+    with pytest.raises(ValueError, match="DiffCol is 64x48, the dataset's frames are 32x16"):
+        q.blender_diffuse_color(p, (16, 32))
+    h, w = 4, 5
+    write_canonical(tmp_path / "c.exr", Frame(np.zeros((h, w, 3), F), GBuffer(normal=_flat_normal(h, w),
+                                                                               depth=np.ones((h, w), F))))
+    assert q.blender_diffuse_color(tmp_path / "c.exr", (h, w)) is None
+
+
+# --- the classes together ---------------------------------------------------------------------------------------
+
+W, H = 24, 16
+SKY = slice(0, 3)  # rows 0-2 miss
+STEP_COL = 16  # depth 2 left of it, 4 from it on
+METAL = (slice(8, 12), slice(3, 7))  # DiffCol 0, object id 2
+PATCH = (slice(9, 13), slice(9, 13))  # a light brightens here, 1.5x a frame
+
+
+def _gbuffer():
+    depth = np.full((H, W), 2.0, F)
+    depth[:, STEP_COL:] = 4.0
+    depth[SKY] = np.inf
+    n = _flat_normal(H, W)
+    n[SKY] = 0.0
+    ids = np.ones((H, W), np.uint32)
+    ids[METAL] = 2
+    ids[SKY] = 0
+    return GBuffer(normal=n, depth=depth, object_id=ids, motion=np.zeros((H, W, 2), F))
+
+
+def _reference(t):
+    c = np.full((H, W, 3), 0.5, F)
+    c[SKY] = 0.2
+    c[PATCH] *= 1.5 ** t
+    return c
+
+
+def _expected_edges():
+    e = np.zeros((H, W), bool)
+    e[2:4] = True  # the sky's boundary, both sides
+    e[3:, STEP_COL - 1:STEP_COL + 1] = True
+    return e
+
+
+def test_frame_classes_pick_each_region(q):
+    gb = _gbuffer()
+    diffuse = np.full((H, W, 3), 0.5, F)
+    diffuse[METAL] = 0.0
+    diffuse[SKY] = 0.0
+    prev_ids = gb.object_id.copy()
+    prev_ids[13:, :4] = 5  # another object was here last frame (motion 0): not still, so not static
+    prev = Frame(_reference(2), GBuffer(normal=gb.normal, depth=gb.depth, object_id=prev_ids, motion=gb.motion))
+    cur = Frame(_reference(3), gb)
+    cls = q.frame_classes(cur, cur, (prev.color, prev.gbuffer), None, diffuse)
+    assert not cls["static"][13:, :4].any() and not cls["changed_lighting"][13:, :4].any()
+    miss = np.zeros((H, W), bool)
+    miss[SKY] = True
+    metal = np.zeros((H, W), bool)
+    metal[METAL] = True
+    assert (cls["misses"] == miss).all()
+    assert (cls["metal"] == metal).all()
+    assert (cls["edges"] == _expected_edges()).all()
+    patch = np.zeros((H, W), bool)
+    patch[PATCH] = True
+    grown = np.zeros((H, W), bool)
+    grown[8:14, 8:14] = True
+    assert patch[cls["changed_lighting"]].sum() == patch.sum() and not (cls["changed_lighting"] & ~grown).any()
+    rest = ~miss & ~metal & ~_expected_edges() & ~grown
+    rest[13:, :4] = False
+    assert cls["static"][rest].all()
+    others = cls["metal"] | cls["edges"] | cls["misses"] | cls["changed_lighting"]
+    assert not (cls["static"] & others).any()
+    # the first frame has no previous one: nothing is still, so nothing is static or changed_lighting
+    first = q.frame_classes(cur, cur, None, {2})
+    assert not first["static"].any() and not first["changed_lighting"].any()
+    assert (first["metal"] == metal).all()  # tracer ids: object 2 is the metal one
+
+
+def _write_blender_diffcol(path: Path, diffuse: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ch = {f"ViewLayer.DiffCol.{c}": np.ascontiguousarray(diffuse[..., i].astype(np.float16))
+          for i, c in enumerate("RGB")}
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, ch) as f:
+        f.write(str(path))
+
+
+def _pooled_psnr(pairs):
+    s, n = sum(p[0] for p in pairs), sum(p[1] for p in pairs)
+    return -10 * np.log10(s / n)
+
+
+def test_score_sequence_pools_psnr_by_class(q, cl_device, tmp_path):
+    frames = list(range(1, 7))
+    warmup = 2
+    gb = _gbuffer()
+    diffuse = np.full((H, W, 3), 0.5, F)
+    diffuse[METAL] = 0.0
+    rng = np.random.default_rng(11)
+    noisy_of = {}
+    for t in frames:
+        ref = _reference(t)
+        noisy = (ref * rng.uniform(0.2, 1.8, ref.shape)).astype(F)
+        noisy_of[t] = noisy
+        write_canonical(tmp_path / "s" / "noisy" / f"frame_{t:04d}.exr", Frame(noisy, gb, index=t))
+        write_canonical(tmp_path / "s" / "reference" / f"frame_{t:04d}.exr", Frame(ref, gb, index=t))
+        _write_blender_diffcol(tmp_path / "s" / "blender" / "reference" / f"frame_{t:04d}.exr", diffuse)
+    manifest = {"width": W, "height": H, "frames": frames, "warmup": warmup, "renderer": "blender"}
+    seq = {"scene": "classes-test", "reference_spp": 64, "noisy": "s/noisy/frame_####.exr",
+           "reference": "s/reference/frame_####.exr", "blender_reference": "s/blender/reference/frame_####.exr"}
+    res = q.score_sequence(tmp_path, manifest, seq, cl_device, flip_every=100, oidn=False, echo=lambda s: None)
+    pc = res["analysis"]["psnr_by_class"]
+    assert set(pc) == {"metal", "edges", "misses", "changed_lighting", "static"}
+    miss = np.zeros((H, W), bool)
+    miss[SKY] = True
+    metal = np.zeros((H, W), bool)
+    metal[METAL] = True
+    edges = _expected_edges()
+    for c, mask in (("misses", miss), ("metal", metal), ("edges", edges)):
+        assert pc[c]["pixel_share"] == pytest.approx(mask.sum() / (W * H))
+        errs = []
+        for t in frames[warmup:]:
+            e = np.mean((tonemap(noisy_of[t]) - tonemap(_reference(t))) ** 2, axis=-1)
+            errs.append((float(e[mask].sum()), int(mask.sum())))
+        assert pc[c]["noisy"] == pytest.approx(_pooled_psnr(errs), abs=1e-6), c
+    patch_share = 16 / (W * H)
+    assert patch_share <= pc["changed_lighting"]["pixel_share"] <= 36 / (W * H)
+    assert pc["static"]["pixel_share"] > 0.3
+    assert all(pc[c]["svgf"] is not None for c in pc)
+    assert "metal" in res["analysis"]["class_definitions"]
+    assert "available on 4/4 scored frames" in res["analysis"]["class_definitions"]["metal"]
+    md = q.markdown({"dataset": "t", "width": W, "height": H, "warmup": warmup, "flip_every": 100,
+                     "sequences": [res]})
+    assert "| misses (" in md and "PSNR dB by pixel class" in md
+
+
+def test_class_table_names_the_largest_deficit(q):
+    res = {"mean": {"svgf": {}, "oidn": {}, "quality preset": {}},
+           "analysis": {"psnr_by_class": {
+               "metal": {"pixel_share": 0.05, "svgf": 30.0, "oidn": 31.0, "quality preset": 32.0},
+               "edges": {"pixel_share": 0.10, "svgf": 25.0, "oidn": 28.5, "quality preset": 28.0},
+               "misses": {"pixel_share": 0.0, "svgf": None, "oidn": None, "quality preset": None},
+               "changed_lighting": {"pixel_share": 0.2, "svgf": 29.0, "oidn": 30.0, "quality preset": 31.0},
+               "static": {"pixel_share": 0.5, "svgf": 40.0, "oidn": 38.0, "quality preset": 39.0}}}}
+    lines = q.class_table(res)
+    assert "| edges (10.0%) | 25.00 | 28.50 | 28.00 | -3.50 |" in lines
+    assert "| misses (0.0%) | - | - | - | - |" in lines
+    assert lines[-1] == "- SVGF's largest deficit against OIDN by class: edges (-3.50 dB)"
+    assert q.class_table({"mean": {}, "analysis": {}}) == []  # an older run's JSON: no table
