@@ -88,6 +88,18 @@ class ServerConfig:
                                   "EXR header before any pixel is decoded (channels x pixels x bytes, over "
                                   "every part; 422 above). 0: max_width x max_height x 76 bytes, a full "
                                   "canonical float frame at the largest size.", 0)
+    cluster: str | None = _env("SVGF_CLUSTER", "Run every session as an actor on this Ray cluster (auto, local, "
+                               "ray://HOST:PORT or HOST:PORT; needs the [cluster] extra): the front end keeps no "
+                               "session state, several front ends serve the same sessions, and a session whose "
+                               "node dies is restarted and its history replayed (svgf serve only; isolate is "
+                               "then moot). Unset: sessions live in this process (or its worker).", None)
+    cpus_per_session: float = _env("SVGF_CLUSTER_CPUS", "CPUs Ray reserves for each session's actor (the CPU "
+                                   "OpenCL runtime's threads are capped to them).", 1.0)
+    gpus_per_session: float = _env("SVGF_CLUSTER_GPUS", "GPUs for each session's actor (0: CPU; a fraction "
+                                   "shares a GPU; the GPU Ray assigns picks the OpenCL device).", 0.0)
+    replay_frames: int = _env("SVGF_REPLAY_FRAMES", "Frames of each cluster session the front end keeps to "
+                              "rebuild the history of an actor that Ray restarted (0: none; each frame costs "
+                              "its decoded planes, up to 64 bytes a pixel).", 8)
     log_level: str = _env("SVGF_LOG_LEVEL", "uvicorn/log level.", "info")
 
     def __post_init__(self):
@@ -97,12 +109,15 @@ class ServerConfig:
             object.__setattr__(self, "settings", DenoiserSettings.from_dict(dict(self.settings)))
         for name in _INTS:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name in ("port", "max_decoded_bytes") else 1):
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name in _ZERO_OK else 1):
                 raise ValueError(f"{name} ({ENV[name]}): expected a positive integer, got {v!r}")
         for name in _FLOATS:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 or v != v:
-                raise ValueError(f"{name} ({ENV[name]}): expected > 0 seconds, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v or not (
+                    v >= 0 if name in _ZERO_OK else v > 0):
+                what = "a count >= 0" if name in _ZERO_OK else "> 0 CPUs" if name == "cpus_per_session" else \
+                    "> 0 seconds"
+                raise ValueError(f"{name} ({ENV[name]}): expected {what}, got {v!r}")
         choices = self.allowed_sigma_normal
         if isinstance(choices, (int, str)) or not all(isinstance(v, int) and not isinstance(v, bool)
                                                       and 0 <= v <= 1024 for v in choices) or not choices:
@@ -148,6 +163,7 @@ class ServerConfig:
 ENV = {f.name: f.metadata["env"] for f in fields(ServerConfig)}
 _INTS = tuple(f.name for f in fields(ServerConfig) if f.type == "int")
 _FLOATS = tuple(f.name for f in fields(ServerConfig) if f.type == "float")
+_ZERO_OK = ("port", "max_decoded_bytes", "replay_frames", "gpus_per_session")
 
 
 def _parse(f, raw: str):

@@ -20,11 +20,16 @@ log = logging.getLogger("svgf.server")
 class WorkerLost(RuntimeError):
     """The process that runs this device's OpenCL work died (a native crash) or was killed after a
     kernel ran past its deadline. Every session on it lost its history; the worker restarts, so the
-    request may be retried (the front end answers 503 with Retry-After and says the history was reset)."""
+    request may be retried (the front end answers 503 with Retry-After and says the history was reset).
 
-    def __init__(self, message: str, retry_after_s: float = 1.0):
+    `history_kept`: the session survives (a session actor on a cluster that Ray restarts, whose
+    history the front end rebuilds by replaying frames, see `server.cluster`): 503 with Retry-After,
+    but the session keeps its denoiser and no ``X-History-Reset`` is sent."""
+
+    def __init__(self, message: str, retry_after_s: float = 1.0, history_kept: bool = False):
         super().__init__(message)
         self.retry_after_s = retry_after_s
+        self.history_kept = history_kept
 
 
 class RemoteDeviceError(DeviceError):

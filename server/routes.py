@@ -230,6 +230,11 @@ def _session_out(s: Session, ttl: float) -> SessionOut:
 
 
 def _denoise_error(exc: Exception, what: str, state=None) -> ApiError:
+    if isinstance(exc, ApiError):  # already an answer (a cluster session that ended: 404)
+        return exc
+    if isinstance(exc, WorkerLost) and exc.history_kept:
+        return ApiError(503, "session_restarting", f"while {what}: {exc}",
+                        {"Retry-After": str(max(1, math.ceil(exc.retry_after_s)))})
     if isinstance(exc, WorkerLost):
         return ApiError(503, "worker_lost", f"the worker process that runs OpenCL was lost while {what} ({exc}); "
                         "it restarts: retry after Retry-After seconds",
@@ -370,6 +375,8 @@ async def create_session(body: SessionCreate, request: Request, response: Respon
     st.store.reserve()
 
     def build():
+        if hasattr(st.engine, "session_denoiser"):  # a cluster: the session is an actor that owns it all
+            return st.engine.session_denoiser(who, body.width, body.height, settings, preset=body.preset)
         den = st.engine.denoiser(body.width, body.height, settings, preset=body.preset)
         if cfg.warmup:  # first launch at a new size is slow on PoCL (kernels specialise): not on frame 0
             den.denoise(dummy_frame(body.width, body.height))
@@ -382,17 +389,44 @@ async def create_session(body: SessionCreate, request: Request, response: Respon
         raise _denoise_error(exc, f"allocating a {body.width}x{body.height} session", st) from exc
     finally:
         st.store.release()
-    s = st.store.add(who, body.width, body.height, settings, den, body.preset)
+    s = st.store.add(who, body.width, body.height, settings, den, body.preset, sid=getattr(den, "session_id", None))
     st.metrics.session_created()
     response.headers["Location"] = f"/v1/sessions/{s.id}"
     return _session_out(s, cfg.session_ttl_s)
+
+
+async def _session(request: Request, session_id: str, who: str) -> Session:
+    """The session `session_id` of the caller: this front end's, or (on a cluster) one that another front
+    end made, looked up by its actor's name (404 exactly as for an unknown id otherwise)."""
+    st = request.app.state
+    try:
+        return st.store.get(session_id, who)
+    except ApiError as exc:
+        attach = getattr(st.engine, "attach", None)
+        if attach is None or exc.status != 404:
+            raise
+        found = await _run(request, attach, session_id, who)
+        if found is None:
+            raise
+        info, den = found
+        return st.store.adopt(session_id, who, info, den)
+
+
+def _is_actor(s: Session) -> bool:
+    """A session whose state lives in a cluster actor (server.cluster)."""
+    return getattr(s.denoiser, "session_id", None) is not None
 
 
 @v1.get("/sessions/{session_id}", response_model=SessionOut, responses=_err(404), tags=["sessions"])
 async def get_session(session_id: str, request: Request, who: str = Depends(owner)) -> SessionOut:
     """Frames, last index, device memory and settings of a session."""
     st = request.app.state
-    s = st.store.get(session_id, who)
+    s = await _session(request, session_id, who)
+    if _is_actor(s):  # frames may have come through other front ends
+        try:
+            s.sync(await _run(request, s.denoiser.refresh))
+        except Exception as exc:
+            raise _denoise_error(exc, "reading the session", st) from exc
     return _session_out(s, st.config.session_ttl_s)
 
 
@@ -400,7 +434,10 @@ async def get_session(session_id: str, request: Request, who: str = Depends(owne
 async def delete_session(session_id: str, request: Request, who: str = Depends(owner)) -> Response:
     """End a session and free its device memory (a frame in flight finishes first)."""
     st = request.app.state
-    st.store.remove(st.store.get(session_id, who))
+    s = await _session(request, session_id, who)
+    st.store.remove(s)
+    if _is_actor(s):  # ends the actor, for every front end
+        await _run(request, s.denoiser.close)
     return Response(status_code=204)
 
 
@@ -409,7 +446,7 @@ async def delete_session(session_id: str, request: Request, who: str = Depends(o
 async def reset_session(session_id: str, request: Request, who: str = Depends(owner)) -> SessionOut:
     """Drop the history (a cut): the next frame may have any frame_index."""
     st = request.app.state
-    s = st.store.get(session_id, who)
+    s = await _session(request, session_id, who)
 
     def work(_):
         _check_open(s)
@@ -460,7 +497,7 @@ async def post_frame(
     """
     st = request.app.state
     cfg = st.config
-    s = st.store.get(session_id, who)
+    s = await _session(request, session_id, who)
     aovs = _parse_aov(aov)
     output = _Output(request, cfg, as_float, compression, preview, exposure, view, encoding)
     if s.busy >= cfg.max_queued_frames:
@@ -491,12 +528,26 @@ async def post_frame(
                            f"last frame {s.last_index}; send >= {s.last_index + 1}, or reset=true "
                            "for a new sequence")
         t1 = time.perf_counter()
+        recovery = None
         try:
             if s.denoiser is None:
                 s.denoiser = st.engine.denoiser(s.width, s.height, s.settings, preset=s.preset)
-            out = s.denoiser.denoise(frame)
+            if _is_actor(s):  # the actor orders frames by index, across front ends
+                out = s.denoiser.denoise(frame, index=idx)
+                recovery, s.denoiser.recovery = s.denoiser.recovery, None
+            else:
+                out = s.denoiser.denoise(frame)
             extra, hist_mean = _outputs(s.denoiser, out, aovs)
+        except ApiError as exc:  # the session's actor refused it (409: another front end ran a later frame)
+            s.give_up(idx)
+            raise exc
         except Exception as exc:
+            if isinstance(exc, WorkerLost) and exc.history_kept:  # the actor restarts; the session stays
+                err = _denoise_error(exc, f"denoising frame {idx}", st)
+                log.warning("event=frame_failed request_id=%s session=%s frame_index=%d error=%s history=kept "
+                            "detail=%r", request_id.get(), s.id[:8], idx, err.error, str(exc))
+                s.give_up(idx)
+                raise err from exc
             if isinstance(exc, WorkerLost):  # its history died with the worker: a new denoiser next frame
                 s.denoiser = None
                 s.resets += 1
@@ -518,14 +569,18 @@ async def post_frame(
         s.last_index = idx
         s.ran(idx)
         s.frames += 1
-        return out, extra, idx, t_den, hist_mean
+        return out, extra, idx, t_den, hist_mean, recovery
 
-    out, extra, idx, t_den, hist_mean = await _in_order(request, s, work, prepare, index=frame_index,
-                                                        barrier=reset or frame_index is None)
+    out, extra, idx, t_den, hist_mean, recovery = await _in_order(request, s, work, prepare, index=frame_index,
+                                                                  barrier=reset or frame_index is None)
     # encoding runs after the session's turn is passed on: it overlaps the next frame's denoising
     enc: dict = {}
     body = await _run(request, output.encode, out, extra, enc)
     resp = _frame_response(body, idx, t0, t_den, hist_mean, enc, output)
+    if recovery is not None:  # the session's actor had restarted: its history was rebuilt by a replay
+        resp.headers["X-History-Replayed"] = str(recovery["replayed"])
+        if not recovery["complete"]:
+            resp.headers["X-History-Reset"] = "true"
     st.metrics.frame("session", time.perf_counter() - t0)
     return resp
 

@@ -120,7 +120,14 @@ def run(config: ServerConfig, access_log: bool = True, engine=None) -> None:
     if config.log_level.lower() in ("info", "debug", "trace"):
         logging.getLogger("svgf.server").setLevel(logging.INFO)  # start-up line, evictions, device errors
     own = engine is None
-    if own and config.isolate:  # the device in a supervised worker process (a crash costs history, not the server)
+    if own and config.cluster:  # every session an actor on the cluster (server.cluster)
+        from server.cluster import RayEngine
+
+        engine = RayEngine(config.cluster, device=config.device, cpus_per_session=config.cpus_per_session,
+                           gpus_per_session=config.gpus_per_session, replay_frames=config.replay_frames,
+                           ttl_s=config.session_ttl_s, reorder_wait_s=config.reorder_wait_s,
+                           deadline_s=config.frame_deadline_s, warmup=config.warmup)
+    elif own and config.isolate:  # the device in a supervised worker process (a crash costs history, not the server)
         from server.worker import WorkerEngine
 
         engine = WorkerEngine(config.device, threads=config.workers, deadline_s=config.frame_deadline_s)

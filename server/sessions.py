@@ -134,6 +134,12 @@ class Session:
     def touch(self) -> None:
         self.last_used = time.monotonic()
 
+    def sync(self, info: dict) -> None:
+        """Take the counters of a cluster session's actor (`server.cluster`), which every front end feeds."""
+        self.frames, self.last_index, self.resets = int(info["frames"]), info["last_index"], int(info["resets"])
+        self.expect = info["expect"]
+        self.created = float(info.get("created", self.created))
+
     def memory_bytes(self) -> int:
         try:
             return int(self.denoiser.memory_bytes()) if self.denoiser is not None else 0
@@ -177,10 +183,25 @@ class SessionStore:
 
     # --- lifecycle ----------------------------------------------------------------------------
     def add(self, owner: str, width: int, height: int, settings: DenoiserSettings, denoiser,
-            preset: str = "realtime") -> Session:
-        """Register a session (call `reserve` before building its denoiser, `release` after)."""
-        sid = secrets.token_urlsafe(24)
+            preset: str = "realtime", sid: str | None = None) -> Session:
+        """Register a session (call `reserve` before building its denoiser, `release` after). `sid`: the id
+        its denoiser was made under (a cluster session's actor is named after it); default a new one."""
+        sid = sid or secrets.token_urlsafe(24)
         s = Session(sid, owner, width, height, settings, denoiser, preset)
+        s.turns = Turns(s.next_expected, self.reorder_wait_s)
+        self._sessions[sid] = s
+        return s
+
+    def adopt(self, sid: str, owner: str, info: dict, denoiser) -> Session:
+        """A cluster session made by another front end (or before this one restarted), found by its
+        actor: cached here like one of ours, with the actor's counters. Not counted against
+        max_sessions (it exists already)."""
+        s = self._sessions.get(sid)
+        if s is not None:  # two requests looked it up at once
+            return s
+        s = Session(sid, owner, int(info["width"]), int(info["height"]), DenoiserSettings.from_dict(info["settings"]),
+                    denoiser, info["preset"])
+        s.sync(info)
         s.turns = Turns(s.next_expected, self.reorder_wait_s)
         self._sessions[sid] = s
         return s

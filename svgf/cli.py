@@ -299,10 +299,19 @@ def datasets_build(name: str, root: str | None, scenes: str | None, device: str 
               "server [SVGF_ISOLATE; on].")
 @click.option("--frame-deadline", type=float, default=None, help="Seconds a frame may take in the worker "
               "before it is killed as stuck and restarted [SVGF_FRAME_DEADLINE; 60].")
+@click.option("--cluster", default=None, help="Sessions as actors on this Ray cluster: auto, local, "
+              "ray://HOST:PORT [SVGF_CLUSTER; unset: in this process]. Needs the [cluster] extra.")
+@click.option("--cpus-per-session", type=float, default=None, help="With --cluster: CPUs per session's actor "
+              "[SVGF_CLUSTER_CPUS; 1].")
+@click.option("--gpus-per-session", type=float, default=None, help="With --cluster: GPUs per session's actor, "
+              "fractions share one [SVGF_CLUSTER_GPUS; 0].")
+@click.option("--replay-frames", type=int, default=None, help="With --cluster: frames kept per session to "
+              "rebuild a restarted actor's history [SVGF_REPLAY_FRAMES; 8].")
 @click.option("--log-level", default=None, help="uvicorn log level [SVGF_LOG_LEVEL; info].")
 @click.option("--access-log/--no-access-log", default=True, show_default=True, help="Log every request.")
 def serve(host, port, device, max_sessions, session_ttl, max_body_mb, max_width, max_height, workers,
-          settings_json, warmup, output_compression, isolate, frame_deadline, log_level, access_log) -> None:
+          settings_json, warmup, output_compression, isolate, frame_deadline, cluster, cpus_per_session,
+          gpus_per_session, replay_frames, log_level, access_log) -> None:
     """Run the HTTP denoise service (FastAPI + uvicorn; API under /v1, docs at /docs).
 
     Flags override SVGF_* environment variables; every other limit (timeouts, body sizes, ordering,
@@ -329,7 +338,8 @@ def serve(host, port, device, max_sessions, session_ttl, max_body_mb, max_width,
             max_body_bytes=None if max_body_mb is None else int(max_body_mb * 2**20), max_width=max_width,
             max_height=max_height, workers=workers, settings=settings, warmup=warmup,
             output_compression=output_compression, isolate=isolate, frame_deadline_s=frame_deadline,
-            log_level=log_level)
+            cluster=cluster, cpus_per_session=cpus_per_session, gpus_per_session=gpus_per_session,
+            replay_frames=replay_frames, log_level=log_level)
     except ValueError as exc:  # a bad flag or SVGF_* value: usage error (exit 1)
         raise click.UsageError(str(exc)) from exc
     try:

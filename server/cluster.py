@@ -1,0 +1,522 @@
+"""Sessions on a Ray cluster: ``svgf serve --cluster auto|local|ray://HOST:PORT|HOST:PORT``.
+
+Each session is a named, detached, restartable Ray actor (`SessionActor`, ``svgf-session-<id>`` in
+the ``svgf`` namespace) that owns the session's `Denoiser` and its history on whichever node Ray
+placed it (``cpus_per_session`` CPUs, ``gpus_per_session`` GPUs; a fraction shares a GPU). What a
+session is lives with its actor, not with the front end:
+
+- the token binding (the digest of the token that created it: another token gets 404);
+- the frame order (the last index run, the next one expected, the reorder wait: a frame ahead of the
+  next expected index waits up to ``reorder_wait_s`` for the ones before it, whichever front end they
+  come through; a frame not after the last one is refused with 409);
+- the idle TTL: an actor idle for ``session_ttl_s`` ends itself.
+
+So several front ends (``svgf serve --cluster`` processes on the same cluster) serve the same sessions,
+and a front end may restart without the sessions noticing: a front end that gets a request for a session
+it never saw looks the actor up by name (`RayEngine.attach`). What a front end keeps is a cache: its turn
+queue per session, and a replay buffer of the last ``replay_frames`` frames it forwarded.
+
+An actor that dies (its process crashed, its node went away) is restarted by Ray with an empty history.
+A frame that was running then, or that arrives while the actor restarts, gets 503 with Retry-After and
+keeps the session (no ``X-History-Reset``): resend it. The first frame after the restart first replays
+the buffered frames (denoised again, answers dropped) and answers ``X-History-Replayed: N``. When those
+frames are every frame since the session's start or last reset, the history is exactly the one that was
+lost; otherwise (a longer history, frames sent through another front end, ``replay_frames=0``) the
+answer also says ``X-History-Reset: true``: the history restarted from what could be replayed.
+
+Ray is imported lazily (the ``[cluster]`` extra); nothing else in the service depends on it.
+"""
+
+from __future__ import annotations
+
+import collections
+import hmac
+import logging
+import math
+import os
+import secrets
+import threading
+import time
+
+import numpy as np
+
+from denoiser.settings import DenoiserSettings
+from server.engine import RemoteDeviceError, WorkerLost, dummy_frame
+from server.errors import ApiError
+
+log = logging.getLogger("svgf.server")
+
+NAMESPACE = "svgf"
+PREFIX = "svgf-session-"
+FIELDS = ("normal", "depth", "albedo", "emission", "motion", "object_id")
+
+
+def actor_name(session_id: str) -> str:
+    return PREFIX + session_id
+
+
+# --- the actor ---------------------------------------------------------------------------------------------
+class SessionActor:
+    """One session on a node: its denoiser, history, owner, frame order and TTL (see the module text).
+
+    Runs with several threads (``max_concurrency``): frames wait for their turn on a condition, so a
+    frame that arrives early from one front end can wait for an earlier one from another."""
+
+    def __init__(self, meta: dict, settings: dict, device: str | None, ttl_s: float, reorder_wait_s: float,
+                 warmup: bool):
+        import ray
+
+        from cluster.unit import gpu_device_spec
+        from denoiser.device import Device, list_devices
+        from denoiser.stabilize import make_denoiser
+
+        self.meta = dict(meta)
+        ctx = ray.get_runtime_context()
+        self.restarted = bool(ctx.was_current_actor_reconstructed)
+        self.incarnation = secrets.token_hex(8)  # new on every (re)start: a front end sees the restart
+        gpu_ids = ray.get_gpu_ids()
+        if device is None and gpu_ids:
+            device = gpu_device_spec(gpu_ids, list_devices())
+        self.device = Device.select(device)
+        w, h = int(meta["width"]), int(meta["height"])
+        self.den = make_denoiser(w, h, meta["preset"], DenoiserSettings.from_dict(settings), self.device)
+        if warmup:  # the first launch at a size is slow on PoCL: here, not on the session's first frame
+            self.den.denoise(dummy_frame(w, h))
+            self.den.reset()
+        self.ttl_s, self.reorder_wait_s = float(ttl_s), float(reorder_wait_s)
+        self.last_index: int | None = None
+        self.expect: int | None = None if self.restarted else 0  # a restarted one waits for no lost frame
+        self.frames = 0
+        self.since_reset = 0
+        self.resets = 0
+        self.busy = 0
+        self.last_used = time.monotonic()
+        self.crash_next = False
+        self.cond = threading.Condition()
+        threading.Thread(target=self._expire, name="svgf-session-ttl", daemon=True).start()
+
+    # -- what front ends read --
+    def info(self) -> dict:
+        with self.cond:
+            self.last_used = time.monotonic()
+            return {**self.meta, "incarnation": self.incarnation, "restarted": self.restarted,
+                    "last_index": self.last_index, "expect": self.expect, "frames": self.frames,
+                    "since_reset": self.since_reset, "resets": self.resets,
+                    "memory_bytes": int(self.den.memory_bytes()), "device": self.device.describe(),
+                    "node": _node_id(), "pid": os.getpid()}
+
+    def check_owner(self, owner: str) -> bool:
+        return hmac.compare_digest(str(self.meta["owner"]), str(owner))
+
+    # -- frames --
+    def denoise(self, planes: dict, index: int, incarnation: str | None, wait: bool = True):
+        """("ok", out, history length, memory, frames since the reset), ("restarted", info) when
+        `incarnation` is not this one's (the caller replays, then resends), or ("out_of_order", last
+        index). `wait` False (a replay): no reorder wait."""
+        from denoiser.frame import Frame, GBuffer
+
+        if incarnation is not None and incarnation != self.incarnation:
+            return ("restarted", self.info())
+        with self.cond:
+            self.busy += 1
+            try:
+                deadline = time.monotonic() + self.reorder_wait_s
+                while wait and self.expect is not None and index > self.expect:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    self.cond.wait(left)
+                if self.last_index is not None and index <= self.last_index:
+                    return ("out_of_order", self.last_index)
+                if self.crash_next:  # fault injection (tests): a native crash in the middle of a frame
+                    os._exit(70)
+                gb = GBuffer(**{k: planes[k] for k in FIELDS if planes.get(k) is not None})
+                out = self.den.denoise(Frame(planes["color"], gb, index=index))
+                self.last_index, self.expect = index, index + 1
+                self.frames += 1
+                self.since_reset += 1
+                return ("ok", out, self.den.history_length(), int(self.den.memory_bytes()), self.since_reset)
+            finally:
+                self.busy -= 1
+                self.last_used = time.monotonic()
+                self.cond.notify_all()
+
+    def variance(self) -> np.ndarray:
+        with self.cond:
+            return self.den.variance()
+
+    def reset(self) -> None:
+        """Drop the history (a cut): the next frame may have any index."""
+        with self.cond:
+            self.den.reset()
+            self.last_index, self.expect = None, None
+            self.since_reset = 0
+            self.resets += 1
+            self.last_used = time.monotonic()
+            self.cond.notify_all()
+
+    def inject_crash(self) -> None:
+        """Tests and drills: the next frame kills this actor's process (as a segfault in OpenCL would)."""
+        self.crash_next = True
+
+    def end(self) -> None:
+        """DELETE: the actor ends for good (Ray does not restart it)."""
+        import ray
+
+        ray.actor.exit_actor()
+
+    def _expire(self) -> None:
+        import ray
+
+        period = min(max(self.ttl_s / 4, 0.05), 30.0)
+        while True:
+            time.sleep(period)
+            with self.cond:
+                idle = time.monotonic() - self.last_used
+                if self.busy or idle <= self.ttl_s:
+                    continue
+            log.info("event=session_expired session=%s idle_s=%.1f", self.meta["id"][:8], idle)
+            ray.kill(ray.get_runtime_context().current_actor, no_restart=True)
+            return
+
+
+def _node_id() -> str:
+    import ray
+
+    return ray.get_runtime_context().get_node_id()
+
+
+# --- the front end's side ---------------------------------------------------------------------------------
+class RayEngine:
+    """`server.engine.Engine`'s interface with every session in its own actor on a Ray cluster.
+
+    `cluster`: "auto" (the running cluster), "local" (start one in this process), "ray://HOST:PORT" or
+    "HOST:PORT". `replay_frames`: frames each session keeps here to rebuild a restarted actor's history
+    (0: none; each costs the frame's decoded planes, up to 64 bytes a pixel). `deadline_s`: the longest
+    one call may take before the actor is killed as stuck (Ray restarts it)."""
+
+    def __init__(self, cluster: str = "auto", *, device: str | None = None, cpus_per_session: float = 1.0,
+                 gpus_per_session: float = 0.0, replay_frames: int = 8, ttl_s: float = 300.0,
+                 reorder_wait_s: float = 2.0, deadline_s: float = 60.0, warmup: bool = True):
+        from cluster.runner import connect
+
+        self.cluster = cluster
+        self.ray = connect(cluster)
+        self.spec, self.cpus, self.gpus = device, float(cpus_per_session), float(gpus_per_session)
+        self.replay_frames, self.ttl_s = int(replay_frames), float(ttl_s)
+        self.reorder_wait_s, self.deadline_s, self.warmup = float(reorder_wait_s), float(deadline_s), bool(warmup)
+        self.restart_s = 5.0  # updated from how long a session's actor took to start
+        self.device = _ClusterDevice()
+        from cluster.unit import thread_env
+
+        env = thread_env(self.cpus) if not self.gpus else {"RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES": "1"}
+        self._actor_cls = self.ray.remote(SessionActor)
+        self._actor_opts = dict(namespace=NAMESPACE, lifetime="detached", max_restarts=-1, max_task_retries=0,
+                                max_concurrency=8, num_cpus=self.cpus, num_gpus=self.gpus,
+                                runtime_env={"env_vars": env} if env else None)
+        self._task = self.ray.remote(_denoise_task).options(
+            num_cpus=self.cpus, num_gpus=self.gpus, max_retries=0, runtime_env={"env_vars": env} if env else None)
+
+    # -- Engine's interface --
+    def describe(self) -> str:
+        nodes = [n for n in self.ray.nodes() if n.get("Alive")]
+        return (f"Ray cluster {self.cluster!r} ({len(nodes)} nodes; a session is an actor with "
+                f"{self.cpus:g} CPU, {self.gpus:g} GPU)")
+
+    def status(self) -> tuple[bool, str]:
+        if not self.ray.is_initialized():
+            return False, "not connected to the Ray cluster"
+        return True, ""
+
+    def warm_up(self, settings: DenoiserSettings) -> None:
+        """Nothing to compile here: each actor compiles (from the node's PoCL cache) when it starts."""
+
+    def denoiser(self, width: int, height: int, settings: DenoiserSettings, preset: str = "realtime"):
+        """A denoiser for /v1/denoise (one frame, no session): each frame is a Ray task."""
+        return _TaskDenoiser(self, width, height, settings, preset)
+
+    def session_denoiser(self, owner: str, width: int, height: int, settings: DenoiserSettings,
+                         preset: str = "realtime") -> RayDenoiser:
+        """A new session: its actor is started (and warmed up) on the cluster."""
+        sid = secrets.token_urlsafe(24)
+        meta = {"id": sid, "owner": owner, "width": int(width), "height": int(height), "preset": preset,
+                "settings": settings.to_dict(), "created": time.time()}
+        t0 = time.monotonic()
+        actor = self._actor_cls.options(name=actor_name(sid), **self._actor_opts).remote(
+            meta, settings.to_dict(), self.spec, self.ttl_s, self.reorder_wait_s, self.warmup)
+        try:
+            info = self._get(actor.info.remote(), "starting the session's actor", start=True)
+        except BaseException:
+            self._kill(actor)
+            raise
+        self.restart_s = max(1.0, time.monotonic() - t0)
+        return RayDenoiser(self, actor, info, owned=True)
+
+    def attach(self, session_id: str, owner: str) -> tuple[dict, RayDenoiser] | None:
+        """(info, denoiser) of a live session made elsewhere (another front end, or before a restart of
+        this one) if `owner` made it; None if there is no such session for this token."""
+        try:
+            actor = self.ray.get_actor(actor_name(session_id), namespace=NAMESPACE)
+        except ValueError:
+            return None
+        try:
+            if not self._get(actor.check_owner.remote(owner), "looking the session up"):
+                return None
+            info = self._get(actor.info.remote(), "looking the session up")
+        except ApiError:
+            return None
+        return info, RayDenoiser(self, actor, info, owned=False)
+
+    # -- calls --
+    def _get(self, ref, what: str, start: bool = False):
+        ray = self.ray
+        ex = ray.exceptions
+        try:
+            return ray.get(ref, timeout=self.deadline_s * (4 if start else 1))
+        except ex.GetTimeoutError:
+            raise WorkerLost(f"{what} took longer than {self.deadline_s:g} s", self.restart_s) from None
+        except ex.RayTaskError as exc:  # raised inside the actor
+            cause = exc.cause
+            from denoiser.errors import is_device_failure
+
+            if isinstance(cause, ApiError):
+                raise cause from None
+            if is_device_failure(cause):
+                raise RemoteDeviceError(f"{type(cause).__name__}: {cause}") from None
+            if isinstance(cause, ValueError):
+                raise ValueError(str(cause)) from None
+            raise RuntimeError(f"{type(cause).__name__} in the session's actor: {cause}") from None
+
+    def _kill(self, actor) -> None:
+        try:
+            self.ray.kill(actor, no_restart=True)
+        except Exception:  # (already gone)
+            pass
+
+    def close(self) -> None:
+        """Nothing to stop: the sessions are the cluster's and outlive this front end."""
+
+
+_TASK_DEVICE: dict = {}  # a task worker's device, opened by its first task (Ray reuses worker processes)
+
+
+def _denoise_task(spec: str | None, width: int, height: int, settings: dict, preset: str, planes: dict, index: int):
+    """One stateless frame on a node: (out, history length, variance)."""
+    import ray
+
+    from cluster.unit import gpu_device_spec
+    from denoiser.device import Device, list_devices
+    from denoiser.frame import Frame, GBuffer
+    from denoiser.stabilize import make_denoiser
+
+    gpu_ids = ray.get_gpu_ids()
+    if spec is None and gpu_ids:
+        spec = gpu_device_spec(gpu_ids, list_devices())
+    dev = _TASK_DEVICE.get(spec)
+    if dev is None:
+        dev = _TASK_DEVICE[spec] = Device.select(spec)
+    den = make_denoiser(width, height, preset, DenoiserSettings.from_dict(settings), dev)
+    gb = GBuffer(**{k: planes[k] for k in FIELDS if planes.get(k) is not None})
+    out = den.denoise(Frame(planes["color"], gb, index=index))
+    return out, den.history_length(), den.variance()
+
+
+class _TaskDenoiser:
+    """/v1/denoise on the cluster: `denoise` runs one Ray task; the AOVs come back with the result."""
+
+    def __init__(self, engine: RayEngine, width: int, height: int, settings: DenoiserSettings, preset: str):
+        self._engine, self.width, self.height = engine, int(width), int(height)
+        self._args = (engine.spec, self.width, self.height, settings.to_dict(), preset)
+        self._hist = self._var = None
+
+    def denoise(self, frame) -> np.ndarray:
+        frame.validate(self.height, self.width)
+        planes = {"color": frame.color, **{k: getattr(frame.gbuffer, k) for k in FIELDS}}
+        ref = self._engine._task.remote(*self._args, planes, int(frame.index))
+        try:
+            out, self._hist, self._var = self._engine._get(ref, "denoising a stateless frame")
+        except Exception as exc:
+            ex = self._engine.ray.exceptions
+            system = tuple(getattr(ex, n) for n in ("WorkerCrashedError", "NodeDiedError", "ObjectLostError",
+                                                    "OwnerDiedError", "RaySystemError") if hasattr(ex, n))
+            if isinstance(exc, system):
+                raise WorkerLost(f"the Ray worker was lost ({type(exc).__name__}): resend the frame", 1.0) from None
+            raise
+        return out
+
+    def history_length(self) -> np.ndarray:
+        return self._hist
+
+    def variance(self) -> np.ndarray:
+        return self._var
+
+    def reset(self) -> None:
+        pass
+
+    def memory_bytes(self) -> int:
+        return 0
+
+
+class _ClusterDevice:
+    info = None  # no one device: /v1/devices marks none as the selected one
+
+
+class SessionGone(ApiError):
+    def __init__(self, sid: str):
+        super().__init__(404, "session_not_found", f"session {sid!r}: its actor has ended (deleted, or evicted "
+                         "after its idle TTL)")
+
+
+class RayDenoiser:
+    """A session's actor seen from a front end: ``denoise``, ``reset``, ``history_length``, ``variance``,
+    ``memory_bytes`` as the in-process `Denoiser`, plus the replay buffer and the recovery report
+    (`recovery`: {"replayed": n, "complete": bool} after the first frame of a restarted actor)."""
+
+    warmed = True  # the actor ran its dummy frame already
+
+    def __init__(self, engine: RayEngine, actor, info: dict, owned: bool):
+        self._engine, self._actor = engine, actor
+        self.session_id = info["id"]
+        self.width, self.height = int(info["width"]), int(info["height"])
+        self.info = info
+        self.incarnation: str | None = info["incarnation"]
+        self._memory = int(info["memory_bytes"])
+        self._history: np.ndarray | None = None
+        self._buffer: collections.deque = collections.deque(maxlen=max(engine.replay_frames, 0))
+        # every frame since the last reset is in the buffer (a session attached here midway: unknown)
+        self._since_reset = 0 if owned else int(info["since_reset"])
+        self._lost = False
+        self.recovery: dict | None = None
+        self._lock = threading.Lock()
+
+    # -- Denoiser's interface --
+    def denoise(self, frame, index: int | None = None) -> np.ndarray:
+        """Denoise `frame` as the session's frame `index` (default ``frame.index``): the actor orders by it."""
+        frame.validate(self.height, self.width)
+        planes = {"color": frame.color, **{k: getattr(frame.gbuffer, k) for k in FIELDS}}
+        index = int(frame.index if index is None else index)
+        with self._lock:
+            if self._lost:
+                self._probe()
+            reply = self._call(planes, index)
+            if reply[0] == "restarted":
+                self._replay(reply[1])
+                reply = self._call(planes, index)
+            if reply[0] == "out_of_order":
+                raise ApiError(409, "frame_out_of_order", f"frame_index: {index} is not after this "
+                               f"session's last frame {reply[1]}; send >= {reply[1] + 1}, or reset=true for a "
+                               "new sequence")
+            if reply[0] != "ok":  # a restart during the replay: the next call tries again
+                self._lost = True
+                raise WorkerLost("the session's actor restarted again while its history was replayed",
+                                 self._engine.restart_s, history_kept=True)
+            _, out, hist, self._memory, since = reply
+            self._history = hist
+            if self._engine.replay_frames > 0:
+                self._buffer.append((index, planes))
+            self._since_reset = since
+            return out
+
+    def history_length(self) -> np.ndarray:
+        if self._history is None:
+            return np.zeros((self.height, self.width), np.float32)
+        return self._history.copy()
+
+    def variance(self) -> np.ndarray:
+        return self._engine._get(self._actor.variance.remote(), "reading the variance")
+
+    def reset(self) -> None:
+        """Drop the history. An actor that is down needs none: it restarts empty (nothing to replay)."""
+        with self._lock:
+            self._buffer.clear()
+            self._since_reset = 0
+            self._history = None
+            try:
+                self._engine._get(self._actor.reset.remote(), "resetting the session")
+            except Exception as exc:
+                if not self._actor_lost(exc):
+                    raise
+                self._lost = True
+
+    def memory_bytes(self) -> int:
+        return self._memory
+
+    def close(self) -> None:
+        """End the session's actor (DELETE)."""
+        try:
+            self._actor.end.remote()
+        except Exception:  # already gone
+            pass
+
+    def refresh(self) -> dict:
+        """The actor's view of the session (another front end may have sent frames)."""
+        with self._lock:
+            self.info = self._engine._get(self._actor.info.remote(), "reading the session")
+            return self.info
+
+    # -- internals --
+    def _call(self, planes: dict, index: int, wait: bool = True):
+        ref = self._actor.denoise.remote(planes, index, self.incarnation, wait)
+        try:
+            return self._engine._get(ref, f"denoising frame {index}")
+        except Exception as exc:
+            if self._actor_lost(exc):
+                self._lost = True
+                self._gone_or_restarting()
+                raise WorkerLost(f"the session's actor was lost while denoising frame {index} ({type(exc).__name__}"
+                                 f"); Ray restarts it: resend the frame after Retry-After seconds (the last "
+                                 f"{len(self._buffer)} frames are replayed first)", self._engine.restart_s,
+                                 history_kept=True) from None
+            raise
+
+    def _actor_lost(self, exc: BaseException) -> bool:
+        ex = self._engine.ray.exceptions
+        lost = tuple(getattr(ex, n) for n in ("RayActorError", "ActorUnavailableError", "ActorDiedError")
+                     if hasattr(ex, n))
+        return isinstance(exc, lost) or (isinstance(exc, WorkerLost) and not getattr(exc, "history_kept", False))
+
+    def _gone_or_restarting(self) -> None:
+        """After a lost call: 404 if the actor has ended for good (its name is free), else go on (503)."""
+        try:
+            self._engine.ray.get_actor(actor_name(self.session_id), namespace=NAMESPACE)
+        except ValueError:
+            raise SessionGone(self.session_id) from None
+
+    def _probe(self) -> None:
+        """After a loss: the restarted actor's incarnation (503 again while it is still restarting)."""
+        try:
+            info = self._engine._get(self._actor.info.remote(), "waiting for the session's actor", start=False)
+        except Exception as exc:
+            if self._actor_lost(exc):
+                self._gone_or_restarting()
+                raise WorkerLost("the session's actor is restarting", self._engine.restart_s,
+                                 history_kept=True) from None
+            raise
+        if info["incarnation"] != self.incarnation:
+            self._replay(info)
+        self._lost = False
+
+    def _replay(self, info: dict) -> None:
+        """The actor restarted with an empty history: denoise the buffered frames again, in order. The
+        history is the lost one exactly when the buffer holds every frame since the last reset."""
+        self.incarnation = info["incarnation"]
+        frames = list(self._buffer)
+        n = min(len(frames), self._since_reset)
+        complete = self._since_reset <= len(frames)
+        replayed = 0
+        for index, planes in frames[len(frames) - n:]:
+            if self._call(planes, index, wait=False)[0] != "ok":
+                complete = False
+                break
+            replayed += 1
+        kept = frames[len(frames) - n:len(frames) - n + replayed]
+        self._buffer = collections.deque(kept, maxlen=self._buffer.maxlen)
+        self._since_reset = replayed
+        self._lost = False
+        self.recovery = {"replayed": replayed, "complete": complete}
+        log.warning("event=session_actor_restarted session=%s replayed=%d complete=%s", self.session_id[:8],
+                    replayed, complete)
+
+
+def retry_after(exc: WorkerLost) -> str:
+    return str(max(1, math.ceil(exc.retry_after_s)))

@@ -1,0 +1,208 @@
+"""`svgf serve --cluster`: every session a named, restartable Ray actor (`server.cluster`), on a real local
+Ray cluster of two raylets (the fixture of test_cluster_ray: 127.0.0.1, dashboard and usage stats off,
+token authentication).
+
+What is checked: a session's frames over HTTP are the library's; a session actor killed in the middle
+of a frame gives 503 + Retry-After without losing the session, then the resent frame replays the
+buffered history and is again exactly the library's (``X-History-Replayed``), or says the history was
+reset when the buffer could not hold it all; a second front end serves the sessions of the first (the
+token binding and the frame order live in the actor); DELETE and the idle TTL end the actor for every
+front end; /v1/denoise runs as a Ray task.
+
+Skipped when Ray is not installed (``pip install 'svgf-denoiser[cluster]'``)."""
+
+from __future__ import annotations
+
+import importlib.util
+import time
+
+import numpy as np
+import pytest
+from test_cluster_ray import ray_cluster  # noqa: F401 (the module's cluster fixture)
+
+from denoiser import Denoiser, DenoiserSettings
+from denoiser.io import read_frame
+from tests.test_server_support import frame_bytes, rgb_of
+
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
+                                reason="ray is not installed (pip install 'svgf-denoiser[cluster]')")
+
+W, H = 40, 24
+TOKENS = ("token-a", "token-b")
+
+
+def _auth(k: int, exr: bool = False) -> dict:
+    return {"Authorization": f"Bearer {TOKENS[k]}", **({"Content-Type": "image/x-exr"} if exr else {})}
+
+
+def _client(**kw):
+    from fastapi.testclient import TestClient
+
+    from server.app import create_app
+    from server.cluster import RayEngine
+    from server.config import ServerConfig
+
+    cfg = ServerConfig(warmup=False, api_token=",".join(TOKENS), reorder_wait_s=0.5, session_ttl_s=kw.pop("ttl", 300.0))
+    engine = RayEngine("auto", cpus_per_session=0.5, replay_frames=kw.pop("replay", 8), ttl_s=cfg.session_ttl_s,
+                       reorder_wait_s=cfg.reorder_wait_s, deadline_s=60.0, warmup=False)
+    return TestClient(create_app(cfg, engine=engine))
+
+
+def _actor(sid: str):
+    import ray
+
+    from server.cluster import NAMESPACE, actor_name
+
+    return ray.get_actor(actor_name(sid), namespace=NAMESPACE)
+
+
+def _library(frames: list[bytes], cl_device) -> list[np.ndarray]:
+    den = Denoiser(W, H, DenoiserSettings(), device=cl_device)
+    return [den.denoise(read_frame(b, index=t)) for t, b in enumerate(frames)]
+
+
+def _create(c) -> str:
+    r = c.post("/v1/sessions", json={"width": W, "height": H}, headers=_auth(0))
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def _post(c, sid, t, body, k=0):
+    return c.post(f"/v1/sessions/{sid}/frames?frame_index={t}&float=true", content=body, headers=_auth(k, exr=True))
+
+
+def _until_served(c, sid, t, body, timeout=60.0):
+    """Resend frame `t` while the session answers 503 (its actor restarting), as a client would."""
+    t_end = time.monotonic() + timeout
+    while True:
+        r = _post(c, sid, t, body)
+        if r.status_code != 503:
+            return r
+        assert r.json()["error"] == "session_restarting", r.text
+        assert "X-History-Reset" not in r.headers and int(r.headers["Retry-After"]) >= 1
+        assert time.monotonic() < t_end, "the session's actor did not come back"
+        time.sleep(0.2)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return [frame_bytes(W, H, seed=5, index=t) for t in range(7)]
+
+
+def test_a_session_actor_killed_mid_frame_recovers_its_exact_history(ray_cluster, frames, cl_device):  # noqa: F811
+    want = _library(frames, cl_device)
+    with _client() as c:
+        sid = _create(c)
+        actor = _actor(sid)
+        import ray
+
+        pid = ray.get(actor.info.remote())["pid"]
+        for t in range(4):
+            r = _post(c, sid, t, frames[t])
+            assert r.status_code == 200, r.text
+            np.testing.assert_array_equal(rgb_of(r.content), want[t])
+        ray.get(actor.inject_crash.remote())
+        r = _post(c, sid, 4, frames[4])  # the actor's process dies in the middle of this frame
+        assert r.status_code == 503, r.text
+        assert r.json()["error"] == "session_restarting" and int(r.headers["Retry-After"]) >= 1
+        assert "X-History-Reset" not in r.headers  # the session is kept
+        r = _until_served(c, sid, 4, frames[4])
+        assert r.status_code == 200, r.text
+        assert r.headers["X-History-Replayed"] == "4" and "X-History-Reset" not in r.headers
+        np.testing.assert_array_equal(rgb_of(r.content), want[4])  # the lost history, rebuilt exactly
+        assert ray.get(actor.info.remote())["pid"] != pid  # (a new process did it)
+        r = _post(c, sid, 5, frames[5])
+        assert r.status_code == 200 and "X-History-Replayed" not in r.headers
+        np.testing.assert_array_equal(rgb_of(r.content), want[5])
+        assert c.get(f"/v1/sessions/{sid}", headers=_auth(0)).json()["frames"] >= 6
+        assert c.delete(f"/v1/sessions/{sid}", headers=_auth(0)).status_code == 204
+
+
+def test_a_history_longer_than_the_buffer_is_replayed_in_part_and_said_reset(ray_cluster, frames):  # noqa: F811
+    import ray
+
+    with _client(replay=2) as c:
+        sid = _create(c)
+        for t in range(4):
+            assert _post(c, sid, t, frames[t]).status_code == 200
+        ray.get(_actor(sid).inject_crash.remote())
+        assert _post(c, sid, 4, frames[4]).status_code == 503
+        r = _until_served(c, sid, 4, frames[4])
+        assert r.status_code == 200, r.text
+        assert r.headers["X-History-Replayed"] == "2" and r.headers["X-History-Reset"] == "true"
+        assert float(r.headers["X-History-Mean"]) <= 3.0 + 1e-6  # 2 replayed frames + this one, not 5
+        c.delete(f"/v1/sessions/{sid}", headers=_auth(0))
+
+
+def test_a_second_front_end_serves_the_same_sessions(ray_cluster, frames, cl_device):  # noqa: F811
+    want = _library(frames, cl_device)
+    with _client() as a, _client() as b:
+        sid = _create(a)
+        for t in range(2):
+            assert _post(a, sid, t, frames[t]).status_code == 200
+        assert _post(b, sid, 2, frames[2], k=1).status_code == 404  # another token: no such session
+        r = _post(b, sid, 2, frames[2])  # B never saw the session: it finds the actor
+        assert r.status_code == 200, r.text
+        np.testing.assert_array_equal(rgb_of(r.content), want[2])  # the history A built
+        r = _post(a, sid, 3, frames[3])
+        np.testing.assert_array_equal(rgb_of(r.content), want[3])
+        r = _post(b, sid, 3, frames[3])  # the order lives in the actor: B's view was one frame behind
+        assert r.status_code == 409 and r.json()["error"] == "frame_out_of_order", r.text
+        info = a.get(f"/v1/sessions/{sid}", headers=_auth(0)).json()
+        assert info["frames"] == 4 and info["last_index"] == 3
+        assert b.delete(f"/v1/sessions/{sid}", headers=_auth(0)).status_code == 204
+        t_end = time.monotonic() + 20
+        while True:  # the actor ends for A as well
+            r = _post(a, sid, 4, frames[4])
+            if r.status_code == 404:
+                break
+            assert time.monotonic() < t_end, r.text
+            time.sleep(0.2)
+
+
+def test_an_idle_session_actor_ends_itself_after_the_ttl(ray_cluster, frames):  # noqa: F811
+    with _client(ttl=1.0) as c:
+        sid = _create(c)
+        assert _post(c, sid, 0, frames[0]).status_code == 200
+        t_end = time.monotonic() + 20
+        while True:
+            try:
+                _actor(sid)
+            except ValueError:
+                break
+            assert time.monotonic() < t_end, "the idle actor is still alive"
+            time.sleep(0.25)
+        with _client() as other:  # a front end that never saw it: 404, as for an unknown id
+            assert other.get(f"/v1/sessions/{sid}", headers=_auth(0)).status_code == 404
+
+
+def test_stateless_denoise_runs_as_a_task(ray_cluster, frames, cl_device):  # noqa: F811
+    want = Denoiser(W, H, DenoiserSettings(temporal=False, spatial=True), device=cl_device).denoise(
+        read_frame(frames[0]))
+    with _client() as c:
+        r = c.post("/v1/denoise?float=true", content=frames[0], headers=_auth(0, exr=True))
+        assert r.status_code == 200, r.text
+        np.testing.assert_array_equal(rgb_of(r.content), want)
+
+
+def test_svgf_serve_on_the_cluster_outlives_its_front_end(ray_cluster, frames, cl_device):  # noqa: F811
+    """The real command on loopback, twice: the second process serves the session the first one made."""
+    import httpx
+
+    from tests.test_server_support import serve
+
+    want = _library(frames, cl_device)
+    env = {"SVGF_API_TOKEN": TOKENS[0], "SVGF_CLUSTER_CPUS": "0.5", "SVGF_WARMUP": "0"}
+    args = ("--cluster", ray_cluster.address, "--no-access-log", "--log-level", "warning")
+    with serve(*args, env=env) as url:
+        sid = httpx.post(url + "/v1/sessions", json={"width": W, "height": H}, headers=_auth(0), timeout=60).json()["id"]
+        for t in range(2):
+            r = httpx.post(f"{url}/v1/sessions/{sid}/frames?frame_index={t}&float=true", content=frames[t],
+                           headers=_auth(0, exr=True), timeout=60)
+            assert r.status_code == 200, r.text
+    with serve(*args, env=env) as url:  # a new front end process: nothing of the session is in it
+        r = httpx.post(f"{url}/v1/sessions/{sid}/frames?frame_index=2&float=true", content=frames[2],
+                       headers=_auth(0, exr=True), timeout=60)
+        assert r.status_code == 200, r.text
+        np.testing.assert_array_equal(rgb_of(r.content), want[2])
+        assert httpx.delete(f"{url}/v1/sessions/{sid}", headers=_auth(0), timeout=60).status_code == 204
