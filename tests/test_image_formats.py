@@ -355,6 +355,18 @@ def test_sheet_tiles_are_downscaled_on_linear_values(tmp_path):
     assert sorted(os.listdir(tmp_path)) == ["sheet.png"]
 
 
+def test_sheet_downscale_counts_bad_values_as_zero():
+    """NaN, inf and negative pixels count as 0 in the mean (as the tonemap maps them), not spreading."""
+    from svgf.jobs.sheet import MAX_TILE_W, tile
+
+    img = np.ones((4, 2 * MAX_TILE_W, 3), np.float32)
+    img[0, 0], img[0, 3], img[2, 5] = np.nan, np.inf, -5.0
+    t = tile(img)
+    one, three_quarters = (np.round(srgb_encode(v / (1 + v)) * 255) for v in (1.0, 0.75))
+    assert (t[0, 0] == three_quarters).all() and (t[0, 1] == three_quarters).all()
+    assert (t[1, 2] == three_quarters).all() and (t[1, 3:] == one).all() and (t[0, 2:] == one).all()
+
+
 def test_sheet_downscale_is_an_area_mean():
     from svgf.jobs.sheet import downscale
 

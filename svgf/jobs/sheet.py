@@ -26,13 +26,27 @@ def tile_size(w: int, h: int, max_w: int = MAX_TILE_W) -> tuple[int, int]:
     return max(1, round(w * scale)), max(1, round(h * scale))
 
 
-def _area_weights(n: int, m: int) -> np.ndarray:
-    """(m, n) matrix: output sample i averages input samples over [i * n/m, (i+1) * n/m), by overlap."""
-    edges = np.arange(m + 1) * (n / m)
-    lo, hi = edges[:-1, None], edges[1:, None]
-    px = np.arange(n)[None, :]
-    overlap = np.clip(np.minimum(hi, px + 1) - np.maximum(lo, px), 0.0, None)
-    return overlap / overlap.sum(axis=1, keepdims=True)
+def _area_axis(x: np.ndarray, m: int, axis: int) -> np.ndarray:
+    """`x` averaged along `axis` from n to m samples: output i is the mean of the input over
+    [i * n/m, (i+1) * n/m), each input sample weighted by its overlap (at most ceil(n/m) + 1 of them)."""
+    n = x.shape[axis]
+    if m == n:
+        return x
+    step = n / m
+    lo = np.arange(m) * step
+    hi = lo + step
+    first = np.floor(lo).astype(np.int64)
+    shape = [1] * x.ndim
+    shape[axis] = m
+    out = np.zeros(x.shape[:axis] + (m,) + x.shape[axis + 1:], np.float32)
+    for j in range(int(np.ceil(step)) + 1):
+        idx = first + j
+        w = np.clip(np.minimum(hi, idx + 1) - np.maximum(lo, idx), 0.0, None)
+        w[idx >= n] = 0.0
+        if not w.any():
+            continue
+        out += np.take(x, np.minimum(idx, n - 1), axis=axis) * (w / step).astype(np.float32).reshape(shape)
+    return out
 
 
 def downscale(img: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -40,24 +54,25 @@ def downscale(img: np.ndarray, width: int, height: int) -> np.ndarray:
     the mean of the input area it covers (partial pixels weighted by their overlap); no upscaling."""
     img = np.asarray(img, dtype=np.float32)
     h, w = img.shape[:2]
-    if (width, height) == (w, h):
-        return img
     if width > w or height > h:
         raise ValueError(f"downscale: {w}x{h} -> {width}x{height} would upscale")
-    wy = _area_weights(h, height).astype(np.float32)
-    wx = _area_weights(w, width).astype(np.float32)
-    return np.einsum("yh,hwc,xw->yxc", wy, img, wx, optimize=True).astype(np.float32)
+    return _area_axis(_area_axis(img, height, 0), width, 1)
 
 
 def tile(img: np.ndarray, ldr: bool = False, exposure: float = 1.0, max_w: int = MAX_TILE_W) -> np.ndarray:
     """(h,w,3) uint8 of a linear HDR image (downscaled to at most `max_w` wide on the linear values, then
     tonemapped) or of an LDR image in [0,1] (`ldr`: downscaled on those values)."""
-    x = np.nan_to_num(np.asarray(img, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-    if not ldr:
-        x = np.clip(x * exposure, 0.0, None)  # what tonemap sees, so the mean is of what it would map
-    h, w = x.shape[:2]
-    x = downscale(x, *tile_size(w, h, max_w))
-    x = np.clip(x, 0, 1) if ldr else tonemap(x)
+    h, w = img.shape[:2]
+    size = tile_size(w, h, max_w)
+    if ldr:
+        x = downscale(np.clip(np.nan_to_num(np.asarray(img, dtype=np.float32)), 0, 1), *size)
+    elif size == (w, h):
+        x = tonemap(img, exposure)
+    else:  # what tonemap would see per pixel (NaN, inf and negative values as 0), averaged, then mapped
+        x = np.asarray(img, dtype=np.float32) * np.float32(exposure)
+        x[~(x < np.inf)] = 0.0
+        np.maximum(x, 0.0, out=x)
+        x = tonemap(downscale(x, *size))
     return (np.clip(x, 0, 1) * 255.0 + 0.5).astype(np.uint8)
 
 
