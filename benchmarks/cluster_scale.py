@@ -4,6 +4,11 @@ ratio to one worker; the engine's overhead: per unit (batch wall time minus the 
 their tasks, over the units, with one worker), per frame, and an empty task's round trip. The
 in-process ``local`` mode on the same batch is the no-engine baseline.
 
+The service's sessions on the cluster (``svgf serve --cluster``): ms per frame of one session's actor
+(`server.cluster.RayEngine`, what a front end calls) against a `Denoiser` in this process, same frames,
+at ``--session-size`` (640x360): the difference is what the actor costs a frame (the object-store copy
+of the planes each way, the call's round trip).
+
 Each worker count gets a fresh single-node Ray instance on the loopback address (no dashboard, no
 usage stats) and a warm-up batch first (worker processes started, kernels built), so the timed batch
 measures steady state. On a machine with C cores the ceiling of the ratio is C (2 here).
@@ -51,6 +56,39 @@ def batch_plan(pats: list[str], out: Path):
                 force=True)
 
 
+def session_cost(w: int, h: int, n: int) -> dict:
+    """ms per frame (wall, mean over `n` after 3 warm-up frames) of a session actor and of a Denoiser here."""
+    import numpy as np
+
+    from denoiser import Denoiser, DenoiserSettings
+    from denoiser.device import Device
+    from denoiser.frame import Frame, GBuffer
+    from server.cluster import RayEngine
+
+    rng = np.random.default_rng(1)
+    z = np.full((h, w), 3.0, np.float32)
+    nrm = np.zeros((h, w, 3), np.float32)
+    nrm[..., 2] = 1
+    frames = [Frame(rng.random((h, w, 3), np.float32), GBuffer(normal=nrm, depth=z, albedo=np.full((h, w, 3), 0.7,
+                    np.float32), motion=np.zeros((h, w, 2), np.float32)), index=t) for t in range(n + 3)]
+    settings = DenoiserSettings()
+    eng = RayEngine("auto", cpus_per_session=os.cpu_count(), warmup=True)
+    remote = eng.session_denoiser("", w, h, settings)
+    local = Denoiser(w, h, settings, Device.select(None))
+    out = {"size": [w, h], "frames": n}
+    try:
+        for name, den in (("actor", remote), ("local", local)):
+            for f in frames[:3]:
+                den.denoise(f)
+            t = time.perf_counter()
+            for f in frames[3:]:
+                den.denoise(f)
+            out[f"{name}_ms"] = (time.perf_counter() - t) / n * 1e3
+    finally:
+        remote.close()
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--shots", type=int, default=8)
@@ -58,6 +96,8 @@ def main() -> None:
     ap.add_argument("--size", default="128x96")
     ap.add_argument("--workers", default="1,2,4")
     ap.add_argument("--noop-tasks", type=int, default=200)
+    ap.add_argument("--session-size", default="640x360")
+    ap.add_argument("--session-frames", type=int, default=20)
     ap.add_argument("--out", default=str(RESULTS / "cluster_scale.json"))
     args = ap.parse_args()
 
@@ -106,6 +146,13 @@ def main() -> None:
                 res["runs"].append(run)
             finally:
                 ray.shutdown()
+        # a session's actor with every CPU (as the in-process Denoiser has them)
+        ray.init(num_cpus=os.cpu_count(), include_dashboard=False, logging_level="WARNING", log_to_driver=False,
+                 object_store_memory=200 * 2**20)
+        try:
+            res["session"] = session_cost(*parse_size(args.session_size), args.session_frames)
+        finally:
+            ray.shutdown()
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
@@ -124,6 +171,10 @@ def main() -> None:
         print(f"engine overhead (1 worker, wall minus time in units): {r1['overhead_per_unit_ms']:.1f} ms per unit, "
               f"{r1['overhead_per_frame_ms']:.2f} ms per frame; empty task round trip "
               f"{r1['noop_roundtrip_ms']:.2f} ms")
+    if "session" in res:
+        se = res["session"]
+        print(f"session at {se['size'][0]}x{se['size'][1]}: actor {se['actor_ms']:.1f} ms/frame, in process "
+              f"{se['local_ms']:.1f} ms/frame: the actor adds {se['actor_ms'] - se['local_ms']:.1f} ms a frame")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2) + "\n")
     print(f"wrote {args.out}")
