@@ -126,10 +126,12 @@ def _psnr_of(mse: float) -> float | None:
 # * edges: pixels within 1 px (their 3x3 neighbourhood) of a depth or normal discontinuity of the reference's
 #   G-buffer, or of a hit/miss boundary.
 # * misses: the noisy frame's G-buffer miss mask (the sky).
-# * changed_lighting: hit pixels on a still surface (see `still_mask`) whose reference luminance, averaged over
-#   the still pixels of a (2 LIGHT_CHANGE_RADIUS + 1)^2 window, changed against the previous frame's reference by
-#   more than LIGHT_CHANGE_REL of the larger of the two (floored at LIGHT_CHANGE_FLOOR): the light moved or changed.
-# * static: hit pixels on a still surface that are none of the above.
+# * changed_lighting: hit pixels on a surface that stayed still (see `still_mask`) over the last LIGHT_CHANGE_FRAMES
+#   frames whose reference luminance, averaged over the still pixels of a (2 LIGHT_CHANGE_RADIUS + 1)^2 window,
+#   changed against one of those frames' references by more than LIGHT_CHANGE_REL of the larger of the two
+#   (floored at LIGHT_CHANGE_FLOOR): the light moved or changed within the span a history covers.
+# * static: hit pixels on a surface still over those frames that are none of the above: a valid, unchanging
+#   history.
 
 EDGE_DEPTH_REL = 0.1
 """Neighbouring depths differing by more than this fraction of the nearer one are a discontinuity. A plane seen at
@@ -150,6 +152,11 @@ LIGHT_CHANGE_FLOOR = 0.02
 """Linear luminance below which a change is measured against this instead (dark pixels: noise, not light)."""
 LIGHT_CHANGE_RADIUS = 1
 """The reference luminance is averaged over the still pixels of a (2r+1)^2 window first (its noise over ~3x)."""
+LIGHT_CHANGE_FRAMES = 4
+"""Lighting is compared with the references of this many previous frames, not only the last one: a history
+blended with alpha 0.2 is mostly its last ~5 frames, so a light that changes a pixel by 4% a frame leaves it
+~15% behind. Against the previous frame alone, 71-85% of fence's and 86-94% of light-sweep's "static" pixels
+(bench-quick, blender-small) changed by more than LIGHT_CHANGE_REL over 4 frames."""
 METAL_MAX_DIFFUSE = 0.05
 """Blender: a pixel is metal if its averaged DiffCol luminance is at most this (0 on a metal; a pixel that is 10%
 a diffuse surface of albedo 0.5 reaches it)."""
@@ -290,31 +297,34 @@ CLASS_DEFINITIONS = {
     "edges": f"within 1 px (3x3) of a depth step > {EDGE_DEPTH_REL:g} relative, a crease > {EDGE_NORMAL_DEG:g} "
              "degrees or a hit/miss boundary of the reference's G-buffer",
     "misses": "the noisy frame's G-buffer miss mask",
-    "changed_lighting": f"hit, still (motion <= {STILL_MOTION_PX:g} px, same object id, depth within "
-                        f"{SAME_SURFACE_DEPTH_REL:g}), reference luminance ({2 * LIGHT_CHANGE_RADIUS + 1}x"
-                        f"{2 * LIGHT_CHANGE_RADIUS + 1} mean over still pixels) changed by > {LIGHT_CHANGE_REL:g} of "
-                        f"max(now, before, {LIGHT_CHANGE_FLOOR:g}) against the previous frame's reference",
-    "static": "hit and still, none of metal, edges, changed_lighting",
+    "changed_lighting": f"hit, still over the last {LIGHT_CHANGE_FRAMES} frames (motion <= {STILL_MOTION_PX:g} px, "
+                        f"same object id, depth within {SAME_SURFACE_DEPTH_REL:g}), reference luminance "
+                        f"({2 * LIGHT_CHANGE_RADIUS + 1}x{2 * LIGHT_CHANGE_RADIUS + 1} mean over still pixels) "
+                        f"changed by > {LIGHT_CHANGE_REL:g} of max(now, then, {LIGHT_CHANGE_FLOOR:g}) against one "
+                        "of those frames' references",
+    "static": f"hit and still over the last {LIGHT_CHANGE_FRAMES} frames, none of metal, edges, changed_lighting",
 }
 """What each class of analysis["psnr_by_class"] is, written into the JSON beside it (metal: per sequence)."""
 
 
-def frame_classes(frame, ref_frame, prev_ref, metal_ids=None, diffuse=None) -> dict[str, np.ndarray | None]:
+def frame_classes(frame, ref_frame, past=(), metal_ids=None, diffuse=None) -> dict[str, np.ndarray | None]:
     """The class masks of one frame: `frame` the noisy input (its miss mask and motion), `ref_frame` the
-    reference (its colour and G-buffer), `prev_ref` the previous frame's (reference colour, reference G-buffer)
-    or None (first frame: nothing is still). Metal from `metal_ids` (tracer objects) if given, else from
-    `diffuse` (Blender's DiffCol), else None (unknown)."""
+    reference (its colour and G-buffer), `past` the previous frames newest first, each (reference colour,
+    reference G-buffer, the noisy frame's motion), up to LIGHT_CHANGE_FRAMES of them (empty on the first frame:
+    nothing is still). Metal from `metal_ids` (tracer objects) if given, else from `diffuse` (Blender's DiffCol),
+    else None (unknown)."""
     g = ref_frame.gbuffer
     misses = frame.gbuffer.miss_mask()
     edges = edge_mask(g.depth, g.normal)
-    if prev_ref is None:
-        still = np.zeros(misses.shape, bool)
-        changed = still
-    else:
-        prev_color, pg = prev_ref
-        same = same_surface_mask(g.depth, pg.depth, g.object_id, pg.object_id)
-        still = still_mask(frame.gbuffer.motion, same)
-        changed = changed_lighting_mask(ref_frame.color, prev_color, still)
+    past = list(past)[:LIGHT_CHANGE_FRAMES]
+    still = np.zeros(misses.shape, bool) if not past else ~misses
+    motion = frame.gbuffer.motion  # frame j+1's motion takes its pixels back to frame j
+    for _, pg, pmotion in past:  # still since then: no motion in any frame between, the same surface as then
+        still = still_mask(motion, still & same_surface_mask(g.depth, pg.depth, g.object_id, pg.object_id))
+        motion = pmotion
+    changed = np.zeros(misses.shape, bool)
+    for pcolor, _, _ in past:
+        changed |= changed_lighting_mask(ref_frame.color, pcolor, still)
     if metal_ids is not None:
         metal = metal_mask_from_ids(g.object_id, metal_ids)
     elif diffuse is not None:
@@ -381,7 +391,7 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
     by_class: dict[str, dict[str, list[tuple[float, int]]]] = {m: {c: [] for c in CLASSES} for m, _ in ms}
     class_pixels = {c: 0 for c in CLASSES}
     metal_frames = 0
-    prev_ref = None  # (colour, G-buffer) of the previous frame's reference, for changed_lighting and still
+    past_refs: list = []  # (reference colour, reference G-buffer, motion) of the previous frames, newest first
     t_seq = time.perf_counter()
     for k, f in enumerate(frames):
         frame = read_canonical(ds_root / frame_path(seq["noisy"], f), index=f)
@@ -414,7 +424,7 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
             fresh = hit & (hist < FRESH_HISTORY)
             fresh_share.append(float(fresh.sum() / max(1, hit.sum())))
             ids = frame.gbuffer.object_id
-            cls = frame_classes(frame, ref_frame, prev_ref, metal_ids,
+            cls = frame_classes(frame, ref_frame, past_refs, metal_ids,
                                 _blender_diffuse(ds_root, seq, f, (h, w)) if metal_ids is None else None)
             cls = {c: mask for c, mask in cls.items() if mask is not None}
             metal_frames += "metal" in cls
@@ -441,7 +451,7 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
             ref_flicker.append(float(np.mean(np.abs(tonemap(ref) - tonemap(prev["noisy"][1])))))
         for name in outs:
             prev[name] = (outs[name], ref)
-        prev_ref = (ref, ref_frame.gbuffer)
+        past_refs = [(ref, ref_frame.gbuffer, frame.gbuffer.motion), *past_refs][:LIGHT_CHANGE_FRAMES]
         echo(f"  {seq['scene']} frame {f} ({k + 1}/{len(frames)}){' [warm-up]' if k < warmup else ''}: "
              f"{time.perf_counter() - t_seq:.0f} s")
     if sheet is not None and sheet_rows:

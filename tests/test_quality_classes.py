@@ -132,8 +132,8 @@ def test_brightened_patch_on_a_still_surface_is_changed_lighting(q):
 def test_reference_noise_alone_is_not_changed_lighting(q):
     h, w = 16, 20
     rng = np.random.default_rng(4)
-    for _ in range(5):
-        assert not q.changed_lighting_mask(_lit(h, w, rng), _lit(h, w, rng), np.ones((h, w), bool)).any()
+    for _ in range(5):  # +-8% a pixel (a 256-spp reference's is ~4% median, 17% at the 90th percentile)
+        assert not q.changed_lighting_mask(_lit(h, w, rng, 0.08), _lit(h, w, rng, 0.08), np.ones((h, w), bool)).any()
 
 
 def test_dark_pixels_use_the_floor(q):
@@ -211,9 +211,21 @@ SKY = slice(0, 3)  # rows 0-2 miss
 STEP_COL = 16  # depth 2 left of it, 4 from it on
 METAL = (slice(8, 12), slice(3, 7))  # DiffCol 0, object id 2
 PATCH = (slice(9, 13), slice(9, 13))  # a light brightens here, 1.5x a frame
+SLOW = (slice(5, 8), slice(18, 22))  # and here by 4% a frame: changed only against several frames back
 
 
-def _gbuffer():
+def _rings() -> np.ndarray:
+    """The 1-px rings around PATCH and SLOW."""
+    r = np.zeros((H, W), bool)
+    for ys, xs in (PATCH, SLOW):
+        r[ys.start - 1:ys.stop + 1, xs.start - 1:xs.stop + 1] = True
+        r[ys, xs] = False
+    return r
+
+
+def _gbuffer(t: int | None = None):
+    """The scene's G-buffer; with frame `t`, the rings around PATCH and SLOW change object id every frame (never
+    still: neither changed_lighting nor static, and left out of their neighbours' window means)."""
     depth = np.full((H, W), 2.0, F)
     depth[:, STEP_COL:] = 4.0
     depth[SKY] = np.inf
@@ -222,6 +234,8 @@ def _gbuffer():
     ids = np.ones((H, W), np.uint32)
     ids[METAL] = 2
     ids[SKY] = 0
+    if t is not None:
+        ids[_rings()] = 3 + t % 2
     return GBuffer(normal=n, depth=depth, object_id=ids, motion=np.zeros((H, W, 2), F))
 
 
@@ -229,6 +243,7 @@ def _reference(t):
     c = np.full((H, W, 3), 0.5, F)
     c[SKY] = 0.2
     c[PATCH] *= 1.5 ** t
+    c[SLOW] *= 1.04 ** t
     return c
 
 
@@ -248,7 +263,7 @@ def test_frame_classes_pick_each_region(q):
     prev_ids[13:, :4] = 5  # another object was here last frame (motion 0): not still, so not static
     prev = Frame(_reference(2), GBuffer(normal=gb.normal, depth=gb.depth, object_id=prev_ids, motion=gb.motion))
     cur = Frame(_reference(3), gb)
-    cls = q.frame_classes(cur, cur, (prev.color, prev.gbuffer), None, diffuse)
+    cls = q.frame_classes(cur, cur, [(prev.color, prev.gbuffer, prev.gbuffer.motion)], None, diffuse)
     assert not cls["static"][13:, :4].any() and not cls["changed_lighting"][13:, :4].any()
     miss = np.zeros((H, W), bool)
     miss[SKY] = True
@@ -261,6 +276,7 @@ def test_frame_classes_pick_each_region(q):
     patch[PATCH] = True
     grown = np.zeros((H, W), bool)
     grown[8:14, 8:14] = True
+    grown[SLOW] = True  # (a single previous frame: the slow change is under the threshold)
     assert patch[cls["changed_lighting"]].sum() == patch.sum() and not (cls["changed_lighting"] & ~grown).any()
     rest = ~miss & ~metal & ~_expected_edges() & ~grown
     rest[13:, :4] = False
@@ -268,9 +284,40 @@ def test_frame_classes_pick_each_region(q):
     others = cls["metal"] | cls["edges"] | cls["misses"] | cls["changed_lighting"]
     assert not (cls["static"] & others).any()
     # the first frame has no previous one: nothing is still, so nothing is static or changed_lighting
-    first = q.frame_classes(cur, cur, None, {2})
+    first = q.frame_classes(cur, cur, (), {2})
     assert not first["static"].any() and not first["changed_lighting"].any()
     assert (first["metal"] == metal).all()  # tracer ids: object 2 is the metal one
+
+
+def test_slow_relighting_counts_over_the_history_window(q):
+    """4% brighter a frame: under LIGHT_CHANGE_REL against the last frame, over it against 4 frames back; an object
+    that passed 2 frames ago (motion then) leaves the pixels neither still nor static."""
+    gb = _gbuffer()
+    frames = {t: Frame(_reference(0) * F(1.04 ** t), gb) for t in range(5)}
+    past = [(frames[t].color, gb, gb.motion) for t in (3, 2, 1, 0)]
+    hit = ~gb.miss_mask()
+    inner = hit & ~_expected_edges()
+    one = q.frame_classes(frames[4], frames[4], past[:1])
+    assert not one["changed_lighting"].any() and one["static"][inner].all()
+    four = q.frame_classes(frames[4], frames[4], past)
+    assert four["changed_lighting"][hit].all() and not four["static"].any()
+    mv = gb.motion.copy()
+    mv[13:, :4] = (1.5, 0.0)  # frame 2 moved these pixels (frame 3's motion is 0 again)
+    moved = GBuffer(normal=gb.normal, depth=gb.depth, object_id=gb.object_id, motion=mv)
+    past[1] = (frames[2].color, moved, mv)
+    c = q.frame_classes(frames[4], frames[4], past)
+    assert not c["changed_lighting"][13:, :4].any() and not c["static"][13:, :4].any()
+    assert c["changed_lighting"][hit & ~c["edges"]].sum() == (hit & ~c["edges"]).sum() - 12
+
+
+def test_a_light_that_passed_within_the_window_is_changed_lighting(q):
+    gb = _gbuffer()
+    base = _reference(0)
+    flash = base.copy()
+    flash[PATCH] *= 2.0  # two frames ago only
+    past = [(base, gb, gb.motion), (flash, gb, gb.motion), (base, gb, gb.motion), (base, gb, gb.motion)]
+    c = q.frame_classes(Frame(base, gb), Frame(base, gb), past)
+    assert c["changed_lighting"][PATCH].all() and not c["static"][PATCH].any()
 
 
 def _write_blender_diffcol(path: Path, diffuse: np.ndarray) -> None:
@@ -287,14 +334,14 @@ def _pooled_psnr(pairs):
 
 
 def test_score_sequence_pools_psnr_by_class(q, cl_device, tmp_path):
-    frames = list(range(1, 7))
-    warmup = 2
-    gb = _gbuffer()
+    frames = list(range(1, 9))
+    warmup = 4
     diffuse = np.full((H, W, 3), 0.5, F)
     diffuse[METAL] = 0.0
     rng = np.random.default_rng(11)
     noisy_of = {}
     for t in frames:
+        gb = _gbuffer(t)
         ref = _reference(t)
         noisy = (ref * rng.uniform(0.2, 1.8, ref.shape)).astype(F)
         noisy_of[t] = noisy
@@ -319,9 +366,12 @@ def test_score_sequence_pools_psnr_by_class(q, cl_device, tmp_path):
             e = np.mean((tonemap(noisy_of[t]) - tonemap(_reference(t))) ** 2, axis=-1)
             errs.append((float(e[mask].sum()), int(mask.sum())))
         assert pc[c]["noisy"] == pytest.approx(_pooled_psnr(errs), abs=1e-6), c
-    patch_share = 16 / (W * H)
-    assert patch_share <= pc["changed_lighting"]["pixel_share"] <= 36 / (W * H)
-    assert pc["static"]["pixel_share"] > 0.3
+    # the patch (16 px) and the slow region (12 px: changed against 4 frames back, not against the last one)
+    assert pc["changed_lighting"]["pixel_share"] == pytest.approx(28 / (W * H))
+    lit = np.zeros((H, W), bool)
+    lit[PATCH] = lit[SLOW] = True
+    static = ~miss & ~metal & ~edges & ~lit & ~_rings()
+    assert pc["static"]["pixel_share"] == pytest.approx(static.sum() / (W * H))
     assert all(pc[c]["svgf"] is not None for c in pc)
     assert "metal" in res["analysis"]["class_definitions"]
     assert "available on 4/4 scored frames" in res["analysis"]["class_definitions"]["metal"]
