@@ -61,6 +61,9 @@ class Shot:
     half: bool = True
     compression: str = "zip"
     mapping: tuple[str, ...] | None = None
+    # per frame, every file it writes, the output first (a job of svgf denoise with view layers or previews);
+    # None: the output of `output`. A frame is done when all of them exist.
+    files: tuple[tuple[str, ...], ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -207,9 +210,14 @@ def shot_from_job(job, inputs: Mapping[str, str], output: str, name: str = "shot
     and, after each skipped frame, a cut (``svgf denoise`` drops the history after a gap)."""
     idx = [i for i, _ in job.items]
     gaps = {b for a, b in zip(idx, idx[1:], strict=False) if b != a + 1} if job.skipped else set()
+    files = []
+    for k in range(len(job.items)):
+        f = [job.outputs[k], *(paths[k] for d in (job.layer_outputs or {}, job.layer_previews or {})
+                               for paths in d.values()), *([job.previews[k]] if job.previews else [])]
+        files.append(tuple(dict.fromkeys(str(p) for p in f)))
     return Shot(name, dict(inputs), str(output), tuple(idx), frozenset(set(job.reset_at) | gaps), tuple(job.aovs),
                 bool(job.half), job.compression or "zip",
-                tuple(job.mapping) if isinstance(job.mapping, (list, tuple)) and job.mapping else None)
+                tuple(job.mapping) if isinstance(job.mapping, (list, tuple)) and job.mapping else None, tuple(files))
 
 
 def load_manifest(path: str | os.PathLike) -> list[Shot]:
@@ -288,7 +296,9 @@ def plan(shots: Iterable[Shot], chunk: int | None = None, warmup: int | str = 0,
     for s in shots:
         try:
             items, _ = resolve(s.inputs, list(s.frames) if s.frames is not None else None)
-            outs = output_paths(s.output, items)
+            if s.files is not None and len(s.files) != len(items):
+                raise SequenceError(f"files: {len(s.files)} frames listed for {len(items)} inputs")
+            outs = output_paths(s.output, items) if s.files is None else [Path(f[0]) for f in s.files]
             check_output_dirs(outs, s.output)
             check_outputs(outs, [p for _, paths in items for p in paths.values()], force=True)
         except SequenceError as exc:
@@ -299,7 +309,8 @@ def plan(shots: Iterable[Shot], chunk: int | None = None, warmup: int | str = 0,
                 raise PlanError(f"{s.name}: {p}: {claimed[rp]} writes this file too")
             claimed[rp] = s.name
         result.frames_total += len(items)
-        exists = [False if force else p.exists() for p in outs]
+        every = [[p] for p in outs] if s.files is None else [[Path(x) for x in f] for f in s.files]
+        exists = [False if force else all(p.exists() for p in ps) for ps in every]
         result.frames_done += sum(exists)
         for a, b, w in _spans(items, s.reset_at, chunk, warmup):
             missing = [k for k in range(a, b) if not exists[k]]

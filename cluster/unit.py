@@ -89,6 +89,74 @@ class _Capture(logging.Handler):
             logging.getLogger().handle(record)
 
 
+def _capture(lines: list[str]):
+    """Send the svgf/denoiser log lines (INFO and up) into `lines` (see `_Capture`); returns the undo."""
+    loggers = [logging.getLogger(n) for n in ("svgf", "denoiser")]
+    old = [(lg, lg.level, lg.propagate) for lg in loggers]
+    cap = _Capture(lines, {lg.name: lg.getEffectiveLevel() if lg.propagate else logging.CRITICAL + 1
+                           for lg in loggers})
+    for lg in loggers:
+        lg.addHandler(cap)
+        lg.propagate = False
+        if lg.getEffectiveLevel() > logging.INFO:
+            lg.setLevel(logging.INFO)
+
+    def restore() -> None:
+        for lg, lvl, prop in old:
+            lg.removeHandler(cap)
+            lg.setLevel(lvl)
+            lg.propagate = prop
+
+    return restore
+
+
+def frames_spec(indices: Sequence[int]) -> str:
+    """``1-5,8,10-12`` for the ascending `indices`: a --frames value that names exactly them."""
+    runs: list[list[int]] = []
+    for i in indices:
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    return ",".join(f"{a}-{b}" if b > a else str(a) for a, b in runs)
+
+
+def run_job_unit(unit: Unit, job: dict, settings=None, device: str | None = None, reference: bool = False,
+                 cpus: float | int | None = None, gpu_ids: Sequence = (), preset: str = "realtime") -> UnitResult:
+    """A unit of ``svgf denoise --cluster`` run by the command's own job (`svgf.jobs.denoise`): Blender
+    multilayer input (every view layer, its own history), ``--output-mode layer|replace``, image
+    outputs, previews. `job`: `plan_denoise`'s keyword arguments for the whole shot; the unit plans it
+    again for its frames only, denoises the warm-up ones without writing them and writes the rest with
+    the command's writer (the same bytes as ``svgf denoise``)."""
+    import socket
+
+    from svgf.jobs.denoise import make_denoiser_factory, plan_denoise, run_denoise
+
+    limit_threads(cpus)
+    res = UnitResult(unit.id, host=socket.gethostname(), pid=os.getpid())
+    restore = _capture(res.log)
+    t0 = time.perf_counter()
+    try:
+        res.log.append(f"unit {unit.id} on {res.host} pid {res.pid}: {len(unit.frames)} frames "
+                       f"({unit.warmup} warm-up), cpus {cpus}, gpus {list(gpu_ids)}, the command's job ("
+                       f"{job.get('output_mode') or 'default'} output)")
+        if device is None and gpu_ids:
+            from denoiser.device import list_devices
+
+            device = gpu_device_spec(gpu_ids, list_devices())
+        plan = plan_denoise(**{**job, "frames": frames_spec([f.index for f in unit.frames]), "force": True})
+        make = make_denoiser_factory(settings, device=device, reference=reference, preset=preset)
+        summ = run_denoise(plan, make, write_only={f.index for f in unit.frames if f.output is not None})
+    finally:
+        restore()
+    res.frames, res.written = summ.frames, len(unit.written)
+    res.setup_s, res.denoise_s, res.clamped = summ.setup_s, summ.denoise_s, summ.clamped
+    res.wall_s = time.perf_counter() - t0
+    res.log.append(f"done: {res.frames} denoised, {res.written} written in {res.wall_s:.3f} s "
+                   f"(setup {res.setup_s:.3f} s, denoise {res.denoise_s:.3f} s)")
+    return res
+
+
 def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bool = False,
              cpus: float | int | None = None, gpu_ids: Sequence = (), preset: str = "realtime") -> UnitResult:
     """Denoise `unit` here; a `UnitResult` with its log lines. Errors propagate (OSError for I/O:
@@ -106,15 +174,7 @@ def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bo
     limit_threads(cpus)
     res = UnitResult(unit.id, host=socket.gethostname(), pid=os.getpid())
     lines = res.log
-    loggers = [logging.getLogger(n) for n in ("svgf", "denoiser")]
-    old = [(lg, lg.level, lg.propagate) for lg in loggers]
-    cap = _Capture(lines, {lg.name: lg.getEffectiveLevel() if lg.propagate else logging.CRITICAL + 1
-                           for lg in loggers})
-    for lg in loggers:
-        lg.addHandler(cap)
-        lg.propagate = False
-        if lg.getEffectiveLevel() > logging.INFO:
-            lg.setLevel(logging.INFO)
+    restore = _capture(lines)
     t0 = time.perf_counter()
     lines.append(f"unit {unit.id} on {res.host} pid {res.pid}: {len(unit.frames)} frames "
                  f"({unit.warmup} warm-up), cpus {cpus}, gpus {list(gpu_ids)}, "
@@ -177,10 +237,7 @@ def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bo
     finally:
         for out in unit.outputs:
             remove_part(out)
-        for lg, lvl, prop in old:
-            lg.removeHandler(cap)
-            lg.setLevel(lvl)
-            lg.propagate = prop
+        restore()
     res.wall_s = time.perf_counter() - t0
     lines.append(f"done: {res.frames} denoised, {res.written} written in {res.wall_s:.3f} s "
                  f"(setup {res.setup_s:.3f} s, denoise {res.denoise_s:.3f} s)")

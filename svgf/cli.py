@@ -429,22 +429,28 @@ def _aov_options(f):
 
 
 def _denoise_units(cl, inputs, output, frames, mapping, reset_at, aov, use_float, compression, force, skip_missing,
-                   budget, settings, device, reference, preset, quiet) -> None:
-    """`svgf denoise --cluster`: the shot, planned and checked as without it, as units of cluster/."""
+                   budget, settings, device, reference, preset, quiet, output_mode=None, layers=None, preview=None,
+                   ocio_config=None, view=None) -> None:
+    """`svgf denoise --cluster`: the shot, planned and checked as without it, as units of cluster/. Plain
+    rgb EXR output runs as batch units (`cluster.unit.run_unit`); Blender multilayer input, layer/replace
+    outputs, image outputs and previews run the command's own job on each unit's frames
+    (`cluster.unit.run_job_unit`)."""
+    import functools
+
     from cluster.plan import PlanError, plan, shot_from_job
     from svgf.jobs.denoise import plan_denoise
 
     # existing outputs are finished frames (written atomically): skipped unless --force, so a run resumes
-    job = plan_denoise(inputs, output, frames=frames, aovs=aov, half=not use_float, compression=compression,
-                       mapping=list(mapping) or None, reset_at=reset_at, force=True, skip_missing=skip_missing,
-                       max_decoded_bytes=budget)
-    if any(t.blender for t in job.targets or ()):
-        raise click.UsageError("--cluster: Blender multilayer input (view layers, layer/replace outputs) is not "
-                               "supported on a cluster yet; denoise it without --cluster")
-    if job.output_mode != "rgb":
-        raise click.UsageError(f"--output-mode: {job.output_mode} is not supported with --cluster yet (rgb only)")
-    if job.image_format is not None:
-        raise click.UsageError(f"-o: {job.image_format.upper()} outputs: not with --cluster yet (.exr only)")
+    args = dict(inputs=dict(inputs), output=output, aovs=aov, half=not use_float, compression=compression,
+                mapping=list(mapping) or None, reset_at=reset_at, skip_missing=skip_missing,
+                max_decoded_bytes=budget, output_mode=output_mode, layers=layers, preview=preview,
+                ocio_config=ocio_config, view=view)
+    job = plan_denoise(**args, frames=frames, force=True)
+    whole_job = (any(t.blender for t in job.targets or ()) or job.output_mode != "rgb" or job.image_format is not None
+                 or bool(job.previews or job.layer_outputs or job.layer_previews))
+    if not quiet:
+        for note in job.notes:
+            click.echo(note, err=True)
     for p in job.skipped:
         click.echo(f"warning: {p}: missing, skipped", err=True)
     try:
@@ -455,7 +461,13 @@ def _denoise_units(cl, inputs, output, frames, mapping, reset_at, aov, use_float
         if not quiet:
             click.echo(f"nothing to do: all {p.frames_total} outputs exist (--force writes them again)")
         return
-    summary = _run_units(p, cl, quiet, settings=settings, device=device, reference=reference, preset=preset)
+    unit_fn = {}
+    if whole_job:
+        from cluster.unit import run_job_unit
+
+        unit_fn = {"unit_fn": functools.partial(run_job_unit, job=args)}
+    summary = _run_units(p, cl, quiet, settings=settings, device=device, reference=reference, preset=preset,
+                         **unit_fn)
     if not quiet:
         click.echo(summary.line())
 
@@ -541,18 +553,14 @@ def denoise(input, output, frames, mapping, device, reference, preset, aov, prev
         _logging.getLogger("svgf.io").setLevel(_logging.INFO)
     cl = _cluster_args(kw)
     if cl is not None:
-        custom_budget = budget_hint[0] != "--max-decoded-mb default"  # the flag or SVGF_MAX_DECODED_BYTES
-        refused = [("--preview", preview), ("--ocio-config", ocio_config), ("--view", view), ("--layers", layers),
-                   ("--io-threads", io_threads != 1), ("--output-mode", output_mode not in (None, "rgb")),
-                   (budget_hint[0], custom_budget)]
-        for flag, on in refused:
-            if on:
-                raise click.UsageError(f"{flag}: not with --cluster yet (its units write the denoised R G B and the "
-                                       "--aov channels only, with the default decode limit)")
+        if io_threads != 1:
+            raise click.UsageError("--io-threads: not with --cluster (each unit reads one frame ahead and writes "
+                                   "one behind; more units in parallel use more cores)")
     try:
         if cl is not None:
             _denoise_units(cl, inputs, output, frames, mapping, reset_at, aov, use_float, compression, force,
-                           skip_missing, budget, settings, device, reference, preset, quiet)
+                           skip_missing, budget, settings, device, reference, preset, quiet, output_mode=output_mode,
+                           layers=layers, preview=preview, ocio_config=ocio_config, view=view)
             return
         job = plan_denoise(inputs, output, frames=frames, aovs=aov, preview=preview, half=not use_float,
                            compression=compression, mapping=list(mapping) or None, reset_at=reset_at,

@@ -205,29 +205,62 @@ def test_quiet_units_keep_their_info_lines_to_themselves(shot, tmp_path, capsys,
     assert any("canonical: color <- R,G,B" in r.getMessage() for r in caplog.records)
 
 
-@pytest.mark.parametrize("extra, flag", [
-    (["--preview", "png"], "--preview"),
-    (["--output-mode", "layer"], "--output-mode"),
-    (["--layers", "ViewLayer"], "--layers"),
-    (["--io-threads", "2"], "--io-threads"),
-    (["--max-decoded-mb", "100"], "--max-decoded-mb"),
-    (["--view", "AgX"], "--view"),
-])
-def test_denoise_options_the_units_cannot_honour_are_refused(shot, tmp_path, capsys, extra, flag):
-    code, out, err = run_cli(["denoise", shot, "-o", str(tmp_path / "o/f_####.exr"), "--cluster", "local", *extra],
-                             capsys)
-    assert code == 1 and f"Error: {flag}: not with --cluster yet" in err, err
+def test_io_threads_are_refused_on_a_cluster(shot, tmp_path, capsys):
+    code, out, err = run_cli(["denoise", shot, "-o", str(tmp_path / "o/f_####.exr"), "--cluster", "local",
+                              "--io-threads", "2"], capsys)
+    assert code == 1 and "Error: --io-threads: not with --cluster" in err, err
     assert not (tmp_path / "o").exists()
 
 
-def test_blender_input_is_refused_on_a_cluster(tmp_path, capsys, cl_device):
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("extra", [
+    [],  # Blender input: layer mode, the source's channels plus the denoised layer
+    ["--output-mode", "replace"],
+    ["--output-mode", "rgb", "--preview", "png"],
+    ["--output-mode", "rgb", "--max-decoded-mb", "64"],
+])
+def test_blender_input_on_a_cluster_writes_the_cli_bytes(tmp_path, capsys, cl_device, extra):
+    """Units that run the command's own job on their frames: chunks with every earlier frame as warm-up
+    write the files of one `svgf denoise`, in every output mode, previews included."""
     from blender_like import write_sequence
 
-    src = write_sequence(tmp_path / "bl", 2, 16, 12)
-    code, out, err = run_cli(["denoise", src, "-o", str(tmp_path / "o/f_####.exr"), "--cluster", "local",
-                              "--output-mode", "rgb"], capsys)
-    assert code == 1 and "--cluster: Blender multilayer input" in err and "without --cluster" in err, err
-    assert not (tmp_path / "o").exists()
+    src = write_sequence(tmp_path / "bl", 5, 16, 12)
+    _ok(["denoise", src, "-o", str(tmp_path / "ref"), "-q", *extra], capsys)
+    line = _ok(["denoise", src, "-o", str(tmp_path / "out"), "--cluster", "local", "--chunk", "2", "--warmup", "all",
+                *extra], capsys)
+    assert line.startswith("batch (local): 3/3 units, 5 frames written (11 denoised with warm-up"), line
+    ref, out = _tree(tmp_path / "ref"), _tree(tmp_path / "out")
+    assert len(ref) >= 5 and ref == out
+    # resume: one deleted output is the only unit's only written frame
+    gone = sorted((tmp_path / "out").rglob("*.0004.*"))[-1]  # (a layer's file, or a preview)
+    gone.unlink()
+    line = _ok(["denoise", src, "-o", str(tmp_path / "out"), "--cluster", "local", "--chunk", "2", "--warmup", "all",
+                *extra], capsys)
+    assert "1/1 units, 1 frames written (4 denoised with warm-up, 4 done already)" in line, line
+    assert _tree(tmp_path / "out") == ref
+
+
+def test_real_blender_view_layers_on_a_cluster_are_the_cli_files(tmp_path, capsys, cl_device):
+    """A real two-layer Blender 3.4 render: every view layer, its own history, the same bytes."""
+    src = str(Path(__file__).parent / "data" / "blender" / "b34_two_layers" / "####.exr")
+    _ok(["denoise", src, "-o", str(tmp_path / "ref"), "-q", "--layers", "all"], capsys)
+    _ok(["denoise", src, "-o", str(tmp_path / "out"), "-q", "--layers", "all", "--cluster", "local"], capsys)
+    ref = _tree(tmp_path / "ref")
+    assert ref and ref == _tree(tmp_path / "out")
+
+
+@needs_ray
+def test_blender_input_on_the_ray_cluster_writes_the_cli_bytes(ray_cluster, tmp_path, capsys):  # noqa: F811
+    src = str(Path(__file__).parent / "data" / "blender" / "b50_pan" / "####.exr")
+    _ok(["denoise", src, "-o", str(tmp_path / "ref"), "-q"], capsys)
+    line = _ok(["denoise", src, "-o", str(tmp_path / "out"), "--cluster", "auto", "--chunk", "2", "--warmup",
+                "all"], capsys)
+    assert line.startswith("batch (auto): 2/2 units, 4 frames written"), line
+    ref = _tree(tmp_path / "ref")
+    assert len(ref) == 4 and ref == _tree(tmp_path / "out")
 
 
 @pytest.mark.parametrize("args, message", [

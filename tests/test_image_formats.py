@@ -314,11 +314,17 @@ def test_blender_layers_to_tiff_are_rgb_per_layer(tmp_path):
         np.testing.assert_array_equal(px, rgb_of(read_exr(tmp_path / "e" / layer / "0001.exr")))
 
 
-def test_image_outputs_not_on_a_cluster_yet(shot, tmp_path):
-    code, text = run("denoise", shot / "in" / "frame_####.exr", "-o", tmp_path / "d_####.tif", "--reference",
-                     "--cluster", "local")
-    assert code != 0 and "TIFF outputs: not with --cluster yet (.exr only)" in text
-    assert not any(tmp_path.iterdir())
+def test_image_outputs_on_a_cluster_are_the_cli_files(shot, tmp_path):
+    src = shot / "in" / "frame_####.exr"
+    code, text = run("denoise", src, "-o", tmp_path / "ref" / "d_####.tif", "--reference", "-q")
+    assert code == 0, text
+    code, text = run("denoise", src, "-o", tmp_path / "out" / "d_####.tif", "--reference", "--cluster", "local",
+                     "--chunk", "2", "--warmup", "all")
+    assert code == 0, text
+    ref, out = sorted((tmp_path / "ref").iterdir()), sorted((tmp_path / "out").iterdir())
+    assert ref and [p.name for p in ref] == [p.name for p in out]
+    for a, b in zip(ref, out, strict=True):  # the pixels (TIFF headers carry the time of writing)
+        np.testing.assert_array_equal(oiio_read(a)[0], oiio_read(b)[0])
 
 
 def test_a_failed_write_leaves_no_part_file(tmp_path, monkeypatch):

@@ -374,7 +374,7 @@ class _FrameWriter:
 
 def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], progress: bool = False,
                 on_frame: Callable[[int], None] | None = None, io_threads: int = 1,
-                warmup: bool | None = None) -> DenoiseSummary:
+                warmup: bool | None = None, write_only: set[int] | None = None) -> DenoiseSummary:
     """Denoise `job`'s frames in order, streaming: read ahead, write behind, on background threads.
 
     `io_threads` readers decode the next frames in parallel (and as many writers encode finished
@@ -386,8 +386,9 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
     ``denoise(frame)``, ``reset()``, and ``variance()`` / ``history_length()`` if AOVs are asked for);
     one per view layer, each with its own history. `warmup` (None: ``make_denoiser.warmup``, else off)
     denoises the first frame once more inside the setup time and drops that history, so the kernels are
-    built before the timed frames. FrameFormatError / SequenceError name the file that was wrong;
-    outputs written so far stay.
+    built before the timed frames. `write_only` (a cluster unit's chunk): only the frames with these
+    indices are written; the others are denoised to build the history (warm-up frames). FrameFormatError /
+    SequenceError name the file that was wrong; outputs written so far stay.
     """
     if io_threads < 1:
         raise SequenceError(f"io_threads: {io_threads} must be >= 1")
@@ -520,7 +521,8 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
             if write_err:
                 raise write_err[0]
             t = time.perf_counter()
-            write_q.put((k, results))
+            if write_only is None or i in write_only:
+                write_q.put((k, results))
             summ.wait_write_s += time.perf_counter() - t
             summ.frames += 1
             prev_index = i
