@@ -19,11 +19,12 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHIPPED = ("pyproject.toml", "README.md", "kernels", "denoiser", "tracer", "server", "datasets_gen", "svgf")
+SHIPPED = ("pyproject.toml", "README.md", "kernels", "denoiser", "tracer", "server", "datasets_gen", "svgf", "cluster")
 """What the package is built from (everything else in the tree stays out of the copy)."""
 
-EXTRAS_ONLY = ("fastapi", "uvicorn", "starlette", "click", "trimesh", "tqdm", "PIL", "flip_evaluator")
-"""Modules of the extras ([cli], [tracer], [server]) that the core install must not bring."""
+EXTRAS_ONLY = ("fastapi", "uvicorn", "starlette", "click", "trimesh", "tqdm", "PIL", "flip_evaluator", "OpenImageIO",
+               "ray")
+"""Modules of the extras ([cli], [tracer], [server], [cluster]) that the core install must not bring."""
 
 NO_INDEX = ("Could not find a version that satisfies", "No matching distribution found",
             "Failed to establish a new connection", "Temporary failure in name resolution",
