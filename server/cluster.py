@@ -159,12 +159,6 @@ class SessionActor:
         """Tests and drills: the next frame kills this actor's process (as a segfault in OpenCL would)."""
         self.crash_next = True
 
-    def end(self) -> None:
-        """DELETE: the actor ends for good (Ray does not restart it)."""
-        import ray
-
-        ray.actor.exit_actor()
-
     def _expire(self) -> None:
         import ray
 
@@ -246,6 +240,12 @@ class RayEngine:
             meta, settings.to_dict(), self.spec, self.ttl_s, self.reorder_wait_s, self.warmup)
         try:
             info = self._get(actor.info.remote(), "starting the session's actor", start=True)
+        except WorkerLost as exc:  # still pending: Ray found no node with the resources free
+            self._kill(actor)
+            raise ApiError(503, "cluster_full", f"the session's actor did not start within {exc.timeout_s:g} s: "
+                           f"no node may have {self.cpus:g} CPU and {self.gpus:g} GPU free for it (every session "
+                           "holds them while it lives: SVGF_CLUSTER_CPUS, SVGF_CLUSTER_GPUS); retry later or end "
+                           "idle sessions", {"Retry-After": "5"}) from None
         except BaseException:
             self._kill(actor)
             raise
@@ -271,10 +271,13 @@ class RayEngine:
     def _get(self, ref, what: str, start: bool = False):
         ray = self.ray
         ex = ray.exceptions
+        timeout = self.deadline_s * (2 if start else 1)  # a start also opens the device and builds kernels
         try:
-            return ray.get(ref, timeout=self.deadline_s * (4 if start else 1))
+            return ray.get(ref, timeout=timeout)
         except ex.GetTimeoutError:
-            raise WorkerLost(f"{what} took longer than {self.deadline_s:g} s", self.restart_s) from None
+            err = WorkerLost(f"{what} took longer than {timeout:g} s", self.restart_s)
+            err.timeout_s = timeout
+            raise err from None
         except ex.RayTaskError as exc:  # raised inside the actor
             cause = exc.cause
             from denoiser.errors import is_device_failure
@@ -442,11 +445,8 @@ class RayDenoiser:
         return self._memory
 
     def close(self) -> None:
-        """End the session's actor (DELETE)."""
-        try:
-            self._actor.end.remote()
-        except Exception:  # already gone
-            pass
+        """End the session's actor for good (DELETE): Ray does not restart it, its name is free."""
+        self._engine._kill(self._actor)
 
     def refresh(self) -> dict:
         """The actor's view of the session (another front end may have sent frames)."""
@@ -460,6 +460,8 @@ class RayDenoiser:
         try:
             return self._engine._get(ref, f"denoising frame {index}")
         except Exception as exc:
+            if isinstance(exc, WorkerLost):  # past the deadline: stuck; Ray restarts it, its history is replayed
+                self._engine.ray.kill(self._actor, no_restart=False)
             if self._actor_lost(exc):
                 self._lost = True
                 self._gone_or_restarting()

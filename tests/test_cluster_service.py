@@ -43,8 +43,9 @@ def _client(**kw):
     from server.config import ServerConfig
 
     cfg = ServerConfig(warmup=False, api_token=",".join(TOKENS), reorder_wait_s=0.5, session_ttl_s=kw.pop("ttl", 300.0))
-    engine = RayEngine("auto", cpus_per_session=0.5, replay_frames=kw.pop("replay", 8), ttl_s=cfg.session_ttl_s,
-                       reorder_wait_s=cfg.reorder_wait_s, deadline_s=60.0, warmup=False)
+    engine = RayEngine("auto", cpus_per_session=kw.pop("cpus", 0.5), replay_frames=kw.pop("replay", 8),
+                       ttl_s=cfg.session_ttl_s, reorder_wait_s=cfg.reorder_wait_s, deadline_s=kw.pop("deadline", 60.0),
+                       warmup=False)
     return TestClient(create_app(cfg, engine=engine))
 
 
@@ -176,6 +177,16 @@ def test_an_idle_session_actor_ends_itself_after_the_ttl(ray_cluster, frames):  
             assert other.get(f"/v1/sessions/{sid}", headers=_auth(0)).status_code == 404
 
 
+def test_a_session_no_node_has_room_for_is_a_503_not_a_hang(ray_cluster):  # noqa: F811
+    with _client(cpus=64, deadline=1.0) as c:  # the two raylets have one CPU each
+        t0 = time.monotonic()
+        r = c.post("/v1/sessions", json={"width": W, "height": H}, headers=_auth(0))
+        assert r.status_code == 503 and r.json()["error"] == "cluster_full", r.text
+        assert "SVGF_CLUSTER_CPUS" in r.json()["detail"] and int(r.headers["Retry-After"]) >= 1
+        assert time.monotonic() - t0 < 30
+        assert len(c.app.state.store) == 0  # nothing left behind
+
+
 def test_stateless_denoise_runs_as_a_task(ray_cluster, frames, cl_device):  # noqa: F811
     want = Denoiser(W, H, DenoiserSettings(temporal=False, spatial=True), device=cl_device).denoise(
         read_frame(frames[0]))
@@ -195,7 +206,8 @@ def test_svgf_serve_on_the_cluster_outlives_its_front_end(ray_cluster, frames, c
     env = {"SVGF_API_TOKEN": TOKENS[0], "SVGF_CLUSTER_CPUS": "0.5", "SVGF_WARMUP": "0"}
     args = ("--cluster", ray_cluster.address, "--no-access-log", "--log-level", "warning")
     with serve(*args, env=env) as url:
-        sid = httpx.post(url + "/v1/sessions", json={"width": W, "height": H}, headers=_auth(0), timeout=60).json()["id"]
+        r = httpx.post(url + "/v1/sessions", json={"width": W, "height": H}, headers=_auth(0), timeout=60)
+        sid = r.json()["id"]
         for t in range(2):
             r = httpx.post(f"{url}/v1/sessions/{sid}/frames?frame_index={t}&float=true", content=frames[t],
                            headers=_auth(0, exr=True), timeout=60)
