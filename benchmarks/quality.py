@@ -111,9 +111,10 @@ def _psnr_of(mse: float) -> float | None:
 
 # --- pixel classes: where each method loses (analysis["psnr_by_class"]) -----------------------------------------
 #
-# Every scored frame's pixels are sorted into five classes, each scored with the pooled tonemapped squared error
-# of `_tm_sqerr` (as psnr_by_region / psnr_by_object are). Classes may overlap (a metal pixel on a silhouette is
-# both metal and edges; a miss beside a hit is both misses and edges), except `static`, which is what is left:
+# Every scored frame's pixels are sorted into five classes (and a sixth, `moving`, the rest), each scored with the
+# pooled tonemapped squared error of `_tm_sqerr` (as psnr_by_region / psnr_by_object are). Classes may overlap (a
+# metal pixel on a silhouette is both metal and edges; a miss beside a hit is both misses and edges), except
+# `static` and `moving`, which split what is left:
 #
 # * metal: hit pixels of a conductor (mirror, polished or rough metal). Tracer scenes: the object id (the
 #   reference's G-buffer, the pixel centre's ray) names an object whose `tracer.scenes` material kind is "metal"
@@ -132,6 +133,8 @@ def _psnr_of(mse: float) -> float | None:
 #   (floored at LIGHT_CHANGE_FLOOR): the light moved or changed within the span a history covers.
 # * static: hit pixels on a surface still over those frames that are none of the above: a valid, unchanging
 #   history.
+# * moving: hit pixels that are not still (the camera or the object moved, or another surface is there) and
+#   neither metal nor edges: under a camera pan most of the image, which changed_lighting and static then leave out.
 
 EDGE_DEPTH_REL = 0.1
 """Neighbouring depths differing by more than this fraction of the nearer one are a discontinuity. A plane seen at
@@ -160,7 +163,7 @@ blended with alpha 0.2 is mostly its last ~5 frames, so a light that changes a p
 METAL_MAX_DIFFUSE = 0.05
 """Blender: a pixel is metal if its averaged DiffCol luminance is at most this (0 on a metal; a pixel that is 10%
 a diffuse surface of albedo 0.5 reaches it)."""
-CLASSES = ("metal", "edges", "misses", "changed_lighting", "static")
+CLASSES = ("metal", "edges", "misses", "changed_lighting", "static", "moving")
 _LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
@@ -266,11 +269,13 @@ def metal_mask_from_diffuse(diffuse_color: np.ndarray, hit: np.ndarray, emission
 
 def pixel_classes(misses: np.ndarray, edges: np.ndarray, still: np.ndarray, changed: np.ndarray,
                   metal: np.ndarray | None) -> dict[str, np.ndarray | None]:
-    """The five class masks (`metal` None when unknown). `static`: hit, still, and none of the others."""
+    """The class masks (`metal` None when unknown). `static`: hit, still, and none of the others; `moving`: hit,
+    not still, neither metal nor edges."""
     hit = ~misses
-    other = edges | changed | (metal if metal is not None else False)
+    other = edges | (metal if metal is not None else False)
     return {"metal": None if metal is None else metal & hit, "edges": edges, "misses": misses,
-            "changed_lighting": changed & hit, "static": hit & still & ~other}
+            "changed_lighting": changed & hit & still, "static": hit & still & ~other & ~changed,
+            "moving": hit & ~still & ~other}
 
 
 def blender_diffuse_color(path: Path, shape: tuple[int, int]) -> np.ndarray | None:
@@ -303,6 +308,7 @@ CLASS_DEFINITIONS = {
                         f"changed by > {LIGHT_CHANGE_REL:g} of max(now, then, {LIGHT_CHANGE_FLOOR:g}) against one "
                         "of those frames' references",
     "static": f"hit and still over the last {LIGHT_CHANGE_FRAMES} frames, none of metal, edges, changed_lighting",
+    "moving": "hit, not still over those frames, neither metal nor edges (with static: the rest of the hits)",
 }
 """What each class of analysis["psnr_by_class"] is, written into the JSON beside it (metal: per sequence)."""
 
@@ -614,7 +620,7 @@ def class_table(seq_result: dict) -> list[str]:
         return []
     cols = [c for c in ("svgf", "oidn", "quality preset") if c in seq_result["mean"]]
     diff = "svgf" in cols and "oidn" in cols
-    lines = ["", "PSNR dB by pixel class (pooled over the scored frames; classes overlap except static; "
+    lines = ["", "PSNR dB by pixel class (pooled over the scored frames; classes overlap except static and moving; "
                  "definitions: benchmarks/quality.py and the JSON's analysis.class_definitions):", "",
              "| class (share of pixels) | " + " | ".join(cols) + (" | SVGF - OIDN |" if diff else " |"),
              "|---" * (1 + len(cols) + diff) + "|"]

@@ -283,9 +283,11 @@ def test_frame_classes_pick_each_region(q):
     assert cls["static"][rest].all()
     others = cls["metal"] | cls["edges"] | cls["misses"] | cls["changed_lighting"]
     assert not (cls["static"] & others).any()
+    assert (cls["moving"] == (np.arange(H)[:, None] >= 13) & (np.arange(W)[None, :] < 4)).all()
     # the first frame has no previous one: nothing is still, so nothing is static or changed_lighting
     first = q.frame_classes(cur, cur, (), {2})
     assert not first["static"].any() and not first["changed_lighting"].any()
+    assert (first["moving"] == (~miss & ~metal & ~_expected_edges())).all()
     assert (first["metal"] == metal).all()  # tracer ids: object 2 is the metal one
 
 
@@ -353,7 +355,7 @@ def test_score_sequence_pools_psnr_by_class(q, cl_device, tmp_path):
            "reference": "s/reference/frame_####.exr", "blender_reference": "s/blender/reference/frame_####.exr"}
     res = q.score_sequence(tmp_path, manifest, seq, cl_device, flip_every=100, oidn=False, echo=lambda s: None)
     pc = res["analysis"]["psnr_by_class"]
-    assert set(pc) == {"metal", "edges", "misses", "changed_lighting", "static"}
+    assert set(pc) == {"metal", "edges", "misses", "changed_lighting", "static", "moving"}
     miss = np.zeros((H, W), bool)
     miss[SKY] = True
     metal = np.zeros((H, W), bool)
@@ -372,6 +374,7 @@ def test_score_sequence_pools_psnr_by_class(q, cl_device, tmp_path):
     lit[PATCH] = lit[SLOW] = True
     static = ~miss & ~metal & ~edges & ~lit & ~_rings()
     assert pc["static"]["pixel_share"] == pytest.approx(static.sum() / (W * H))
+    assert pc["moving"]["pixel_share"] == pytest.approx(_rings().sum() / (W * H))  # a new id every frame
     assert all(pc[c]["svgf"] is not None for c in pc)
     assert "metal" in res["analysis"]["class_definitions"]
     assert "available on 4/4 scored frames" in res["analysis"]["class_definitions"]["metal"]
