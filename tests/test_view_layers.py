@@ -106,3 +106,23 @@ def test_layers_on_canonical_input_is_an_error(tmp_path):
     assert code == 2 and "has no Blender view layers (canonical layout)" in err
     code, out, err = run("denoise", tmp_path / "f_0001.exr", "-o", tmp_path / "o.exr", "--reference")
     assert code == 0 and "view layers" not in err  # nothing to say about layers
+
+
+def test_a_multilayer_file_is_decoded_once_for_all_its_layers(shot, tmp_path, monkeypatch):
+    import denoiser.io.reader as reader
+    import svgf.jobs.denoise as jobs
+
+    decoded = []
+
+    def counting(fn):
+        def wrapped(src, *a, **kw):
+            decoded.append(str(src))
+            return fn(src, *a, **kw)
+        return wrapped
+
+    monkeypatch.setattr(reader, "read_exr", counting(reader.read_exr))
+    monkeypatch.setattr(jobs, "read_exr", counting(jobs.read_exr))
+    code, out, err = run("denoise", shot, "-o", tmp_path / "o", "--reference")
+    assert code == 0, err
+    assert "x 2 layers" in out
+    assert len(decoded) == N and len(set(decoded)) == N  # once per frame, not once per layer

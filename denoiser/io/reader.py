@@ -46,7 +46,7 @@ from float TIFF)."""
 
 
 def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None,
-               max_decoded_bytes: int | None = MAX_DECODED_BYTES) -> Frame:
+               max_decoded_bytes: int | None = MAX_DECODED_BYTES, channels: dict | None = None) -> Frame:
     """A `Frame` from an EXR path or its bytes, canonical or Blender layout (auto-detected).
 
     `mapping` (dict or ``"field=chan,chan"`` strings, see :mod:`denoiser.io.layout`) overrides fields.
@@ -54,10 +54,11 @@ def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None,
     when it differs from the last one under that key: sequences). Raises FrameFormatError naming the
     file and what was wrong; the header is checked first, and a file whose channels would take more
     than `max_decoded_bytes` decoded (default 4 GiB; None: no limit) is refused before decoding
-    (DecodeBudgetError).
+    (DecodeBudgetError). `channels`: `read_exr(src)` already decoded (one decode for several view
+    layers of the same file: each layer is a `read_frame` with its own mapping).
     """
     name = describe_source(src)
-    ch = read_exr(src, max_decoded_bytes)
+    ch = read_exr(src, max_decoded_bytes) if channels is None else channels
     plan = plan_frame(ch, _mapping(mapping, name), source=name)
     log_plan(plan, name, key=log_key)
     arrays = _extract(ch, plan)

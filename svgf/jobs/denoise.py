@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from denoiser.io.canonical import COMPRESSIONS, remove_part, to_half, write_image
+from denoiser.io.exr import read_exr
 from denoiser.io.header import MAX_DECODED_BYTES, check_decode_budget
 from denoiser.io.images import INSTALL_HINT, output_format, write_output
 from denoiser.io.layout import parse_mapping
@@ -278,11 +279,20 @@ def _read_item(index: int, paths: dict[str, Path], mapping, log_key: str | None 
 
 
 def _read_layers(job: DenoiseJob, index: int, paths: dict[str, Path], log_key: str) -> dict:
-    """layer -> Frame of one input frame (each layer is read with its own mapping)."""
+    """layer -> Frame of one input frame (each layer is read with its own mapping; a multilayer file that
+    holds them all is decoded once)."""
     out = {}
-    for layer in job.layer_names():
+    layers = job.layer_names()
+    channels = None
+    if len(layers) > 1 and set(paths) == {"frame"}:
+        channels = read_exr(paths["frame"], job.max_decoded_bytes)
+    for layer in layers:
         key = log_key if layer is None else f"{log_key}-{layer}"
-        out[layer] = _read_item(index, paths, job.mapping_for(layer), key, job.max_decoded_bytes)
+        if channels is not None:
+            out[layer] = read_frame(paths["frame"], index=index, mapping=job.mapping_for(layer), log_key=key,
+                                    channels=channels)
+        else:
+            out[layer] = _read_item(index, paths, job.mapping_for(layer), key, job.max_decoded_bytes)
     return out
 
 
