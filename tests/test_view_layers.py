@@ -126,3 +126,18 @@ def test_a_multilayer_file_is_decoded_once_for_all_its_layers(shot, tmp_path, mo
     assert code == 0, err
     assert "x 2 layers" in out
     assert len(decoded) == N and len(set(decoded)) == N  # once per frame, not once per layer
+
+
+def test_a_mapping_qualified_with_one_layer_is_that_layers_only(shot, tmp_path):
+    """--map color=ViewLayer.Combined... with every layer: the other layer keeps its own colour (it used to
+    denoise ViewLayer's colour too and write its output over ViewLayer's)."""
+    lay, other = "ViewLayer", "Back.Layer"
+    colour = ",".join(f"{lay}.Combined.{c}" for c in "RGB")
+    code, _, err = run("denoise", shot, "-o", tmp_path / "both", "--reference", "--float", "--map", f"color={colour}")
+    assert code == 0, err
+    both = read_exr(tmp_path / "both" / "shot.0003.exr")
+    for name in (lay, other):
+        code, _, err = run("denoise", shot, "-o", tmp_path / name, "--reference", "--float", "--layers", name)
+        assert code == 0, err
+        alone = read_exr(tmp_path / name / "shot.0003.exr")
+        np.testing.assert_array_equal(both[f"{name}.Denoised.R"], alone[f"{name}.Denoised.R"])

@@ -44,7 +44,14 @@ from denoiser.io.reader import read_aov_frame, read_frame
 from denoiser.io.writer import windows, write_edited_copy
 from denoiser.pipeline import AOVS, read_aovs
 from svgf.jobs.args import parse_frames, parse_index_list
-from svgf.jobs.outputs import OUTPUT_MODES, LayerTarget, check_copy_source, per_layer_paths, plan_targets
+from svgf.jobs.outputs import (
+    OUTPUT_MODES,
+    LayerTarget,
+    check_copy_source,
+    mapping_for_layer,
+    per_layer_paths,
+    plan_targets,
+)
 from svgf.jobs.sequence import SequenceError, check_output_dirs, check_outputs, lead_path, output_paths, resolve
 
 log = logging.getLogger("svgf.sequence")
@@ -142,7 +149,7 @@ class DenoiseJob:
         """The reader's mapping for one view layer (None: the job's mapping as given)."""
         if layer is None:
             return self.mapping
-        return {**parse_mapping(self.mapping), "layer": (layer,)}
+        return {**mapping_for_layer(parse_mapping(self.mapping), layer, self.layer_names()), "layer": (layer,)}
 
     def files(self) -> list[Path]:
         """Every file the job writes."""

@@ -98,6 +98,32 @@ def _channels(src: Path) -> dict[str, SourceChannel]:
         raise FrameFormatError(f"{src}: not a readable EXR file ({exc})") from exc
 
 
+def _owner(channel: str, layers: Iterable[str]) -> str | None:
+    """The view layer (of `layers`) a channel name belongs to: the longest ``LAYER.`` it starts with."""
+    name = channel.lstrip("-")
+    hits = [x for x in layers if x and name.startswith(x + ".")]
+    return max(hits, key=len) if hits else None
+
+
+def mapping_for_layer(mapping: Mapping | None, layer: str | None, layers: Iterable[str]) -> dict:
+    """The parsed ``--map`` as it applies to view layer `layer` when `layers` are denoised: a field whose
+    channels all belong to another of those layers (``color=Props.Combined.R,...`` seen from layer
+    ``ViewLayer``) is that layer's only, so it is left out here and this layer's own channels are found.
+    Without it every layer would denoise the named layer's colour and write over each other's output."""
+    mapping = dict(mapping or {})
+    if not layer:
+        return mapping
+    layers = list(layers)
+    out = {}
+    for f, chans in mapping.items():
+        if f != "layer" and chans:
+            owners = {_owner(c, layers) for c in chans}
+            if None not in owners and layer not in owners:
+                continue
+        out[f] = chans
+    return out
+
+
 def plan_targets(src: Path, mapping: Mapping | None, layers: str | Iterable[str] | None,
                  colour_file: bool = False) -> tuple[list[LayerTarget], list[str]]:
     """The colours to denoise in the EXR `src` (the first frame) and a line saying what was found.
@@ -135,12 +161,13 @@ def plan_targets(src: Path, mapping: Mapping | None, layers: str | Iterable[str]
                                 f"{', '.join(map(repr, found)) or 'none'})")
     targets, skipped = [], []
     for lay in (wanted or found):
-        plan = plan_frame(names, {**mapping, "layer": (lay,)} if lay else mapping, source=str(src), required=())
+        own = {**mapping_for_layer(mapping, lay, wanted or found), "layer": (lay,)} if lay else mapping
+        plan = plan_frame(names, own, source=str(src), required=())
         rebuilt = getattr(plan, "derived", {})  # e.g. a normal rebuilt from depth: the reader can
         missing = [f for f in REQUIRED if f not in plan.fields and f not in rebuilt]
         if missing:
             if wanted:  # asked for by name: the reader's full message
-                plan_frame(names, {**mapping, "layer": (lay,)} if lay else mapping, source=str(src))
+                plan_frame(names, own, source=str(src))
             skipped.append(f"{lay or '(unnamed)'}: no {', '.join(missing)}")
             continue
         targets.append(_target(lay or None, _names(plan), chans))
