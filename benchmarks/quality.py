@@ -21,7 +21,9 @@ them from an earlier run's JSON without scoring anything.
 FLIP (HDR) costs ~1.5 CPU-seconds per 320x180 frame (ten exposures), so it is computed on every
 ``--flip-every``-th scored frame (and the last); PSNR, SSIM, relMSE and temporal error on all of them.
 SVGF vs OIDN is also broken down per frame and by pixel class (history < 4 frames, i.e. recently
-disoccluded, vs the rest) and by scene object, to say where SVGF loses and why.
+disoccluded, vs the rest) and by scene object, to say where SVGF loses and why; every method by pixel
+class too (``analysis.psnr_by_class``: metal, edges, misses, changed lighting, static, moving; defined
+above `edge_mask` below and in the JSON's ``analysis.class_definitions``), a table per scene in the Markdown.
 """
 
 from __future__ import annotations
