@@ -489,6 +489,9 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
         analysis["frames_oidn_better_psnr"] = [a["frame"] for a, b in zip(sv, oi, strict=True) if b["psnr"] > a["psnr"]]
         analysis["frames_oidn_better_flip"] = [a["frame"] for a, b in zip(sv, oi, strict=True)
                                                if a["flip"] is not None and b["flip"] < a["flip"]]
+    if metal_def is None and not metal_frames:
+        metal_def = ("unavailable: not a tracer scene, and no Blender multilayer file with DiffCol (manifest keys "
+                     "blender_reference / blender_noisy)")
     analysis["class_definitions"] = {**CLASS_DEFINITIONS, "metal": metal_def or (
         f"Blender DiffCol luminance <= {METAL_MAX_DIFFUSE} (the reference's multilayer file, else the noisy one's), "
         f"not emitting; available on {metal_frames}/{n_scored} scored frames")}

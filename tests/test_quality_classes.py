@@ -378,6 +378,14 @@ def test_score_sequence_pools_psnr_by_class(q, cl_device, tmp_path):
     assert all(pc[c]["svgf"] is not None for c in pc)
     assert "metal" in res["analysis"]["class_definitions"]
     assert "available on 4/4 scored frames" in res["analysis"]["class_definitions"]["metal"]
+    # without Blender's files (and not a tracer scene) metal is unknown, not 0%
+    for t in frames:
+        (tmp_path / "s" / "blender" / "reference" / f"frame_{t:04d}.exr").unlink()
+    bare = q.score_sequence(tmp_path, manifest, seq, cl_device, flip_every=100, oidn=False, echo=lambda s: None)
+    assert bare["analysis"]["psnr_by_class"]["metal"]["pixel_share"] is None
+    assert bare["analysis"]["psnr_by_class"]["metal"]["svgf"] is None
+    assert bare["analysis"]["class_definitions"]["metal"].startswith("unavailable")
+    assert "| metal (n/a) |" in "\n".join(q.class_table(bare))
     md = q.markdown({"dataset": "t", "width": W, "height": H, "warmup": warmup, "flip_every": 100,
                      "sequences": [res]})
     assert "| misses (" in md and "PSNR dB by pixel class" in md
