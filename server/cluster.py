@@ -74,6 +74,8 @@ class SessionActor:
         ctx = ray.get_runtime_context()
         self.restarted = bool(ctx.was_current_actor_reconstructed)
         self.incarnation = secrets.token_hex(8)  # new on every (re)start: a front end sees the restart
+        # what the lost incarnation had (its ledger, see _record): which frames a replay must bring back
+        self.lost = _ledger_get(meta["id"]) if self.restarted else None
         gpu_ids = ray.get_gpu_ids()
         if device is None and gpu_ids:
             device = gpu_device_spec(gpu_ids, list_devices())
@@ -86,10 +88,11 @@ class SessionActor:
         self.ttl_s, self.reorder_wait_s = float(ttl_s), float(reorder_wait_s)
         self.last_index: int | None = None
         self.expect: int | None = None if self.restarted else 0  # a restarted one waits for no lost frame
-        self.frames = 0
+        self.frames = int(self.lost["frames"]) if self.lost else 0
         self.since_reset = 0
-        self.resets = 0
+        self.resets = int(self.lost["resets"]) if self.lost else 0  # the cut count goes on across restarts
         self.busy = 0
+        self.expired = False
         self.last_used = time.monotonic()
         self.crash_next = False
         self.cond = threading.Condition()
@@ -99,29 +102,32 @@ class SessionActor:
     def info(self) -> dict:
         with self.cond:
             self.last_used = time.monotonic()
-            return {**self.meta, "incarnation": self.incarnation, "restarted": self.restarted,
+            return {**self.meta, "incarnation": self.incarnation, "restarted": self.restarted, "lost": self.lost,
                     "last_index": self.last_index, "expect": self.expect, "frames": self.frames,
-                    "since_reset": self.since_reset, "resets": self.resets,
+                    "since_reset": self.since_reset, "resets": self.resets, "expired": self.expired,
                     "memory_bytes": int(self.den.memory_bytes()), "device": self.device.describe(),
                     "node": _node_id(), "pid": os.getpid()}
 
     def check_owner(self, owner: str) -> bool:
-        return hmac.compare_digest(str(self.meta["owner"]), str(owner))
+        return not self.expired and hmac.compare_digest(str(self.meta["owner"]), str(owner))
 
     # -- frames --
-    def denoise(self, planes: dict, index: int, incarnation: str | None, wait: bool = True):
-        """("ok", out, history length, memory, frames since the reset), ("restarted", info) when
-        `incarnation` is not this one's (the caller replays, then resends), or ("out_of_order", last
-        index). `wait` False (a replay): no reorder wait."""
+    def denoise(self, planes: dict, index: int, incarnation: str | None, replay: bool = False):
+        """("ok", out, history length, memory, frames since the reset, resets), ("restarted", info) when
+        `incarnation` is not this one's (the caller replays, then resends), ("out_of_order", last index)
+        or ("gone",) once the TTL has ended the session. `replay`: a frame of the lost history brought
+        back (no reorder wait, and the ledger keeps describing the lost history until the replay is done)."""
         from denoiser.frame import Frame, GBuffer
 
         if incarnation is not None and incarnation != self.incarnation:
             return ("restarted", self.info())
         with self.cond:
+            if self.expired:
+                return ("gone",)
             self.busy += 1
             try:
                 deadline = time.monotonic() + self.reorder_wait_s
-                while wait and self.expect is not None and index > self.expect:
+                while not replay and self.expect is not None and index > self.expect:
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
@@ -133,31 +139,50 @@ class SessionActor:
                 gb = GBuffer(**{k: planes[k] for k in FIELDS if planes.get(k) is not None})
                 out = self.den.denoise(Frame(planes["color"], gb, index=index))
                 self.last_index, self.expect = index, index + 1
-                self.frames += 1
                 self.since_reset += 1
-                return ("ok", out, self.den.history_length(), int(self.den.memory_bytes()), self.since_reset)
+                if not replay:
+                    self.frames += 1
+                    self.lost = None  # the replay is over: this history is the session's now
+                    self._record()
+                return ("ok", out, self.den.history_length(), int(self.den.memory_bytes()), self.since_reset,
+                        self.resets)
             finally:
                 self.busy -= 1
                 self.last_used = time.monotonic()
+                self.cond.notify_all()
+
+    def skip(self, index: int) -> None:
+        """A front end gave up on frame `index` (a bad body, a client gone): later ones do not wait for it."""
+        with self.cond:
+            if self.expect is not None and index == self.expect:
+                self.expect = index + 1
                 self.cond.notify_all()
 
     def variance(self) -> np.ndarray:
         with self.cond:
             return self.den.variance()
 
-    def reset(self) -> None:
-        """Drop the history (a cut): the next frame may have any index."""
+    def reset(self) -> int:
+        """Drop the history (a cut): the next frame may have any index. Returns the cut count."""
         with self.cond:
             self.den.reset()
             self.last_index, self.expect = None, None
             self.since_reset = 0
             self.resets += 1
+            self.lost = None
+            self._record()
             self.last_used = time.monotonic()
             self.cond.notify_all()
+            return self.resets
 
     def inject_crash(self) -> None:
         """Tests and drills: the next frame kills this actor's process (as a segfault in OpenCL would)."""
         self.crash_next = True
+
+    def _record(self) -> None:
+        """The ledger (Ray's key-value store, outside this process): what a restart would lose."""
+        _ledger_put(self.meta["id"], {"resets": self.resets, "since_reset": self.since_reset,
+                                      "last_index": self.last_index, "frames": self.frames})
 
     def _expire(self) -> None:
         import ray
@@ -169,9 +194,41 @@ class SessionActor:
                 idle = time.monotonic() - self.last_used
                 if self.busy or idle <= self.ttl_s:
                     continue
+                self.expired = True  # from here on every call is refused: no frame is cut off by the kill
             log.info("event=session_expired session=%s idle_s=%.1f", self.meta["id"][:8], idle)
+            _ledger_del(self.meta["id"])
             ray.kill(ray.get_runtime_context().current_actor, no_restart=True)
             return
+
+
+def _ledger_key(session_id: str) -> str:
+    return f"{PREFIX}{session_id}"
+
+
+def _ledger_put(session_id: str, value: dict) -> None:
+    import json
+
+    from ray.experimental.internal_kv import _internal_kv_put
+
+    _internal_kv_put(_ledger_key(session_id), json.dumps(value), overwrite=True, namespace=NAMESPACE)
+
+
+def _ledger_get(session_id: str) -> dict | None:
+    import json
+
+    from ray.experimental.internal_kv import _internal_kv_get
+
+    raw = _internal_kv_get(_ledger_key(session_id), namespace=NAMESPACE)
+    return json.loads(raw) if raw else None
+
+
+def _ledger_del(session_id: str) -> None:
+    from ray.experimental.internal_kv import _internal_kv_del
+
+    try:
+        _internal_kv_del(_ledger_key(session_id), namespace=NAMESPACE)
+    except Exception:  # (the cluster is going away)
+        pass
 
 
 def _node_id() -> str:
@@ -265,6 +322,16 @@ class RayEngine:
             info = self._get(actor.info.remote(), "looking the session up")
         except ApiError:
             return None
+        except Exception as exc:
+            ex = self.ray.exceptions
+            down = (WorkerLost, ex.RayActorError, getattr(ex, "ActorUnavailableError", ex.RayActorError))
+            if not isinstance(exc, down):
+                raise
+            try:  # ended for good (its name is free), or restarting (503, retry)
+                self.ray.get_actor(actor_name(session_id), namespace=NAMESPACE)
+            except ValueError:
+                return None
+            raise WorkerLost("the session's actor is restarting", self.restart_s, history_kept=True) from None
         return info, RayDenoiser(self, actor, info, owned=False)
 
     # -- calls --
@@ -339,6 +406,8 @@ class _TaskDenoiser:
         try:
             out, self._hist, self._var = self._engine._get(ref, "denoising a stateless frame")
         except Exception as exc:
+            if isinstance(exc, WorkerLost):  # past the deadline: stop it (its CPUs go back to the cluster)
+                self._engine.ray.cancel(ref, force=True)
             ex = self._engine.ray.exceptions
             system = tuple(getattr(ex, n) for n in ("WorkerCrashedError", "NodeDiedError", "ObjectLostError",
                                                     "OwnerDiedError", "RaySystemError") if hasattr(ex, n))
@@ -370,10 +439,21 @@ class SessionGone(ApiError):
                          "after its idle TTL)")
 
 
+MAX_LOSSES = 3
+"""Losses of a session's actor in a row (no frame done between) after which the frame is refused (500):
+a frame that kills the OpenCL runtime every time must not loop through restarts forever."""
+
+
 class RayDenoiser:
     """A session's actor seen from a front end: ``denoise``, ``reset``, ``history_length``, ``variance``,
     ``memory_bytes`` as the in-process `Denoiser`, plus the replay buffer and the recovery report
-    (`recovery`: {"replayed": n, "complete": bool} after the first frame of a restarted actor)."""
+    (`recovery`: {"replayed": n, "complete": bool} after the first frame of a restarted actor).
+
+    The buffer holds (index, planes, cut count) of the last frames this front end sent. After a
+    restart the actor reports its lost incarnation's ledger (cut count, frames since the cut, last
+    index): the buffered frames of that cut up to that index are replayed, and the history is the lost
+    one exactly when they are all the frames since the cut (none came through another front end and
+    the buffer held them all)."""
 
     warmed = True  # the actor ran its dummy frame already
 
@@ -386,9 +466,8 @@ class RayDenoiser:
         self._memory = int(info["memory_bytes"])
         self._history: np.ndarray | None = None
         self._buffer: collections.deque = collections.deque(maxlen=max(engine.replay_frames, 0))
-        # every frame since the last reset is in the buffer (a session attached here midway: unknown)
-        self._since_reset = 0 if owned else int(info["since_reset"])
         self._lost = False
+        self._losses = 0  # losses in a row (see MAX_LOSSES)
         self.recovery: dict | None = None
         self._lock = threading.Lock()
 
@@ -409,15 +488,17 @@ class RayDenoiser:
                 raise ApiError(409, "frame_out_of_order", f"frame_index: {index} is not after this "
                                f"session's last frame {reply[1]}; send >= {reply[1] + 1}, or reset=true for a "
                                "new sequence")
-            if reply[0] != "ok":  # a restart during the replay: the next call tries again
+            if reply[0] == "gone":
+                raise SessionGone(self.session_id)
+            if reply[0] != "ok":  # restarted once more between the replay and this frame
                 self._lost = True
                 raise WorkerLost("the session's actor restarted again while its history was replayed",
                                  self._engine.restart_s, history_kept=True)
-            _, out, hist, self._memory, since = reply
+            _, out, hist, self._memory, _since, cuts = reply
             self._history = hist
+            self._losses = 0
             if self._engine.replay_frames > 0:
-                self._buffer.append((index, planes))
-            self._since_reset = since
+                self._buffer.append((index, planes, cuts))
             return out
 
     def history_length(self) -> np.ndarray:
@@ -426,20 +507,29 @@ class RayDenoiser:
         return self._history.copy()
 
     def variance(self) -> np.ndarray:
-        return self._engine._get(self._actor.variance.remote(), "reading the variance")
+        return self._remote("variance", "reading the variance")
 
     def reset(self) -> None:
         """Drop the history. An actor that is down needs none: it restarts empty (nothing to replay)."""
         with self._lock:
             self._buffer.clear()
-            self._since_reset = 0
             self._history = None
             try:
                 self._engine._get(self._actor.reset.remote(), "resetting the session")
             except Exception as exc:
-                if not self._actor_lost(exc):
+                if isinstance(exc, WorkerLost):  # stuck: restarted (empty, as a reset leaves it)
+                    self._engine.ray.kill(self._actor, no_restart=False)
+                elif not self._actor_lost(exc):
                     raise
+                self._gone_or_restarting()
                 self._lost = True
+
+    def skip(self, index: int) -> None:
+        """This front end gave up on frame `index` (bad body, client gone): the actor waits no more for it."""
+        try:
+            self._actor.skip.remote(int(index))
+        except Exception:  # (the actor is down: a restarted one waits for nothing)
+            pass
 
     def memory_bytes(self) -> int:
         return self._memory
@@ -447,16 +537,26 @@ class RayDenoiser:
     def close(self) -> None:
         """End the session's actor for good (DELETE): Ray does not restart it, its name is free."""
         self._engine._kill(self._actor)
+        _ledger_del(self.session_id)
 
     def refresh(self) -> dict:
         """The actor's view of the session (another front end may have sent frames)."""
-        with self._lock:
-            self.info = self._engine._get(self._actor.info.remote(), "reading the session")
-            return self.info
+        self.info = self._remote("info", "reading the session")
+        return self.info
 
     # -- internals --
-    def _call(self, planes: dict, index: int, wait: bool = True):
-        ref = self._actor.denoise.remote(planes, index, self.incarnation, wait)
+    def _remote(self, method: str, what: str):
+        try:
+            return self._engine._get(getattr(self._actor, method).remote(), what)
+        except Exception as exc:
+            if self._actor_lost(exc):
+                self._gone_or_restarting()
+                raise WorkerLost(f"the session's actor is restarting ({what})", self._engine.restart_s,
+                                 history_kept=True) from None
+            raise
+
+    def _call(self, planes: dict, index: int, replay: bool = False):
+        ref = self._actor.denoise.remote(planes, index, self.incarnation, replay)
         try:
             return self._engine._get(ref, f"denoising frame {index}")
         except Exception as exc:
@@ -465,6 +565,14 @@ class RayDenoiser:
             if self._actor_lost(exc):
                 self._lost = True
                 self._gone_or_restarting()
+                self._losses += 1
+                if self._losses > MAX_LOSSES:
+                    self._buffer.clear()
+                    self._losses = 0
+                    raise ApiError(500, "frame_kills_worker", f"frame {index}: the session's actor was lost "
+                                   f"{MAX_LOSSES + 1} times in a row on it (last: {type(exc).__name__}); its "
+                                   "history was dropped: send the next frame, or this one again (with "
+                                   "reset=true)", {"X-History-Reset": "true"}) from None
                 raise WorkerLost(f"the session's actor was lost while denoising frame {index} ({type(exc).__name__}"
                                  f"); Ray restarts it: resend the frame after Retry-After seconds (the last "
                                  f"{len(self._buffer)} frames are replayed first)", self._engine.restart_s,
@@ -486,38 +594,40 @@ class RayDenoiser:
 
     def _probe(self) -> None:
         """After a loss: the restarted actor's incarnation (503 again while it is still restarting)."""
-        try:
-            info = self._engine._get(self._actor.info.remote(), "waiting for the session's actor", start=False)
-        except Exception as exc:
-            if self._actor_lost(exc):
-                self._gone_or_restarting()
-                raise WorkerLost("the session's actor is restarting", self._engine.restart_s,
-                                 history_kept=True) from None
-            raise
+        info = self._remote("info", "waiting for the session's actor")
+        if info.get("expired"):
+            raise SessionGone(self.session_id)
         if info["incarnation"] != self.incarnation:
             self._replay(info)
         self._lost = False
 
     def _replay(self, info: dict) -> None:
-        """The actor restarted with an empty history: denoise the buffered frames again, in order. The
-        history is the lost one exactly when the buffer holds every frame since the last reset."""
-        self.incarnation = info["incarnation"]
+        """The actor restarted with an empty history: denoise again, in order, the buffered frames of the
+        history it lost (its ledger: `info["lost"]`). The buffer is changed only once they all ran."""
+        lost = info.get("lost")
         frames = list(self._buffer)
-        n = min(len(frames), self._since_reset)
-        complete = self._since_reset <= len(frames)
-        replayed = 0
-        for index, planes in frames[len(frames) - n:]:
-            if self._call(planes, index, wait=False)[0] != "ok":
-                complete = False
-                break
-            replayed += 1
-        kept = frames[len(frames) - n:len(frames) - n + replayed]
-        self._buffer = collections.deque(kept, maxlen=self._buffer.maxlen)
-        self._since_reset = replayed
+        if lost is None:  # no frame since its start: nothing was lost, unless frames are known here
+            todo, complete = [], not frames
+        else:
+            mine = [e for e in frames if e[2] == lost["resets"] and lost["last_index"] is not None
+                    and e[0] <= lost["last_index"]]
+            n = int(lost["since_reset"])
+            todo = mine[len(mine) - min(len(mine), n):] if n else []
+            complete = len(todo) == n and (not todo or todo[-1][0] == lost["last_index"])
+        self.incarnation = info["incarnation"]
+        for index, planes, _cuts in todo:
+            reply = self._call(planes, index, replay=True)
+            if reply[0] != "ok":  # restarted again: the next attempt starts over from the same ledger
+                self._lost = True
+                raise WorkerLost("the session's actor restarted again while its history was replayed",
+                                 self._engine.restart_s, history_kept=True)
+        cuts = info["resets"]
+        self._buffer = collections.deque([(i, p, cuts) for i, p, _ in todo], maxlen=self._buffer.maxlen)
         self._lost = False
-        self.recovery = {"replayed": replayed, "complete": complete}
+        prev = self.recovery
+        self.recovery = {"replayed": len(todo), "complete": complete and (prev is None or prev["complete"])}
         log.warning("event=session_actor_restarted session=%s replayed=%d complete=%s", self.session_id[:8],
-                    replayed, complete)
+                    len(todo), complete)
 
 
 def retry_after(exc: WorkerLost) -> str:

@@ -11,6 +11,7 @@ session's history (``X-History-Reset: true``).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import contextvars
 import errno
 import functools
@@ -405,7 +406,10 @@ async def _session(request: Request, session_id: str, who: str) -> Session:
         attach = getattr(st.engine, "attach", None)
         if attach is None or exc.status != 404:
             raise
-        found = await _run(request, attach, session_id, who)
+        try:
+            found = await _run(request, attach, session_id, who)
+        except WorkerLost as lost:  # its actor is restarting: retry
+            raise _denoise_error(lost, "looking the session up", st) from lost
         if found is None:
             raise
         info, den = found
@@ -414,7 +418,7 @@ async def _session(request: Request, session_id: str, who: str) -> Session:
 
 def _is_actor(s: Session) -> bool:
     """A session whose state lives in a cluster actor (server.cluster)."""
-    return getattr(s.denoiser, "session_id", None) is not None
+    return s.actor
 
 
 @v1.get("/sessions/{session_id}", response_model=SessionOut, responses=_err(404), tags=["sessions"])
@@ -432,7 +436,8 @@ async def get_session(session_id: str, request: Request, who: str = Depends(owne
 
 @v1.delete("/sessions/{session_id}", status_code=204, responses=_err(404), tags=["sessions"])
 async def delete_session(session_id: str, request: Request, who: str = Depends(owner)) -> Response:
-    """End a session and free its device memory (a frame in flight finishes first)."""
+    """End a session and free its device memory (a frame in flight finishes first; on a cluster the
+    session's actor ends at once and a frame in flight gets 404)."""
     st = request.app.state
     s = await _session(request, session_id, who)
     st.store.remove(s)
@@ -466,6 +471,9 @@ def _reset(s: Session) -> None:
     """Drop `s`'s history; if the denoiser cannot even reset, a new one is made on the next frame."""
     s.resets += 1
     s.last_index = None
+    if s.actor:  # the actor's denoiser is the session: never replaced (errors are the request's)
+        s.denoiser.reset()
+        return
     try:
         if s.denoiser is not None:
             s.denoiser.reset()
@@ -523,7 +531,7 @@ async def post_frame(
         if reset:
             _reset(s)
         idx = frame_index if frame_index is not None else (0 if s.last_index is None else s.last_index + 1)
-        if s.last_index is not None and idx <= s.last_index:
+        if not s.actor and s.last_index is not None and idx <= s.last_index:  # (an actor judges it itself)
             raise ApiError(409, "frame_out_of_order", f"frame_index: {idx} is not after this session's "
                            f"last frame {s.last_index}; send >= {s.last_index + 1}, or reset=true "
                            "for a new sequence")
@@ -540,15 +548,23 @@ async def post_frame(
             extra, hist_mean = _outputs(s.denoiser, out, aovs)
         except ApiError as exc:  # the session's actor refused it (409: another front end ran a later frame)
             s.give_up(idx)
+            if exc.status == 404 and s.actor:  # its actor has ended (deleted elsewhere, or its TTL)
+                st.store.remove(s)
             raise exc
         except Exception as exc:
+            if s.actor and s.closed:  # deleted while this frame ran (DELETE ends the actor at once)
+                raise ApiError(404, "session_not_found", f"session {s.id!r}: deleted") from exc
             if isinstance(exc, WorkerLost) and exc.history_kept:  # the actor restarts; the session stays
                 err = _denoise_error(exc, f"denoising frame {idx}", st)
                 log.warning("event=frame_failed request_id=%s session=%s frame_index=%d error=%s history=kept "
                             "detail=%r", request_id.get(), s.id[:8], idx, err.error, str(exc))
                 s.give_up(idx)
                 raise err from exc
-            if isinstance(exc, WorkerLost):  # its history died with the worker: a new denoiser next frame
+            if s.actor:  # an OpenCL error on the actor's node, a failed AOV read: its history is reset too
+                s.device_errors += is_device_error(exc)
+                with contextlib.suppress(Exception):
+                    _reset(s)
+            elif isinstance(exc, WorkerLost):  # its history died with the worker: a new denoiser next frame
                 s.denoiser = None
                 s.resets += 1
                 s.last_index = None

@@ -105,6 +105,10 @@ class Session:
     busy: int = 0
     closed: bool = False
     turns: Turns = field(default_factory=lambda: Turns(), repr=False)
+    # a cluster session (server.cluster): its actor owns the history and the frame order; the front end
+    # never replaces its denoiser, does not reorder-wait (the actor does) and does not refuse by index
+    actor: bool = False
+    adopted: bool = False  # made by another front end: not counted against this one's max_sessions
 
     def next_expected(self) -> int | None:
         """The index an early frame waits for (`Turns`): `expect`, past indices that failed."""
@@ -125,6 +129,8 @@ class Session:
         resend is still accepted while no later frame has run)."""
         if self.expect is not None and index >= self.expect and len(self.skipped) < 1024:
             self.skipped.add(index)
+        if self.actor and self.denoiser is not None:  # the actor orders the frames: it must not wait either
+            self.denoiser.skip(index)
 
     def cut(self) -> None:
         """History dropped by /reset: the next frame may have any index and waits for none."""
@@ -165,7 +171,7 @@ class SessionStore:
     def reserve(self) -> None:
         """Claim a slot for a session being built, or ApiError 429 with Retry-After."""
         self.sweep()
-        if len(self._sessions) + self._pending >= self.max_sessions:
+        if sum(not s.adopted for s in self._sessions.values()) + self._pending >= self.max_sessions:
             raise ApiError(429, "too_many_sessions",
                            f"max_sessions={self.max_sessions} (SVGF_MAX_SESSIONS) reached; delete a session "
                            f"or retry after idle ones expire (session TTL {self.ttl_s:g} s)",
@@ -188,7 +194,8 @@ class SessionStore:
         its denoiser was made under (a cluster session's actor is named after it); default a new one."""
         sid = sid or secrets.token_urlsafe(24)
         s = Session(sid, owner, width, height, settings, denoiser, preset)
-        s.turns = Turns(s.next_expected, self.reorder_wait_s)
+        s.actor = getattr(denoiser, "session_id", None) is not None
+        s.turns = Turns(None if s.actor else s.next_expected, self.reorder_wait_s)
         self._sessions[sid] = s
         return s
 
@@ -202,7 +209,8 @@ class SessionStore:
         s = Session(sid, owner, int(info["width"]), int(info["height"]), DenoiserSettings.from_dict(info["settings"]),
                     denoiser, info["preset"])
         s.sync(info)
-        s.turns = Turns(s.next_expected, self.reorder_wait_s)
+        s.actor = s.adopted = True
+        s.turns = Turns(None, self.reorder_wait_s)  # the actor waits for early frames, whichever front end
         self._sessions[sid] = s
         return s
 

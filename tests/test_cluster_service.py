@@ -42,7 +42,8 @@ def _client(**kw):
     from server.cluster import RayEngine
     from server.config import ServerConfig
 
-    cfg = ServerConfig(warmup=False, api_token=",".join(TOKENS), reorder_wait_s=0.5, session_ttl_s=kw.pop("ttl", 300.0))
+    cfg = ServerConfig(warmup=False, api_token=",".join(TOKENS), reorder_wait_s=kw.pop("reorder", 0.5),
+                       session_ttl_s=kw.pop("ttl", 300.0))
     engine = RayEngine("auto", cpus_per_session=kw.pop("cpus", 0.5), replay_frames=kw.pop("replay", 8),
                        ttl_s=cfg.session_ttl_s, reorder_wait_s=cfg.reorder_wait_s, deadline_s=kw.pop("deadline", 60.0),
                        warmup=False)
@@ -151,14 +152,44 @@ def test_a_second_front_end_serves_the_same_sessions(ray_cluster, frames, cl_dev
         assert r.status_code == 409 and r.json()["error"] == "frame_out_of_order", r.text
         info = a.get(f"/v1/sessions/{sid}", headers=_auth(0)).json()
         assert info["frames"] == 4 and info["last_index"] == 3
+        # a cut through B, the new shot's next frame through A: A's old view of the order does not refuse it
+        r = b.post(f"/v1/sessions/{sid}/frames?frame_index=0&reset=true&float=true", content=frames[0],
+                   headers=_auth(0, exr=True))
+        assert r.status_code == 200, r.text
+        r = _post(a, sid, 1, frames[1])
+        assert r.status_code == 200, r.text
+        np.testing.assert_array_equal(rgb_of(r.content), want[1])  # the new history: frames 0 and 1 again
         assert b.delete(f"/v1/sessions/{sid}", headers=_auth(0)).status_code == 204
         t_end = time.monotonic() + 20
         while True:  # the actor ends for A as well
-            r = _post(a, sid, 4, frames[4])
+            r = a.get(f"/v1/sessions/{sid}", headers=_auth(0))
             if r.status_code == 404:
                 break
-            assert time.monotonic() < t_end, r.text
+            assert r.status_code == 200 and time.monotonic() < t_end, r.text
             time.sleep(0.2)
+        assert _post(a, sid, 2, frames[2]).status_code == 404
+
+
+def test_front_ends_taking_turns_do_not_wait_for_each_other(ray_cluster, frames):  # noqa: F811
+    """A load balancer alternating front ends: each front end sees every other index only; no frame waits
+    out the reorder wait (10 s here), because the actor, which sees them all, does the ordering."""
+    import ray
+
+    with _client(reorder=10.0) as a, _client(reorder=10.0) as b:
+        sid = _create(a)
+        t0 = time.monotonic()
+        for t in range(6):
+            r = _post((a, b)[t % 2], sid, t, frames[t])
+            assert r.status_code == 200, r.text
+        assert time.monotonic() - t0 < 10.0
+        # B's frames are in the actor's history, not in A's buffer: after a crash A replays its own, says reset
+        ray.get(_actor(sid).inject_crash.remote())
+        r = _post(a, sid, 6, frames[6])
+        assert r.status_code == 503, r.text
+        r = _until_served(a, sid, 6, frames[6])
+        assert r.status_code == 200, r.text
+        assert r.headers["X-History-Reset"] == "true" and r.headers["X-History-Replayed"] == "3"  # A's 0, 2, 4
+        a.delete(f"/v1/sessions/{sid}", headers=_auth(0))
 
 
 def test_an_idle_session_actor_ends_itself_after_the_ttl(ray_cluster, frames):  # noqa: F811
