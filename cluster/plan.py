@@ -316,8 +316,9 @@ def plan(shots: Iterable[Shot], chunk: int | None = None, warmup: int | str = 0,
             missing = [k for k in range(a, b) if not exists[k]]
             if not missing:
                 continue
-            frames = tuple(UnitFrame(items[k][0], {key: str(p) for key, p in items[k][1].items()},
-                                     None if (k < a or exists[k]) else str(outs[k]))
+            # absolute paths: a unit opens them on another node, in a worker whose working folder is not ours
+            frames = tuple(UnitFrame(items[k][0], {key: os.path.abspath(p) for key, p in items[k][1].items()},
+                                     None if (k < a or exists[k]) else os.path.abspath(outs[k]))
                            for k in range(w, missing[-1] + 1))
             result.units.append(Unit(s.name, (items[a][0], items[b - 1][0]), frames, s.aovs, s.half,
                                      s.compression, s.mapping))

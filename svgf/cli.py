@@ -436,10 +436,16 @@ def _denoise_units(cl, inputs, output, frames, mapping, reset_at, aov, use_float
     outputs, image outputs and previews run the command's own job on each unit's frames
     (`cluster.unit.run_job_unit`)."""
     import functools
+    import os
 
     from cluster.plan import PlanError, plan, shot_from_job
+    from denoiser.io.header import MAX_DECODED_BYTES
     from svgf.jobs.denoise import plan_denoise
 
+    # every node opens the files by path: absolute, as this process resolves them (a worker's working
+    # folder is not this one's)
+    inputs = {k: os.path.abspath(v) for k, v in inputs.items()}
+    output = os.path.join(os.path.abspath(output), "") if output.endswith(("/", os.sep)) else os.path.abspath(output)
     # existing outputs are finished frames (written atomically): skipped unless --force, so a run resumes
     args = dict(inputs=dict(inputs), output=output, aovs=aov, half=not use_float, compression=compression,
                 mapping=list(mapping) or None, reset_at=reset_at, skip_missing=skip_missing,
@@ -447,7 +453,7 @@ def _denoise_units(cl, inputs, output, frames, mapping, reset_at, aov, use_float
                 ocio_config=ocio_config, view=view)
     job = plan_denoise(**args, frames=frames, force=True)
     whole_job = (any(t.blender for t in job.targets or ()) or job.output_mode != "rgb" or job.image_format is not None
-                 or bool(job.previews or job.layer_outputs or job.layer_previews))
+                 or bool(job.previews or job.layer_outputs or job.layer_previews) or budget != MAX_DECODED_BYTES)
     if not quiet:
         for note in job.notes:
             click.echo(note, err=True)

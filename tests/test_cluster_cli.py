@@ -301,3 +301,22 @@ def test_without_ray_the_error_is_the_one_batch_gives(shot, tmp_path, capsys, mo
     command = "svgf " + " ".join(args[:2] if args[0] == "datasets" else args[:1])
     assert code == 1 and err == batch_err.replace("svgf batch", command), err
     assert not (tmp_path / "o").exists()
+
+
+@needs_ray
+def test_relative_paths_reach_the_units_on_other_nodes(ray_cluster, shot, tmp_path, capsys, monkeypatch):  # noqa: F811
+    """Paths as a user types them, relative to where the command runs: units run in Ray workers whose
+    working folder is another one, so the plan hands them absolute paths."""
+    import shutil
+
+    shutil.copytree(Path(shot).parent, tmp_path / "plates")
+    monkeypatch.chdir(tmp_path)
+    _ok(["denoise", "plates/f_####.exr", "-o", "ref/f_####.exr", "-q"], capsys)
+    _ok(["denoise", "plates/f_####.exr", "-o", "den/f_####.exr", "--cluster", "auto", "--chunk", "3", "--warmup",
+         "all"], capsys)
+    assert same_bytes(outputs_of(str(tmp_path / "den/f_####.exr"), range(1, N + 1)),
+                      outputs_of(str(tmp_path / "ref/f_####.exr"), range(1, N + 1)))
+    _ok(["batch", "plates/f_####.exr", "-o", "bat/f_####.exr", "--cluster", "auto", "--chunk", "3", "--warmup",
+         "all"], capsys)
+    assert same_bytes(outputs_of(str(tmp_path / "bat/f_####.exr"), range(1, N + 1)),
+                      outputs_of(str(tmp_path / "ref/f_####.exr"), range(1, N + 1)))
