@@ -258,6 +258,7 @@ class RayEngine:
         self.reorder_wait_s, self.deadline_s, self.warmup = float(reorder_wait_s), float(deadline_s), bool(warmup)
         self.restart_s = 5.0  # updated from how long a session's actor took to start
         self.device = _ClusterDevice()
+        self._nodes = sum(1 for n in self.ray.nodes() if n.get("Alive"))
         from cluster.unit import thread_env
 
         env = thread_env(self.cpus) if not self.gpus else {"RAY_EXPERIMENTAL_NOSET_CUDA_VISIBLE_DEVICES": "1"}
@@ -270,8 +271,8 @@ class RayEngine:
 
     # -- Engine's interface --
     def describe(self) -> str:
-        nodes = [n for n in self.ray.nodes() if n.get("Alive")]
-        return (f"Ray cluster {self.cluster!r} ({len(nodes)} nodes; a session is an actor with "
+        """(No cluster call: /readyz asks it on the event loop.)"""
+        return (f"Ray cluster {self.cluster!r} ({self._nodes} nodes at start; a session is an actor with "
                 f"{self.cpus:g} CPU, {self.gpus:g} GPU)")
 
     def status(self) -> tuple[bool, str]:
@@ -303,6 +304,9 @@ class RayEngine:
                            f"no node may have {self.cpus:g} CPU and {self.gpus:g} GPU free for it (every session "
                            "holds them while it lives: SVGF_CLUSTER_CPUS, SVGF_CLUSTER_GPUS); retry later or end "
                            "idle sessions", {"Retry-After": "5"}) from None
+        except self.ray.exceptions.RayActorError as exc:  # its __init__ failed: no such device, no OpenCL...
+            self._kill(actor)
+            raise RuntimeError(f"the session's actor could not start: {exc}") from None
         except BaseException:
             self._kill(actor)
             raise
