@@ -234,7 +234,7 @@ class Device:
             if prog is not None:
                 self._programs.move_to_end(key)
                 return prog
-            prog = self._build(name, prelude + kernels.source(name), opts)
+            prog = self._build(name, prelude + kernels.build_source(name), opts)
             self._programs[key] = prog
             while len(self._programs) > PROGRAM_CACHE_SIZE:  # kernels made from an evicted program keep it alive
                 self._programs.popitem(last=False)

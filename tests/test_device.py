@@ -49,7 +49,8 @@ def _stub_sources(monkeypatch, tmp_path, text):
 
     import denoiser.device as device_mod
 
-    stub = types.SimpleNamespace(source=lambda name: text, include_dir=lambda *a: tmp_path)
+    stub = types.SimpleNamespace(source=lambda name: text, build_source=lambda name: text,
+                                 include_dir=lambda *a: tmp_path)
     monkeypatch.setattr(device_mod, "kernels", stub)
     return device_mod
 
@@ -149,3 +150,21 @@ def test_program_cache_is_bounded_lru(cl_device, monkeypatch):
     assert len(dev._programs) == 2
     assert dev.program("pack.cl", {**d, "SWEEP": 1}, pre) is a
     assert dev.program("pack.cl", {**d, "SWEEP": 2}, pre) is not b  # rebuilt
+
+
+def test_a_common_h_in_the_working_folder_does_not_shadow_the_kernels_header(cl_device, monkeypatch, tmp_path):
+    """The OpenCL compiler looks for quoted includes in the process's working folder before -I folders:
+    the kernels are compiled with their headers written in, so a user's own common.h changes nothing."""
+    import secrets
+
+    import denoiser.device as device_mod
+
+    (tmp_path / "common.h").write_text('#error "the working folder\'s common.h was included"\n')
+    monkeypatch.chdir(tmp_path)
+    from denoiser import params
+    from denoiser.passes import build_defines
+
+    dev = device_mod.Device(cl_device.info)  # its own program cache
+    nonce = secrets.randbits(31)  # a build option of its own: PoCL's kernel cache cannot answer it
+    assert dev.program("temporal.cl", {**build_defines(), "SVGF_TEST_NONCE": nonce}, params.prelude()) is not None
+    assert dev.program("trace.cl", {"SVGF_TEST_NONCE": nonce}) is not None
