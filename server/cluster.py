@@ -112,11 +112,14 @@ class SessionActor:
         return not self.expired and hmac.compare_digest(str(self.meta["owner"]), str(owner))
 
     # -- frames --
-    def denoise(self, planes: dict, index: int, incarnation: str | None, replay: bool = False):
+    def denoise(self, planes: dict, index: int, incarnation: str | None, replay: bool = False,
+                variance: bool = False):
         """("ok", out, history length, memory, frames since the reset, resets), ("restarted", info) when
         `incarnation` is not this one's (the caller replays, then resends), ("out_of_order", last index)
         or ("gone",) once the TTL has ended the session. `replay`: a frame of the lost history brought
-        back (no reorder wait, and the ledger keeps describing the lost history until the replay is done)."""
+        back (no reorder wait, and the ledger keeps describing the lost history until the replay is done).
+        `variance`: the reply ends with this frame's variance (read under the same lock: no other front
+        end's frame in between)."""
         from denoiser.frame import Frame, GBuffer
 
         if incarnation is not None and incarnation != self.incarnation:
@@ -145,7 +148,7 @@ class SessionActor:
                     self.lost = None  # the replay is over: this history is the session's now
                     self._record()
                 return ("ok", out, self.den.history_length(), int(self.den.memory_bytes()), self.since_reset,
-                        self.resets)
+                        self.resets, self.den.variance() if variance else None)
             finally:
                 self.busy -= 1
                 self.last_used = time.monotonic()
@@ -469,6 +472,7 @@ class RayDenoiser:
         self.incarnation: str | None = info["incarnation"]
         self._memory = int(info["memory_bytes"])
         self._history: np.ndarray | None = None
+        self._variance: np.ndarray | None = None
         self._buffer: collections.deque = collections.deque(maxlen=max(engine.replay_frames, 0))
         self._lost = False
         self._losses = 0  # losses in a row (see MAX_LOSSES)
@@ -476,18 +480,20 @@ class RayDenoiser:
         self._lock = threading.Lock()
 
     # -- Denoiser's interface --
-    def denoise(self, frame, index: int | None = None) -> np.ndarray:
-        """Denoise `frame` as the session's frame `index` (default ``frame.index``): the actor orders by it."""
+    def denoise(self, frame, index: int | None = None, aovs: tuple[str, ...] = ()) -> np.ndarray:
+        """Denoise `frame` as the session's frame `index` (default ``frame.index``): the actor orders by it.
+        `aovs` naming ``variance``: it comes back with the frame (`variance()` then returns it)."""
         frame.validate(self.height, self.width)
         planes = {"color": frame.color, **{k: getattr(frame.gbuffer, k) for k in FIELDS}}
         index = int(frame.index if index is None else index)
         with self._lock:
             if self._lost:
                 self._probe()
-            reply = self._call(planes, index)
+            want_var = "variance" in aovs
+            reply = self._call(planes, index, variance=want_var)
             if reply[0] == "restarted":
                 self._replay(reply[1])
-                reply = self._call(planes, index)
+                reply = self._call(planes, index, variance=want_var)
             if reply[0] == "out_of_order":
                 raise ApiError(409, "frame_out_of_order", f"frame_index: {index} is not after this "
                                f"session's last frame {reply[1]}; send >= {reply[1] + 1}, or reset=true for a "
@@ -498,7 +504,7 @@ class RayDenoiser:
                 self._lost = True
                 raise WorkerLost("the session's actor restarted again while its history was replayed",
                                  self._engine.restart_s, history_kept=True)
-            _, out, hist, self._memory, _since, cuts = reply
+            _, out, hist, self._memory, _since, cuts, self._variance = reply
             self._history = hist
             self._losses = 0
             if self._engine.replay_frames > 0:
@@ -511,13 +517,16 @@ class RayDenoiser:
         return self._history.copy()
 
     def variance(self) -> np.ndarray:
+        """The last frame's variance: the one that came with it if asked for (see `denoise`), else read now."""
+        if self._variance is not None:
+            return self._variance
         return self._remote("variance", "reading the variance")
 
     def reset(self) -> None:
         """Drop the history. An actor that is down needs none: it restarts empty (nothing to replay)."""
         with self._lock:
             self._buffer.clear()
-            self._history = None
+            self._history = self._variance = None
             try:
                 self._engine._get(self._actor.reset.remote(), "resetting the session")
             except Exception as exc:
@@ -559,8 +568,8 @@ class RayDenoiser:
                                  history_kept=True) from None
             raise
 
-    def _call(self, planes: dict, index: int, replay: bool = False):
-        ref = self._actor.denoise.remote(planes, index, self.incarnation, replay)
+    def _call(self, planes: dict, index: int, replay: bool = False, variance: bool = False):
+        ref = self._actor.denoise.remote(planes, index, self.incarnation, replay, variance)
         try:
             return self._engine._get(ref, f"denoising frame {index}")
         except Exception as exc:

@@ -541,7 +541,7 @@ async def post_frame(
             if s.denoiser is None:
                 s.denoiser = st.engine.denoiser(s.width, s.height, s.settings, preset=s.preset)
             if _is_actor(s):  # the actor orders frames by index, across front ends
-                out = s.denoiser.denoise(frame, index=idx)
+                out = s.denoiser.denoise(frame, index=idx, aovs=aovs)
                 recovery, s.denoiser.recovery = s.denoiser.recovery, None
             else:
                 out = s.denoiser.denoise(frame)

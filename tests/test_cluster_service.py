@@ -22,7 +22,7 @@ from test_cluster_ray import ray_cluster  # noqa: F401 (the module's cluster fix
 
 from denoiser import Denoiser, DenoiserSettings
 from denoiser.io import read_frame
-from tests.test_server_support import frame_bytes, rgb_of
+from tests.test_server_support import frame_bytes, read_rgb, rgb_of
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                                 reason="ray is not installed (pip install 'svgf-denoiser[cluster]')")
@@ -58,9 +58,14 @@ def _actor(sid: str):
     return ray.get_actor(actor_name(sid), namespace=NAMESPACE)
 
 
-def _library(frames: list[bytes], cl_device) -> list[np.ndarray]:
+def _library(frames: list[bytes], cl_device, variances: list | None = None) -> list[np.ndarray]:
     den = Denoiser(W, H, DenoiserSettings(), device=cl_device)
-    return [den.denoise(read_frame(b, index=t)) for t, b in enumerate(frames)]
+    out = []
+    for t, b in enumerate(frames):
+        out.append(den.denoise(read_frame(b, index=t)))
+        if variances is not None:
+            variances.append(den.variance())
+    return out
 
 
 def _create(c) -> str:
@@ -137,15 +142,18 @@ def test_a_history_longer_than_the_buffer_is_replayed_in_part_and_said_reset(ray
 
 
 def test_a_second_front_end_serves_the_same_sessions(ray_cluster, frames, cl_device):  # noqa: F811
-    want = _library(frames, cl_device)
+    var: list = []
+    want = _library(frames, cl_device, var)
     with _client() as a, _client() as b:
         sid = _create(a)
         for t in range(2):
             assert _post(a, sid, t, frames[t]).status_code == 200
         assert _post(b, sid, 2, frames[2], k=1).status_code == 404  # another token: no such session
-        r = _post(b, sid, 2, frames[2])  # B never saw the session: it finds the actor
+        r = b.post(f"/v1/sessions/{sid}/frames?frame_index=2&float=true&aov=variance", content=frames[2],
+                   headers=_auth(0, exr=True))  # B never saw the session: it finds the actor
         assert r.status_code == 200, r.text
         np.testing.assert_array_equal(rgb_of(r.content), want[2])  # the history A built
+        np.testing.assert_array_equal(read_rgb(r.content)["variance.Y"], var[2])  # read with its frame
         r = _post(a, sid, 3, frames[3])
         np.testing.assert_array_equal(rgb_of(r.content), want[3])
         r = _post(b, sid, 3, frames[3])  # the order lives in the actor: B's view was one frame behind
