@@ -549,6 +549,18 @@ def test_config_from_env_and_overrides():
     }
 
 
+def test_cluster_settings_are_checked():
+    c = ServerConfig.from_env({"SVGF_CLUSTER": "ray://head:10001", "SVGF_REPLAY_FRAMES": "0",
+                               "SVGF_CLUSTER_GPUS": "0.25", "SVGF_CLUSTER_CPUS": "2"})
+    assert (c.cluster, c.replay_frames, c.gpus_per_session, c.cpus_per_session) == ("ray://head:10001", 0, 0.25, 2.0)
+    assert ServerConfig().cluster is None and ServerConfig().replay_frames == 8  # off unless asked for
+    for env, what in (({"SVGF_CLUSTER_CPUS": "0"}, "SVGF_CLUSTER_CPUS.*> 0 CPUs"),
+                      ({"SVGF_REPLAY_FRAMES": "-1"}, "SVGF_REPLAY_FRAMES"),
+                      ({"SVGF_CLUSTER_GPUS": "-0.5"}, "SVGF_CLUSTER_GPUS.*>= 0")):
+        with pytest.raises(ValueError, match=what):
+            ServerConfig.from_env(env)
+
+
 def test_requests_of_a_session_run_in_arrival_order(monkeypatch):
     """Frame 1 arrives while frame 0 is still decoding: it waits its turn instead of jumping ahead
     (which would make frame 0 a 409). A failing request passes its turn on."""
