@@ -7,7 +7,8 @@ of a frame gives 503 + Retry-After without losing the session, then the resent f
 buffered history and is again exactly the library's (``X-History-Replayed``), or says the history was
 reset when the buffer could not hold it all; a second front end serves the sessions of the first (the
 token binding and the frame order live in the actor); DELETE and the idle TTL end the actor for every
-front end; /v1/denoise runs as a Ray task.
+front end; a session whose node dies moves to another node with its history; /v1/denoise runs as a
+Ray task.
 
 Skipped when Ray is not installed (``pip install 'svgf-denoiser[cluster]'``)."""
 
@@ -257,3 +258,36 @@ def test_svgf_serve_on_the_cluster_outlives_its_front_end(ray_cluster, frames, c
         assert r.status_code == 200, r.text
         np.testing.assert_array_equal(rgb_of(r.content), want[2])
         assert httpx.delete(f"{url}/v1/sessions/{sid}", headers=_auth(0), timeout=60).status_code == 204
+
+
+def test_a_node_that_dies_takes_the_session_to_another_node_with_its_history(ray_cluster, frames,  # noqa: F811
+                                                                             cl_device):
+    """The issue's case: the session's node goes away. Two extra raylets offer a resource that only the
+    session's actor asks for, so it lands on one of them; that raylet is killed; Ray restarts the actor on
+    the other one and the front end replays its buffered frames: the same output as without the loss."""
+    import ray
+
+    want = _library(frames, cl_device)
+    spare = {"num_cpus": 1, "node_ip_address": "127.0.0.1", "object_store_memory": 75 * 2**20,
+             "resources": {"svgf_spare": 1}}
+    added = [ray_cluster.add_node(**spare) for _ in range(2)]
+    ray_cluster.wait_for_nodes()
+    try:
+        with _client() as c:
+            c.app.state.engine._actor_opts["resources"] = {"svgf_spare": 0.5}  # (test only: pin to the spares)
+            sid = _create(c)
+            for t in range(4):
+                assert _post(c, sid, t, frames[t]).status_code == 200
+            node = ray.get(_actor(sid).info.remote())["node"]
+            victim = next(n for n in added if n.node_id == node)
+            ray_cluster.remove_node(victim)
+            added.remove(victim)
+            r = _until_served(c, sid, 4, frames[4], timeout=120)
+            assert r.status_code == 200, r.text
+            assert r.headers["X-History-Replayed"] == "4" and "X-History-Reset" not in r.headers
+            np.testing.assert_array_equal(rgb_of(r.content), want[4])
+            assert ray.get(_actor(sid).info.remote())["node"] == added[0].node_id  # on the other spare
+            c.delete(f"/v1/sessions/{sid}", headers=_auth(0))
+    finally:
+        for n in added:
+            ray_cluster.remove_node(n)
