@@ -51,14 +51,11 @@ inline void albedo_pixel(const int x, const int y, ALBEDO_ARGS)
             hc = (float3)(0.0f);
             hm = hl = sumw = 0.0f;
             for (int t = 0; t < (pass ? 9 : 4); ++t) {
-                const int2 q =
-                    pass ? (int2)((int)floor(r.qx) + t % 3 - 1, (int)floor(r.qy) + t / 3 - 1) : footprint_tap(r, t);
-                if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
+                int j;
+                float w;
+                if (!history_tap(r, pass, t, W, H, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos, &j,
+                                 &w))
                     continue;
-                const int j = q.y * W + q.x;
-                if (!tap_matches(r, j, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos))
-                    continue;
-                const float w = pass ? 1.0f : footprint_weight(r, t);
                 hc += w * load3h(prev_albedo, j, n);
                 hm += w * vload_half(0, prev_albedo + 3 * n + j);
                 hl += w * prev_moments[2 * n + j];

@@ -513,6 +513,23 @@ inline int tap_matches(const Reprojection r, int j, int n, const __global float 
            !(has_ids && prev_ids[j] != r.idc);
 }
 
+/* Tap t of back-projection pass `pass` of one pixel (0: the 2x2 bilinear footprint, 4 taps; 1: the 3x3
+ * pixels around q, 9 taps, equal weights): 1 with its index *j in the previous frame and its weight *w
+ * when it lies inside the frame and passes tap_matches, else 0. */
+inline int history_tap(const Reprojection r, int pass, int t, int W, int H, int n, const __global float *prev_depth,
+                       const __global half *prev_normal, const __global uint *prev_ids, int has_ids, float normal_cos,
+                       int *j, float *w)
+{
+    const int2 q = pass ? (int2)((int)floor(r.qx) + t % 3 - 1, (int)floor(r.qy) + t / 3 - 1) : footprint_tap(r, t);
+    if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
+        return 0;
+    *j = q.y * W + q.x;
+    if (!tap_matches(r, *j, n, prev_depth, prev_normal, prev_ids, has_ids, normal_cos))
+        return 0;
+    *w = pass ? 1.0f : footprint_weight(r, t);
+    return 1;
+}
+
 /* --- motion, per row (temporal.cl, albedo.cl) -------------------------------------------------- */
 
 /* Motion of the VW pixels at (x0.., y): interleaved (x, y) pairs, split with even/odd swizzles. */

@@ -37,13 +37,10 @@ inline int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIEN
         reproject(x, y, W, H, depth, normal, ids, motion, p.has_ids, p.has_motion, p.depth_tol, p.depth_rel);
     float h = 0.0f, h2 = 0.0f, hn = 0.0f, sumw = 0.0f;
     for (int t = 0; t < 4; ++t) {
-        const int2 q = footprint_tap(r, t);
-        if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
+        int j;
+        float w;
+        if (!history_tap(r, 0, t, W, H, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos, &j, &w))
             continue;
-        const int j = q.y * W + q.x;
-        if (!tap_matches(r, j, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos))
-            continue;
-        const float w = footprint_weight(r, t);
         h += w * prev_moments[j];
         h2 += w * prev_moments[n + j];
         hn += w * prev_moments[2 * n + j];

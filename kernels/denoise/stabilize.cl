@@ -61,13 +61,10 @@ inline void stabilize_pixel(int x, int y, const __global float *cur, const __glo
             const Reprojection r =
                 reproject(x, y, W, H, depth, normal, ids, motion, p.has_ids, p.has_motion, p.depth_tol, p.depth_rel);
             for (int t = 0; t < 4; ++t) {
-                const int2 q = footprint_tap(r, t);
-                if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
+                int j;
+                float w;
+                if (!history_tap(r, 0, t, W, H, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos, &j, &w))
                     continue;
-                const int j = q.y * W + q.x;
-                if (!tap_matches(r, j, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos))
-                    continue;
-                const float w = footprint_weight(r, t);
                 h += w * load_rgb3(prev_out, j);
                 hl += w * prev_len[j];
                 sumw += w;

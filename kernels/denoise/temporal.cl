@@ -77,14 +77,11 @@ inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
                 h = (History){(float3)(0.0f), 0.0f, 0.0f, 0.0f};
                 sumw = 0.0f;
                 for (int t = 0; t < (pass ? 9 : 4); ++t) {
-                    const int2 q =
-                        pass ? (int2)((int)floor(r.qx) + t % 3 - 1, (int)floor(r.qy) + t / 3 - 1) : footprint_tap(r, t);
-                    if (q.x < 0 || q.y < 0 || q.x >= W || q.y >= H)
+                    int j;
+                    float w;
+                    if (!history_tap(r, pass, t, W, H, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos,
+                                     &j, &w))
                         continue;
-                    const int j = q.y * W + q.x;
-                    if (!tap_matches(r, j, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos))
-                        continue;
-                    const float w = pass ? 1.0f : footprint_weight(r, t);
                     h.c += w * load3(prev_color, j, n);
                     h.m1 += w * prev_moments[j];
                     h.m2 += w * prev_moments[n + j];
