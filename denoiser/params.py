@@ -167,11 +167,18 @@ STABILIZE_PARAMS = ParamStruct("StabilizeParams", _image([
     ("box_k", f32, "clamp box mu +- k sigma (StabilizerSettings.box_k)"),
     ("gate_threshold", f32, "relative change the gate ignores (StabilizerSettings.gate_threshold)"),
     ("gate_gain", f32, "slope of the gate past it (StabilizerSettings.gate_gain)"),
+    ("relight_block", i32, "block size of the relighting ratio, 0: off (StabilizerSettings.relight_block)"),
+    ("relight_tolerance", f32, "relative change the ratio ignores (StabilizerSettings.relight_tolerance)"),
 ]))
-STABILIZE = KernelSpec("stabilize.cl", "stabilize",
-                       ("cur", "prev_out", "prev_len", "motion", "depth", "normal", "ids", "prev_depth",
-                        "prev_normal", "prev_ids", "out", "out_len"), STABILIZE_PARAMS)
-ALL_KERNELS = (*KERNELS, STABILIZE)
+STABILIZE_REPROJECT = KernelSpec("stabilize.cl", "stabilize_reproject",
+                                 ("prev_out", "prev_len", "motion", "depth", "normal", "ids", "prev_depth",
+                                  "prev_normal", "prev_ids", "hist"), STABILIZE_PARAMS)
+STABILIZE_RATIO = KernelSpec("stabilize.cl", "stabilize_ratio", ("cur", "hist", "ratio"), STABILIZE_PARAMS)
+STABILIZE = KernelSpec("stabilize.cl", "stabilize", ("cur", "hist", "ratio", "depth", "out", "out_len"),
+                       STABILIZE_PARAMS)
+STABILIZER_KERNELS = (STABILIZE_REPROJECT, STABILIZE_RATIO, STABILIZE)
+"""The quality preset's stabiliser (built by every `Stabilizer`)."""
+ALL_KERNELS = (*KERNELS, *STABILIZER_KERNELS)
 
 
 def prelude() -> str:

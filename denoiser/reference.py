@@ -265,7 +265,8 @@ def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal
 
 
 def antilag_at(grad, h: int, w: int, b: int):
-    """temporal.cl's antilag_at: lambda at every pixel, bilinear between block centres. (H,W)."""
+    """common.h's block_lerp over the image: a per-block value (lambda, a relighting ratio) at every
+    pixel, bilinear between block centres. (H,W)."""
     gh, gw = grad.shape
     u = np.clip((np.arange(w, dtype=F) + F(0.5)) / F(b) - F(0.5), F(0), F(gw - 1))
     v = np.clip((np.arange(h, dtype=F) + F(0.5)) / F(b) - F(0.5), F(0), F(gh - 1))
@@ -416,10 +417,24 @@ def atrous(color, var, depth, normal, step: int, s: DenoiserSettings):
             np.where(use, sv * inv * inv, var).astype(F))
 
 
+def relight_ratio(cur, hu, acc, b: int, tolerance: float):
+    """stabilize.cl's stabilize_ratio: per block of b x b pixels, r = the sum of luminance(cur) over the
+    sum of luminance(hu) on the pixels with a history (`acc`), 1 where that sum is not positive; then
+    1 + (r - 1) soft-thresholded by `tolerance`. (ceil(H / b), ceil(W / b))."""
+    h, w = acc.shape
+    gh, gw = -(-h // b), -(-w // b)
+    sc, sh = np.zeros((gh * b, gw * b), F), np.zeros((gh * b, gw * b), F)
+    sc[:h, :w] = np.where(acc, luminance(cur), F(0))
+    sh[:h, :w] = np.where(acc, luminance(hu), F(0))
+    sc, sh = (a.reshape(gh, b, gw, b).transpose(0, 2, 1, 3).reshape(gh, gw, b * b).sum(-1, dtype=F) for a in (sc, sh))
+    d = np.where(sh > 0, sc / np.where(sh > 0, sh, F(1)) - F(1), F(0)).astype(F)
+    return (F(1) + np.copysign(np.maximum(np.abs(d) - F(tolerance), F(0)), d)).astype(F)
+
+
 def stabilize(cur, prev_out, prev_len, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
               has_history: bool, st, rs: DenoiserSettings):
     """The `quality` preset's stabiliser (stabilize.cl): the current denoised frame `cur` blended with
-    the clamped, reprojected previous output. Returns (out (H,W,3), history length (H,W))."""
+    the relit, clamped, reprojected previous output. Returns (out (H,W,3), history length (H,W))."""
     h, w = depth.shape
     hit = hit_mask(depth)
     if has_history:
@@ -430,7 +445,11 @@ def stabilize(cur, prev_out, prev_len, motion, depth, normal, ids, prev_depth, p
     acc = hit & (sumw >= F(rs.reproj_min_weight)) & (sumw > 0)
     inv = F(1) / np.where(acc, sumw, F(1))
     lo, hi, _ = ycocg_box(cur, depth, st.box_radius, st.box_k)
+    lo, hi = np.minimum(lo, _ycocg(cur)), np.maximum(hi, _ycocg(cur))  # the box holds the pixel itself
     hu = hc * inv[..., None]
+    if has_history and st.relight_block > 0:
+        b = int(st.relight_block)
+        hu = hu * antilag_at(relight_ratio(cur, hu, acc, b, st.relight_tolerance), h, w, b)[..., None]
     hcol = _rgb(np.clip(_ycocg(hu), lo, hi))
     n_hist = hl * inv
     lh, lc = luminance(hu), luminance(cur)

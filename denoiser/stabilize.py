@@ -3,9 +3,11 @@
 Per-frame denoisers give the best single frames but flicker: each frame's 1-spp noise leaves a
 different residue. `Stabilizer` (kernels/denoise/stabilize.cl, numpy twin `reference.stabilize`)
 blends each denoised frame with its own reprojected history, TAA-style: the history is fetched
-with the SVGF back-projection tests, clamped into the current denoised frame's mu +- k sigma box
-(so a change of lighting or a missed disocclusion does not lag), and blended with
-``max(alpha, 1 / (n + 1))``. `QualityDenoiser` chains OIDN (pyoidn, the ``[quality]`` extra) and
+with the SVGF back-projection tests, relit by the block-mean luminance ratio of the current frame to
+that history (both are denoised, so the ratio is the clean low-frequency change of lighting),
+clamped into the current denoised frame's mu +- k sigma box (so what the ratio cannot follow, a
+shadow edge, a missed disocclusion, does not lag either), and blended with ``max(alpha, 1 / (n + 1))``.
+`QualityDenoiser` chains OIDN (pyoidn, the ``[quality]`` extra) and
 the stabiliser behind the same interface as `Denoiser`.
 
 An independent study of Blender renders found this ordering (OIDN first, then a gradient-gated
@@ -27,6 +29,7 @@ from denoiser.frame import Frame
 from denoiser.settings import DenoiserSettings, validate_fields
 
 OIDN_QUALITIES = ("high", "balanced", "fast")
+OIDN_AUX = ("noisy", "clean")
 
 
 def _f(default, lo, hi, doc):
@@ -37,11 +40,26 @@ def _f(default, lo, hi, doc):
 class StabilizerSettings:
     """The stabiliser's constants (the back-projection tests come from `DenoiserSettings`)."""
 
-    alpha: float = _f(0.35, 0.02, 1.0, "Blend toward the current denoised frame: out = lerp(clamped history, "
-                      "current, max(alpha, 1/(n+1), gate)). Lower: steadier, slower to follow (bench-quick: 0.35 "
-                      "beat 0.25 and 0.15 on PSNR in every scene).")
+    alpha: float = _f(0.5, 0.02, 1.0, "Blend toward the current denoised frame: out = lerp(clamped history, "
+                      "current, max(alpha, 1/(n+1), gate)). Lower: steadier, slower to follow (bench-quick and "
+                      "blender-small against OIDN with noisy auxiliaries: 0.5 with box_k 0.75 and relight_block 8 was "
+                      "above OIDN on all six scenes; 0.35 and 0.25 lost up to 0.3 and 1.0 dB on fence and "
+                      "light-sweep).")
     box_radius: int = _f(1, 1, 3, "Window radius of the clamp box around the current denoised frame (1 = 3x3).")
-    box_k: float = _f(1.25, 0.0, 100.0, "The history is clamped to mu +- k sigma (YCoCg) of that window.")
+    box_k: float = _f(0.75, 0.0, 100.0, "The history is clamped to mu +- k sigma (YCoCg) of that window, widened to "
+                      "hold the pixel's own colour (so a still image stays still). With relight_block 8 and alpha "
+                      "0.5: 0.75 beat 1.0 by 0.1-0.3 dB on light-sweep and pan-thin, lost 0.07 on fence; 0.5 lost "
+                      "1.5 dB on cornell-moving.")
+    relight_block: int = _f(8, 0, 64, "Relighting: the history is scaled by the ratio of the current to the "
+                            "reprojected history's mean luminance over blocks of this many pixels square, bilinear "
+                            "between block centres, before the clamp, so a smooth change of lighting is followed "
+                            "at once instead of lagging (light-sweep: +2.0 dB over none; 16: 0.4 dB less, 4: equal). "
+                            "0: off.")
+    relight_tolerance: float = _f(0.1, 0.0, 1.0, "The ratio's dead zone: a block's relative change r - 1 is shrunk "
+                                  "toward 0 by this much (soft threshold), so the per-frame denoiser's own blotchy "
+                                  "residue is left to the box and the blend. A synthetic still scene flickered 0.94x "
+                                  "OIDN's with 0, 0.84x with 0.1 (0.78x with relighting off); the six bench scenes "
+                                  "scored within 0.07 dB of 0.")
     history_cap: int = _f(16, 1, 255, "Largest history length n (frames).")
     gate_threshold: float = _f(0.3, 0.0, 1.0, "The gate: where the history's luminance differs from the current "
                                "pixel's by more than this relative change, |l_h - l_c| / (l_h + l_c), the blend rises "
@@ -53,6 +71,12 @@ class StabilizerSettings:
                           "over texture, which the box alone follows over a few frames.")
     oidn_quality: str = field(default="high", metadata={"choices": OIDN_QUALITIES, "doc": "OIDN's quality "
                               "mode for the per-frame pass: high, balanced or fast."})
+    oidn_aux: str = field(default="noisy", metadata={"choices": OIDN_AUX, "doc": "How OIDN takes the albedo and "
+                          "normal: noisy (its default model, for auxiliaries that may be noisy or disagree with the "
+                          "colour samples) or clean (noise-free auxiliaries that match the colour). A 1-spp Blender "
+                          "G-buffer is jittered, and the tracer's centre-ray G-buffer misses its jittered colour at "
+                          "edges: noisy scored 0.0-1.9 dB above clean on all six bench-quick and blender-small "
+                          "scenes."})
 
     def __post_init__(self):
         validate_fields(self)
@@ -78,7 +102,8 @@ def _kernel_values(w: int, h: int, has_history: bool, has_motion: bool, has_ids:
     return dict(W=w, H=h, has_history=has_history, has_motion=has_motion, has_ids=has_ids, alpha=st.alpha,
                 cap=st.history_cap, depth_tol=rs.reproj_depth_tolerance, depth_rel=rs.reproj_depth_relative,
                 normal_cos=rs.reproj_normal_cos, min_weight=rs.reproj_min_weight, box_radius=st.box_radius,
-                box_k=st.box_k, gate_threshold=st.gate_threshold, gate_gain=st.gate_gain)
+                box_k=st.box_k, gate_threshold=st.gate_threshold, gate_gain=st.gate_gain,
+                relight_block=st.relight_block, relight_tolerance=st.relight_tolerance)
 
 
 class Stabilizer:
@@ -101,8 +126,11 @@ class Stabilizer:
 
             pre, d = params.prelude(), build_defines()
             self._pack = cl.Kernel(self.device.program(params.PACK.file, d, pre), params.PACK.name)
-            self._stab = cl.Kernel(self.device.program(params.STABILIZE.file, d, pre), params.STABILIZE.name)
-            for k, spec in ((self._pack, params.PACK), (self._stab, params.STABILIZE)):
+            prog = self.device.program(params.STABILIZE.file, d, pre)
+            self._reproj, self._ratio_k, self._stab = (cl.Kernel(prog, spec.name)
+                                                       for spec in params.STABILIZER_KERNELS)
+            for k, spec in zip((self._pack, self._reproj, self._ratio_k, self._stab),
+                               (params.PACK, *params.STABILIZER_KERNELS), strict=True):
                 k.set_scalar_arg_dtypes([None] * (len(spec.buffers) + 1))
             self._cur, self._motion = self._alloc(12 * n), self._alloc(8 * n)
             self._out = [self._alloc(12 * n), self._alloc(12 * n)]
@@ -110,6 +138,10 @@ class Stabilizer:
             self._depth = [self._alloc(4 * n), self._alloc(4 * n)]
             self._normal = [self._alloc(6 * n), self._alloc(6 * n)]
             self._ids = [self._alloc(4 * n), self._alloc(4 * n)]
+            self._hist = self._alloc(16 * n)
+            b = max(1, self.settings.relight_block)
+            self._grid = (-(-self.width // b), -(-self.height // b))
+            self._ratio = self._alloc(4 * self._grid[0] * self._grid[1])
         self._parity, self._has_history, self._had_ids, self.frames = 0, False, False, 0
 
     def memory_bytes(self) -> int:
@@ -145,11 +177,16 @@ class Stabilizer:
             cl.enqueue_copy(q, self._cur, current)
             values = _kernel_values(self.width, self.height, self._has_history, g.motion is not None,
                                     has_ids and self._had_ids, self.settings, self.reprojection)
-            self.device.enqueue(self._stab, (-(-self.width // self.device.vector_width), self.height),
-                                self._cur, self._out[prev], self._len[prev], self._motion, self._depth[cur],
-                                self._normal[cur], self._ids[cur], self._depth[prev], self._normal[prev],
-                                self._ids[prev], self._out[cur], self._len[cur],
-                                params.STABILIZE.params.pack(**values))
+            struct = params.STABILIZE.params.pack(**values)
+            rows = (-(-self.width // self.device.vector_width), self.height)
+            if self._has_history:
+                self.device.enqueue(self._reproj, rows, self._out[prev], self._len[prev], self._motion,
+                                    self._depth[cur], self._normal[cur], self._ids[cur], self._depth[prev],
+                                    self._normal[prev], self._ids[prev], self._hist, struct)
+                if self.settings.relight_block > 0:
+                    self.device.enqueue(self._ratio_k, self._grid, self._cur, self._hist, self._ratio, struct)
+            self.device.enqueue(self._stab, rows, self._cur, self._hist, self._ratio, self._depth[cur],
+                                self._out[cur], self._len[cur], struct)
             out = np.empty((self.height, self.width, 3), np.float32)
             cl.enqueue_copy(q, out, self._out[cur], is_blocking=True)
         self._has_history, self._had_ids = True, has_ids
@@ -157,9 +194,12 @@ class Stabilizer:
         return out
 
 
-def oidn_denoise(frame: Frame, quality: str = "high") -> np.ndarray:
-    """Intel OIDN's RT filter on one frame (colour, albedo, normal; HDR, noise-free auxiliaries) ->
-    (H,W,3) float32; misses keep their input colour. Needs pyoidn (the ``[quality]`` extra)."""
+def oidn_denoise(frame: Frame, quality: str = "high", aux: str = "noisy") -> np.ndarray:
+    """Intel OIDN's RT filter on one frame (colour, albedo, normal; HDR) -> (H,W,3) float32; misses keep
+    their input colour. `aux`: ``noisy`` (OIDN's default: auxiliaries that may be noisy) or ``clean``
+    (``cleanAux``: noise-free auxiliaries that match the colour). Needs pyoidn (the ``[quality]`` extra)."""
+    if aux not in OIDN_AUX:
+        raise InvalidArgument(f"aux: {aux!r} is not one of {', '.join(OIDN_AUX)}")
     try:
         import pyoidn
     except ImportError as exc:
@@ -168,7 +208,7 @@ def oidn_denoise(frame: Frame, quality: str = "high") -> np.ndarray:
     g = frame.gbuffer
     # OIDN takes a normal only together with an albedo
     normal = np.ascontiguousarray(g.normal) if g.albedo is not None else None
-    out = pyoidn.denoise(np.ascontiguousarray(frame.color), g.albedo, normal, hdr=True, clean_aux=True,
+    out = pyoidn.denoise(np.ascontiguousarray(frame.color), g.albedo, normal, hdr=True, clean_aux=aux == "clean",
                          quality=quality)
     out = np.asarray(out, dtype=np.float32)
     miss = g.miss_mask()
@@ -188,7 +228,8 @@ class QualityDenoiser:
         self.device = self.stabilizer.device
 
     def denoise(self, frame: Frame) -> np.ndarray:
-        return self.stabilizer.step(frame, oidn_denoise(frame, self.stabilizer.settings.oidn_quality))
+        st = self.stabilizer.settings
+        return self.stabilizer.step(frame, oidn_denoise(frame, st.oidn_quality, st.oidn_aux))
 
     def reset(self) -> None:
         self.stabilizer.reset()

@@ -9,7 +9,8 @@ before each launch group and ``ok WxH <what>`` after it, so the parent can say w
 Per size: --frames frames through the full pipeline (every kernel: pack, demodulate, outlier removal,
 back projection + accumulation with motion, ids, albedo and emission, variance, à-trous, remodulate),
 then a spatial-only frame without albedo, ids or motion (the kernels' "buffer absent" paths), then
-(up to --tracer-max-pixels) the path tracer's G-buffer and path kernels. Outputs must be finite.
+two frames through the quality preset's stabiliser, then (up to --tracer-max-pixels) the path
+tracer's G-buffer and path kernels. Outputs must be finite.
 """
 
 from __future__ import annotations
@@ -69,6 +70,15 @@ def run_size(dev, w: int, h: int, tracer_max_pixels: int, count: int, iterations
     bare = Frame(f.color, GBuffer(normal=f.gbuffer.normal, depth=f.gbuffer.depth))
     den = Denoiser(w, h, DenoiserSettings.spatial_only(atrous_iterations=iterations), device=dev)
     check(den.denoise(bare), w, h, step)
+    print("ok", step, flush=True)
+
+    step = f"{w}x{h} stabiliser"  # the quality preset's three kernels (reprojection, block ratio, blend)
+    print("start", step, flush=True)
+    from denoiser.stabilize import Stabilizer
+
+    stab = Stabilizer(w, h, device=dev)
+    for f in frames(w, h, min(count, 2), rng):
+        check(stab.step(f, f.color), w, h, step)
     print("ok", step, flush=True)
 
     if w * h <= tracer_max_pixels:

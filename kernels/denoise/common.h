@@ -276,6 +276,21 @@ inline void store_row3(__global float *p, int n, int x, int y, int W, floatV r, 
     store_row(p + 2 * n, x, y, W, b);
 }
 
+/* A per-block quantity g (row-major over ceil(W / B) x ceil(H / B) blocks) at pixel (x, y): bilinear
+ * between the block centres, clamped at the borders (the temporal gradient's lambda in temporal.cl,
+ * the stabiliser's relighting ratio in stabilize.cl). */
+inline float block_lerp(const __global float *g, int x, int y, int W, int H, int B)
+{
+    const int GW = (W + B - 1) / B, GH = (H + B - 1) / B;
+    const float u = clamp(((float)x + 0.5f) / (float)B - 0.5f, 0.0f, (float)(GW - 1));
+    const float v = clamp(((float)y + 0.5f) / (float)B - 0.5f, 0.0f, (float)(GH - 1));
+    const int u0 = (int)u, v0 = (int)v, u1 = min(u0 + 1, GW - 1), v1 = min(v0 + 1, GH - 1);
+    const float fu = u - (float)u0, fv = v - (float)v0;
+    const float top = g[v0 * GW + u0] + fu * (g[v0 * GW + u1] - g[v0 * GW + u0]);
+    const float bottom = g[v1 * GW + u0] + fu * (g[v1 * GW + u1] - g[v1 * GW + u0]);
+    return top + fv * (bottom - top);
+}
+
 /* Row kernels: work-item (g0, g1) owns the VW adjacent pixels from x0 = g0 * VW of row y = g1 (the
  * grid is rounded up to the work-group size, so some work-items own nothing); n = W * H per plane. */
 #define ROW_PIXELS(x0, y, n, W, H)                              \

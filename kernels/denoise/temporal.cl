@@ -39,19 +39,6 @@ inline float3 load3(const __global float *p, int i, int n) { return (float3)(p[i
     illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color, prev_moments, antilag, \
         out_color, moments, p
 
-/* lambda of the temporal gradient at pixel (x, y): bilinear between the centres of the blocks. */
-inline float antilag_at(const __global float *g, int x, int y, int W, int H, int B)
-{
-    const int GW = (W + B - 1) / B, GH = (H + B - 1) / B;
-    const float u = clamp(((float)x + 0.5f) / (float)B - 0.5f, 0.0f, (float)(GW - 1));
-    const float v = clamp(((float)y + 0.5f) / (float)B - 0.5f, 0.0f, (float)(GH - 1));
-    const int u0 = (int)u, v0 = (int)v, u1 = min(u0 + 1, GW - 1), v1 = min(v0 + 1, GH - 1);
-    const float fu = u - (float)u0, fv = v - (float)v0;
-    const float top = g[v0 * GW + u0] + fu * (g[v0 * GW + u1] - g[v0 * GW + u0]);
-    const float bottom = g[v1 * GW + u0] + fu * (g[v1 * GW + u1] - g[v1 * GW + u0]);
-    return top + fv * (bottom - top);
-}
-
 /* The whole step for one pixel: used where the vector path below does not apply (incoherent
  * motion, a failed 2x2 footprint). `box` is this pixel's clamp box, computed with its neighbours'. */
 inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORAL_ARGS)
@@ -93,7 +80,7 @@ inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
         len = 1.0f;
         if (sumw > 0.0f) {
             const float inv = 1.0f / sumw;
-            const float lam = p.has_antilag ? antilag_at(antilag, x, y, W, H, p.block) : 0.0f;
+            const float lam = p.has_antilag ? block_lerp(antilag, x, y, W, H, p.block) : 0.0f;
             float3 hc = h.c * inv;
             if (p.clamp_history)
                 hc = p.clamp_gated ? hc + lam * (clamp_to_box(hc, box) - hc) : clamp_to_box(hc, box);
@@ -167,7 +154,7 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
     if (p.has_antilag) {
         float lam[VW];
         for (int k = 0; k < VW; ++k)
-            lam[k] = antilag_at(antilag, min(x0 + k, W - 1), y, W, H, p.block);
+            lam[k] = block_lerp(antilag, min(x0 + k, W - 1), y, W, H, p.block);
         lv = VLOAD(lam);
     }
     if (p.clamp_history) {
