@@ -5,7 +5,8 @@ Methods: the noisy input; temporal accumulation only; à-trous spatial only; SVG
 `DenoiserSettings` defaults; SVGF ablations (outlier removal off, history clamping flipped, no
 demodulation, albedo accumulation and the temporal gradient flipped, the other à-trous iteration
 count of 4/5, the other feedback taps of -1/0/1); Intel OIDN per frame (pyoidn, quality high,
-albedo + normal), when installed.
+albedo + normal with OIDN's default noisy-auxiliary model, and the same with ``cleanAux``), and the
+quality preset (OIDN followed by the stabiliser), when pyoidn is installed.
 
     python benchmarks/quality.py                          # bench-small, build it first: svgf datasets build bench-small
     python benchmarks/quality.py --dataset ci-tiny --root /tmp/ds --out /tmp/q
@@ -71,7 +72,8 @@ def parse_extra(spec: str) -> dict:
 
 
 def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
-    """(label, settings or "noisy"/"oidn"). Ablation labels follow the current defaults."""
+    """(label, settings or "noisy"/"oidn"/"oidn-clean"/"quality"). Ablation labels follow the current
+    defaults."""
     d = DenoiserSettings()
     out: list[tuple[str, DenoiserSettings | str]] = [
         ("noisy", "noisy"),
@@ -96,7 +98,7 @@ def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
     for spec in EXTRA:
         out.append((f"svgf, {spec}", d.replace(**parse_extra(spec))))
     if oidn:  # the quality preset stabilises OIDN's own frames (computed once, just before it)
-        out += [("oidn", "oidn"), ("quality preset", "quality")]
+        out += [("oidn", "oidn"), ("oidn, clean aux", "oidn-clean"), ("quality preset", "quality")]
     return out
 
 
@@ -410,8 +412,10 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
             t0 = time.perf_counter()
             if s == "noisy":
                 outs[name] = frame.color
-            elif s == "oidn":
+            elif s == "oidn":  # OIDN's default model, for auxiliaries that may be noisy: its best here
                 outs[name] = oidn_denoise(frame, quality="high")
+            elif s == "oidn-clean":  # cleanAux: what this scoreboard used before (0.0-1.9 dB lower)
+                outs[name] = oidn_denoise(frame, quality="high", aux="clean")
             elif s == "quality":
                 outs[name] = stabs[name].step(frame, outs["oidn"])
             else:

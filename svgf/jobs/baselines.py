@@ -1,6 +1,7 @@
 """The per-frame peer: Intel Open Image Denoise (pyoidn, optional), used by the demo and the benchmarks.
 
-OIDN runs on the CPU (its own threads), on colour + albedo + normal, HDR. It keeps no history. The
+OIDN runs on the CPU (its own threads), on colour + albedo + normal, HDR, with its default model for
+auxiliaries that may be noisy (``aux="noisy"``; see `StabilizerSettings.oidn_aux`). It keeps no history. The
 call itself is the library's (`denoiser.stabilize.oidn_denoise`, the quality preset's first step);
 the baseline runs it at ``balanced`` quality unless asked otherwise.
 """
@@ -19,7 +20,7 @@ def oidn_available() -> bool:
     return importlib.util.find_spec("pyoidn") is not None
 
 
-def oidn_denoise(frame: Frame, quality: str = "balanced") -> np.ndarray:
+def oidn_denoise(frame: Frame, quality: str = "balanced", aux: str = "noisy") -> np.ndarray:
     """OIDN's RT filter on one frame (colour, albedo, normal; HDR, noise-free aux) -> (H,W,3) float32.
     Misses keep their input colour, as the SVGF pipeline does."""
-    return _oidn(frame, quality)
+    return _oidn(frame, quality, aux)
