@@ -3,8 +3,8 @@
 
 Methods: the noisy input; temporal accumulation only; à-trous spatial only; SVGF with the current
 `DenoiserSettings` defaults; SVGF ablations (outlier removal off, history clamping flipped, no
-demodulation, albedo accumulation and the temporal gradient flipped, the other à-trous iteration
-count of 4/5, the other feedback taps of -1/0/1); Intel OIDN per frame (pyoidn, quality high,
+demodulation, albedo accumulation, the temporal gradient and its relighting flipped, the other
+à-trous iteration count of 4/5, the other feedback taps of -1/0/1); Intel OIDN per frame (pyoidn, quality high,
 albedo + normal with OIDN's default noisy-auxiliary model, and the same with ``cleanAux``), and the
 quality preset (OIDN followed by the stabiliser), when pyoidn is installed.
 
@@ -89,6 +89,8 @@ def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
          d.replace(albedo_accumulate=not d.albedo_accumulate)),
         ("svgf, temporal gradient off" if d.antilag else "svgf, temporal gradient on",
          d.replace(antilag=not d.antilag)),
+        ("svgf, relighting off" if d.antilag_relight else "svgf, relighting on",
+         d.replace(antilag=True, antilag_relight=not d.antilag_relight)),
     ]
     other_iter = 4 if d.atrous_iterations != 4 else 5
     out.append((f"svgf, {other_iter} iterations", d.replace(atrous_iterations=other_iter)))

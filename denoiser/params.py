@@ -79,6 +79,7 @@ TEMPORAL_PARAMS = ParamStruct("TemporalParams", _image([
     ("has_antilag", i32, "1: raise the blend by the temporal gradient's lambda (the antilag buffer)"),
     ("clamp_gated", i32, "1: clamp only as far as lambda (0 without the gradient) (DenoiserSettings.clamp_gated)"),
     ("block", i32, "the gradient's block size in pixels (DenoiserSettings.antilag_block)"),
+    ("has_relight", i32, "1: scale the history by the gradient's ratio plane (DenoiserSettings.antilag_relight)"),
 ]))
 GRADIENT_PARAMS = ParamStruct("GradientParams", _image([
     ("has_motion", i32, "0: zero motion, the motion buffer is not read"),
@@ -91,6 +92,8 @@ GRADIENT_PARAMS = ParamStruct("GradientParams", _image([
     ("min_history", f32, "least history length of a counted pixel (DenoiserSettings.variance_min_history)"),
     ("noise_k", f32, "change ignored up to this many standard errors (DenoiserSettings.antilag_noise_k)"),
     ("gain", f32, "lambda per unit of relative change (DenoiserSettings.antilag_gain)"),
+    ("relight_strength", f32, "ratio = 1 + strength (C - H) / H (DenoiserSettings.antilag_relight_strength)"),
+    ("relight_max", f32, "the ratio's limit (DenoiserSettings.antilag_relight_max)"),
 ]))
 ALBEDO_PARAMS = ParamStruct("AlbedoParams", _image([
     ("has_history", i32, "0 on the first frame and after a reset"),

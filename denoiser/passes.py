@@ -101,14 +101,15 @@ class Passes:
 
     def temporal_gradient(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_moments,
                           grad, s: DenoiserSettings):
-        """lambda per block (gradient.cl) into `grad` (gradient_grid floats)."""
+        """lambda, then the relighting ratio, per block (gradient.cl) into `grad` (2 x gradient_grid floats)."""
         vw, b = self.device.vector_width, int(s.antilag_block)
         grid = (-(-self.W // vw), -(-self.H // b)) if vw > 1 and vw % b == 0 else self.gradient_grid(s)
         self._launch(params.GRADIENT, grid, locals(), W=self.W, H=self.H,
                      has_motion=motion is not None, has_ids=ids is not None and prev_ids is not None,
                      depth_tol=s.reproj_depth_tolerance, depth_rel=s.reproj_depth_relative,
                      normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight, block=s.antilag_block,
-                     min_history=s.variance_min_history, noise_k=s.antilag_noise_k, gain=s.antilag_gain)
+                     min_history=s.variance_min_history, noise_k=s.antilag_noise_k, gain=s.antilag_gain,
+                     relight_strength=s.antilag_relight_strength, relight_max=s.antilag_relight_max)
 
     def temporal_accumulate(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
                             prev_color, prev_moments, out_color, moments, has_history: bool,
@@ -120,7 +121,7 @@ class Passes:
                      normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight, clamp_history=s.clamp_history,
                      clamp_radius=s.clamp_radius, clamp_k=s.clamp_k, has_antilag=antilag is not None,
                      clamp_gated=s.clamp_gated,
-                     block=s.antilag_block)
+                     block=s.antilag_block, has_relight=antilag is not None and s.antilag_relight)
 
     # -- step 5 --------------------------------------------------------------------------------------
     def _check_sigma_normal(self, s: DenoiserSettings):

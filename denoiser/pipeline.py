@@ -70,7 +70,8 @@ class Buffers:
       albedo, emission (half3) this frame's, allocated by the first frame that has them
     Permanent once a frame has an albedo (with albedo_accumulate):
       albedo_hist[2] 4n half  accumulated albedo R, G, B and its luminance's second moment (parity rule)
-    Once history exists (with antilag): antilag, one float per antilag_block^2 pixels (the gradient's lambda)
+    Once history exists (with antilag): antilag, two floats per antilag_block^2 pixels (the gradient's lambda
+      plane, then its relighting ratio plane)
     Aliases (same memory, never live at once):
       staging       = scratch[1]: host uploads land here before packing/demodulation
       variance[0/1] = two 4n sub-regions of `motion`, written only after accumulation
@@ -237,7 +238,7 @@ class Denoiser:
         if has_history and s.antilag:
             if b.antilag is None:
                 gw, gh = self.passes.gradient_grid(s)
-                b.antilag = self._alloc(4 * gw * gh)
+                b.antilag = self._alloc(8 * gw * gh)  # lambda, then the relighting ratio
             antilag = b.antilag
             self.passes.temporal_gradient(
                 f.illum, b.motion if f.has_motion else None, b.depth[cur], b.normal[cur],

@@ -233,7 +233,8 @@ def clamp_history(hcol, illum, depth, acc, s: DenoiserSettings):
 
 def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_moments,
                       s: DenoiserSettings):
-    """gradient.cl: lambda per block of antilag_block^2 pixels, (ceil(H/B), ceil(W/B)). Over a block's pixels
+    """gradient.cl: lambda and the relighting ratio per block of antilag_block^2 pixels, (2, ceil(H/B),
+    ceil(W/B)). Over a block's pixels
     whose 2x2 footprint passes the back-projection tests and whose history is at least variance_min_history
     frames long: C, H = means of this frame's luminance and of
     the reprojected m1, se = sqrt(mean reprojected variance m2 - m1^2 / count);
@@ -261,7 +262,10 @@ def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal
     se = np.sqrt(sv * inv * inv)
     excess = np.maximum(np.abs(c - hh) - F(s.antilag_noise_k) * se, F(0))
     lam = np.clip(F(s.antilag_gain) * excess / np.maximum(np.maximum(c, hh), FLT_MIN), F(0), F(1))
-    return np.where(cnt > 0, lam, F(0)).astype(F)
+    mx = F(s.antilag_relight_max)
+    ratio = np.clip(F(1) + F(s.antilag_relight_strength) * (c - hh) / np.where(hh > 0, hh, F(1)), F(1) / mx, mx)
+    ratio = np.where((cnt > 0) & (hh > 0), ratio, F(1))
+    return np.stack([np.where(cnt > 0, lam, F(0)), ratio]).astype(F)
 
 
 def antilag_at(grad, h: int, w: int, b: int):
@@ -293,9 +297,12 @@ def temporal_accumulate(illum, motion, depth, normal, ids, prev_depth, prev_norm
         hc, (hm1, hm2, hl, sumw) = np.zeros((h, w, 3), F), (np.zeros((h, w), F) for _ in range(4))
     acc = hit & (sumw > 0)
     inv = F(1) / np.where(acc, sumw, F(1))
-    hcol = hc * inv[..., None]
+    b = int(s.antilag_block)
+    rl = antilag_at(antilag[1], h, w, b) if antilag is not None and s.antilag_relight else np.ones((h, w), F)
+    hcol = hc * inv[..., None] * rl[..., None]
+    hm1, hm2 = hm1 * inv * rl, hm2 * inv * rl * rl
     hlen = hl * inv
-    lam = antilag_at(antilag, h, w, int(s.antilag_block)) if antilag is not None else np.zeros((h, w), F)
+    lam = antilag_at(antilag[0], h, w, b) if antilag is not None else np.zeros((h, w), F)
     if s.clamp_history and acc.any():
         clamped = clamp_history(hcol, illum, depth, acc, s)
         hcol = (hcol + lam[..., None] * (clamped - hcol)).astype(F) if s.clamp_gated else clamped
@@ -305,8 +312,8 @@ def temporal_accumulate(illum, motion, depth, normal, ids, prev_depth, prev_norm
     if antilag is not None:
         a, am, keep = a + lam * (F(1) - a), am + lam * (F(1) - am), hlen * (F(1) - lam)
     col = np.where(acc[..., None], hcol + a[..., None] * (illum - hcol), illum.astype(F))
-    m1 = np.where(acc, hm1 * inv + am * (lum - hm1 * inv), lum)
-    m2 = np.where(acc, hm2 * inv + am * (lum * lum - hm2 * inv), (lum * lum).astype(F))
+    m1 = np.where(acc, hm1 + am * (lum - hm1), lum)
+    m2 = np.where(acc, hm2 + am * (lum * lum - hm2), (lum * lum).astype(F))
     length = np.where(acc, np.minimum(keep + F(1), F(s.history_cap)), np.where(hit, F(1), F(0)))
     return col.astype(F), np.stack([m1, m2, length], -1).astype(F)
 

@@ -82,6 +82,22 @@ class DenoiserSettings:
                                 "its current mean (what 1-spp noise alone would give).")
     antilag_gain: float = _f(1.0, 0.0, 100.0, "lambda = clamp(gain * excess / max(C, H), 0, 1): the blend factor "
                              "goes toward 1 by lambda, the history length shrinks by (1 - lambda).")
+    antilag_relight: bool = field(default=False, metadata={"doc": "Relight the history by the temporal gradient "
+                                  "(kernels/denoise/gradient.cl): each block's reprojected history (colour and "
+                                  "first moment; the second by the square) is scaled by 1 + strength (C - H) / H, "
+                                  "bilinear between block centres, before the clamp and the blend, so the block "
+                                  "means follow a moving light faster than the per-pixel blend. On (strength 0.5): "
+                                  "light-sweep +2.0 dB, fence +1.1, cornell-moving +0.35, the other three -0.02 "
+                                  "to +0.06, temporal error -4% to +8%. Off by default: on a still synthetic "
+                                  "scene with heavy-tailed 1-spp noise and 16-pixel blocks it adds low-frequency "
+                                  "noise (RMSE 1.47x the gradient's without it; tests/test_antilag.py)."})
+    antilag_relight_strength: float = _f(0.5, 0.0, 1.0, "How far a block's history mean moves toward this "
+                                         "frame's per frame, on top of the per-pixel blend (0.35: light-sweep "
+                                         "0.5 dB less, still-scene RMSE +17%). Linear in this frame's mean, so "
+                                         "no drift on a still scene: a noise threshold instead made the skewed "
+                                         "1-spp block means drift up to 20% too bright.")
+    antilag_relight_max: float = _f(4.0, 1.0, 1000.0, "The ratio is limited to [1 / max, max] (a dark block's "
+                                    "history against one lucky 1-spp path).")
 
     # --- outlier removal and history clamping ---------------------------------------------------
     outlier_radius: int = _f(3, 1, 3, "Window radius of outlier removal: 1 = 3x3, 3 = 7x7 (centre excluded).")

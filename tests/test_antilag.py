@@ -74,3 +74,28 @@ def test_the_gated_clamp_still_follows_a_light_change(impl):
     none = run(impl, DenoiserSettings(clamp_history=False, antilag=False), seq)
     t = SWITCH + 2
     assert abs(1 - brightness(gated, seq, t)) < 0.8 * abs(1 - brightness(none, seq, t))
+
+
+def test_relighting_follows_a_light_change_at_once(impl):
+    """With antilag_relight the block means of the history follow the light at once: one frame after the
+    light doubles the output is at 0.93 of the new level (measured), against 0.72 with the gradient's
+    blend alone."""
+    seq = light_switch()
+    base = DenoiserSettings(clamp_history=False)
+    on, off = run(impl, base.replace(antilag_relight=True), seq), run(impl, base, seq)
+    for t in (SWITCH + 1, SWITCH + 2):
+        assert brightness(on, seq, t) > 0.9 and abs(1 - brightness(on, seq, t)) < 0.5 * abs(1 - brightness(off, seq, t))
+
+
+def test_relighting_does_not_drift_on_a_static_scene(impl):
+    """The ratio is linear in the block's 1-spp mean, so on a still scene the output's brightness stays
+    within 5% of the gradient's without relighting in every frame (measured at most 4.8%); its cost
+    there is low-frequency noise (RMSE 1.47x measured), bounded here."""
+    seq = light_switch(gain=1.0)
+    base = DenoiserSettings(clamp_history=False)
+    on, off = run(impl, base.replace(antilag_relight=True), seq), run(impl, base, seq)
+    for t in range(4, N):
+        assert abs(brightness(on, seq, t) - brightness(off, seq, t)) < 0.05, t
+    hit, clean = seq[-1][2], seq[-1][1]
+    err_on, err_off = (np.sqrt(np.mean((x[-1][hit] - clean[hit]) ** 2)) for x in (on, off))
+    assert err_on < 1.6 * err_off

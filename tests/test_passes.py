@@ -183,15 +183,17 @@ def test_albedo_accumulate(case, has_history, motion_kind):
         assert (colourful & (d_acc > 0.01) & (d_grey > 0.01)).any()
 
 
-@pytest.mark.parametrize("block,gated,motion_kind", [(2, False, "random"), (4, True, "smooth"), (4, False, "random"),
-                                                     (7, True, "smooth")])
-def test_temporal_gradient_and_antilag(case, block, gated, motion_kind):
-    """gradient.cl (lambda per block) and temporal.cl reading it, against their twins. Half the previous
-    frame's history is darker than the current frame (a light came on there), so lambda is 0 in some
-    blocks and large in others."""
+@pytest.mark.parametrize("block,gated,motion_kind,relight", [(2, False, "random", True), (4, True, "smooth", True),
+                                                             (4, False, "random", False), (7, True, "smooth", True),
+                                                             (4, True, "smooth", False)])
+def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight):
+    """gradient.cl (lambda and the relighting ratio per block) and temporal.cl reading them, against
+    their twins. Half the previous frame's history is darker than the current frame (a light came on
+    there), so lambda is 0 in some blocks and large in others, and the ratio is below 1 in some and
+    at its limit in others."""
     hx, rng, depth, normal, ids, motion = case
     h, w = hx.H, hx.W
-    s = DenoiserSettings(antilag_block=block, clamp_gated=gated)
+    s = DenoiserSettings(antilag_block=block, clamp_gated=gated, antilag_relight=relight)
     if motion_kind == "smooth":  # the vectorised path (block 2 and 4 divide VW = 16); random: per pixel
         motion = np.empty((h, w, 2), F)
         motion[...] = (0.37, -0.61)
@@ -208,7 +210,7 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind):
     prev_ids = ids.copy()
     prev_ids[rng.random((h, w)) < 0.1] += 1
     gw, gh = hx.passes.gradient_grid(s)
-    grad = hx.buf(nbytes=4 * gw * gh)
+    grad = hx.buf(nbytes=8 * gw * gh)
     args = (hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.buf(ids) if use_ids else None,
             hx.buf(prev_depth.astype(F)), hx.half_planes(prev_normal), hx.buf(prev_ids) if use_ids else None)
     il = hx.planes(illum)
@@ -216,7 +218,7 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind):
     ids_t, prev_ids_t = (ids, prev_ids) if use_ids else (None, None)
     want = ref.temporal_gradient(illum, motion, depth, normal, ids_t, prev_depth.astype(F), prev_normal, prev_ids_t,
                                  prev_mom, s)
-    got = hx.read_raw(grad, (gh, gw))
+    got = hx.read_raw(grad, (2, gh, gw))
     close(got, want, rtol=1e-3, atol=1e-4)
     prev_color = rng.random((h, w, 3)).astype(F)
     out_c, out_m = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=12 * w * h)
@@ -227,7 +229,8 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind):
     close(hx.read(out_c, 3), want_c, rtol=1e-3, atol=1e-4)
     close(hx.read(out_m, 3), want_m, rtol=1e-3, atol=1e-4)
     if h * w > 1000:
-        assert (want == 0).any() and (want > 0.3).any()
+        assert (want[0] == 0).any() and (want[0] > 0.3).any()
+        assert (want[1] < 1).any() and (want[1] > 1.5).any() and (want[1] == s.antilag_relight_max).any()
 
 
 def test_temporal_without_history_starts_every_pixel_at_one(case):

@@ -211,8 +211,8 @@ def test_memory_and_sequence_helpers(cl_device):
     den.denoise(f)
     # + albedo (half3) and the albedo's history (2 x 4 half planes), allocated by the first frame with an albedo
     assert den.memory_bytes() / (64 * 48) <= 96 + 6 + 16
-    den.denoise(f)  # + the temporal gradient's lambda, one float per block once history exists
-    assert den.memory_bytes() / (64 * 48) <= 96 + 6 + 16 + 4 / DenoiserSettings().antilag_block ** 2
+    den.denoise(f)  # + the temporal gradient's lambda and relighting ratio, two floats per block, once history exists
+    assert den.memory_bytes() / (64 * 48) <= 96 + 6 + 16 + 8 / DenoiserSettings().antilag_block ** 2
     assert Denoiser(64, 48, DenoiserSettings(albedo_accumulate=False), device=cl_device).memory_bytes() <= 96 * 64 * 48
     seq = synthetic.sequence(20, 10, 2)
     outs = list(denoise_sequence([f for f, _ in seq], device=cl_device))

@@ -48,6 +48,9 @@ CHANGES = {
     "antilag_noise_k": (0.0, {}),
     "antilag_gain": (10.0, {"antilag_noise_k": 0.0}),
     "clamp_gated": (True, {}),
+    "antilag_relight": (True, {}),
+    "antilag_relight_strength": (1.0, {"antilag_relight": True}),
+    "antilag_relight_max": (1.01, {"antilag_relight": True}),
 }
 
 

@@ -10,12 +10,18 @@
  *   history's per-pixel variance (m2 - m1^2, reprojected; a 1-spp block's own spread says little:
  *   a block of 16 samples with no lucky path is all black and would read as "the light went out");
  *   excess = max(|C - H| - noise_k * s, 0): the part of the change that noise does not explain;
- *   lambda = clamp(gain * excess / max(C, H), 0, 1)   (0: history holds; 1: the signal is new).
+ *   lambda = clamp(gain * excess / max(C, H), 0, 1)   (0: history holds; 1: the signal is new);
+ *   ratio = 1 + relight_strength (C - H) / H, limited to [1 / relight_max, max]: the factor that
+ *   relights the block's history (1 without one). It is linear in C, so 1-spp noise, however skewed,
+ *   moves it as often up as down: no drift on a still scene (a noise threshold here, like lambda's,
+ *   would let the rare bright blocks through and not the many slightly dark ones).
  * temporal.cl reads lambda bilinearly per pixel and raises its blend factor toward 1 by it and
  * shortens the history length by it (A-SVGF's use of the gradient, Schied et al. 2018), so a
  * changed region converges to the new signal in a frame or two instead of 1 / alpha frames.
- * Buffers: illum 3 planes (n = W*H); prev_moments m1, m2, length planes; grad one float per block,
- * row-major over ceil(W / block) x ceil(H / block).
+ * temporal.cl also scales the reprojected history by the ratio (with has_relight), so a moving light
+ * is followed without discarding the history's low noise.
+ * Buffers: illum 3 planes (n = W*H); prev_moments m1, m2, length planes; grad two planes of one float
+ * per block (lambda, then ratio), row-major over ceil(W / block) x ceil(H / block).
  * Launch: where block divides VW (> 1) a work-item owns VW / block blocks side by side (VW adjacent
  * pixels of each of the block's rows: vector loads where their footprints are adjacent), grid
  * ceil(W / VW) x ceil(H / block); else one block per work-item, grid ceil(W / block) x ceil(H / block). */
@@ -54,15 +60,22 @@ inline int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIEN
     return 1;
 }
 
-/* lambda of one block from its sums (count, sum of l, of m1, of the variances). */
-inline float block_lambda(float cnt, float sc, float sh, float sv, const GradientParams p)
+/* lambda and the relighting ratio of block k (of G) from its sums (count, sum of l, of m1, of the
+ * variances): grad[k] = lambda, grad[G + k] = ratio. */
+inline void store_block(__global float *grad, int k, int G, float cnt, float sc, float sh, float sv,
+                        const GradientParams p)
 {
-    if (!(cnt > 0.0f))
-        return 0.0f;
-    const float c = sc / cnt, h = sh / cnt;
-    const float se = sqrt(sv / cnt / cnt);
-    const float excess = fmax(fabs(c - h) - p.noise_k * se, 0.0f);
-    return clamp(p.gain * excess / fmax(fmax(c, h), FLT_MIN), 0.0f, 1.0f);
+    float lam = 0.0f, ratio = 1.0f;
+    if (cnt > 0.0f) {
+        const float c = sc / cnt, h = sh / cnt;
+        const float se = sqrt(sv / cnt / cnt);
+        const float excess = fmax(fabs(c - h) - p.noise_k * se, 0.0f);
+        lam = clamp(p.gain * excess / fmax(fmax(c, h), FLT_MIN), 0.0f, 1.0f);
+        if (h > 0.0f)
+            ratio = clamp(1.0f + p.relight_strength * (c - h) / h, 1.0f / p.relight_max, p.relight_max);
+    }
+    grad[k] = lam;
+    grad[G + k] = ratio;
 }
 
 __kernel void temporal_gradient(GRADIENT_ARGS)
@@ -147,7 +160,7 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
                 h += a_h[k];
                 v += a_v[k];
             }
-            grad[by * GW + bx] = block_lambda(c, l, h, v, p);
+            store_block(grad, by * GW + bx, GW * GH, c, l, h, v, p);
         }
         return;
     }
@@ -170,5 +183,5 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
             }
         }
     }
-    grad[by * GW + bx] = block_lambda(cnt, sc, sh, sv, p);
+    store_block(grad, by * GW + bx, GW * GH, cnt, sc, sh, sv, p);
 }

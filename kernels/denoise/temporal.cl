@@ -12,7 +12,9 @@
  * Accumulation: alpha_eff = max(alpha, 1/(n+1)) on colour and (alpha_moments) on the first and
  * second luminance moments; the new history length is min(n+1, cap). With the temporal gradient
  * (gradient.cl: lambda per block, read bilinearly) both blend factors are raised toward 1 by lambda,
- * a += lambda (1 - a), and the history length shrinks to n (1 - lambda) before the +1. Optionally the history
+ * a += lambda (1 - a), and the history length shrinks to n (1 - lambda) before the +1. With has_relight the
+ * reprojected history (colour, m1; m2 by the square) is first scaled by the gradient's relighting ratio
+ * (its second plane, read bilinearly), so it follows a change of lighting. Optionally the history
  * colour is first clamped (with clamp_gated: only as far as lambda says the signal changed, so a static
  * scene is not pulled toward its noisy 1-spp neighbourhood, which is darker than its mean) to mu +- k sigma (YCoCg) of
  * the current (2r+1)^2 neighbourhood, except where that neighbourhood is black (mean luma 0: 1-spp windows often are),
@@ -38,6 +40,9 @@ inline float3 load3(const __global float *p, int i, int n) { return (float3)(p[i
 #define TEMPORAL_PASS                                                                                        \
     illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color, prev_moments, antilag, \
         out_color, moments, p
+
+/* Where the gradient's ratio plane starts in the antilag buffer (after one lambda per block). */
+inline int relight_plane(int W, int H, int B) { return ((W + B - 1) / B) * ((H + B - 1) / B); }
 
 /* The whole step for one pixel: used where the vector path below does not apply (incoherent
  * motion, a failed 2x2 footprint). `box` is this pixel's clamp box, computed with its neighbours'. */
@@ -81,7 +86,9 @@ inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
         if (sumw > 0.0f) {
             const float inv = 1.0f / sumw;
             const float lam = p.has_antilag ? block_lerp(antilag, x, y, W, H, p.block) : 0.0f;
-            float3 hc = h.c * inv;
+            const float rl =
+                p.has_relight ? block_lerp(antilag + relight_plane(W, H, p.block), x, y, W, H, p.block) : 1.0f;
+            float3 hc = h.c * inv * rl;
             if (p.clamp_history)
                 hc = p.clamp_gated ? hc + lam * (clamp_to_box(hc, box) - hc) : clamp_to_box(hc, box);
             const float hl = h.len * inv;
@@ -94,8 +101,9 @@ inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
                 keep = hl * (1.0f - lam);
             }
             col = hc + a * (cur - hc);
-            m1 = h.m1 * inv + am * (l - h.m1 * inv);
-            m2 = h.m2 * inv + am * (l * l - h.m2 * inv);
+            const float hm1 = h.m1 * inv * rl, hm2 = h.m2 * inv * rl * rl;
+            m1 = hm1 + am * (l - hm1);
+            m2 = hm2 + am * (l * l - hm2);
             len = fmin(keep + 1.0f, p.cap);
         }
     }
@@ -149,14 +157,20 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
     }
     const intV acc = hit & (sumw >= p.min_weight) & (sumw > 0.0f); /* min_weight may be 0 */
     const floatV inv = 1.0f / select((floatV)(1.0f), sumw, acc);
-    floatV pr = hr * inv, pg = hg * inv, pb = hb * inv;
-    floatV lv = 0.0f;
+    floatV lv = 0.0f, rv = 1.0f;
     if (p.has_antilag) {
         float lam[VW];
         for (int k = 0; k < VW; ++k)
             lam[k] = block_lerp(antilag, min(x0 + k, W - 1), y, W, H, p.block);
         lv = VLOAD(lam);
     }
+    if (p.has_relight) {
+        float rel[VW];
+        for (int k = 0; k < VW; ++k)
+            rel[k] = block_lerp(antilag + relight_plane(W, H, p.block), min(x0 + k, W - 1), y, W, H, p.block);
+        rv = VLOAD(rel);
+    }
+    floatV pr = hr * inv * rv, pg = hg * inv * rv, pb = hb * inv * rv;
     if (p.clamp_history) {
         floatV qr = pr, qg = pg, qb = pb;
         clamp_to_box_v(&qr, &qg, &qb, box);
@@ -178,7 +192,7 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
         am += lv * (1.0f - am);
         keep = plen * (1.0f - lv);
     }
-    const floatV m1 = h1 * inv, m2 = h2 * inv;
+    const floatV m1 = h1 * inv * rv, m2 = h2 * inv * rv * rv;
     store_row3(out_color, n, x0, y, W, select(cr, pr + a * (cr - pr), acc), select(cg, pg + a * (cg - pg), acc),
                select(cb, pb + a * (cb - pb), acc));
     store_row(moments, x0, y, W, select(l, m1 + am * (l - m1), acc));
