@@ -172,6 +172,7 @@ STABILIZE_PARAMS = ParamStruct("StabilizeParams", _image([
     ("gate_gain", f32, "slope of the gate past it (StabilizerSettings.gate_gain)"),
     ("relight_block", i32, "block size of the relighting ratio, 0: off (StabilizerSettings.relight_block)"),
     ("relight_tolerance", f32, "relative change the ratio ignores (StabilizerSettings.relight_tolerance)"),
+    ("relight_max", f32, "the ratio's limit (StabilizerSettings.relight_max)"),
 ]))
 STABILIZE_REPROJECT = KernelSpec("stabilize.cl", "stabilize_reproject",
                                  ("prev_out", "prev_len", "motion", "depth", "normal", "ids", "prev_depth",

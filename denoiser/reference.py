@@ -424,10 +424,10 @@ def atrous(color, var, depth, normal, step: int, s: DenoiserSettings):
             np.where(use, sv * inv * inv, var).astype(F))
 
 
-def relight_ratio(cur, hu, acc, b: int, tolerance: float):
+def relight_ratio(cur, hu, acc, b: int, tolerance: float, limit: float):
     """stabilize.cl's stabilize_ratio: per block of b x b pixels, r = the sum of luminance(cur) over the
     sum of luminance(hu) on the pixels with a history (`acc`), 1 where that sum is not positive; then
-    1 + (r - 1) soft-thresholded by `tolerance`. (ceil(H / b), ceil(W / b))."""
+    1 + (r - 1) soft-thresholded by `tolerance`, within [1 / limit, limit]. (ceil(H / b), ceil(W / b))."""
     h, w = acc.shape
     gh, gw = -(-h // b), -(-w // b)
     sc, sh = np.zeros((gh * b, gw * b), F), np.zeros((gh * b, gw * b), F)
@@ -435,7 +435,8 @@ def relight_ratio(cur, hu, acc, b: int, tolerance: float):
     sh[:h, :w] = np.where(acc, luminance(hu), F(0))
     sc, sh = (a.reshape(gh, b, gw, b).transpose(0, 2, 1, 3).reshape(gh, gw, b * b).sum(-1, dtype=F) for a in (sc, sh))
     d = np.where(sh > 0, sc / np.where(sh > 0, sh, F(1)) - F(1), F(0)).astype(F)
-    return (F(1) + np.copysign(np.maximum(np.abs(d) - F(tolerance), F(0)), d)).astype(F)
+    ratio = F(1) + np.copysign(np.maximum(np.abs(d) - F(tolerance), F(0)), d)
+    return np.clip(ratio, F(1) / F(limit), F(limit)).astype(F)
 
 
 def stabilize(cur, prev_out, prev_len, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
@@ -456,7 +457,7 @@ def stabilize(cur, prev_out, prev_len, motion, depth, normal, ids, prev_depth, p
     hu = hc * inv[..., None]
     if has_history and st.relight_block > 0:
         b = int(st.relight_block)
-        hu = hu * antilag_at(relight_ratio(cur, hu, acc, b, st.relight_tolerance), h, w, b)[..., None]
+        hu = hu * antilag_at(relight_ratio(cur, hu, acc, b, st.relight_tolerance, st.relight_max), h, w, b)[..., None]
     hcol = _rgb(np.clip(_ycocg(hu), lo, hi))
     n_hist = hl * inv
     lh, lc = luminance(hu), luminance(cur)

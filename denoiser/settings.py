@@ -88,9 +88,10 @@ class DenoiserSettings:
                                   "bilinear between block centres, before the clamp and the blend, so the block "
                                   "means follow a moving light faster than the per-pixel blend. On (strength 0.5): "
                                   "light-sweep +2.0 dB, fence +1.1, cornell-moving +0.35, the other three -0.02 "
-                                  "to +0.06, temporal error -4% to +8%. Off by default: on a still synthetic "
-                                  "scene with heavy-tailed 1-spp noise and 16-pixel blocks it adds low-frequency "
-                                  "noise (RMSE 1.47x the gradient's without it; tests/test_antilag.py)."})
+                                  "to +0.06, temporal error -4% to +8%. Needs antilag. Off by default: on a still "
+                                  "synthetic scene with sparse, skewed 1-spp noise (most samples 0) and 4x4 blocks "
+                                  "it adds low-frequency noise (RMSE 1.47x the gradient's without it; "
+                                  "tests/test_antilag.py)."})
     antilag_relight_strength: float = _f(0.5, 0.0, 1.0, "How far a block's history mean moves toward this "
                                          "frame's per frame, on top of the per-pixel blend (0.35: light-sweep "
                                          "0.5 dB less, still-scene RMSE +17%). Linear in this frame's mean, so "

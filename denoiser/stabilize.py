@@ -60,6 +60,8 @@ class StabilizerSettings:
                                   "residue is left to the box and the blend. A synthetic still scene flickered 0.94x "
                                   "OIDN's with 0, 0.84x with 0.1 (0.78x with relighting off); the six bench scenes "
                                   "scored within 0.07 dB of 0.")
+    relight_max: float = _f(4.0, 1.0, 1000.0, "The ratio is limited to [1 / max, max] (a block whose history is "
+                            "nearly black against a lit current frame).")
     history_cap: int = _f(16, 1, 255, "Largest history length n (frames).")
     gate_threshold: float = _f(0.3, 0.0, 1.0, "The gate: where the history's luminance differs from the current "
                                "pixel's by more than this relative change, |l_h - l_c| / (l_h + l_c), the blend rises "
@@ -103,7 +105,7 @@ def _kernel_values(w: int, h: int, has_history: bool, has_motion: bool, has_ids:
                 cap=st.history_cap, depth_tol=rs.reproj_depth_tolerance, depth_rel=rs.reproj_depth_relative,
                 normal_cos=rs.reproj_normal_cos, min_weight=rs.reproj_min_weight, box_radius=st.box_radius,
                 box_k=st.box_k, gate_threshold=st.gate_threshold, gate_gain=st.gate_gain,
-                relight_block=st.relight_block, relight_tolerance=st.relight_tolerance)
+                relight_block=st.relight_block, relight_tolerance=st.relight_tolerance, relight_max=st.relight_max)
 
 
 class Stabilizer:
@@ -115,7 +117,7 @@ class Stabilizer:
     def __init__(self, width: int, height: int, settings: StabilizerSettings | None = None,
                  reprojection: DenoiserSettings | None = None, device: Device | str | None = None):
         self.width, self.height, n = int(width), int(height), int(width) * int(height)
-        self.settings = settings or StabilizerSettings()
+        self._settings = settings or StabilizerSettings()
         self.reprojection = reprojection or DenoiserSettings()
         self.device = Device.resolve(device)
         cl = self.device.cl
@@ -139,10 +141,15 @@ class Stabilizer:
             self._normal = [self._alloc(6 * n), self._alloc(6 * n)]
             self._ids = [self._alloc(4 * n), self._alloc(4 * n)]
             self._hist = self._alloc(16 * n)
-            b = max(1, self.settings.relight_block)
-            self._grid = (-(-self.width // b), -(-self.height // b))
-            self._ratio = self._alloc(4 * self._grid[0] * self._grid[1])
+            b = self._settings.relight_block
+            self._grid = (-(-self.width // b), -(-self.height // b)) if b else (1, 1)
+            self._ratio = self._alloc(4 * self._grid[0] * self._grid[1])  # one float when off (never read)
         self._parity, self._has_history, self._had_ids, self.frames = 0, False, False, 0
+
+    @property
+    def settings(self) -> StabilizerSettings:
+        """The constants (read-only: the ratio buffer is sized for their relight_block)."""
+        return self._settings
 
     def memory_bytes(self) -> int:
         return self._pool.nbytes()

@@ -102,6 +102,14 @@ def test_a_smooth_change_of_lighting_does_not_lag(make):
     assert level["default"] > 0.97 and level["default"] > level["off"] + 0.02
 
 
+def test_a_stabiliser_without_relighting_holds_no_ratio_plane(cl_device):
+    """relight_block 0: no ratio pass, one float for the (unread) ratio argument; 96 bytes per pixel."""
+    assert Stabilizer(40, 24, StabilizerSettings(relight_block=0), device=cl_device).memory_bytes() == 96 * 40 * 24 + 4
+    assert Stabilizer(40, 24, device=cl_device).memory_bytes() == 96 * 40 * 24 + 4 * 5 * 3  # 8x8 blocks
+    with pytest.raises(AttributeError):
+        Stabilizer(8, 8, device=cl_device).settings = StabilizerSettings(relight_block=2)
+
+
 def test_relighting_keeps_a_still_image_still(make):
     """The ratio of a still, unchanging image is 1: the output of a constant input is that input."""
     (f, clean), = synthetic.sequence(40, 24, 1, speed=0.0, seed=4)
@@ -127,7 +135,8 @@ def test_reset_drops_history(make):
                                                ("gate_threshold", 0.0, {"gate_gain": 8.0}),
                                                ("relight_block", 0, {"relight_tolerance": 0.0}),
                                                ("relight_block", 3, {"relight_tolerance": 0.0}),
-                                               ("relight_tolerance", 0.0, {})])
+                                               ("relight_tolerance", 0.0, {}),
+                                               ("relight_max", 1.05, {"relight_tolerance": 0.0})])
 def test_every_setting_changes_the_output(cl_device, name, value, base):
     w, h = 48, 32
     outs = []
@@ -143,7 +152,7 @@ def test_every_setting_is_in_a_test():
     from dataclasses import fields
 
     tested = {"alpha", "box_radius", "box_k", "history_cap", "gate_gain", "gate_threshold", "relight_block",
-              "relight_tolerance", "oidn_quality", "oidn_aux"}
+              "relight_tolerance", "relight_max", "oidn_quality", "oidn_aux"}
     assert {f.name for f in fields(StabilizerSettings)} == tested
 
 
@@ -152,6 +161,10 @@ def test_settings_are_validated():
         StabilizerSettings(alpha=0.0)
     with pytest.raises(ValueError, match="oidn_quality: 'best' is not one of high, balanced, fast"):
         StabilizerSettings(oidn_quality="best")
+    with pytest.raises(ValueError, match="oidn_aux: 'dirty' is not one of noisy, clean"):
+        StabilizerSettings(oidn_aux="dirty")
+    with pytest.raises(ValueError, match="relight_block: 65 is outside"):
+        StabilizerSettings(relight_block=65)
     with pytest.raises(ValueError, match="preset: 'fast' is not one of realtime, quality"):
         make_denoiser(8, 8, "fast")
     assert PRESETS == ("realtime", "quality")
@@ -227,7 +240,7 @@ def test_quality_preset_without_albedo(cl_device):
     assert np.isfinite(QualityDenoiser(32, 16, device=cl_device).denoise(bare)).all()
 
 
-def test_oidn_auxiliary_modes():
+def test_oidn_auxiliary_modes(cl_device):
     """OIDN's noisy-auxiliary model (the default, also the scoreboard's anchor) and cleanAux give
     different frames; the preset passes its setting through; a bad mode is refused by name."""
     pytest.importorskip("pyoidn")
@@ -238,9 +251,7 @@ def test_oidn_auxiliary_modes():
     noisy, clean = oidn_denoise(f, "fast"), oidn_denoise(f, "fast", aux="clean")
     assert np.abs(noisy - clean).max() > 1e-3
     np.testing.assert_array_equal(oidn_denoise(f, "fast", aux="noisy"), noisy)
-    q = QualityDenoiser(48, 32, stabilizer=StabilizerSettings(oidn_quality="fast", oidn_aux="clean"))
+    q = QualityDenoiser(48, 32, device=cl_device, stabilizer=StabilizerSettings(oidn_quality="fast", oidn_aux="clean"))
     np.testing.assert_array_equal(q.denoise(f), clean)  # no history yet: OIDN's own frame
     with pytest.raises(InvalidArgument, match="aux: 'dirty' is not one of noisy, clean"):
         oidn_denoise(f, aux="dirty")
-    with pytest.raises(ValueError, match="oidn_aux: 'dirty' is not one of noisy, clean"):
-        StabilizerSettings(oidn_aux="dirty")

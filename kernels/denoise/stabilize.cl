@@ -1,14 +1,15 @@
 /* The temporal stabiliser of the `quality` preset: a per-frame denoised image (OIDN's) blended with
  * its own reprojected history, TAA-style, so that a per-frame denoiser stops flickering.
  *
- * Three launches per frame (the last two only with a history):
+ * Three launches per frame (the first two only with a history, the ratio only with relight_block > 0):
  *   stabilize_reproject, per pixel p (hits): hist = the previous output at q = p + motion, bilinear
  *       over the 2x2 taps that pass the back-projection test (TAP_CONSISTENT, ids), renormalised,
  *       and its history length n; none (weight < min_weight, a miss): hist.w = 0.
  *   stabilize_ratio, per block of relight_block^2 pixels (skipped when relight_block is 0):
  *       r = sum of luminance(cur) / sum of luminance(hist) over the block's pixels with a history
  *       (1 where there are none or the history is black); ratio = 1 + (r - 1) shrunk toward 0 by
- *       relight_tolerance (soft threshold). Both images are denoised, so
+ *       relight_tolerance (soft threshold), limited to [1 / relight_max, relight_max] (a block whose
+ *       history is nearly black). Both images are denoised, so
  *       the block means are clean: the ratio is the low-frequency change of lighting since the
  *       last frame (a light moving over still geometry), which the history then follows at once
  *       instead of over 1 / alpha frames.
@@ -122,7 +123,8 @@ __kernel void stabilize_ratio(const __global float *cur, const __global float *h
     /* a change within relight_tolerance is taken for the per-frame denoiser's residue (left to the
      * box and the blend); past it only the excess is applied */
     const float d = sh > 0.0f ? sc / sh - 1.0f : 0.0f;
-    ratio[by * GW + bx] = 1.0f + copysign(fmax(fabs(d) - p.relight_tolerance, 0.0f), d);
+    ratio[by * GW + bx] =
+        clamp(1.0f + copysign(fmax(fabs(d) - p.relight_tolerance, 0.0f), d), 1.0f / p.relight_max, p.relight_max);
 }
 
 inline void stabilize_pixel(int x, int y, const __global float *cur, const __global float *hist,

@@ -21,6 +21,7 @@ def oidn_available() -> bool:
 
 
 def oidn_denoise(frame: Frame, quality: str = "balanced", aux: str = "noisy") -> np.ndarray:
-    """OIDN's RT filter on one frame (colour, albedo, normal; HDR, noise-free aux) -> (H,W,3) float32.
-    Misses keep their input colour, as the SVGF pipeline does."""
+    """OIDN's RT filter on one frame (colour, albedo, normal; HDR) -> (H,W,3) float32; `aux` is OIDN's
+    auxiliary model, ``noisy`` (its default) or ``clean`` (cleanAux). Misses keep their input colour,
+    as the SVGF pipeline does."""
     return _oidn(frame, quality, aux)
