@@ -326,7 +326,6 @@ class WorkerEngine:
         self._drops: collections.deque = collections.deque()
         self._failures = 0  # restarts that failed in a row (the pause before the next one doubles)
         self._warm_settings: DenoiserSettings | None = None
-        self.generation = 0
         self.restarts = 0
         self.last_loss = ""
         self._closed = False
@@ -343,8 +342,14 @@ class WorkerEngine:
         w.retry_after_s = self.restart_delay_s + 2 * (time.monotonic() - t0)
         with self._lock:
             w.generation = self.generation + 1
-            self._worker, self.generation = w, w.generation
+            self._worker = w  # one store: a reader never sees the new child with the old generation
         self.description = w.description
+
+    @property
+    def generation(self) -> int:
+        """How many children have been started: the current child's number (0 before the first)."""
+        w = self._worker
+        return w.generation if w is not None else 0
 
     def _exited(self, worker: _Worker, why: str) -> None:
         with self._lock:
