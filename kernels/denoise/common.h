@@ -454,14 +454,20 @@ inline ClampBox clamp_box_lane(const ClampBoxV b, int k)
     return out;
 }
 
+/* One pixel's RGB as YCoCg (the scalar form of ycocg_y / ycocg_co / ycocg_cg). */
+inline float3 ycocg3(float3 v)
+{
+    return (float3)(0.25f * v.x + 0.5f * v.y + 0.25f * v.z, 0.5f * v.x - 0.5f * v.z,
+                    -0.25f * v.x + 0.5f * v.y - 0.25f * v.z);
+}
+
 /* The history colour clamped into the box, in YCoCg, where the box is lit (one pixel, VW pixels). */
 inline float3 clamp_to_box(float3 c, const ClampBox b)
 {
     if (!b.lit)
         return c;
-    const float y = clamp(0.25f * c.x + 0.5f * c.y + 0.25f * c.z, b.lo.x, b.hi.x);
-    const float co = clamp(0.5f * c.x - 0.5f * c.z, b.lo.y, b.hi.y);
-    const float cg = clamp(-0.25f * c.x + 0.5f * c.y - 0.25f * c.z, b.lo.z, b.hi.z);
+    const float3 a = clamp(ycocg3(c), b.lo, b.hi);
+    const float y = a.x, co = a.y, cg = a.z;
     return (float3)(y + co - cg, y + cg, y - co - cg);
 }
 

@@ -41,9 +41,7 @@ inline ClampBox rgb_box(const __global float *c, const __global float *depth, in
             const int tx = x + dx, ty = y + dy;
             if (tx < 0 || ty < 0 || tx >= W || ty >= H || is_miss(depth[ty * W + tx]))
                 continue;
-            const float3 v = load_rgb3(c, ty * W + tx);
-            const float3 a = (float3)(0.25f * v.x + 0.5f * v.y + 0.25f * v.z, 0.5f * v.x - 0.5f * v.z,
-                                      -0.25f * v.x + 0.5f * v.y - 0.25f * v.z);
+            const float3 a = ycocg3(load_rgb3(c, ty * W + tx));
             s += a;
             q += a * a;
             cnt += 1.0f;
@@ -52,9 +50,7 @@ inline ClampBox rgb_box(const __global float *c, const __global float *depth, in
     const float3 mu = s / cnt, d = k * sqrt(fmax(q / cnt - mu * mu, (float3)(0.0f)));
     /* widened to hold pixel (x, y) itself: a history equal to the current frame is never moved, so a
      * still image stays exactly still (an outlier of its window is not pulled toward its neighbours) */
-    const float3 v = load_rgb3(c, y * W + x);
-    const float3 a = (float3)(0.25f * v.x + 0.5f * v.y + 0.25f * v.z, 0.5f * v.x - 0.5f * v.z,
-                              -0.25f * v.x + 0.5f * v.y - 0.25f * v.z);
+    const float3 a = ycocg3(load_rgb3(c, y * W + x));
     ClampBox b = {fmin(mu - d, a), fmax(mu + d, a), 1};
     return b;
 }
