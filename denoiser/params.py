@@ -55,7 +55,7 @@ ELEMENT_PARAMS = ParamStruct("ElementParams", [("n", i32, "pixels (W * H)")])
 MODULATE_PARAMS = ParamStruct("ModulateParams", [
     ("n", i32, "pixels (W * H)"),
     ("has_albedo", i32, "1: divide by / multiply with the albedo; 0: no albedo buffer"),
-    ("has_emission", i32, "1: subtract / add the emission; 0: no emission buffer"),
+    ("has_emission", i32, "remodulate: 1 = `out` holds the emission on entry, add it; 0: no emission"),
     ("albedo_eps", f32, "albedo floor (DenoiserSettings.albedo_epsilon)"),
 ])
 OUTLIER_PARAMS = ParamStruct("OutlierParams", _image([
@@ -135,10 +135,10 @@ class KernelSpec:
 
 
 PACK = KernelSpec("pack.cl", "pack_half3", ("src", "dst"), ELEMENT_PARAMS)
-DEMODULATE = KernelSpec("demodulate.cl", "demodulate", ("color", "albedo", "emission", "depth", "illum"),
-                        MODULATE_PARAMS)
-REMODULATE = KernelSpec("remodulate.cl", "remodulate", ("illum", "albedo", "emission", "depth", "out"),
-                        MODULATE_PARAMS)
+SUBTRACT_EMISSION = KernelSpec("demodulate.cl", "subtract_emission", ("color", "emission", "depth"),
+                               MODULATE_PARAMS)
+DEMODULATE = KernelSpec("demodulate.cl", "demodulate", ("color", "albedo", "depth", "illum"), MODULATE_PARAMS)
+REMODULATE = KernelSpec("remodulate.cl", "remodulate", ("illum", "albedo", "depth", "out"), MODULATE_PARAMS)
 OUTLIER = KernelSpec("outlier.cl", "outlier_removal", ("src", "depth", "dst"), OUTLIER_PARAMS)
 TEMPORAL = KernelSpec("temporal.cl", "temporal_accumulate",
                         ("illum", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
@@ -153,7 +153,7 @@ VARIANCE = KernelSpec("variance.cl", "estimate_variance",
                         ("color", "moments", "depth", "normal", "out_color", "out_var"), VARIANCE_PARAMS)
 ATROUS = KernelSpec("atrous.cl", "atrous", ("color", "variance", "depth", "normal", "out_color", "out_var"),
                     ATROUS_PARAMS)
-KERNELS = (PACK, ALBEDO, DEMODULATE, REMODULATE, OUTLIER, GRADIENT, TEMPORAL, VARIANCE, ATROUS)
+KERNELS = (PACK, ALBEDO, SUBTRACT_EMISSION, DEMODULATE, REMODULATE, OUTLIER, GRADIENT, TEMPORAL, VARIANCE, ATROUS)
 """The SVGF pipeline's kernels (built by every `Passes`)."""
 
 STABILIZE_PARAMS = ParamStruct("StabilizeParams", _image([

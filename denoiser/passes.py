@@ -78,14 +78,21 @@ class Passes:
                      min_luma=s.albedo_min_luminance)
 
     # -- steps 1 and 7 -----------------------------------------------------------------------------
-    def demodulate(self, color, albedo, emission, depth, illum, s: DenoiserSettings):
-        self._launch(params.DEMODULATE, self.grid_1d, locals(), **self._modulation(albedo, emission, s))
+    def subtract_emission(self, color, emission, depth, s: DenoiserSettings):
+        """color -= emission on hits, clamped at 0, in place; both interleaved (H,W,3) float32."""
+        self._launch(params.SUBTRACT_EMISSION, self.grid_1d, locals(), **self._modulation(None, False, s))
 
-    def remodulate(self, illum, albedo, emission, depth, out, s: DenoiserSettings):
-        self._launch(params.REMODULATE, self.grid_1d, locals(), **self._modulation(albedo, emission, s))
+    def demodulate(self, color, albedo, depth, illum, s: DenoiserSettings):
+        """Interleaved colour (its emission already subtracted) -> planar illumination."""
+        self._launch(params.DEMODULATE, self.grid_1d, locals(), **self._modulation(albedo, False, s))
 
-    def _modulation(self, albedo, emission, s: DenoiserSettings) -> dict:
-        return dict(n=self.n, has_albedo=albedo is not None, has_emission=emission is not None,
+    def remodulate(self, illum, albedo, depth, out, s: DenoiserSettings, out_holds_emission: bool = False):
+        """Planar illumination -> interleaved `out`; with `out_holds_emission`, `out` holds the (interleaved
+        float32) emission on entry, which is added."""
+        self._launch(params.REMODULATE, self.grid_1d, locals(), **self._modulation(albedo, out_holds_emission, s))
+
+    def _modulation(self, albedo, has_emission: bool, s: DenoiserSettings) -> dict:
+        return dict(n=self.n, has_albedo=albedo is not None, has_emission=bool(has_emission),
                     albedo_eps=s.albedo_epsilon)
 
     # -- step 2 --------------------------------------------------------------------------------------

@@ -7,9 +7,9 @@ remodulate -> read back.
 Device memory (planar buffers, n = W*H): two scratch colour buffers (3n float, one doubles as the
 upload staging area), two variance planes that first hold the motion vectors, the colour history
 (3n float), two moment buffers (m1, m2, length), two G-buffers (depth float, normal half3, id uint:
-current and previous) and, once a frame brings them, albedo and emission (half3) and the albedo's
-history (two buffers of 4 half planes, with albedo_accumulate): 96 bytes per pixel, 118 with albedo
-(102 without albedo_accumulate), 124 with albedo and emission.
+current and previous) and, once a frame brings one, the albedo (half3) and its history (two buffers
+of 4 half planes, with albedo_accumulate): 96 bytes per pixel, 118 with albedo (102 without
+albedo_accumulate). The emission has no buffer (it is uploaded where it is consumed).
 """
 
 from __future__ import annotations
@@ -67,7 +67,9 @@ class Buffers:
     Transient, one frame:
       scratch[2]    3n float   illumination, its accumulation, the à-trous ping-pong (with `history`)
       motion        8n bytes   the motion vectors until accumulation has read them
-      albedo, emission (half3) this frame's, allocated by the first frame that has them
+      albedo (half3) this frame's, allocated by the first frame that has one
+      emission      none: uploaded twice, into scratch[0] before demodulation and into the output buffer
+                    before remodulation, in the host's interleaved float32 layout
     Permanent once a frame has an albedo (with albedo_accumulate):
       albedo_hist[2] 4n half  accumulated albedo R, G, B and its luminance's second moment (parity rule)
     Once history exists (with antilag): antilag, two floats per antilag_block^2 pixels (the gradient's lambda
@@ -87,7 +89,6 @@ class Buffers:
     motion: object
     variance: list
     albedo: object = None
-    emission: object = None
     albedo_hist: list | None = None
     antilag: object = None
 
@@ -193,20 +194,20 @@ class Denoiser:
 
         if s.demodulate and g.albedo is not None and b.albedo is None:
             b.albedo = self._alloc(6 * self.n)
-        if g.emission is not None and b.emission is None:
-            b.emission = self._alloc(6 * self.n)
         albedo = b.albedo if s.demodulate and g.albedo is not None else None
-        emission = b.emission if g.emission is not None else None
-        for dst, arr in ((albedo, g.albedo), (emission, g.emission), (b.normal[cur], g.normal)):
+        for dst, arr in ((albedo, g.albedo), (b.normal[cur], g.normal)):
             if dst is not None:
                 upload(stage, arr)
                 self.passes.pack_half3(stage, dst)
+        if g.emission is not None:  # no buffer of its own: held by scratch[0] until subtract_emission reads it
+            upload(b.scratch[0], g.emission)
         upload(b.depth[cur], g.depth)
         if g.object_id is not None:
             upload(b.ids[cur], g.object_id)
         if g.motion is not None:
             upload(b.motion, g.motion)
         upload(stage, frame.color)
+        emission = np.ascontiguousarray(g.emission) if g.emission is not None else None
         return _Frame(cur, 1 - cur, albedo, emission, g.object_id is not None, g.motion is not None)
 
     def _demodulate(self, f: _Frame) -> None:
@@ -223,7 +224,9 @@ class Denoiser:
                 b.ids[prev] if (f.has_ids and self._had_ids) else None, b.albedo_hist[prev], b.moments[prev],
                 b.albedo_hist[cur], self._has_history and s.temporal and self._albedo_hist_ok, s)
             f.albedo_accumulated = True
-        p.demodulate(f.free, f.albedo, f.emission, b.depth[f.cur], f.illum, s)
+        if f.emission is not None:  # the emission was uploaded into f.illum (scratch[0]); the colour is in f.free
+            p.subtract_emission(f.free, f.illum, b.depth[f.cur], s)
+        p.demodulate(f.free, f.albedo, b.depth[f.cur], f.illum, s)
         if s.outlier_removal:
             p.outlier_removal(f.illum, b.depth[f.cur], f.free, s)
             f.illum, f.free = f.free, f.illum
@@ -275,7 +278,10 @@ class Denoiser:
     def _remodulate(self, f: _Frame) -> np.ndarray:
         """Remodulate into a scratch buffer that is not the result, and read it back (blocking)."""
         out_buf = f.integ if f.integ is not f.final else f.other
-        self.passes.remodulate(f.final, f.albedo, f.emission, self.buffers.depth[f.cur], out_buf, self.settings)
+        if f.emission is not None:  # uploaded a second time, into the output it is added to (f holds the array)
+            self.device.cl.enqueue_copy(self.device.queue, out_buf, f.emission, is_blocking=False)
+        self.passes.remodulate(f.final, f.albedo, self.buffers.depth[f.cur], out_buf, self.settings,
+                               out_holds_emission=f.emission is not None)
         out = np.empty((self.height, self.width, 3), np.float32)
         self.device.cl.enqueue_copy(self.device.queue, out, out_buf, is_blocking=True)
         return out
@@ -295,7 +301,7 @@ class _Frame:
     cur: int
     prev: int
     albedo: object
-    emission: object
+    emission: object  # the host's (H,W,3) float32 emission (uploaded twice), or None
     has_ids: bool
     has_motion: bool
     albedo_accumulated: bool = False

@@ -63,7 +63,7 @@ def depth_gradient(depth: np.ndarray):
 
 # -- step 1 and 7 ----------------------------------------------------------------------------------
 def demodulate(color, albedo, emission, depth, albedo_eps):
-    """illum = max(color - emission, 0) / max(albedo, eps); misses pass through. albedo/emission: half."""
+    """illum = max(color - emission, 0) / max(albedo, eps); misses pass through. albedo: half; emission: float."""
     v = color.astype(F).copy()
     hit = hit_mask(depth)[..., None]
     if emission is not None:
@@ -544,7 +544,7 @@ class ReferenceDenoiser:
         frame.validate(self.height, self.width)
         s, g = self.settings, frame.gbuffer
         albedo = to_half(g.albedo) if (s.demodulate and g.albedo is not None) else None
-        emission = to_half(g.emission) if g.emission is not None else None
+        emission = g.emission  # float32: it is uploaded, never stored as half
         normal = to_half(g.normal)
         depth = g.depth
         ids = g.object_id

@@ -41,18 +41,22 @@ def test_demodulate_and_remodulate(case, with_albedo, with_emission):
     s = DenoiserSettings()
     color = heavy_tailed(rng, (hx.H, hx.W, 3))
     albedo = ref.to_half(rng.random((hx.H, hx.W, 3)).astype(F) * (rng.random((hx.H, hx.W, 1)) > 0.1))
-    emission = ref.to_half(rng.random((hx.H, hx.W, 3)).astype(F) * (rng.random((hx.H, hx.W, 1)) < 0.1))
+    emission = (rng.random((hx.H, hx.W, 3)) * 3 * (rng.random((hx.H, hx.W, 1)) < 0.1)).astype(F)
     a = hx.half_planes(albedo) if with_albedo else None
-    e = hx.half_planes(emission) if with_emission else None
     zb = hx.buf(depth)
     illum = hx.buf(nbytes=12 * hx.W * hx.H)
-    hx.passes.demodulate(hx.buf(color), a, e, zb, illum, s)
+    cbuf = hx.buf(color)
+    if with_emission:  # in place on the interleaved colour; the emission stays as uploaded
+        ebuf = hx.buf(emission)
+        hx.passes.subtract_emission(cbuf, ebuf, zb, s)
+        np.testing.assert_array_equal(hx.read_raw(ebuf, (hx.H, hx.W, 3)), emission)
+    hx.passes.demodulate(cbuf, a, zb, illum, s)
     want = ref.demodulate(color, albedo if with_albedo else None, emission if with_emission else None, depth,
                           s.albedo_epsilon)
     got = hx.read(illum, 3)
     close(got, want)
-    out = hx.buf(nbytes=12 * hx.W * hx.H)
-    hx.passes.remodulate(illum, a, e, zb, out, s)
+    out = hx.buf(emission) if with_emission else hx.buf(nbytes=12 * hx.W * hx.H)  # remodulate adds what it holds
+    hx.passes.remodulate(illum, a, zb, out, s, out_holds_emission=with_emission)
     back = hx.read_raw(out, (hx.H, hx.W, 3))  # interleaved
     close(back, ref.remodulate(want, albedo if with_albedo else None, emission if with_emission else None, depth,
                                s.albedo_epsilon))
@@ -68,7 +72,7 @@ def test_remodulate_output_is_interleaved(cl_device):
     illum = np.arange(18, dtype=F).reshape(2, 3, 3)
     depth = np.ones((2, 3), F)
     out = hx.buf(nbytes=4 * 18)
-    hx.passes.remodulate(hx.planes(illum), None, None, hx.buf(depth), out, DenoiserSettings())
+    hx.passes.remodulate(hx.planes(illum), None, hx.buf(depth), out, DenoiserSettings())
     np.testing.assert_array_equal(hx.read_raw(out, (2, 3, 3)), illum)
 
 

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -188,6 +190,16 @@ def test_opencl_equals_numpy_over_a_moving_sequence(cl_device):
             # variance = m2 - m1^2 cancels where the two are close: ulp-level differences in the moments
             # grow there, so the end-to-end AOV gets an absolute tolerance on the variance's scale
             np.testing.assert_allclose(a.variance(), b.variance(), rtol=1e-3, atol=1e-3 * float(b.variance().max()))
+    # with an emission (uploaded twice, never stored): subtracted before demodulation, added back after
+    a, b = Denoiser(w, h, device=cl_device), ReferenceDenoiser(w, h)
+    emission = np.zeros((h, w, 3), F)
+    emission[5:14, 30:52] = (6.0, 5.0, 3.5)
+    for f, _ in seq:
+        g = dataclasses.replace(f.gbuffer, emission=emission)
+        f = Frame((f.color + emission).astype(F), g, index=f.index)
+        x, y = a.denoise(f), b.denoise(f)
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5 * float(np.abs(y).max()))
+    assert x[8, 40, 0] > 5.0  # the emitter keeps its emission
 
 
 def test_bad_input_raises_naming_the_field(make):
