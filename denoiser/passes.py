@@ -19,11 +19,17 @@ beside the centre tap's weight (>= 0.1), and it keeps w and w^2 out of the float
 x86 arithmetic is ~100x slower (measured: 4x on the whole à-trous pass). Masked taps are still 0."""
 
 
+HISTORY_MAX = 65504.0
+"""Largest value of the colour history, which is stored as half: the largest finite half. Larger
+(demodulated) values are capped there when the history is written, so they cannot become inf; they
+are rare (a light seen in a mirror) and the current frame's own value still enters each blend."""
+
+
 def build_defines() -> dict[str, str]:
     """The ``-D`` constants every denoiser kernel is built with (no literals in kernels)."""
     r, g, b = LUMINANCE_WEIGHTS
     return {"MISS_DEPTH": f"{MISS_DEPTH:.1f}f", "LUM_R": f"{r!r}f", "LUM_G": f"{g!r}f", "LUM_B": f"{b!r}f",
-            "WEIGHT_EXP2_MIN": f"{WEIGHT_EXP2_MIN:.1f}f"}
+            "WEIGHT_EXP2_MIN": f"{WEIGHT_EXP2_MIN:.1f}f", "HISTORY_MAX": f"{HISTORY_MAX:.1f}f"}
 
 
 class Passes:
@@ -66,6 +72,10 @@ class Passes:
     def pack_half3(self, src, dst):
         """Interleaved (H,W,3) float32 -> planar half."""
         self._launch(params.PACK, self.grid_1d, locals(), n=self.n)
+
+    def pack_planar_half3(self, src, dst):
+        """Planar float (3 planes) -> planar half (the colour history)."""
+        self._launch(params.PACK_PLANAR, self.grid_1d, locals(), n=self.n)
 
     def albedo_accumulate(self, albedo, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_albedo,
                           prev_moments, out_albedo, has_history: bool, s: DenoiserSettings):

@@ -6,9 +6,9 @@ remodulate -> read back.
 
 Device memory (planar buffers, n = W*H): two scratch colour buffers (3n float, one doubles as the
 upload staging area), two variance planes that first hold the motion vectors, the colour history
-(3n float), two moment buffers (m1, m2, length), two G-buffers (depth float, normal half3, id uint:
+(3n half), two moment buffers (m1, m2, length), two G-buffers (depth float, normal half3, id uint:
 current and previous) and, once a frame brings one, the albedo (half3) and its history (two buffers
-of 4 half planes, with albedo_accumulate): 96 bytes per pixel, 118 with albedo (102 without
+of 4 half planes, with albedo_accumulate): 90 bytes per pixel, 112 with albedo (96 without
 albedo_accumulate). The emission has no buffer (it is uploaded where it is consumed).
 """
 
@@ -61,7 +61,8 @@ class Buffers:
     """The device memory of one Denoiser (planar, n = W*H per plane).
 
     Permanent, kept between frames:
-      history       3n float   colour history (the output of à-trous iteration `feedback_tap`)
+      history       3n half    colour history (the output of à-trous iteration `feedback_tap`, packed to
+                               half by pack_planar_half3, capped at passes.HISTORY_MAX)
       moments[2]    3n float   m1, m2, history length: [parity] this frame's, [1 - parity] the last one's
       depth[2], normal[2] (half3), ids[2]: this frame's and the last frame's G-buffer, same parity rule
     Transient, one frame:
@@ -77,7 +78,7 @@ class Buffers:
     Aliases (same memory, never live at once):
       staging       = scratch[1]: host uploads land here before packing/demodulation
       variance[0/1] = two 4n sub-regions of `motion`, written only after accumulation
-    The three colour buffers (history, scratch[0], scratch[1]) swap roles instead of being copied.
+    The two scratch buffers swap roles (illumination, accumulation, the à-trous ping-pong, the output).
     """
 
     history: object
@@ -119,7 +120,7 @@ class Denoiser:
             off = -(-4 * n // align) * align
             motion = self._alloc(off + 4 * n)  # 8n bytes of motion, later the two variance planes
             self.buffers = Buffers(
-                history=self._alloc(12 * n), scratch=[self._alloc(12 * n), self._alloc(12 * n)],
+                history=self._alloc(6 * n), scratch=[self._alloc(12 * n), self._alloc(12 * n)],
                 moments=[self._alloc(12 * n), self._alloc(12 * n)], depth=[self._alloc(4 * n), self._alloc(4 * n)],
                 normal=[self._alloc(6 * n), self._alloc(6 * n)], ids=[self._alloc(4 * n), self._alloc(4 * n)],
                 motion=motion, variance=[motion.get_sub_region(0, 4 * n), motion.get_sub_region(off, 4 * n)])
@@ -252,12 +253,9 @@ class Denoiser:
             b.depth[prev], b.normal[prev], b.ids[prev] if (f.has_ids and self._had_ids) else None, b.history,
             b.moments[prev], f.free, b.moments[cur], has_history, s, antilag=antilag)
         f.integ, f.other = f.free, f.illum  # the current illumination is dead from here on
-        if s.effective_feedback_tap < 0:
-            b.scratch[b.scratch.index(f.integ)] = b.history
-            b.history, f.integ = f.integ, b.history
-            f.final = b.history
-        else:
-            f.final = f.integ
+        f.final = f.integ
+        if s.temporal and s.effective_feedback_tap < 0:  # after accumulation has read the old history
+            self.passes.pack_planar_half3(f.integ, b.history)
 
     def _filter(self, f: _Frame) -> None:
         """Variance, then the à-trous iterations (steps 1, 2, 4, ...) ping-ponging between the two
@@ -269,9 +267,11 @@ class Denoiser:
         p.estimate_variance(f.final, b.moments[cur], b.depth[cur], b.normal[cur], f.other, b.variance[1], s)
         cin, vin = f.other, b.variance[1]
         for it in range(s.effective_iterations):
-            cout = b.history if it == tap else (f.integ if f.integ is not cin else f.other)
+            cout = f.integ if f.integ is not cin else f.other
             vout = b.variance[0] if vin is b.variance[1] else b.variance[1]
             p.atrous(cin, vin, b.depth[cur], b.normal[cur], cout, vout, 1 << it, s)
+            if it == tap and s.temporal:
+                p.pack_planar_half3(cout, b.history)
             cin, vin = cout, vout
         f.final, f.final_var = cin, vin
 

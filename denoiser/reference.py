@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from denoiser.frame import MISS_DEPTH, Frame
-from denoiser.passes import WEIGHT_EXP2_MIN
+from denoiser.passes import HISTORY_MAX, WEIGHT_EXP2_MIN
 from denoiser.settings import LUMINANCE_WEIGHTS, DenoiserSettings
 
 F = np.float32
@@ -579,7 +579,9 @@ class ReferenceDenoiser:
                     new_hist = c
             final, final_var = c, v
         out = remodulate(final, albedo, emission, depth, s.albedo_epsilon)
-        self._hist, self._mom, self._prev = new_hist, mom, (depth, normal, ids)
+        # the history is stored as half, capped at the largest finite half (passes.HISTORY_MAX)
+        self._hist = None if new_hist is None else to_half(np.clip(new_hist, -HISTORY_MAX, HISTORY_MAX))
+        self._mom, self._prev = mom, (depth, normal, ids)
         self._last_var, self._last_len = final_var, mom[..., 2].copy()
         self._has_history = True
         self.frames += 1

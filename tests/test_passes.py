@@ -33,6 +33,11 @@ def test_pack_half3_rounds_like_numpy(case):
     hx.passes.pack_half3(hx.buf(a), out)
     got = hx.read(out, 3, np.float16).astype(F)
     np.testing.assert_array_equal(got, ref.to_half(a))
+    a[0, 0] = (1 + 2.0 ** -11, 1e6, -3e-8)  # a tie (to even), past the largest half, a subnormal
+    hx.passes.pack_planar_half3(hx.planes(a), out)  # planar in (the colour history): capped, never inf
+    got = hx.read(out, 3, np.float16).astype(F)
+    np.testing.assert_array_equal(got, ref.to_half(np.clip(a, -65504, 65504)))
+    assert got[0, 0, 1] == 65504
 
 
 @pytest.mark.parametrize("with_albedo,with_emission", [(True, True), (True, False), (False, True), (False, False)])
@@ -123,7 +128,7 @@ def test_temporal_accumulate(case, settings, with_ids, motion_kind):
     prev_normal = normal.copy()
     prev_ids = ids.copy()
     prev_ids[rng.random((h, w)) < 0.1] += 1
-    prev_color = rng.random((h, w, 3)).astype(F) * 2
+    prev_color = ref.to_half(rng.random((h, w, 3)).astype(F) * 2)  # the history is stored as half
     m1 = rng.random((h, w)).astype(F)
     prev_mom = np.stack([m1, m1 * m1 + rng.random((h, w)).astype(F), rng.integers(0, 40, (h, w)).astype(F)], -1)
     out_c = hx.buf(nbytes=12 * w * h)
@@ -131,7 +136,7 @@ def test_temporal_accumulate(case, settings, with_ids, motion_kind):
     hx.passes.temporal_accumulate(hx.planes(illum), hx.buf(motion), hx.buf(depth), hx.half_planes(normal),
                                   hx.buf(ids) if with_ids else None, hx.buf(prev_depth.astype(F)),
                                   hx.half_planes(prev_normal), hx.buf(prev_ids) if with_ids else None,
-                                  hx.planes(prev_color), hx.planes(prev_mom), out_c, out_m, True, settings)
+                                  hx.half_planes(prev_color), hx.planes(prev_mom), out_c, out_m, True, settings)
     want_c, want_m = ref.temporal_accumulate(illum, motion, depth, normal, ids if with_ids else None,
                                              prev_depth.astype(F), prev_normal, prev_ids if with_ids else None,
                                              prev_color, prev_mom, True, settings)
@@ -224,9 +229,9 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight)
                                  prev_mom, s)
     got = hx.read_raw(grad, (2, gh, gw))
     close(got, want, rtol=1e-3, atol=1e-4)
-    prev_color = rng.random((h, w, 3)).astype(F)
+    prev_color = ref.to_half(rng.random((h, w, 3)).astype(F))
     out_c, out_m = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=12 * w * h)
-    hx.passes.temporal_accumulate(il, *args, hx.planes(prev_color), hx.planes(prev_mom), out_c, out_m, True, s,
+    hx.passes.temporal_accumulate(il, *args, hx.half_planes(prev_color), hx.planes(prev_mom), out_c, out_m, True, s,
                                   antilag=grad)
     want_c, want_m = ref.temporal_accumulate(illum, motion, depth, normal, ids_t, prev_depth.astype(F), prev_normal,
                                              prev_ids_t, prev_color, prev_mom, True, s, want)
@@ -244,7 +249,7 @@ def test_temporal_without_history_starts_every_pixel_at_one(case):
     out_c, out_m = hx.buf(nbytes=12 * hx.W * hx.H), hx.buf(nbytes=12 * hx.W * hx.H)
     zb = hx.buf(depth)
     nb = hx.half_planes(normal)
-    hx.passes.temporal_accumulate(hx.planes(illum), None, zb, nb, None, zb, nb, None, hx.planes(illum),
+    hx.passes.temporal_accumulate(hx.planes(illum), None, zb, nb, None, zb, nb, None, hx.half_planes(illum),
                                   hx.planes(np.zeros((hx.H, hx.W, 3), F)), out_c, out_m, False, s)
     close(hx.read(out_c, 3), illum)
     m = hx.read(out_m, 3)

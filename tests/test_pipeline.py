@@ -34,7 +34,8 @@ def test_constant_image_stays_constant(make):
     den = make(40, 24)
     for t in range(5):
         out = den.denoise(flat_frame(40, 24, 0.7, t))
-        np.testing.assert_allclose(out, 0.7, rtol=2e-4)
+        # the history is stored as half (relative rounding <= 2^-12): the blend can keep that much of it
+        np.testing.assert_allclose(out, 0.7, rtol=2.0 ** -12)
 
 
 def test_static_noisy_sequence_converges_and_beats_both_baselines(make):
