@@ -63,7 +63,8 @@ class Buffers:
     Permanent, kept between frames:
       history       3n half    colour history (the output of à-trous iteration `feedback_tap`, packed to
                                half by pack_planar_half3, capped at passes.HISTORY_MAX)
-      moments[2]    3n float   m1, m2, history length: [parity] this frame's, [1 - parity] the last one's
+      moments[2]    10n bytes  m1, m2 (float planes), history length (a half plane): [parity] this frame's,
+                               [1 - parity] the last one's
       depth[2], normal[2] (half3), ids[2]: this frame's and the last frame's G-buffer, same parity rule
     Transient, one frame:
       scratch[2]    3n float   illumination, its accumulation, the à-trous ping-pong (with `history`)
@@ -121,7 +122,7 @@ class Denoiser:
             motion = self._alloc(off + 4 * n)  # 8n bytes of motion, later the two variance planes
             self.buffers = Buffers(
                 history=self._alloc(6 * n), scratch=[self._alloc(12 * n), self._alloc(12 * n)],
-                moments=[self._alloc(12 * n), self._alloc(12 * n)], depth=[self._alloc(4 * n), self._alloc(4 * n)],
+                moments=[self._alloc(10 * n), self._alloc(10 * n)], depth=[self._alloc(4 * n), self._alloc(4 * n)],
                 normal=[self._alloc(6 * n), self._alloc(6 * n)], ids=[self._alloc(4 * n), self._alloc(4 * n)],
                 motion=motion, variance=[motion.get_sub_region(0, 4 * n), motion.get_sub_region(off, 4 * n)])
         self._parity = 0  # which of the [2] buffers hold this frame's data
@@ -144,7 +145,11 @@ class Denoiser:
         """(H,W) float32 history length of the last denoised frame (0 = disoccluded/sky)."""
         if self.frames == 0:
             return np.zeros((self.height, self.width), np.float32)
-        return self._read_plane(self.buffers.moments[1 - self._parity], 2)
+        out = np.empty((self.height, self.width), np.float16)
+        with device_errors("reading back a debug output"):
+            self.device.cl.enqueue_copy(self.device.queue, out, self.buffers.moments[1 - self._parity],
+                                        src_offset=8 * self.n, is_blocking=True)
+        return out.astype(np.float32)
 
     def variance(self) -> np.ndarray:
         """(H,W) float32 luminance variance of the last frame after filtering (debug AOV)."""

@@ -568,6 +568,7 @@ class ReferenceDenoiser:
                                      prev[2] if ids is not None else None, pmom, s)
         integ, mom = temporal_accumulate(illum, g.motion, depth, normal, ids, prev[0], prev[1],
                                          prev[2] if ids is not None else None, hist, pmom, has_history, s, grad)
+        mom[..., 2] = to_half(mom[..., 2])  # the history length is stored as half
         tap = s.effective_feedback_tap
         new_hist = integ if tap < 0 else None
         final, final_var = integ, None

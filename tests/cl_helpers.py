@@ -45,6 +45,21 @@ class Harness:
     def half_planes(self, a):
         return self.buf(planar(a).astype(np.float16))
 
+    def moments(self, m):
+        """(H,W,3) m1, m2, history length -> the moments buffer: two float planes, then a half plane."""
+        p = planar(m)
+        return self.buf(np.concatenate([p[:2].astype(np.float32).view(np.uint8).ravel(),
+                                        p[2].astype(np.float16).view(np.uint8).ravel()]))
+
+    def read_moments(self, buf):
+        """The moments buffer as (H,W,3) float32 (the length widened from half)."""
+        n = self.W * self.H
+        raw = np.empty(10 * n, np.uint8)
+        self.cl.enqueue_copy(self.dev.queue, raw, buf, is_blocking=True)
+        m = raw[:8 * n].view(np.float32).reshape(2, self.H, self.W)
+        length = raw[8 * n:].view(np.float16).astype(np.float32).reshape(1, self.H, self.W)
+        return interleaved(np.concatenate([m, length]))
+
     def read_raw(self, buf, shape, dtype=np.float32):
         out = np.empty(shape, dtype)
         self.cl.enqueue_copy(self.dev.queue, out, buf, is_blocking=True)

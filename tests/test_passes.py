@@ -14,6 +14,13 @@ SIZES = [(37, 23), (64, 16), (5, 3), (1, 1), (130, 9)]
 RTOL, ATOL = 1e-4, 1e-5
 
 
+def stored_moments(m):
+    """The moments as the device keeps them: the history length rounded to half."""
+    m = m.copy()
+    m[..., 2] = ref.to_half(m[..., 2])
+    return m
+
+
 def close(a, b, rtol=RTOL, atol=ATOL):
     np.testing.assert_allclose(a, b, rtol=rtol, atol=atol * max(1.0, float(np.abs(b).max(initial=0))))
 
@@ -136,12 +143,12 @@ def test_temporal_accumulate(case, settings, with_ids, motion_kind):
     hx.passes.temporal_accumulate(hx.planes(illum), hx.buf(motion), hx.buf(depth), hx.half_planes(normal),
                                   hx.buf(ids) if with_ids else None, hx.buf(prev_depth.astype(F)),
                                   hx.half_planes(prev_normal), hx.buf(prev_ids) if with_ids else None,
-                                  hx.half_planes(prev_color), hx.planes(prev_mom), out_c, out_m, True, settings)
+                                  hx.half_planes(prev_color), hx.moments(prev_mom), out_c, out_m, True, settings)
     want_c, want_m = ref.temporal_accumulate(illum, motion, depth, normal, ids if with_ids else None,
                                              prev_depth.astype(F), prev_normal, prev_ids if with_ids else None,
                                              prev_color, prev_mom, True, settings)
     close(hx.read(out_c, 3), want_c)
-    close(hx.read(out_m, 3), want_m)
+    close(hx.read_moments(out_m), stored_moments(want_m))
     if h * w > 100:  # the case exercises every branch: accepted, fallback, disoccluded, sky
         lengths = want_m[..., 2]
         assert (lengths > 1).any() and (lengths == 1).any() and (lengths == 0).any()
@@ -175,7 +182,7 @@ def test_albedo_accumulate(case, has_history, motion_kind):
     out = hx.buf(nbytes=8 * w * h)
     hx.passes.albedo_accumulate(ab, hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.buf(ids),
                                 hx.buf(prev_depth.astype(F)), hx.half_planes(normal), hx.buf(prev_ids),
-                                hx.half_planes(prev_albedo), hx.planes(prev_mom), out, has_history, s)
+                                hx.half_planes(prev_albedo), hx.moments(prev_mom), out, has_history, s)
     want_eff, want_hist = ref.albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth.astype(F), normal,
                                                 prev_ids, prev_albedo, prev_mom, has_history, s)
     got_eff = hx.read(ab, 3, np.float16).astype(F)
@@ -223,7 +230,7 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight)
     args = (hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.buf(ids) if use_ids else None,
             hx.buf(prev_depth.astype(F)), hx.half_planes(prev_normal), hx.buf(prev_ids) if use_ids else None)
     il = hx.planes(illum)
-    hx.passes.temporal_gradient(il, *args, hx.planes(prev_mom), grad, s)
+    hx.passes.temporal_gradient(il, *args, hx.moments(prev_mom), grad, s)
     ids_t, prev_ids_t = (ids, prev_ids) if use_ids else (None, None)
     want = ref.temporal_gradient(illum, motion, depth, normal, ids_t, prev_depth.astype(F), prev_normal, prev_ids_t,
                                  prev_mom, s)
@@ -231,12 +238,12 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight)
     close(got, want, rtol=1e-3, atol=1e-4)
     prev_color = ref.to_half(rng.random((h, w, 3)).astype(F))
     out_c, out_m = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=12 * w * h)
-    hx.passes.temporal_accumulate(il, *args, hx.half_planes(prev_color), hx.planes(prev_mom), out_c, out_m, True, s,
+    hx.passes.temporal_accumulate(il, *args, hx.half_planes(prev_color), hx.moments(prev_mom), out_c, out_m, True, s,
                                   antilag=grad)
     want_c, want_m = ref.temporal_accumulate(illum, motion, depth, normal, ids_t, prev_depth.astype(F), prev_normal,
                                              prev_ids_t, prev_color, prev_mom, True, s, want)
     close(hx.read(out_c, 3), want_c, rtol=1e-3, atol=1e-4)
-    close(hx.read(out_m, 3), want_m, rtol=1e-3, atol=1e-4)
+    close(hx.read_moments(out_m), stored_moments(want_m), rtol=1e-3, atol=1e-4)
     if h * w > 1000:
         assert (want[0] == 0).any() and (want[0] > 0.3).any()
         assert (want[1] < 1).any() and (want[1] > 1.5).any() and (want[1] == s.antilag_relight_max).any()
@@ -250,9 +257,9 @@ def test_temporal_without_history_starts_every_pixel_at_one(case):
     zb = hx.buf(depth)
     nb = hx.half_planes(normal)
     hx.passes.temporal_accumulate(hx.planes(illum), None, zb, nb, None, zb, nb, None, hx.half_planes(illum),
-                                  hx.planes(np.zeros((hx.H, hx.W, 3), F)), out_c, out_m, False, s)
+                                  hx.moments(np.zeros((hx.H, hx.W, 3), F)), out_c, out_m, False, s)
     close(hx.read(out_c, 3), illum)
-    m = hx.read(out_m, 3)
+    m = hx.read_moments(out_m)
     np.testing.assert_array_equal(m[..., 2], np.isfinite(depth).astype(F))
 
 
@@ -267,7 +274,7 @@ def test_estimate_variance(case, settings):
     m1 = rng.random((h, w)).astype(F)
     mom = np.stack([m1, m1 * m1 + rng.random((h, w)).astype(F), rng.integers(0, 8, (h, w)).astype(F)], -1)
     oc, ov = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=4 * w * h)
-    hx.passes.estimate_variance(hx.planes(color), hx.planes(mom), hx.buf(depth), hx.half_planes(normal), oc, ov,
+    hx.passes.estimate_variance(hx.planes(color), hx.moments(mom), hx.buf(depth), hx.half_planes(normal), oc, ov,
                                 settings)
     want_c, want_v = ref.estimate_variance(color, mom, depth, normal, settings)
     close(hx.read(oc, 3), want_c)

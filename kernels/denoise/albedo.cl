@@ -58,7 +58,7 @@ inline void albedo_pixel(const int x, const int y, ALBEDO_ARGS)
                     continue;
                 hc += w * load3h(prev_albedo, j, n);
                 hm += w * vload_half(0, prev_albedo + 3 * n + j);
-                hl += w * prev_moments[2 * n + j];
+                hl += w * vload_half(j, LEN_PLANE(prev_moments, n));
                 sumw += w;
             }
         }
@@ -118,7 +118,7 @@ __kernel void albedo_accumulate(ALBEDO_ARGS)
         hg += w * load_row_half(prev_albedo + n, tx, ty, W);
         hb += w * load_row_half(prev_albedo + 2 * n, tx, ty, W);
         hm += w * load_row_half(prev_albedo + 3 * n, tx, ty, W);
-        hl += w * load_row(prev_moments + 2 * n, tx, ty, W, &inside);
+        hl += w * load_row_half(LEN_PLANE(prev_moments, n), tx, ty, W);
         sumw += w;
     }
     const intV acc = hit & (sumw >= p.min_weight) & (sumw > 0.0f); /* min_weight may be 0 */

@@ -166,6 +166,12 @@ inline floatV load_row(const __global float *p, int x, int y, int W, intV *insid
 LOAD_ROW_AS(load_row_half, half, floatV, float, VLOAD_HALF, LOAD_HALF_AS_FLOAT)
 LOAD_ROW_AS(load_row_int, int, intV, int, VLOAD, LOAD_SCALAR)
 
+/* The moments buffer: m1 and m2 as float planes, then the history length as a half plane (it is a
+ * frame count up to the cap, fractional where the temporal gradient shortened it: half holds it to
+ * within 1/64 below 64). LEN_PLANE(m, n) is that plane. */
+#define LEN_PLANE(m, n) ((const __global half *)((m) + 2 * (n)))
+#define LEN_PLANE_OUT(m, n) ((__global half *)((m) + 2 * (n)))
+
 /* The three planes (n values apart) of a colour image, VW pixels of row y from column x. */
 inline void load_row3(const __global float *p, int n, int x, int y, int W, floatV *r, floatV *g, floatV *b,
                       intV *inside)

@@ -49,7 +49,7 @@ inline int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIEN
             continue;
         h += w * prev_moments[j];
         h2 += w * prev_moments[n + j];
-        hn += w * prev_moments[2 * n + j];
+        hn += w * vload_half(j, LEN_PLANE(prev_moments, n));
         sumw += w;
     }
     if (!(sumw > 0.0f) || sumw < p.min_weight || hn * (1.0f / sumw) < p.min_history)
@@ -129,7 +129,7 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
                     row_tap_weight(sf, fp, t, tx, ty, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos, W, n);
                 h1 += w * load_row(prev_moments, tx, ty, W, &inside);
                 h2 += w * load_row(prev_moments + n, tx, ty, W, &inside);
-                hn += w * load_row(prev_moments + 2 * n, tx, ty, W, &inside);
+                hn += w * load_row_half(LEN_PLANE(prev_moments, n), tx, ty, W);
                 sumw += w;
             }
             intV valid = hit & (sumw >= p.min_weight) & (sumw > 0.0f);

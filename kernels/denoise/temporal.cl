@@ -78,7 +78,7 @@ inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
                     h.c += w * load3h(prev_color, j, n);
                     h.m1 += w * prev_moments[j];
                     h.m2 += w * prev_moments[n + j];
-                    h.len += w * prev_moments[2 * n + j];
+                    h.len += w * vload_half(j, LEN_PLANE(prev_moments, n));
                     sumw += w;
                 }
             }
@@ -113,7 +113,7 @@ inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
     out_color[2 * n + i] = col.z;
     moments[i] = m1;
     moments[n + i] = m2;
-    moments[2 * n + i] = len;
+    vstore_half(len, i, LEN_PLANE_OUT(moments, n));
 }
 
 /* VW adjacent pixels per work-item. Where their 2x2 footprints are VW adjacent columns of one row
@@ -153,7 +153,7 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
         hb += w * load_row_half(prev_color + 2 * n, tx, ty, W);
         h1 += w * load_row(prev_moments, tx, ty, W, &inside);
         h2 += w * load_row(prev_moments + n, tx, ty, W, &inside);
-        hl += w * load_row(prev_moments + 2 * n, tx, ty, W, &inside);
+        hl += w * load_row_half(LEN_PLANE(prev_moments, n), tx, ty, W);
         sumw += w;
     }
     const intV acc = hit & (sumw >= p.min_weight) & (sumw > 0.0f); /* min_weight may be 0 */
@@ -198,8 +198,8 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
                select(cb, pb + a * (cb - pb), acc));
     store_row(moments, x0, y, W, select(l, m1 + am * (l - m1), acc));
     store_row(moments + n, x0, y, W, select(l * l, m2 + am * (l * l - m2), acc));
-    store_row(moments + 2 * n, x0, y, W,
-              select(select((floatV)(0.0f), (floatV)(1.0f), hit), fmin(keep + 1.0f, p.cap), acc));
+    store_row_half(LEN_PLANE_OUT(moments, n), x0, y, W,
+                   select(select((floatV)(0.0f), (floatV)(1.0f), hit), fmin(keep + 1.0f, p.cap), acc));
     /* lanes whose 2x2 footprint failed: the 3x3 fallback, per pixel */
     const intV redo = hit & (sumw < p.min_weight);
     if (ANY(redo)) {

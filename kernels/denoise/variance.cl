@@ -16,8 +16,8 @@ __kernel void estimate_variance(const __global float *color, const __global floa
     intV in_c;
     floatV r, g, b;
     load_row3(color, n, x0, y, W, &r, &g, &b, &in_c);
-    floatV m1, m2, len;
-    load_row3(moments, n, x0, y, W, &m1, &m2, &len, &in_c);
+    const floatV m1 = load_row(moments, x0, y, W, &in_c), m2 = load_row(moments + n, x0, y, W, &in_c);
+    const floatV len = load_row_half(LEN_PLANE(moments, n), x0, y, W);
     const floatV zc = load_row(depth, x0, y, W, &in_c);
     const intV hit = zc < MISS_DEPTH;
     floatV var = select((floatV)(0.0f), fmax(m2 - m1 * m1, 0.0f), hit);
