@@ -73,6 +73,10 @@ class Passes:
         """Interleaved (H,W,3) float32 -> planar half."""
         self._launch(params.PACK, self.grid_1d, locals(), n=self.n)
 
+    def pack_ids(self, src, dst):
+        """uint32 object ids -> 16-bit, folded as id ^ (id >> 16) (ids below 65536 unchanged)."""
+        self._launch(params.PACK_IDS, self.grid_1d, locals(), n=self.n)
+
     def pack_planar_half3(self, src, dst):
         """Planar float (3 planes) -> planar half (the colour history)."""
         self._launch(params.PACK_PLANAR, self.grid_1d, locals(), n=self.n)

@@ -6,8 +6,8 @@ remodulate -> read back.
 
 Device memory (planar buffers, n = W*H): two scratch colour buffers (3n float, one doubles as the
 upload staging area), two variance planes that first hold the motion vectors, the colour history
-(3n half), two moment buffers (m1, m2, length), two G-buffers (depth float, normal half3, id uint:
-current and previous) and, once a frame brings one, the albedo (half3) and its history (two buffers
+(3n half), two moment buffers (m1, m2 float, length half), two G-buffers (depth float, normal half3, id:
+current and previous; ids 16-bit) and, once a frame brings one, the albedo (half3) and its history (two buffers
 of 4 half planes, with albedo_accumulate): 90 bytes per pixel, 112 with albedo (96 without
 albedo_accumulate). The emission has no buffer (it is uploaded where it is consumed).
 """
@@ -123,7 +123,7 @@ class Denoiser:
             self.buffers = Buffers(
                 history=self._alloc(6 * n), scratch=[self._alloc(12 * n), self._alloc(12 * n)],
                 moments=[self._alloc(10 * n), self._alloc(10 * n)], depth=[self._alloc(4 * n), self._alloc(4 * n)],
-                normal=[self._alloc(6 * n), self._alloc(6 * n)], ids=[self._alloc(4 * n), self._alloc(4 * n)],
+                normal=[self._alloc(6 * n), self._alloc(6 * n)], ids=[self._alloc(2 * n), self._alloc(2 * n)],
                 motion=motion, variance=[motion.get_sub_region(0, 4 * n), motion.get_sub_region(off, 4 * n)])
         self._parity = 0  # which of the [2] buffers hold this frame's data
         self._has_history = False
@@ -207,9 +207,10 @@ class Denoiser:
                 self.passes.pack_half3(stage, dst)
         if g.emission is not None:  # no buffer of its own: held by scratch[0] until subtract_emission reads it
             upload(b.scratch[0], g.emission)
-        upload(b.depth[cur], g.depth)
         if g.object_id is not None:
-            upload(b.ids[cur], g.object_id)
+            upload(stage, g.object_id)
+            self.passes.pack_ids(stage, b.ids[cur])
+        upload(b.depth[cur], g.depth)
         if g.motion is not None:
             upload(b.motion, g.motion)
         upload(stage, frame.color)

@@ -26,6 +26,11 @@ def to_half(a: np.ndarray) -> np.ndarray:
     return a.astype(np.float16).astype(np.float32)
 
 
+def fold_ids(ids: np.ndarray | None) -> np.ndarray | None:
+    """What the device keeps of 32-bit object ids (pack.cl's pack_ids): 16 bits, id ^ (id >> 16)."""
+    return None if ids is None else (ids ^ (ids >> np.uint32(16))).astype(np.uint16)
+
+
 def luminance(c: np.ndarray) -> np.ndarray:
     return LR * c[..., 0] + LG * c[..., 1] + LB * c[..., 2]
 
@@ -495,12 +500,12 @@ class ReferenceStabilizer:
         if has_history:
             has_ids = g.object_id is not None and p["ids"] is not None
             out, length = stabilize(np.asarray(current, F), p["out"], p["length"], g.motion, g.depth, normal,
-                                    g.object_id if has_ids else None, p["depth"], p["normal"],
+                                    fold_ids(g.object_id) if has_ids else None, p["depth"], p["normal"],
                                     p["ids"] if has_ids else None, True, self.settings, self.reprojection)
         else:
             out, length = stabilize(np.asarray(current, F), None, None, g.motion, g.depth, normal, None, None, None,
                                     None, False, self.settings, self.reprojection)
-        self._prev = {"out": out, "length": length, "depth": g.depth, "normal": normal, "ids": g.object_id}
+        self._prev = {"out": out, "length": length, "depth": g.depth, "normal": normal, "ids": fold_ids(g.object_id)}
         self._has_history = True
         return out
 
@@ -547,7 +552,7 @@ class ReferenceDenoiser:
         emission = g.emission  # float32: it is uploaded, never stored as half
         normal = to_half(g.normal)
         depth = g.depth
-        ids = g.object_id
+        ids = fold_ids(g.object_id)
         has_history = self._has_history and s.temporal
         prev = self._prev if has_history else (depth, normal, None)
         if albedo is not None and s.albedo_accumulate:

@@ -128,18 +128,19 @@ class Stabilizer:
 
             pre, d = params.prelude(), build_defines()
             self._pack = cl.Kernel(self.device.program(params.PACK.file, d, pre), params.PACK.name)
+            self._pack_ids = cl.Kernel(self.device.program(params.PACK_IDS.file, d, pre), params.PACK_IDS.name)
             prog = self.device.program(params.STABILIZE.file, d, pre)
             self._reproj, self._ratio_k, self._stab = (cl.Kernel(prog, spec.name)
                                                        for spec in params.STABILIZER_KERNELS)
-            for k, spec in zip((self._pack, self._reproj, self._ratio_k, self._stab),
-                               (params.PACK, *params.STABILIZER_KERNELS), strict=True):
+            for k, spec in zip((self._pack, self._pack_ids, self._reproj, self._ratio_k, self._stab),
+                               (params.PACK, params.PACK_IDS, *params.STABILIZER_KERNELS), strict=True):
                 k.set_scalar_arg_dtypes([None] * (len(spec.buffers) + 1))
             self._cur, self._motion = self._alloc(12 * n), self._alloc(8 * n)
             self._out = [self._alloc(12 * n), self._alloc(12 * n)]
             self._len = [self._alloc(4 * n), self._alloc(4 * n)]
             self._depth = [self._alloc(4 * n), self._alloc(4 * n)]
             self._normal = [self._alloc(6 * n), self._alloc(6 * n)]
-            self._ids = [self._alloc(4 * n), self._alloc(4 * n)]
+            self._ids = [self._alloc(2 * n), self._alloc(2 * n)]  # 16-bit (pack_ids)
             self._hist = self._alloc(16 * n)
             b = self._settings.relight_block
             self._grid = (-(-self.width // b), -(-self.height // b)) if b else (1, 1)
@@ -177,8 +178,10 @@ class Stabilizer:
             self.device.enqueue(self._pack, (-(-n // self.device.vector_width),), self._cur, self._normal[cur],
                                 params.PACK.params.pack(n=n))
             cl.enqueue_copy(q, self._depth[cur], np.ascontiguousarray(g.depth))
-            if has_ids:
-                cl.enqueue_copy(q, self._ids[cur], np.ascontiguousarray(g.object_id))
+            if has_ids:  # through the staging buffer, folded to 16 bits
+                cl.enqueue_copy(q, self._cur, np.ascontiguousarray(g.object_id))
+                self.device.enqueue(self._pack_ids, (-(-n // self.device.vector_width),), self._cur, self._ids[cur],
+                                    params.PACK.params.pack(n=n))
             if g.motion is not None:
                 cl.enqueue_copy(q, self._motion, np.ascontiguousarray(g.motion))
             cl.enqueue_copy(q, self._cur, current)

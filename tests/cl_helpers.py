@@ -42,6 +42,12 @@ class Harness:
     def planes(self, a):
         return self.buf(planar(a))
 
+    def ids(self, a):
+        """uint32 object ids -> the device's 16-bit ids (reference.fold_ids)."""
+        from denoiser.reference import fold_ids
+
+        return self.buf(fold_ids(a))
+
     def half_planes(self, a):
         return self.buf(planar(a).astype(np.float16))
 

@@ -47,6 +47,18 @@ def test_pack_half3_rounds_like_numpy(case):
     assert got[0, 0, 1] == 65504
 
 
+def test_pack_ids_folds_to_16_bits(case):
+    hx, rng, *_ = case
+    ids = rng.integers(0, 2 ** 32, (hx.H, hx.W), dtype=np.uint64).astype(np.uint32)
+    ids.flat[0], ids.flat[-1] = 65535, 7  # small ids keep their value
+    out = hx.buf(nbytes=2 * hx.W * hx.H)
+    hx.passes.pack_ids(hx.buf(ids), out)
+    got = hx.read_raw(out, (hx.H, hx.W), np.uint16)
+    np.testing.assert_array_equal(got, ref.fold_ids(ids))
+    assert got.flat[-1] == 7 and (ids.size == 1 or got.flat[0] == 65535)
+    np.testing.assert_array_equal(got, (ids ^ (ids >> 16)) & 0xFFFF)
+
+
 @pytest.mark.parametrize("with_albedo,with_emission", [(True, True), (True, False), (False, True), (False, False)])
 def test_demodulate_and_remodulate(case, with_albedo, with_emission):
     hx, rng, depth, *_ = case
@@ -141,8 +153,8 @@ def test_temporal_accumulate(case, settings, with_ids, motion_kind):
     out_c = hx.buf(nbytes=12 * w * h)
     out_m = hx.buf(nbytes=12 * w * h)
     hx.passes.temporal_accumulate(hx.planes(illum), hx.buf(motion), hx.buf(depth), hx.half_planes(normal),
-                                  hx.buf(ids) if with_ids else None, hx.buf(prev_depth.astype(F)),
-                                  hx.half_planes(prev_normal), hx.buf(prev_ids) if with_ids else None,
+                                  hx.ids(ids) if with_ids else None, hx.buf(prev_depth.astype(F)),
+                                  hx.half_planes(prev_normal), hx.ids(prev_ids) if with_ids else None,
                                   hx.half_planes(prev_color), hx.moments(prev_mom), out_c, out_m, True, settings)
     want_c, want_m = ref.temporal_accumulate(illum, motion, depth, normal, ids if with_ids else None,
                                              prev_depth.astype(F), prev_normal, prev_ids if with_ids else None,
@@ -180,8 +192,8 @@ def test_albedo_accumulate(case, has_history, motion_kind):
     prev_mom = np.stack([la, m2, rng.integers(0, 40, (h, w)).astype(F)], -1)
     ab = hx.half_planes(albedo)
     out = hx.buf(nbytes=8 * w * h)
-    hx.passes.albedo_accumulate(ab, hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.buf(ids),
-                                hx.buf(prev_depth.astype(F)), hx.half_planes(normal), hx.buf(prev_ids),
+    hx.passes.albedo_accumulate(ab, hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.ids(ids),
+                                hx.buf(prev_depth.astype(F)), hx.half_planes(normal), hx.ids(prev_ids),
                                 hx.half_planes(prev_albedo), hx.moments(prev_mom), out, has_history, s)
     want_eff, want_hist = ref.albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth.astype(F), normal,
                                                 prev_ids, prev_albedo, prev_mom, has_history, s)
@@ -227,8 +239,8 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight)
     prev_ids[rng.random((h, w)) < 0.1] += 1
     gw, gh = hx.passes.gradient_grid(s)
     grad = hx.buf(nbytes=8 * gw * gh)
-    args = (hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.buf(ids) if use_ids else None,
-            hx.buf(prev_depth.astype(F)), hx.half_planes(prev_normal), hx.buf(prev_ids) if use_ids else None)
+    args = (hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.ids(ids) if use_ids else None,
+            hx.buf(prev_depth.astype(F)), hx.half_planes(prev_normal), hx.ids(prev_ids) if use_ids else None)
     il = hx.planes(illum)
     hx.passes.temporal_gradient(il, *args, hx.moments(prev_mom), grad, s)
     ids_t, prev_ids_t = (ids, prev_ids) if use_ids else (None, None)

@@ -25,8 +25,8 @@
 
 #define ALBEDO_ARGS                                                                                                \
     __global half *albedo, const __global float *motion, const __global float *depth, const __global half *normal, \
-        const __global uint *ids, const __global float *prev_depth, const __global half *prev_normal,              \
-        const __global uint *prev_ids, const __global half *prev_albedo, const __global float *prev_moments,       \
+        const __global ushort *ids, const __global float *prev_depth, const __global half *prev_normal,            \
+        const __global ushort *prev_ids, const __global half *prev_albedo, const __global float *prev_moments,     \
         __global half *out_albedo, const AlbedoParams p
 #define ALBEDO_PASS \
     albedo, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_albedo, prev_moments, out_albedo, p

@@ -165,6 +165,14 @@ inline floatV load_row(const __global float *p, int x, int y, int W, intV *insid
 #define LOAD_SCALAR(q) (*(q))
 LOAD_ROW_AS(load_row_half, half, floatV, float, VLOAD_HALF, LOAD_HALF_AS_FLOAT)
 LOAD_ROW_AS(load_row_int, int, intV, int, VLOAD, LOAD_SCALAR)
+#if VW == 1
+#define VLOAD_USHORT_AS_INT(q) ((int)*(q))
+#else
+#define VLOAD_USHORT_AS_INT(q) CAT(convert_int, VW)(VLOAD(q))
+#endif
+#define LOAD_USHORT_AS_INT(q) ((int)*(q))
+/* Object ids are 16-bit (pack_ids folds the host's 32-bit ids). */
+LOAD_ROW_AS(load_row_id, ushort, intV, int, VLOAD_USHORT_AS_INT, LOAD_USHORT_AS_INT)
 
 /* The moments buffer: m1 and m2 as float planes, then the history length as a half plane (it is a
  * frame count up to the cap, fractional where the temporal gradient shortened it: half holds it to
@@ -505,7 +513,7 @@ typedef struct {
 } Reprojection;
 
 inline Reprojection reproject(int x, int y, int W, int H, const __global float *depth, const __global half *normal,
-                              const __global uint *ids, const __global float *motion, int has_ids, int has_motion,
+                              const __global ushort *ids, const __global float *motion, int has_ids, int has_motion,
                               float depth_tol, float depth_rel)
 {
     const int n = W * H, i = y * W + x;
@@ -534,7 +542,7 @@ inline float footprint_weight(const Reprojection r, int t)
 
 /* Whether previous-frame pixel j is the same surface (TAP_CONSISTENT and, with ids, the same object). */
 inline int tap_matches(const Reprojection r, int j, int n, const __global float *prev_depth,
-                       const __global half *prev_normal, const __global uint *prev_ids, int has_ids, float normal_cos)
+                       const __global half *prev_normal, const __global ushort *prev_ids, int has_ids, float normal_cos)
 {
     return TAP_CONSISTENT(prev_depth[j], r.z, r.ztol, dot(r.nc, load3h(prev_normal, j, n)), normal_cos) &&
            !(has_ids && prev_ids[j] != r.idc);
@@ -544,7 +552,7 @@ inline int tap_matches(const Reprojection r, int j, int n, const __global float 
  * pixels around q, 9 taps, equal weights): 1 with its index *j in the previous frame and its weight *w
  * when it lies inside the frame and passes tap_matches, else 0. */
 inline int history_tap(const Reprojection r, int pass, int t, int W, int H, int n, const __global float *prev_depth,
-                       const __global half *prev_normal, const __global uint *prev_ids, int has_ids, float normal_cos,
+                       const __global half *prev_normal, const __global ushort *prev_ids, int has_ids, float normal_cos,
                        int *j, float *w)
 {
     const int2 q = pass ? (int2)((int)floor(r.qx) + t % 3 - 1, (int)floor(r.qy) + t / 3 - 1) : footprint_tap(r, t);
@@ -617,7 +625,7 @@ typedef struct {
     intV hit, id;
 } RowSurface;
 
-inline RowSurface row_surface(const __global float *depth, const __global half *normal, const __global uint *ids,
+inline RowSurface row_surface(const __global float *depth, const __global half *normal, const __global ushort *ids,
                               int has_ids, int x0, int y, int W, int H, floatV z, intV hit, float depth_tol,
                               float depth_rel)
 {
@@ -628,7 +636,7 @@ inline RowSurface row_surface(const __global float *depth, const __global half *
     s.nx = load_row_half(normal, x0, y, W);
     s.ny = load_row_half(normal + n, x0, y, W);
     s.nz = load_row_half(normal + 2 * n, x0, y, W);
-    s.id = has_ids ? load_row_int((const __global int *)ids, x0, y, W) : (intV)(0);
+    s.id = has_ids ? load_row_id(ids, x0, y, W) : (intV)(0);
     floatV gx, gy;
     depth_gradient_v(depth, x0, y, W, H, z, &gx, &gy);
     s.ztol = depth_tol * (fabs(gx) + fabs(gy)) + depth_rel * z;
@@ -639,7 +647,7 @@ inline RowSurface row_surface(const __global float *depth, const __global half *
  * outside or not the same surface (TAP_CONSISTENT and, with ids, the same object). */
 inline floatV row_tap_weight(const RowSurface s, const RowFootprint f, int t, int tx, int ty,
                              const __global float *prev_depth, const __global half *prev_normal,
-                             const __global uint *prev_ids, int has_ids, float normal_cos, int W, int n)
+                             const __global ushort *prev_ids, int has_ids, float normal_cos, int W, int n)
 {
     intV inside;
     const floatV zp = load_row(prev_depth, tx, ty, W, &inside);
@@ -647,7 +655,7 @@ inline floatV row_tap_weight(const RowSurface s, const RowFootprint f, int t, in
                       s.nz * load_row_half(prev_normal + 2 * n, tx, ty, W);
     intV ok = s.hit & inside & TAP_CONSISTENT(zp, s.z, s.ztol, nd, normal_cos);
     if (has_ids)
-        ok &= load_row_int((const __global int *)prev_ids, tx, ty, W) == s.id;
+        ok &= load_row_id(prev_ids, tx, ty, W) == s.id;
     return select((floatV)(0.0f), ((t & 1) ? f.fx : 1.0f - f.fx) * ((t >> 1) ? f.fy : 1.0f - f.fy), ok);
 }
 

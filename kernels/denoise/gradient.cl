@@ -27,10 +27,10 @@
  * ceil(W / VW) x ceil(H / block); else one block per work-item, grid ceil(W / block) x ceil(H / block). */
 #include "common.h"
 
-#define GRADIENT_ARGS                                                                                        \
-    const __global float *illum, const __global float *motion, const __global float *depth,                  \
-        const __global half *normal, const __global uint *ids, const __global float *prev_depth,             \
-        const __global half *prev_normal, const __global uint *prev_ids, const __global float *prev_moments, \
+#define GRADIENT_ARGS                                                                                          \
+    const __global float *illum, const __global float *motion, const __global float *depth,                    \
+        const __global half *normal, const __global ushort *ids, const __global float *prev_depth,             \
+        const __global half *prev_normal, const __global ushort *prev_ids, const __global float *prev_moments, \
         __global float *grad, const GradientParams p
 
 /* Pixel (x, y): 1 if its 2x2 footprint passes (then its luminance, reprojected m1 and variance), else 0. */

@@ -57,8 +57,8 @@ inline ClampBox rgb_box(const __global float *c, const __global float *depth, in
 
 inline void reproject_pixel(int x, int y, const __global float *prev_out, const __global float *prev_len,
                             const __global float *motion, const __global float *depth, const __global half *normal,
-                            const __global uint *ids, const __global float *prev_depth,
-                            const __global half *prev_normal, const __global uint *prev_ids, __global float *hist,
+                            const __global ushort *ids, const __global float *prev_depth,
+                            const __global half *prev_normal, const __global ushort *prev_ids, __global float *hist,
                             const StabilizeParams p)
 {
     const int W = p.W, H = p.H, n = W * H, i = y * W + x;
@@ -87,9 +87,9 @@ inline void reproject_pixel(int x, int y, const __global float *prev_out, const 
  * small beside the per-frame denoiser it stabilises). */
 __kernel void stabilize_reproject(const __global float *prev_out, const __global float *prev_len,
                                   const __global float *motion, const __global float *depth,
-                                  const __global half *normal, const __global uint *ids,
+                                  const __global half *normal, const __global ushort *ids,
                                   const __global float *prev_depth, const __global half *prev_normal,
-                                  const __global uint *prev_ids, __global float *hist, const StabilizeParams p)
+                                  const __global ushort *prev_ids, __global float *hist, const StabilizeParams p)
 {
     ROW_PIXELS(x0, y, n, p.W, p.H);
     for (int k = 0; k < VW && x0 + k < p.W; ++k)

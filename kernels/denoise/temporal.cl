@@ -32,11 +32,11 @@ typedef struct {
 
 inline float3 load3(const __global float *p, int i, int n) { return (float3)(p[i], p[n + i], p[2 * n + i]); }
 
-#define TEMPORAL_ARGS                                                                                     \
-    const __global float *illum, const __global float *motion, const __global float *depth,               \
-        const __global half *normal, const __global uint *ids, const __global float *prev_depth,          \
-        const __global half *prev_normal, const __global uint *prev_ids, const __global half *prev_color, \
-        const __global float *prev_moments, const __global float *antilag, __global float *out_color,     \
+#define TEMPORAL_ARGS                                                                                       \
+    const __global float *illum, const __global float *motion, const __global float *depth,                 \
+        const __global half *normal, const __global ushort *ids, const __global float *prev_depth,          \
+        const __global half *prev_normal, const __global ushort *prev_ids, const __global half *prev_color, \
+        const __global float *prev_moments, const __global float *antilag, __global float *out_color,       \
         __global float *moments, const TemporalParams p
 #define TEMPORAL_PASS                                                                                        \
     illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color, prev_moments, antilag, \
