@@ -3,7 +3,7 @@
 Arrays are numpy, row-major ``(H, W, C)``, row 0 at the top, x right, y down; pixel centres at
 ``(x + 0.5, y + 0.5)``. Construction validates shapes and dtypes (``InvalidArgument``, a ``ValueError``,
 naming the field) and sanitizes values: non-finite ones are replaced, finite ones past the documented
-ceilings below (colour 1e8, emission 65504, motion 1e6 pixels, normals longer than unit) are clamped, so
+ceilings below (colour and emission 1e8, motion 1e6 pixels, normals longer than unit) are clamped, so
 no NaN or inf can reach the denoiser's history from any field. What was replaced is counted in ``frame.stats``.
 """
 
@@ -25,9 +25,9 @@ finite, but its squared luminance (the second moment) overflows to inf and turne
 values NaN for every later frame. With the ceiling, the largest demodulated value squared (1e8 over the
 smallest albedo_epsilon, 1e-6, squared: 1e28) stays far inside float32."""
 
-EMISSION_CEILING = 65504.0
-"""Largest emission: the device stores emission as half floats, whose largest finite value this is
-(3e38 would become inf there and in the output). An emitter that bright is white in any view."""
+EMISSION_CEILING = VALUE_CEILING
+"""Largest emission: the colour's ceiling (the emission is part of the colour; 3e38 would become inf in
+the output once added back). The device keeps it as float32 (it is uploaded where it is used)."""
 
 MOTION_CEILING = 1e6
 """Largest motion-vector component in pixels; larger ones are clamped (a disocclusion either way)

@@ -54,9 +54,13 @@ def _image(extra: list[tuple[str, type, str]]) -> list[tuple[str, type, str]]:
 ELEMENT_PARAMS = ParamStruct("ElementParams", [("n", i32, "pixels (W * H)")])
 MODULATE_PARAMS = ParamStruct("ModulateParams", [
     ("n", i32, "pixels (W * H)"),
-    ("has_albedo", i32, "1: divide by / multiply with the albedo; 0: no albedo buffer"),
+    ("has_albedo", i32, "0: no albedo; 1: by the albedo as given (3 half planes); 2: by stable_albedo of the "
+                        "accumulated albedo (albedo.cl's 4 half planes)"),
     ("has_emission", i32, "remodulate: 1 = `out` holds the emission on entry, add it; 0: no emission"),
     ("albedo_eps", f32, "albedo floor (DenoiserSettings.albedo_epsilon)"),
+    ("max_rel_std", f32, "relative albedo deviation of full demodulation (DenoiserSettings.albedo_max_rel_std)"),
+    ("fade", f32, "width of the fade past it, in units of max_rel_std (DenoiserSettings.albedo_fade)"),
+    ("min_luma", f32, "albedo luminance below which demodulation fades out (DenoiserSettings.albedo_min_luminance)"),
 ])
 OUTLIER_PARAMS = ParamStruct("OutlierParams", _image([
     ("radius", i32, "window radius (DenoiserSettings.outlier_radius)"),
@@ -104,9 +108,6 @@ ALBEDO_PARAMS = ParamStruct("AlbedoParams", _image([
     ("depth_rel", f32, "depth test: times the depth (DenoiserSettings.reproj_depth_relative)"),
     ("normal_cos", f32, "normal test: least cosine (DenoiserSettings.reproj_normal_cos)"),
     ("min_weight", f32, "least bilinear weight before the 3x3 fallback (DenoiserSettings.reproj_min_weight)"),
-    ("max_rel_std", f32, "relative albedo deviation of full demodulation (DenoiserSettings.albedo_max_rel_std)"),
-    ("fade", f32, "width of the fade past it, in units of max_rel_std (DenoiserSettings.albedo_fade)"),
-    ("min_luma", f32, "albedo luminance below which demodulation fades out (DenoiserSettings.albedo_min_luminance)"),
 ]))
 VARIANCE_PARAMS = ParamStruct("VarianceParams", _image([
     ("min_history", f32, "frames of history below which the estimate is spatial (variance_min_history)"),
@@ -150,7 +151,7 @@ GRADIENT = KernelSpec("gradient.cl", "temporal_gradient",
                        "prev_moments", "grad"), GRADIENT_PARAMS)
 ALBEDO = KernelSpec("albedo.cl", "albedo_accumulate",
                       ("albedo", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
-                       "prev_albedo", "prev_moments", "out_albedo"), ALBEDO_PARAMS)
+                       "prev_albedo", "prev_moments"), ALBEDO_PARAMS)
 VARIANCE = KernelSpec("variance.cl", "estimate_variance",
                         ("color", "moments", "depth", "normal", "out_color", "out_var"), VARIANCE_PARAMS)
 ATROUS = KernelSpec("atrous.cl", "atrous", ("color", "variance", "depth", "normal", "out_color", "out_var"),

@@ -82,32 +82,35 @@ class Passes:
         self._launch(params.PACK_PLANAR, self.grid_1d, locals(), n=self.n)
 
     def albedo_accumulate(self, albedo, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_albedo,
-                          prev_moments, out_albedo, has_history: bool, s: DenoiserSettings):
-        """The albedo's history and, over `albedo` in place, the albedo to demodulate by (albedo.cl)."""
+                          prev_moments, has_history: bool, s: DenoiserSettings):
+        """The albedo's history, in place: `albedo` (4 half planes) holds this frame's albedo in planes 0-2
+        and receives the accumulated R, G, B and its luminance's second moment (albedo.cl)."""
         self._launch(params.ALBEDO, self.grid_v, locals(), W=self.W, H=self.H, has_history=has_history,
                      has_motion=motion is not None, has_ids=ids is not None and prev_ids is not None,
                      alpha=s.alpha_albedo, depth_tol=s.reproj_depth_tolerance, depth_rel=s.reproj_depth_relative,
-                     normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight,
-                     max_rel_std=s.albedo_max_rel_std, fade=s.albedo_fade,
-                     min_luma=s.albedo_min_luminance)
+                     normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight)
 
     # -- steps 1 and 7 -----------------------------------------------------------------------------
     def subtract_emission(self, color, emission, depth, s: DenoiserSettings):
         """color -= emission on hits, clamped at 0, in place; both interleaved (H,W,3) float32."""
-        self._launch(params.SUBTRACT_EMISSION, self.grid_1d, locals(), **self._modulation(None, False, s))
+        self._launch(params.SUBTRACT_EMISSION, self.grid_1d, locals(), **self._modulation(None, False, False, s))
 
-    def demodulate(self, color, albedo, depth, illum, s: DenoiserSettings):
-        """Interleaved colour (its emission already subtracted) -> planar illumination."""
-        self._launch(params.DEMODULATE, self.grid_1d, locals(), **self._modulation(albedo, False, s))
+    def demodulate(self, color, albedo, depth, illum, s: DenoiserSettings, accumulated: bool = False):
+        """Interleaved colour (its emission already subtracted) -> planar illumination. `albedo`: 3 half
+        planes, or with `accumulated` albedo.cl's 4 (demodulate by their stable_albedo); None: none."""
+        self._launch(params.DEMODULATE, self.grid_1d, locals(), **self._modulation(albedo, accumulated, False, s))
 
-    def remodulate(self, illum, albedo, depth, out, s: DenoiserSettings, out_holds_emission: bool = False):
+    def remodulate(self, illum, albedo, depth, out, s: DenoiserSettings, out_holds_emission: bool = False,
+                   accumulated: bool = False):
         """Planar illumination -> interleaved `out`; with `out_holds_emission`, `out` holds the (interleaved
-        float32) emission on entry, which is added."""
-        self._launch(params.REMODULATE, self.grid_1d, locals(), **self._modulation(albedo, out_holds_emission, s))
+        float32) emission on entry, which is added. `albedo`, `accumulated`: as for demodulate."""
+        self._launch(params.REMODULATE, self.grid_1d, locals(),
+                     **self._modulation(albedo, accumulated, out_holds_emission, s))
 
-    def _modulation(self, albedo, has_emission: bool, s: DenoiserSettings) -> dict:
-        return dict(n=self.n, has_albedo=albedo is not None, has_emission=bool(has_emission),
-                    albedo_eps=s.albedo_epsilon)
+    def _modulation(self, albedo, accumulated: bool, has_emission: bool, s: DenoiserSettings) -> dict:
+        return dict(n=self.n, has_albedo=0 if albedo is None else 2 if accumulated else 1,
+                    has_emission=bool(has_emission), albedo_eps=s.albedo_epsilon, max_rel_std=s.albedo_max_rel_std,
+                    fade=s.albedo_fade, min_luma=s.albedo_min_luminance)
 
     # -- step 2 --------------------------------------------------------------------------------------
     def outlier_removal(self, src, depth, dst, s: DenoiserSettings):

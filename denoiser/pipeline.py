@@ -8,8 +8,9 @@ Device memory (planar buffers, n = W*H): two scratch colour buffers (3n float, o
 upload staging area), two variance planes that first hold the motion vectors, the colour history
 (3n half), two moment buffers (m1, m2 float, length half), two G-buffers (depth float, normal half3, id:
 current and previous; ids 16-bit) and, once a frame brings one, the albedo (half3) and its history (two buffers
-of 4 half planes, with albedo_accumulate): 90 bytes per pixel, 112 with albedo (96 without
-albedo_accumulate). The emission has no buffer (it is uploaded where it is consumed).
+of 4 half planes, with albedo_accumulate; this frame's albedo arrives in planes 0-2 of one): 82 bytes
+per pixel, 98 with an albedo (88 without albedo_accumulate), plus 8 bytes per antilag_block^2 block
+once history exists. The emission has no buffer (it is uploaded where it is consumed).
 """
 
 from __future__ import annotations
@@ -65,19 +66,22 @@ class Buffers:
                                half by pack_planar_half3, capped at passes.HISTORY_MAX)
       moments[2]    10n bytes  m1, m2 (float planes), history length (a half plane): [parity] this frame's,
                                [1 - parity] the last one's
-      depth[2], normal[2] (half3), ids[2]: this frame's and the last frame's G-buffer, same parity rule
+      depth[2], normal[2] (half3), ids[2] (16-bit, pack_ids): this frame's and the last frame's G-buffer,
+                               same parity rule
     Transient, one frame:
-      scratch[2]    3n float   illumination, its accumulation, the à-trous ping-pong (with `history`)
+      scratch[2]    3n float   illumination, its accumulation, the à-trous ping-pong, the output
       motion        8n bytes   the motion vectors until accumulation has read them
-      albedo (half3) this frame's, allocated by the first frame that has one
+      albedo (half3) this frame's, only without albedo_accumulate, allocated by the first frame that has one
       emission      none: uploaded twice, into scratch[0] before demodulation and into the output buffer
                     before remodulation, in the host's interleaved float32 layout
     Permanent once a frame has an albedo (with albedo_accumulate):
-      albedo_hist[2] 4n half  accumulated albedo R, G, B and its luminance's second moment (parity rule)
+      albedo_hist[2] 4n half  accumulated albedo R, G, B and its luminance's second moment (parity rule);
+                              this frame's albedo is uploaded into planes 0-2 of [parity] and accumulated in
+                              place; demodulation and remodulation derive the albedo they use from it
     Once history exists (with antilag): antilag, two floats per antilag_block^2 pixels (the gradient's lambda
       plane, then its relighting ratio plane)
     Aliases (same memory, never live at once):
-      staging       = scratch[1]: host uploads land here before packing/demodulation
+      staging       = scratch[1]: host uploads land here before packing (albedo, normal, ids) and demodulation
       variance[0/1] = two 4n sub-regions of `motion`, written only after accumulation
     The two scratch buffers swap roles (illumination, accumulation, the à-trous ping-pong, the output).
     """
@@ -198,9 +202,16 @@ class Denoiser:
             keep.append(a)
             self.device.cl.enqueue_copy(q, dst, a, is_blocking=False)
 
-        if s.demodulate and g.albedo is not None and b.albedo is None:
-            b.albedo = self._alloc(6 * self.n)
-        albedo = b.albedo if s.demodulate and g.albedo is not None else None
+        albedo = None
+        if s.demodulate and g.albedo is not None:  # this frame's albedo: planes 0-2 of albedo_hist[cur], or albedo
+            if s.albedo_accumulate:
+                if b.albedo_hist is None:
+                    b.albedo_hist = [self._alloc(8 * self.n), self._alloc(8 * self.n)]
+                albedo = b.albedo_hist[cur]
+            else:
+                if b.albedo is None:
+                    b.albedo = self._alloc(6 * self.n)
+                albedo = b.albedo
         for dst, arr in ((albedo, g.albedo), (b.normal[cur], g.normal)):
             if dst is not None:
                 upload(stage, arr)
@@ -221,19 +232,17 @@ class Denoiser:
         """Colour (in the staging area) -> illumination in scratch[0], then outlier removal."""
         b, p, s = self.buffers, self.passes, self.settings
         f.illum, f.free = b.scratch
-        if f.albedo is not None and s.albedo_accumulate:
-            if b.albedo_hist is None:
-                b.albedo_hist = [self._alloc(8 * self.n), self._alloc(8 * self.n)]
+        if f.albedo is not None and s.albedo_accumulate:  # f.albedo is albedo_hist[cur]: accumulated in place
             cur, prev = f.cur, f.prev
             p.albedo_accumulate(
                 f.albedo, b.motion if f.has_motion else None, b.depth[cur], b.normal[cur],
                 b.ids[cur] if f.has_ids else None, b.depth[prev], b.normal[prev],
                 b.ids[prev] if (f.has_ids and self._had_ids) else None, b.albedo_hist[prev], b.moments[prev],
-                b.albedo_hist[cur], self._has_history and s.temporal and self._albedo_hist_ok, s)
+                self._has_history and s.temporal and self._albedo_hist_ok, s)
             f.albedo_accumulated = True
         if f.emission is not None:  # the emission was uploaded into f.illum (scratch[0]); the colour is in f.free
             p.subtract_emission(f.free, f.illum, b.depth[f.cur], s)
-        p.demodulate(f.free, f.albedo, b.depth[f.cur], f.illum, s)
+        p.demodulate(f.free, f.albedo, b.depth[f.cur], f.illum, s, accumulated=f.albedo_accumulated)
         if s.outlier_removal:
             p.outlier_removal(f.illum, b.depth[f.cur], f.free, s)
             f.illum, f.free = f.free, f.illum
@@ -287,7 +296,7 @@ class Denoiser:
         if f.emission is not None:  # uploaded a second time, into the output it is added to (f holds the array)
             self.device.cl.enqueue_copy(self.device.queue, out_buf, f.emission, is_blocking=False)
         self.passes.remodulate(f.final, f.albedo, self.buffers.depth[f.cur], out_buf, self.settings,
-                               out_holds_emission=f.emission is not None)
+                               out_holds_emission=f.emission is not None, accumulated=f.albedo_accumulated)
         out = np.empty((self.height, self.width, 3), np.float32)
         self.device.cl.enqueue_copy(self.device.queue, out, out_buf, is_blocking=True)
         return out

@@ -92,11 +92,9 @@ def remodulate(illum, albedo, emission, depth, albedo_eps):
 # -- step 0: the albedo to demodulate by -----------------------------------------------------------------
 def albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_albedo,
                       prev_moments, has_history: bool, s: DenoiserSettings):
-    """albedo.cl: (eff (H,W,3), history (H,W,4)), both half-quantised. The albedo's history (R, G, B and
-    its luminance's second moment) is back projected like the colour's (n = the colour history's length
-    there) and blended with max(alpha_albedo, 1/(n+1)); eff = g + w (acc - g), g = max(l(acc), min_luma) (grey),
-    w = 1 where the accumulated albedo is stable, fading to 0 (a grey of the same luminance) at
-    (1 + albedo_fade) albedo_max_rel_std, or a black albedo."""
+    """albedo.cl: the albedo's history (H,W,4), half-quantised: R, G, B and its luminance's second moment,
+    back projected like the colour's (n = the colour history's length there) and blended with
+    max(alpha_albedo, 1/(n+1)). What to demodulate by is `stable_albedo` of it."""
     h, w = depth.shape
     lum = luminance(albedo)
     hit = hit_mask(depth)
@@ -111,13 +109,21 @@ def albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth, prev_norma
         hc = hc * inv[..., None]
         acc = np.where(ok[..., None], hc + a[..., None] * (albedo - hc), acc).astype(F)
         m2 = np.where(ok, hm * inv + a * (lum * lum - hm * inv), m2).astype(F)
+    return to_half(np.concatenate([acc, m2[..., None]], -1))
+
+
+def stable_albedo(hist, s: DenoiserSettings):
+    """common.h's stable_albedo: the (H,W,3) float32 albedo to demodulate and remodulate by, from the
+    accumulated albedo `hist` (H,W,4): eff = g + w (acc - g), g = max(l(acc), min_luma) (grey), w = 1 where
+    the accumulated albedo is stable, fading to 0 (a grey of the same luminance) at (1 + albedo_fade)
+    albedo_max_rel_std, or a black albedo."""
+    acc, m2 = hist[..., :3], hist[..., 3]
     la = luminance(acc)
     rel = np.sqrt(np.maximum(m2 - la * la, F(0))) / np.maximum(la, F(s.albedo_min_luminance))
     wt = (np.clip(F(1) - (rel / F(s.albedo_max_rel_std) - F(1)) / F(s.albedo_fade), F(0), F(1)) *
           np.clip(la / F(s.albedo_min_luminance), F(0), F(1))).astype(F)
     g = np.maximum(la, F(s.albedo_min_luminance))[..., None]
-    eff = np.where(hit[..., None], g + wt[..., None] * (acc - g), albedo).astype(F)
-    return to_half(eff), to_half(np.concatenate([acc, m2[..., None]], -1))
+    return (g + wt[..., None] * (acc - g)).astype(F)
 
 
 # -- step 2 ------------------------------------------------------------------------------------------
@@ -557,9 +563,10 @@ class ReferenceDenoiser:
         prev = self._prev if has_history else (depth, normal, None)
         if albedo is not None and s.albedo_accumulate:
             ah = self._albedo_hist is not None and has_history
-            albedo, self._albedo_hist = albedo_accumulate(
+            self._albedo_hist = albedo_accumulate(
                 albedo, g.motion, depth, normal, ids, prev[0], prev[1], prev[2] if ids is not None else None,
                 self._albedo_hist if ah else None, self._mom if ah else None, ah, s)
+            albedo = stable_albedo(self._albedo_hist, s)  # computed where it is used, from the stored history
         else:
             self._albedo_hist = None
         illum = demodulate(frame.color, albedo, emission, depth, s.albedo_epsilon)

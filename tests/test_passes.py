@@ -190,18 +190,25 @@ def test_albedo_accumulate(case, has_history, motion_kind):
     m2 = la * la * (1 + rng.choice([0.0, 0.01, 0.1, 1.0], (h, w)).astype(F))  # relative std 0 .. 1
     prev_albedo = ref.to_half(np.concatenate([acc, m2[..., None]], -1))
     prev_mom = np.stack([la, m2, rng.integers(0, 40, (h, w)).astype(F)], -1)
-    ab = hx.half_planes(albedo)
-    out = hx.buf(nbytes=8 * w * h)
-    hx.passes.albedo_accumulate(ab, hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.ids(ids),
+    out = hx.half_planes(np.concatenate([albedo, np.full((h, w, 1), 7.0, F)], -1))  # in place: planes 0-2 in
+    hx.passes.albedo_accumulate(out, hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.ids(ids),
                                 hx.buf(prev_depth.astype(F)), hx.half_planes(normal), hx.ids(prev_ids),
-                                hx.half_planes(prev_albedo), hx.moments(prev_mom), out, has_history, s)
-    want_eff, want_hist = ref.albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth.astype(F), normal,
-                                                prev_ids, prev_albedo, prev_mom, has_history, s)
-    got_eff = hx.read(ab, 3, np.float16).astype(F)
+                                hx.half_planes(prev_albedo), hx.moments(prev_mom), has_history, s)
+    want_hist = ref.albedo_accumulate(albedo, motion, depth, normal, ids, prev_depth.astype(F), normal,
+                                      prev_ids, prev_albedo, prev_mom, has_history, s)
     got_hist = hx.read(out, 4, np.float16).astype(F)
     hit = np.isfinite(depth) & (depth < 1e30)
     close(got_hist[hit], want_hist[hit], rtol=2e-3, atol=2e-3)  # half: one ulp either way
-    close(got_eff, want_eff, rtol=2e-3, atol=2e-3)
+    np.testing.assert_array_equal(got_hist[~hit][:, :3], albedo[~hit])  # misses keep their albedo
+    # what demodulation divides by, and remodulation multiplies by: stable_albedo of the stored history
+    want_eff = ref.stable_albedo(got_hist, s)
+    illum = hx.buf(nbytes=12 * w * h)
+    color = (rng.random((h, w, 3)) + 0.1).astype(F)
+    hx.passes.demodulate(hx.buf(color), out, hx.buf(depth), illum, s, accumulated=True)
+    close(hx.read(illum, 3), ref.demodulate(color, want_eff, None, depth, s.albedo_epsilon))
+    back = hx.buf(nbytes=12 * w * h)
+    hx.passes.remodulate(illum, out, hx.buf(depth), back, s, accumulated=True)
+    close(hx.read_raw(back, (h, w, 3)), color)  # the exact inverse pair
     if has_history and h * w > 100:  # demodulation by the albedo, by a grey of its luminance, and between
         acc = want_hist[..., :3]
         grey = np.maximum(ref.luminance(acc), s.albedo_min_luminance)[..., None]

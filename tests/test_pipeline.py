@@ -218,15 +218,23 @@ def test_bad_input_raises_naming_the_field(make):
 
 
 def test_memory_and_sequence_helpers(cl_device):
+    """memory_bytes() is exactly the inventory the pipeline's docstring states (64x48: no alignment padding):
+    82 bytes per pixel, 98 with an albedo, 88 with one but no albedo_accumulate; the emission adds nothing."""
+    n, blocks = 64 * 48, (64 // 4) * (48 // 4)
     den = Denoiser(64, 48, device=cl_device)
-    assert den.memory_bytes() / (64 * 48) <= 96  # the budget the pipeline's docstring states
-    f, _ = synthetic.scene(64, 48, 0)  # albedo, no emission
+    # 2 scratch float3, half3 history, 2 x (m1, m2 float + length half), 2 x (depth, half3 normal, 16-bit id), motion
+    assert den.memory_bytes() == (24 + 6 + 20 + 8 + 12 + 4 + 8) * n == 82 * n
+    f, _ = synthetic.scene(64, 48, 0)  # albedo and ids, no emission
+    f = Frame(f.color + 0.5, dataclasses.replace(f.gbuffer, emission=np.full((48, 64, 3), 0.5, F)), index=0)
     den.denoise(f)
-    # + albedo (half3) and the albedo's history (2 x 4 half planes), allocated by the first frame with an albedo
-    assert den.memory_bytes() / (64 * 48) <= 96 + 6 + 16
+    # + the albedo's history (2 x 4 half planes; this frame's albedo arrives in planes 0-2 of one of them)
+    assert den.memory_bytes() == 98 * n
     den.denoise(f)  # + the temporal gradient's lambda and relighting ratio, two floats per block, once history exists
-    assert den.memory_bytes() / (64 * 48) <= 96 + 6 + 16 + 8 / DenoiserSettings().antilag_block ** 2
-    assert Denoiser(64, 48, DenoiserSettings(albedo_accumulate=False), device=cl_device).memory_bytes() <= 96 * 64 * 48
+    assert DenoiserSettings().antilag_block == 4 and den.memory_bytes() == 98 * n + 8 * blocks
+    assert den.memory_bytes() / n <= 100  # the budget, with albedo, emission and ids
+    flat = Denoiser(64, 48, DenoiserSettings(albedo_accumulate=False), device=cl_device)
+    flat.denoise(f)
+    assert flat.memory_bytes() == 88 * n  # + the albedo (half3)
     seq = synthetic.sequence(20, 10, 2)
     outs = list(denoise_sequence([f for f, _ in seq], device=cl_device))
     assert len(outs) == 2 and outs[0].shape == (10, 20, 3)

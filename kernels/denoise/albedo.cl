@@ -13,23 +13,24 @@
  *   w     = clamp(1 - (rel / max_rel_std - 1) / fade, 0, 1) * clamp(l / min_luma, 0, 1): 1 = stable,
  *           demodulate by it fully; 0 = by a grey of its mean luminance only (from (1 + fade) max_rel_std), or
  *           by min_luma (a black albedo: a metal's DiffCol);
- *   eff   = g + w * (acc - g), g = max(l, min_luma) (grey), written over `albedo` in place:
- *           demodulation and remodulation divide and multiply by the same eff, so the pair stays an
- *           exact inverse. The fallback keeps the albedo's magnitude: falling back to "no
+ *   eff   = g + w * (acc - g), g = max(l, min_luma) (grey): computed where it is used, by
+ *           demodulate and remodulate (stable_albedo in common.h), from the stored acc and m2, so
+ *           the pair divides and multiplies by the same eff and stays an exact inverse, and eff
+ *           needs no buffer. The fallback keeps the albedo's magnitude: falling back to "no
  *           demodulation" (eff = 1) put neighbouring pixels in different units, which the filter
  *           then mixed (measured: 3-4 dB lost on real Blender renders).
- * Buffers (planar, n = W*H per plane): albedo half3 (in: this frame's; out: eff); prev_albedo /
- * out_albedo half, 4 planes: accumulated R, G, B and the luminance's second moment; prev_moments:
- * the colour's m1, m2, length planes (float) of the last frame. Misses pass through (eff = albedo). */
+ * Buffers (planar, n = W*H per plane): albedo half, 4 planes, in place: in, this frame's albedo in
+ * planes 0-2; out, the accumulated R, G, B and the luminance's second moment (each work-item reads
+ * its own pixels before it writes them); prev_albedo the same 4 planes of the last frame;
+ * prev_moments: the colour's moments of the last frame. Misses pass through (acc = albedo). */
 #include "common.h"
 
 #define ALBEDO_ARGS                                                                                                \
     __global half *albedo, const __global float *motion, const __global float *depth, const __global half *normal, \
         const __global ushort *ids, const __global float *prev_depth, const __global half *prev_normal,            \
         const __global ushort *prev_ids, const __global half *prev_albedo, const __global float *prev_moments,     \
-        __global half *out_albedo, const AlbedoParams p
-#define ALBEDO_PASS \
-    albedo, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_albedo, prev_moments, out_albedo, p
+        const AlbedoParams p
+#define ALBEDO_PASS albedo, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_albedo, prev_moments, p
 
 /* One pixel: where the vector path below does not apply (incoherent motion, a failed 2x2 footprint). */
 inline void albedo_pixel(const int x, const int y, ALBEDO_ARGS)
@@ -69,21 +70,10 @@ inline void albedo_pixel(const int x, const int y, ALBEDO_ARGS)
             m2 = hm * inv + a * (l * l - hm * inv);
         }
     }
-    vstore_half(acc.x, 0, out_albedo + i);
-    vstore_half(acc.y, 0, out_albedo + n + i);
-    vstore_half(acc.z, 0, out_albedo + 2 * n + i);
-    vstore_half(m2, 0, out_albedo + 3 * n + i);
-    if (is_miss(z))
-        return;
-    const float la = luminance(acc.x, acc.y, acc.z);
-    const float rel = sqrt(fmax(m2 - la * la, 0.0f)) / fmax(la, p.min_luma);
-    const float w =
-        clamp(1.0f - (rel / p.max_rel_std - 1.0f) / p.fade, 0.0f, 1.0f) * clamp(la / p.min_luma, 0.0f, 1.0f);
-    const float g = fmax(la, p.min_luma);
-    const float3 eff = g + w * (acc - g);
-    vstore_half(eff.x, 0, albedo + i);
-    vstore_half(eff.y, 0, albedo + n + i);
-    vstore_half(eff.z, 0, albedo + 2 * n + i);
+    vstore_half(acc.x, 0, albedo + i);
+    vstore_half(acc.y, 0, albedo + n + i);
+    vstore_half(acc.z, 0, albedo + 2 * n + i);
+    vstore_half(m2, 0, albedo + 3 * n + i);
 }
 
 /* VW adjacent pixels per work-item. Where their 2x2 footprints are VW adjacent columns of one row
@@ -129,20 +119,13 @@ __kernel void albedo_accumulate(ALBEDO_ARGS)
                  ag = select(cg, hg * inv + a * (cg - hg * inv), acc),
                  ab = select(cb, hb * inv + a * (cb - hb * inv), acc);
     const floatV m2 = select(l * l, hm * inv + a * (l * l - hm * inv), acc);
-    store_row_half(out_albedo, x0, y, W, ar);
-    store_row_half(out_albedo + n, x0, y, W, ag);
-    store_row_half(out_albedo + 2 * n, x0, y, W, ab);
-    store_row_half(out_albedo + 3 * n, x0, y, W, m2);
-    const floatV la = luminance_v(ar, ag, ab);
-    const floatV rel = sqrt(fmax(m2 - la * la, 0.0f)) / fmax(la, p.min_luma);
-    const floatV w =
-        clamp(1.0f - (rel / p.max_rel_std - 1.0f) / p.fade, 0.0f, 1.0f) * clamp(la / p.min_luma, 0.0f, 1.0f);
-    const floatV g = fmax(la, p.min_luma);
-    /* lanes whose 2x2 footprint failed keep this frame's albedo for the per-pixel 3x3 fallback below */
-    const intV redo = hit & (sumw < p.min_weight), done = hit & ~redo;
-    store_row_half(albedo, x0, y, W, select(cr, g + w * (ar - g), done));
-    store_row_half(albedo + n, x0, y, W, select(cg, g + w * (ag - g), done));
-    store_row_half(albedo + 2 * n, x0, y, W, select(cb, g + w * (ab - g), done));
+    /* lanes whose 2x2 footprint failed store this frame's albedo unchanged (ar = cr there, exact in
+     * half), which the per-pixel 3x3 fallback below reads */
+    store_row_half(albedo, x0, y, W, ar);
+    store_row_half(albedo + n, x0, y, W, ag);
+    store_row_half(albedo + 2 * n, x0, y, W, ab);
+    store_row_half(albedo + 3 * n, x0, y, W, m2);
+    const intV redo = hit & (sumw < p.min_weight);
     if (ANY(redo)) {
         int rr[VW];
         VSTORE(redo, rr);

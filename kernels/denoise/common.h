@@ -174,6 +174,24 @@ LOAD_ROW_AS(load_row_int, int, intV, int, VLOAD, LOAD_SCALAR)
 /* Object ids are 16-bit (pack_ids folds the host's 32-bit ids). */
 LOAD_ROW_AS(load_row_id, ushort, intV, int, VLOAD_USHORT_AS_INT, LOAD_USHORT_AS_INT)
 
+/* The albedo to demodulate by (albedo.cl's rule), for the VW pixels from i0 of the accumulated albedo
+ * `a` (planes 0-2: R, G, B; plane 3: the second moment m2 of its luminance l):
+ *   rel = sqrt(max(m2 - l^2, 0)) / max(l, min_luma), w = clamp(1 - (rel / max_rel_std - 1) / fade, 0, 1)
+ *   * clamp(l / min_luma, 0, 1), g = max(l, min_luma), eff = g + w (acc - g). */
+inline void stable_albedo(const __global half *a, int i0, int n, float max_rel_std, float fade, float min_luma,
+                          floatV *eff)
+{
+    const floatV r = load_row_half(a, i0, 0, n), g = load_row_half(a + n, i0, 0, n),
+                 b = load_row_half(a + 2 * n, i0, 0, n), m2 = load_row_half(a + 3 * n, i0, 0, n);
+    const floatV l = luminance_v(r, g, b);
+    const floatV rel = sqrt(fmax(m2 - l * l, 0.0f)) / fmax(l, min_luma);
+    const floatV w = clamp(1.0f - (rel / max_rel_std - 1.0f) / fade, 0.0f, 1.0f) * clamp(l / min_luma, 0.0f, 1.0f);
+    const floatV grey = fmax(l, min_luma);
+    eff[0] = grey + w * (r - grey);
+    eff[1] = grey + w * (g - grey);
+    eff[2] = grey + w * (b - grey);
+}
+
 /* The moments buffer: m1 and m2 as float planes, then the history length as a half plane (it is a
  * frame count up to the cap, fractional where the temporal gradient shortened it: half holds it to
  * within 1/64 below 64). LEN_PLANE(m, n) is that plane. */

@@ -4,7 +4,8 @@
  * it over the neighbours.
  * The emission has no buffer of its own: subtract_emission takes it from wherever it was uploaded
  * (the host's interleaved float layout) and subtracts it from the interleaved colour in place; then
- * demodulate reads that colour and the planar half albedo (absent: has_albedo = 0). Misses (sky)
+ * demodulate reads that colour and the planar half albedo: as given (has_albedo = 1), or the
+ * accumulated one of albedo.cl, by its stable_albedo (has_albedo = 2), or none (0). Misses (sky)
  * pass through: illum = color. */
 #include "common.h"
 
@@ -32,10 +33,14 @@ __kernel void demodulate(const __global float *color, const __global half *albed
     floatV c[3];
     load_rgb(color + 3 * i0, count, &c[0], &c[1], &c[2]);
     const intV hit = load_row(depth, i0, 0, n, &inside) < MISS_DEPTH;
+    floatV a[3];
+    if (p.has_albedo == 2)
+        stable_albedo(albedo, i0, n, p.max_rel_std, p.fade, p.min_luma, a);
     for (int k = 0; k < 3; ++k) {
         floatV v = c[k];
         if (p.has_albedo)
-            v = select(v, v / fmax(load_row_half(albedo + k * n, i0, 0, n), p.albedo_eps), hit);
+            v = select(v, v / fmax(p.has_albedo == 2 ? a[k] : load_row_half(albedo + k * n, i0, 0, n), p.albedo_eps),
+                       hit);
         store_row(illum + k * n, i0, 0, n, v);
     }
 }

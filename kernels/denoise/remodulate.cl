@@ -13,13 +13,16 @@ __kernel void remodulate(const __global float *illum, const __global half *albed
     ELEMENTS(i0, count, n);
     intV inside;
     const intV hit = load_row(depth, i0, 0, n, &inside) < MISS_DEPTH;
-    floatV c[3], e[3];
+    floatV c[3], e[3], a[3];
+    if (p.has_albedo == 2) /* the same albedo as demodulate's */
+        stable_albedo(albedo, i0, n, p.max_rel_std, p.fade, p.min_luma, a);
     if (p.has_emission)
         load_rgb(out + 3 * i0, count, &e[0], &e[1], &e[2]);
     for (int k = 0; k < 3; ++k) {
         floatV v = load_row(illum + k * n, i0, 0, n, &inside);
         if (p.has_albedo)
-            v = select(v, v * fmax(load_row_half(albedo + k * n, i0, 0, n), p.albedo_eps), hit);
+            v = select(v, v * fmax(p.has_albedo == 2 ? a[k] : load_row_half(albedo + k * n, i0, 0, n), p.albedo_eps),
+                       hit);
         if (p.has_emission)
             v = select(v, v + e[k], hit);
         c[k] = v;
