@@ -136,7 +136,7 @@ class KernelSpec:
 
 
 PACK = KernelSpec("pack.cl", "pack_half3", ("src", "dst"), ELEMENT_PARAMS)
-PACK_PLANAR = KernelSpec("pack.cl", "pack_planar_half3", ("src", "dst"), ELEMENT_PARAMS)
+PACK_HISTORY = KernelSpec("pack.cl", "pack_history", ("src", "dst"), ELEMENT_PARAMS)
 PACK_IDS = KernelSpec("pack.cl", "pack_ids", ("src", "dst"), ELEMENT_PARAMS)
 SUBTRACT_EMISSION = KernelSpec("demodulate.cl", "subtract_emission", ("color", "emission", "depth"),
                                MODULATE_PARAMS)
@@ -156,7 +156,7 @@ VARIANCE = KernelSpec("variance.cl", "estimate_variance",
                         ("color", "moments", "depth", "normal", "out_color", "out_var"), VARIANCE_PARAMS)
 ATROUS = KernelSpec("atrous.cl", "atrous", ("color", "variance", "depth", "normal", "out_color", "out_var"),
                     ATROUS_PARAMS)
-KERNELS = (PACK, PACK_PLANAR, PACK_IDS, ALBEDO, SUBTRACT_EMISSION, DEMODULATE, REMODULATE, OUTLIER, GRADIENT, TEMPORAL,
+KERNELS = (PACK, PACK_HISTORY, PACK_IDS, ALBEDO, SUBTRACT_EMISSION, DEMODULATE, REMODULATE, OUTLIER, GRADIENT, TEMPORAL,
            VARIANCE, ATROUS)
 """The SVGF pipeline's kernels (built by every `Passes`)."""
 

@@ -19,17 +19,26 @@ beside the centre tap's weight (>= 0.1), and it keeps w and w^2 out of the float
 x86 arithmetic is ~100x slower (measured: 4x on the whole à-trous pass). Masked taps are still 0."""
 
 
-HISTORY_MAX = 65504.0
-"""Largest value of the colour history, which is stored as half: the largest finite half. Larger
-(demodulated) values are capped there when the history is written, so they cannot become inf; they
-are rare (a light seen in a mirror) and the current frame's own value still enters each blend."""
+HISTORY_UNORM = 65535.0
+"""The colour history's 16-bit fractions: a channel c is kept as rint(c 2^-e HISTORY_UNORM), e the pixel's
+shared exponent (pack.cl's pack_history)."""
+HISTORY_EXP_MIN, HISTORY_EXP_MAX, HISTORY_EXP_BIAS = -100, 100, 128
+"""The shared exponent's range (the largest channel between 2^-101 and 2^100: darker pixels lose bits,
+none is that bright below the colour ceiling over the smallest albedo floor), and its bias in the byte."""
+
+
+ID_HASH = 0x9E37
+"""The odd multiplier of the object ids' high half when they are folded to 16 bits (pack.cl's pack_ids):
+2^16 over the golden ratio, a multiplicative hash."""
 
 
 def build_defines() -> dict[str, str]:
     """The ``-D`` constants every denoiser kernel is built with (no literals in kernels)."""
     r, g, b = LUMINANCE_WEIGHTS
     return {"MISS_DEPTH": f"{MISS_DEPTH:.1f}f", "LUM_R": f"{r!r}f", "LUM_G": f"{g!r}f", "LUM_B": f"{b!r}f",
-            "WEIGHT_EXP2_MIN": f"{WEIGHT_EXP2_MIN:.1f}f", "HISTORY_MAX": f"{HISTORY_MAX:.1f}f"}
+            "WEIGHT_EXP2_MIN": f"{WEIGHT_EXP2_MIN:.1f}f", "HISTORY_UNORM": f"{HISTORY_UNORM:.1f}f",
+            "HISTORY_EXP_MIN": str(HISTORY_EXP_MIN), "HISTORY_EXP_MAX": str(HISTORY_EXP_MAX),
+            "HISTORY_EXP_BIAS": str(HISTORY_EXP_BIAS), "ID_HASH": f"{ID_HASH}u"}
 
 
 class Passes:
@@ -74,12 +83,12 @@ class Passes:
         self._launch(params.PACK, self.grid_1d, locals(), n=self.n)
 
     def pack_ids(self, src, dst):
-        """uint32 object ids -> 16-bit, folded as id ^ (id >> 16) (ids below 65536 unchanged)."""
+        """uint32 object ids -> 16-bit: low half ^ (high half * ID_HASH), truncated (ids below 65536 unchanged)."""
         self._launch(params.PACK_IDS, self.grid_1d, locals(), n=self.n)
 
-    def pack_planar_half3(self, src, dst):
-        """Planar float (3 planes) -> planar half (the colour history)."""
-        self._launch(params.PACK_PLANAR, self.grid_1d, locals(), n=self.n)
+    def pack_history(self, src, dst):
+        """Planar float RGB (3 planes) -> the colour history (three 16-bit fraction planes, a byte exponent plane)."""
+        self._launch(params.PACK_HISTORY, self.grid_1d, locals(), n=self.n)
 
     def albedo_accumulate(self, albedo, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_albedo,
                           prev_moments, has_history: bool, s: DenoiserSettings):

@@ -6,11 +6,12 @@ remodulate -> read back.
 
 Device memory (planar buffers, n = W*H): two scratch colour buffers (3n float, one doubles as the
 upload staging area), two variance planes that first hold the motion vectors, the colour history
-(3n half), two moment buffers (m1, m2 float, length half), two G-buffers (depth float, normal half3, id:
-current and previous; ids 16-bit) and, once a frame brings one, the albedo (half3) and its history (two buffers
-of 4 half planes, with albedo_accumulate; this frame's albedo arrives in planes 0-2 of one): 82 bytes
-per pixel, 98 with an albedo (88 without albedo_accumulate), plus 8 bytes per antilag_block^2 block
-once history exists. The emission has no buffer (it is uploaded where it is consumed).
+(7 bytes a pixel: three 16-bit fractions and a shared exponent), two moment buffers (m1, m2 float,
+length half), two G-buffers (depth float, normal half3, 16-bit id: current and previous) and, once a
+frame brings one, the albedo's history (two buffers of 4 half planes, with albedo_accumulate; this
+frame's albedo arrives in planes 0-2 of one): 83 bytes per pixel, 99 with an albedo (89 without
+albedo_accumulate: a half3 albedo buffer), plus 8 bytes per antilag_block^2 block once history
+exists. The emission has no buffer (it is uploaded where it is consumed).
 """
 
 from __future__ import annotations
@@ -62,8 +63,8 @@ class Buffers:
     """The device memory of one Denoiser (planar, n = W*H per plane).
 
     Permanent, kept between frames:
-      history       3n half    colour history (the output of à-trous iteration `feedback_tap`, packed to
-                               half by pack_planar_half3, capped at passes.HISTORY_MAX)
+      history       7n bytes   colour history (the output of à-trous iteration `feedback_tap`, packed by
+                               pack_history: three 16-bit fraction planes and a byte plane of shared exponents)
       moments[2]    10n bytes  m1, m2 (float planes), history length (a half plane): [parity] this frame's,
                                [1 - parity] the last one's
       depth[2], normal[2] (half3), ids[2] (16-bit, pack_ids): this frame's and the last frame's G-buffer,
@@ -125,7 +126,7 @@ class Denoiser:
             off = -(-4 * n // align) * align
             motion = self._alloc(off + 4 * n)  # 8n bytes of motion, later the two variance planes
             self.buffers = Buffers(
-                history=self._alloc(6 * n), scratch=[self._alloc(12 * n), self._alloc(12 * n)],
+                history=self._alloc(7 * n), scratch=[self._alloc(12 * n), self._alloc(12 * n)],
                 moments=[self._alloc(10 * n), self._alloc(10 * n)], depth=[self._alloc(4 * n), self._alloc(4 * n)],
                 normal=[self._alloc(6 * n), self._alloc(6 * n)], ids=[self._alloc(2 * n), self._alloc(2 * n)],
                 motion=motion, variance=[motion.get_sub_region(0, 4 * n), motion.get_sub_region(off, 4 * n)])
@@ -192,8 +193,8 @@ class Denoiser:
 
     # -- the steps of one frame ----------------------------------------------------------------------
     def _upload(self, frame: Frame, keep: list) -> _Frame:
-        """G-buffer to the device (albedo, emission, normal packed to half via the staging area), then
-        the colour into the staging area."""
+        """G-buffer to the device (albedo and normal packed to half, ids folded to 16 bits, via the staging
+        area; the emission into scratch[0]), then the colour into the staging area."""
         b, s, g, q = self.buffers, self.settings, frame.gbuffer, self.device.queue
         cur, stage = self._parity, b.scratch[1]
 
@@ -249,7 +250,7 @@ class Denoiser:
 
     def _reproject_accumulate(self, f: _Frame) -> None:
         """Back projection and temporal accumulation into the free scratch buffer (`f.integ`); with
-        feedback_tap -1 the accumulated colour becomes the history at once (roles swap, no copy)."""
+        feedback_tap -1 the accumulated colour is packed into the history (pack_history) at once."""
         b, s = self.buffers, self.settings
         cur, prev = f.cur, f.prev
         has_history = self._has_history and s.temporal
@@ -270,11 +271,11 @@ class Denoiser:
         f.integ, f.other = f.free, f.illum  # the current illumination is dead from here on
         f.final = f.integ
         if s.temporal and s.effective_feedback_tap < 0:  # after accumulation has read the old history
-            self.passes.pack_planar_half3(f.integ, b.history)
+            self.passes.pack_history(f.integ, b.history)
 
     def _filter(self, f: _Frame) -> None:
         """Variance, then the à-trous iterations (steps 1, 2, 4, ...) ping-ponging between the two
-        scratch roles; iteration `feedback_tap` writes into the history."""
+        scratch roles; iteration `feedback_tap`'s output is packed into the history."""
         b, p, s = self.buffers, self.passes, self.settings
         if s.effective_iterations == 0:
             return
@@ -286,7 +287,7 @@ class Denoiser:
             vout = b.variance[0] if vin is b.variance[1] else b.variance[1]
             p.atrous(cin, vin, b.depth[cur], b.normal[cur], cout, vout, 1 << it, s)
             if it == tap and s.temporal:
-                p.pack_planar_half3(cout, b.history)
+                p.pack_history(cout, b.history)
             cin, vin = cout, vout
         f.final, f.final_var = cin, vin
 

@@ -1,8 +1,10 @@
 """The numpy twin of every OpenCL pass (kernels/*.cl), float32 throughout, same order of
 operations, and `ReferenceDenoiser`, the same pipeline as `Denoiser` on the host.
 
-Images here are (H,W,C) arrays; the kernels' planar layout is a storage detail. Inputs that the
-device stores as half (albedo, emission, normals) are quantised the same way (`to_half`).
+Images here are (H,W,C) arrays; the kernels' planar layout is a storage detail. What the device
+stores narrower is rounded the same way: albedo and normals as half (`to_half`), the colour history
+(`history_encode`/`history_decode`), the history length as half, the object ids folded to 16 bits
+(`fold_ids`).
 Tests compare each function with its kernel (rtol ~1e-4) and run the scenario tests on both.
 """
 
@@ -11,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from denoiser.frame import MISS_DEPTH, Frame
-from denoiser.passes import HISTORY_MAX, WEIGHT_EXP2_MIN
+from denoiser.passes import HISTORY_EXP_MAX, HISTORY_EXP_MIN, HISTORY_UNORM, ID_HASH, WEIGHT_EXP2_MIN
 from denoiser.settings import LUMINANCE_WEIGHTS, DenoiserSettings
 
 F = np.float32
@@ -26,9 +28,29 @@ def to_half(a: np.ndarray) -> np.ndarray:
     return a.astype(np.float16).astype(np.float32)
 
 
+def history_encode(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """pack.cl's pack_history: (H,W,3) float32 -> (the 16-bit fractions (H,W,3) uint16, the shared
+    exponents (H,W) int32): e = frexp's exponent of the largest channel (clamped to the HISTORY_EXP
+    range), q = rint(c 2^-e HISTORY_UNORM); negative values are stored as 0."""
+    c = np.fmax(c, F(0)).astype(F)
+    _, e = np.frexp(c.max(axis=-1))
+    e = np.clip(e, HISTORY_EXP_MIN, HISTORY_EXP_MAX).astype(np.int32)
+    q = np.clip(np.rint(np.ldexp(c, -e[..., None]) * F(HISTORY_UNORM)), F(0), F(HISTORY_UNORM))
+    return q.astype(np.uint16), e
+
+
+def history_decode(q: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """common.h's load_history: c = ldexp(q / HISTORY_UNORM, e), float32."""
+    return np.ldexp(q.astype(F) * (F(1) / F(HISTORY_UNORM)), e[..., None]).astype(F)
+
+
 def fold_ids(ids: np.ndarray | None) -> np.ndarray | None:
-    """What the device keeps of 32-bit object ids (pack.cl's pack_ids): 16 bits, id ^ (id >> 16)."""
-    return None if ids is None else (ids ^ (ids >> np.uint32(16))).astype(np.uint16)
+    """What the device keeps of 32-bit object ids (pack.cl's pack_ids): 16 bits, the low half XOR the high
+    half times ID_HASH (mod 2^16)."""
+    if ids is None:
+        return None
+    ids = ids.astype(np.uint32)
+    return ((ids ^ ((ids >> np.uint32(16)) * np.uint32(ID_HASH))) & np.uint32(0xFFFF)).astype(np.uint16)
 
 
 def luminance(c: np.ndarray) -> np.ndarray:
@@ -592,8 +614,7 @@ class ReferenceDenoiser:
                     new_hist = c
             final, final_var = c, v
         out = remodulate(final, albedo, emission, depth, s.albedo_epsilon)
-        # the history is stored as half, capped at the largest finite half (passes.HISTORY_MAX)
-        self._hist = None if new_hist is None else to_half(np.clip(new_hist, -HISTORY_MAX, HISTORY_MAX))
+        self._hist = None if new_hist is None else history_decode(*history_encode(new_hist))  # as stored
         self._mom, self._prev = mom, (depth, normal, ids)
         self._last_var, self._last_len = final_var, mom[..., 2].copy()
         self._has_history = True

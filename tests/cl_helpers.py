@@ -42,6 +42,16 @@ class Harness:
     def planes(self, a):
         return self.buf(planar(a))
 
+    def history(self, c):
+        """(H,W,3) colour -> the colour history buffer (reference.history_encode): three uint16 planes of
+        fractions, then a byte plane of biased exponents."""
+        from denoiser.passes import HISTORY_EXP_BIAS
+        from denoiser.reference import history_encode
+
+        q, e = history_encode(c)
+        exps = (e + HISTORY_EXP_BIAS).astype(np.uint8)
+        return self.buf(np.concatenate([planar(q).view(np.uint8).ravel(), exps.ravel()]))
+
     def ids(self, a):
         """uint32 object ids -> the device's 16-bit ids (reference.fold_ids)."""
         from denoiser.reference import fold_ids

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from cl_helpers import F, Harness, heavy_tailed, random_gbuffer
+from cl_helpers import F, Harness, heavy_tailed, interleaved, random_gbuffer
 
 from denoiser import reference as ref
 from denoiser.settings import DenoiserSettings
@@ -19,6 +19,13 @@ def stored_moments(m):
     m = m.copy()
     m[..., 2] = ref.to_half(m[..., 2])
     return m
+
+
+def close_moments(got, want, rtol=RTOL, atol=ATOL):
+    """m1, m2 to `rtol`; the half length to one half step (a last-bit difference may round it either way)."""
+    want = stored_moments(want)
+    close(got[..., :2], want[..., :2], rtol, atol)
+    np.testing.assert_allclose(got[..., 2], want[..., 2], rtol=max(rtol, 2.0 ** -10), atol=atol)
 
 
 def close(a, b, rtol=RTOL, atol=ATOL):
@@ -40,11 +47,28 @@ def test_pack_half3_rounds_like_numpy(case):
     hx.passes.pack_half3(hx.buf(a), out)
     got = hx.read(out, 3, np.float16).astype(F)
     np.testing.assert_array_equal(got, ref.to_half(a))
-    a[0, 0] = (1 + 2.0 ** -11, 1e6, -3e-8)  # a tie (to even), past the largest half, a subnormal
-    hx.passes.pack_planar_half3(hx.planes(a), out)  # planar in (the colour history): capped, never inf
-    got = hx.read(out, 3, np.float16).astype(F)
-    np.testing.assert_array_equal(got, ref.to_half(np.clip(a, -65504, 65504)))
-    assert got[0, 0, 1] == 65504
+
+
+def test_pack_history_matches_numpy_and_keeps_16_bits_at_any_brightness(case):
+    from denoiser.passes import HISTORY_EXP_BIAS
+
+    hx, rng, *_ = case
+    h, w = hx.H, hx.W
+    scale = 10.0 ** rng.uniform(-30, 28, (h, w, 1))  # every brightness the history can hold
+    c = (rng.random((h, w, 3)) * scale * (rng.random((h, w, 3)) > 0.1)).astype(F)
+    c.flat[0] = -0.5  # negative (a box clamp can make one): stored as 0
+    out = hx.buf(nbytes=7 * w * h)
+    hx.passes.pack_history(hx.planes(c), out)
+    raw = hx.read_raw(out, (7 * w * h,), np.uint8)
+    q = interleaved(raw[:6 * w * h].view(np.uint16).reshape(3, h, w))
+    e = raw[6 * w * h:].reshape(h, w).astype(np.int32) - HISTORY_EXP_BIAS
+    want_q, want_e = ref.history_encode(c)
+    np.testing.assert_array_equal(q, want_q)
+    np.testing.assert_array_equal(e, want_e)
+    back = ref.history_decode(q, e)
+    m = c.max(-1, keepdims=True)
+    assert np.all(np.abs(back - np.fmax(c, 0)) <= 2.0 ** -16 * np.fmax(m, 0) * (1 + 1e-6))
+    assert back.flat[0] == 0
 
 
 def test_pack_ids_folds_to_16_bits(case):
@@ -56,7 +80,11 @@ def test_pack_ids_folds_to_16_bits(case):
     got = hx.read_raw(out, (hx.H, hx.W), np.uint16)
     np.testing.assert_array_equal(got, ref.fold_ids(ids))
     assert got.flat[-1] == 7 and (ids.size == 1 or got.flat[0] == 65535)
-    np.testing.assert_array_equal(got, (ids ^ (ids >> 16)) & 0xFFFF)
+    hi, lo = (ids >> 16).astype(np.uint64), (ids & 0xFFFF).astype(np.uint64)
+    np.testing.assert_array_equal(got, lo ^ ((hi * 0x9E37) % 65536))
+    # ids packed as instance << 16 | object keep apart (a plain id ^ id >> 16 would merge 1 and 0x10000)
+    packed = (np.arange(64, dtype=np.uint32)[:, None] << 16) | np.arange(64, dtype=np.uint32)[None, :]
+    assert len(np.unique(ref.fold_ids(packed))) > 0.99 * packed.size
 
 
 @pytest.mark.parametrize("with_albedo,with_emission", [(True, True), (True, False), (False, True), (False, False)])
@@ -147,7 +175,7 @@ def test_temporal_accumulate(case, settings, with_ids, motion_kind):
     prev_normal = normal.copy()
     prev_ids = ids.copy()
     prev_ids[rng.random((h, w)) < 0.1] += 1
-    prev_color = ref.to_half(rng.random((h, w, 3)).astype(F) * 2)  # the history is stored as half
+    prev_color = ref.history_decode(*ref.history_encode(rng.random((h, w, 3)).astype(F) * 2))  # as stored
     m1 = rng.random((h, w)).astype(F)
     prev_mom = np.stack([m1, m1 * m1 + rng.random((h, w)).astype(F), rng.integers(0, 40, (h, w)).astype(F)], -1)
     out_c = hx.buf(nbytes=12 * w * h)
@@ -155,12 +183,12 @@ def test_temporal_accumulate(case, settings, with_ids, motion_kind):
     hx.passes.temporal_accumulate(hx.planes(illum), hx.buf(motion), hx.buf(depth), hx.half_planes(normal),
                                   hx.ids(ids) if with_ids else None, hx.buf(prev_depth.astype(F)),
                                   hx.half_planes(prev_normal), hx.ids(prev_ids) if with_ids else None,
-                                  hx.half_planes(prev_color), hx.moments(prev_mom), out_c, out_m, True, settings)
+                                  hx.history(prev_color), hx.moments(prev_mom), out_c, out_m, True, settings)
     want_c, want_m = ref.temporal_accumulate(illum, motion, depth, normal, ids if with_ids else None,
                                              prev_depth.astype(F), prev_normal, prev_ids if with_ids else None,
                                              prev_color, prev_mom, True, settings)
     close(hx.read(out_c, 3), want_c)
-    close(hx.read_moments(out_m), stored_moments(want_m))
+    close_moments(hx.read_moments(out_m), want_m)
     if h * w > 100:  # the case exercises every branch: accepted, fallback, disoccluded, sky
         lengths = want_m[..., 2]
         assert (lengths > 1).any() and (lengths == 1).any() and (lengths == 0).any()
@@ -255,14 +283,14 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight)
                                  prev_mom, s)
     got = hx.read_raw(grad, (2, gh, gw))
     close(got, want, rtol=1e-3, atol=1e-4)
-    prev_color = ref.to_half(rng.random((h, w, 3)).astype(F))
+    prev_color = ref.history_decode(*ref.history_encode(rng.random((h, w, 3)).astype(F)))
     out_c, out_m = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=12 * w * h)
-    hx.passes.temporal_accumulate(il, *args, hx.half_planes(prev_color), hx.moments(prev_mom), out_c, out_m, True, s,
+    hx.passes.temporal_accumulate(il, *args, hx.history(prev_color), hx.moments(prev_mom), out_c, out_m, True, s,
                                   antilag=grad)
     want_c, want_m = ref.temporal_accumulate(illum, motion, depth, normal, ids_t, prev_depth.astype(F), prev_normal,
                                              prev_ids_t, prev_color, prev_mom, True, s, want)
     close(hx.read(out_c, 3), want_c, rtol=1e-3, atol=1e-4)
-    close(hx.read_moments(out_m), stored_moments(want_m), rtol=1e-3, atol=1e-4)
+    close_moments(hx.read_moments(out_m), want_m, rtol=1e-3, atol=1e-4)
     if h * w > 1000:
         assert (want[0] == 0).any() and (want[0] > 0.3).any()
         assert (want[1] < 1).any() and (want[1] > 1.5).any() and (want[1] == s.antilag_relight_max).any()
@@ -275,7 +303,7 @@ def test_temporal_without_history_starts_every_pixel_at_one(case):
     out_c, out_m = hx.buf(nbytes=12 * hx.W * hx.H), hx.buf(nbytes=12 * hx.W * hx.H)
     zb = hx.buf(depth)
     nb = hx.half_planes(normal)
-    hx.passes.temporal_accumulate(hx.planes(illum), None, zb, nb, None, zb, nb, None, hx.half_planes(illum),
+    hx.passes.temporal_accumulate(hx.planes(illum), None, zb, nb, None, zb, nb, None, hx.history(illum),
                                   hx.moments(np.zeros((hx.H, hx.W, 3), F)), out_c, out_m, False, s)
     close(hx.read(out_c, 3), illum)
     m = hx.read_moments(out_m)

@@ -34,8 +34,8 @@ def test_constant_image_stays_constant(make):
     den = make(40, 24)
     for t in range(5):
         out = den.denoise(flat_frame(40, 24, 0.7, t))
-        # the history is stored as half (relative rounding <= 2^-12): the blend can keep that much of it
-        np.testing.assert_allclose(out, 0.7, rtol=2.0 ** -12)
+        # the history keeps 16 bits of the pixel's largest channel (rounding <= 2^-16 of it)
+        np.testing.assert_allclose(out, 0.7, rtol=2.0 ** -16)
 
 
 def test_static_noisy_sequence_converges_and_beats_both_baselines(make):
@@ -187,7 +187,8 @@ def test_opencl_equals_numpy_over_a_moving_sequence(cl_device):
         for f, _ in seq:
             x, y = a.denoise(f), b.denoise(f)
             np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5 * float(np.abs(y).max()))
-            np.testing.assert_allclose(a.history_length(), b.history_length(), rtol=1e-5)
+            # the length is stored as half: a last-bit difference may round it one half step apart
+            np.testing.assert_allclose(a.history_length(), b.history_length(), rtol=2.0 ** -10)
             # variance = m2 - m1^2 cancels where the two are close: ulp-level differences in the moments
             # grow there, so the end-to-end AOV gets an absolute tolerance on the variance's scale
             np.testing.assert_allclose(a.variance(), b.variance(), rtol=1e-3, atol=1e-3 * float(b.variance().max()))
@@ -219,22 +220,23 @@ def test_bad_input_raises_naming_the_field(make):
 
 def test_memory_and_sequence_helpers(cl_device):
     """memory_bytes() is exactly the inventory the pipeline's docstring states (64x48: no alignment padding):
-    82 bytes per pixel, 98 with an albedo, 88 with one but no albedo_accumulate; the emission adds nothing."""
+    83 bytes per pixel, 99 with an albedo, 89 with one but no albedo_accumulate; the emission adds nothing."""
     n, blocks = 64 * 48, (64 // 4) * (48 // 4)
     den = Denoiser(64, 48, device=cl_device)
-    # 2 scratch float3, half3 history, 2 x (m1, m2 float + length half), 2 x (depth, half3 normal, 16-bit id), motion
-    assert den.memory_bytes() == (24 + 6 + 20 + 8 + 12 + 4 + 8) * n == 82 * n
+    # 2 scratch float3, history (3 x 16-bit + 8-bit exponent), 2 x (m1, m2 float + length half),
+    # 2 x (depth, half3 normal, 16-bit id), motion
+    assert den.memory_bytes() == (24 + 7 + 20 + 8 + 12 + 4 + 8) * n == 83 * n
     f, _ = synthetic.scene(64, 48, 0)  # albedo and ids, no emission
     f = Frame(f.color + 0.5, dataclasses.replace(f.gbuffer, emission=np.full((48, 64, 3), 0.5, F)), index=0)
     den.denoise(f)
     # + the albedo's history (2 x 4 half planes; this frame's albedo arrives in planes 0-2 of one of them)
-    assert den.memory_bytes() == 98 * n
+    assert den.memory_bytes() == 99 * n
     den.denoise(f)  # + the temporal gradient's lambda and relighting ratio, two floats per block, once history exists
-    assert DenoiserSettings().antilag_block == 4 and den.memory_bytes() == 98 * n + 8 * blocks
+    assert DenoiserSettings().antilag_block == 4 and den.memory_bytes() == 99 * n + 8 * blocks
     assert den.memory_bytes() / n <= 100  # the budget, with albedo, emission and ids
     flat = Denoiser(64, 48, DenoiserSettings(albedo_accumulate=False), device=cl_device)
     flat.denoise(f)
-    assert flat.memory_bytes() == 88 * n  # + the albedo (half3)
+    assert flat.memory_bytes() == 89 * n  # + the albedo (half3)
     seq = synthetic.sequence(20, 10, 2)
     outs = list(denoise_sequence([f for f, _ in seq], device=cl_device))
     assert len(outs) == 2 and outs[0].shape == (10, 20, 3)
@@ -258,7 +260,7 @@ def test_other_vector_widths_match_numpy(cl_device, vw):
             x, y = a.denoise(f), b.denoise(f)
             np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5 * float(np.abs(y).max()))
             # lengths are fractional where the temporal gradient shortened them: equal to float rounding
-            np.testing.assert_allclose(a.history_length(), b.history_length(), rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(a.history_length(), b.history_length(), rtol=2.0 ** -10, atol=1e-5)
 
 
 def test_emitter_darker_than_its_emission_does_not_spread_negative_light(make):

@@ -10,6 +10,8 @@
  *   LUM_R/G/B   luminance weights (DenoiserSettings.LUMINANCE_WEIGHTS)
  *   WEIGHT_EXP2_MIN  log2 of the floor of the edge-stopping exponential
  *   SIGMA_NORMAL  integer exponent of the normal weight (DenoiserSettings.sigma_normal)
+ *   HISTORY_UNORM, HISTORY_EXP_MIN/MAX/BIAS  the colour history's format (pack.cl's pack_history)
+ *   ID_HASH     the multiplier of the object ids' fold to 16 bits (pack.cl's pack_ids)
  */
 #ifndef SVGF_COMMON_H
 #define SVGF_COMMON_H
@@ -171,6 +173,39 @@ LOAD_ROW_AS(load_row_int, int, intV, int, VLOAD, LOAD_SCALAR)
 #define VLOAD_USHORT_AS_INT(q) CAT(convert_int, VW)(VLOAD(q))
 #endif
 #define LOAD_USHORT_AS_INT(q) ((int)*(q))
+#if VW == 1
+#define CONVERT_USHORTV convert_ushort
+#define CONVERT_UCHARV convert_uchar
+#define VLOAD_USHORT_AS_FLOAT(q) ((float)*(q))
+#define VLOAD_UCHAR_AS_INT(q) ((int)*(q))
+#else
+#define CONVERT_USHORTV CAT(convert_ushort, VW)
+#define CONVERT_UCHARV CAT(convert_uchar, VW)
+#define VLOAD_USHORT_AS_FLOAT(q) CONVERT_FLOATV(VLOAD(q))
+#define VLOAD_UCHAR_AS_INT(q) CONVERT_INTV(VLOAD(q))
+#endif
+#define LOAD_USHORT_AS_FLOAT(q) ((float)*(q))
+#define LOAD_UCHAR_AS_INT(q) ((int)*(q))
+LOAD_ROW_AS(load_row_ushort, ushort, floatV, float, VLOAD_USHORT_AS_FLOAT, LOAD_USHORT_AS_FLOAT)
+LOAD_ROW_AS(load_row_uchar, uchar, intV, int, VLOAD_UCHAR_AS_INT, LOAD_UCHAR_AS_INT)
+
+/* The colour history (pack.cl's pack_history): per pixel three 16-bit fractions q (planes 0-2) and
+ * one shared 8-bit exponent e (plane 3, bytes, biased by HISTORY_EXP_BIAS): c = ldexp(q / HISTORY_UNORM, e). */
+#define HISTORY_EXP(h, n) ((const __global uchar *)((h) + 3 * (n)))
+inline float3 load_history(const __global ushort *h, int j, int n)
+{
+    const int e = (int)HISTORY_EXP(h, n)[j] - HISTORY_EXP_BIAS;
+    return ldexp((float3)(h[j], h[n + j], h[2 * n + j]) * (1.0f / HISTORY_UNORM), e);
+}
+
+inline void load_row_history(const __global ushort *h, int x, int y, int W, int n, floatV *r, floatV *g, floatV *b)
+{
+    const intV e = load_row_uchar(HISTORY_EXP(h, n), x, y, W) - HISTORY_EXP_BIAS;
+    *r = ldexp(load_row_ushort(h, x, y, W) * (1.0f / HISTORY_UNORM), e);
+    *g = ldexp(load_row_ushort(h + n, x, y, W) * (1.0f / HISTORY_UNORM), e);
+    *b = ldexp(load_row_ushort(h + 2 * n, x, y, W) * (1.0f / HISTORY_UNORM), e);
+}
+
 /* Object ids are 16-bit (pack_ids folds the host's 32-bit ids). */
 LOAD_ROW_AS(load_row_id, ushort, intV, int, VLOAD_USHORT_AS_INT, LOAD_USHORT_AS_INT)
 
@@ -298,8 +333,15 @@ inline void store_rgb(__global float *p, int count, floatV r, floatV g, floatV b
     }
 #define STORE_SCALAR(v, q) (*(q) = (v))
 #define STORE_FLOAT_AS_HALF(v, q) vstore_half((v), 0, (q))
+/* whole numbers in range only (the history's fractions and exponents) */
+#define VSTORE_AS_USHORT(v, q) VSTORE(CONVERT_USHORTV(v), (q))
+#define STORE_AS_USHORT(v, q) (*(q) = (ushort)(v))
+#define VSTORE_AS_UCHAR(v, q) VSTORE(CONVERT_UCHARV(v), (q))
+#define STORE_AS_UCHAR(v, q) (*(q) = (uchar)(v))
 STORE_ROW_AS(store_row, float, VSTORE, STORE_SCALAR)
 STORE_ROW_AS(store_row_half, half, VSTORE_HALF, STORE_FLOAT_AS_HALF)
+STORE_ROW_AS(store_row_ushort, ushort, VSTORE_AS_USHORT, STORE_AS_USHORT)
+STORE_ROW_AS(store_row_uchar, uchar, VSTORE_AS_UCHAR, STORE_AS_UCHAR)
 
 inline void store_row3(__global float *p, int n, int x, int y, int W, floatV r, floatV g, floatV b)
 {

@@ -20,7 +20,8 @@
  * changed region converges to the new signal in a frame or two instead of 1 / alpha frames.
  * temporal.cl also scales the reprojected history by the ratio (with has_relight), so a moving light
  * is followed without discarding the history's low noise.
- * Buffers: illum 3 planes (n = W*H); prev_moments m1, m2, length planes; grad two planes of one float
+ * Buffers: illum 3 planes (n = W*H); prev_moments m1, m2 float planes, then the length as a half plane
+ * (LEN_PLANE); grad two planes of one float
  * per block (lambda, then ratio), row-major over ceil(W / block) x ceil(H / block).
  * Launch: where block divides VW (> 1) a work-item owns VW / block blocks side by side (VW adjacent
  * pixels of each of the block's rows: vector loads where their footprints are adjacent), grid

@@ -1,10 +1,14 @@
 /* Half packing. pack_half3: interleaved (H,W,3) float32 from the host -> planar half (3 planes); the
  * inputs that are stored as half (albedo, normals) are quantised here, once per frame.
- * pack_ids: the host's 32-bit object ids -> 16 bits, folded as id ^ (id >> 16), so ids below 65536
- * keep their value and two larger ids collide only when their folds agree (the depth and normal
- * tests still apply there).
- * pack_planar_half3: planar float (3 planes) -> planar half: the colour history is kept as half, its
- * values capped at +-HISTORY_MAX (the largest finite half) so that none becomes inf. */
+ * pack_ids: the host's 32-bit object ids -> 16 bits: the low half XOR the high half times ID_HASH (odd,
+ * so distinct high halves stay distinct), truncated. Ids below 65536 keep their value; larger ids
+ * (e.g. instance << 16 | object) collide only as a hash does, not in patterns (the depth and normal
+ * tests still apply where two do).
+ * pack_history: planar float RGB (3 planes) -> the colour history's format, 7 bytes a pixel: the
+ * largest channel m = f 2^e (f in [0.5, 1), frexp) gives a shared exponent e, clamped to
+ * [HISTORY_EXP_MIN, HISTORY_EXP_MAX] and stored biased by HISTORY_EXP_BIAS in a byte plane, and each
+ * channel is stored as the 16-bit fraction q = rint(c 2^-e HISTORY_UNORM) (negative values as 0):
+ * the largest channel to within 2^-16 of itself at any brightness. common.h's load_history reads it. */
 #include "common.h"
 
 __kernel void pack_half3(const __global float *src, __global half *dst, const ElementParams p)
@@ -18,14 +22,19 @@ __kernel void pack_half3(const __global float *src, __global half *dst, const El
     store_row_half(dst + 2 * n, i0, 0, n, b);
 }
 
-__kernel void pack_planar_half3(const __global float *src, __global half *dst, const ElementParams p)
+__kernel void pack_history(const __global float *src, __global ushort *dst, const ElementParams p)
 {
     const int n = p.n;
     ELEMENTS(i0, count, n);
-    intV inside;
+    intV inside, e;
+    floatV c[3];
     for (int k = 0; k < 3; ++k)
-        store_row_half(dst + k * n, i0, 0, n,
-                       clamp(load_row(src + k * n, i0, 0, n, &inside), -HISTORY_MAX, HISTORY_MAX));
+        c[k] = fmax(load_row(src + k * n, i0, 0, n, &inside), 0.0f);
+    frexp(fmax(fmax(c[0], c[1]), c[2]), &e);
+    e = clamp(e, HISTORY_EXP_MIN, HISTORY_EXP_MAX);
+    for (int k = 0; k < 3; ++k)
+        store_row_ushort(dst + k * n, i0, 0, n, clamp(rint(ldexp(c[k], -e) * HISTORY_UNORM), 0.0f, HISTORY_UNORM));
+    store_row_uchar((__global uchar *)(dst + 3 * n), i0, 0, n, CONVERT_FLOATV(e + HISTORY_EXP_BIAS));
 }
 
 __kernel void pack_ids(const __global uint *src, __global ushort *dst, const ElementParams p)
@@ -34,6 +43,6 @@ __kernel void pack_ids(const __global uint *src, __global ushort *dst, const Ele
     ELEMENTS(i0, count, n);
     for (int k = 0; k < count; ++k) {
         const uint v = src[i0 + k];
-        dst[i0 + k] = (ushort)(v ^ (v >> 16));
+        dst[i0 + k] = (ushort)(v ^ ((v >> 16) * ID_HASH));
     }
 }

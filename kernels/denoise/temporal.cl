@@ -21,8 +21,8 @@
  * which says nothing.
  *
  * Buffers (planar, n = W*H per plane): illum 3 planes; motion interleaved (x, y) per pixel;
- * prev_color 3 half planes (the history is stored as half: pack_planar_half3); prev_moments / moments: m1, m2, length
- * planes; normals planar half. */
+ * prev_color the colour history (pack_history's format, read by load_history); prev_moments / moments:
+ * m1, m2 float planes, then the length as a half plane (LEN_PLANE); normals planar half. */
 #include "common.h"
 
 typedef struct {
@@ -32,11 +32,11 @@ typedef struct {
 
 inline float3 load3(const __global float *p, int i, int n) { return (float3)(p[i], p[n + i], p[2 * n + i]); }
 
-#define TEMPORAL_ARGS                                                                                       \
-    const __global float *illum, const __global float *motion, const __global float *depth,                 \
-        const __global half *normal, const __global ushort *ids, const __global float *prev_depth,          \
-        const __global half *prev_normal, const __global ushort *prev_ids, const __global half *prev_color, \
-        const __global float *prev_moments, const __global float *antilag, __global float *out_color,       \
+#define TEMPORAL_ARGS                                                                                         \
+    const __global float *illum, const __global float *motion, const __global float *depth,                   \
+        const __global half *normal, const __global ushort *ids, const __global float *prev_depth,            \
+        const __global half *prev_normal, const __global ushort *prev_ids, const __global ushort *prev_color, \
+        const __global float *prev_moments, const __global float *antilag, __global float *out_color,         \
         __global float *moments, const TemporalParams p
 #define TEMPORAL_PASS                                                                                        \
     illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_color, prev_moments, antilag, \
@@ -75,7 +75,7 @@ inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
                     if (!history_tap(r, pass, t, W, H, n, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos,
                                      &j, &w))
                         continue;
-                    h.c += w * load3h(prev_color, j, n);
+                    h.c += w * load_history(prev_color, j, n);
                     h.m1 += w * prev_moments[j];
                     h.m2 += w * prev_moments[n + j];
                     h.len += w * vload_half(j, LEN_PLANE(prev_moments, n));
@@ -148,9 +148,11 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
         intV inside;
         const floatV w =
             row_tap_weight(sf, fp, t, tx, ty, prev_depth, prev_normal, prev_ids, p.has_ids, p.normal_cos, W, n);
-        hr += w * load_row_half(prev_color, tx, ty, W);
-        hg += w * load_row_half(prev_color + n, tx, ty, W);
-        hb += w * load_row_half(prev_color + 2 * n, tx, ty, W);
+        floatV qr, qg, qb;
+        load_row_history(prev_color, tx, ty, W, n, &qr, &qg, &qb);
+        hr += w * qr;
+        hg += w * qg;
+        hb += w * qb;
         h1 += w * load_row(prev_moments, tx, ty, W, &inside);
         h2 += w * load_row(prev_moments + n, tx, ty, W, &inside);
         hl += w * load_row_half(LEN_PLANE(prev_moments, n), tx, ty, W);
