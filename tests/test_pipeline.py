@@ -30,12 +30,15 @@ def flat_frame(w, h, value, index=0):
                                                        albedo=np.full((h, w, 3), 0.5, F)), index=index)
 
 
-def test_constant_image_stays_constant(make):
+@pytest.mark.parametrize("value", [0.7, 3e-7, 2e5])
+def test_constant_image_stays_constant(make, value):
+    """At any brightness: a dim render in absolute units, a light seen in a mirror (demodulated by the
+    0.5 albedo: 4e5, far past half's 65504)."""
     den = make(40, 24)
-    for t in range(5):
-        out = den.denoise(flat_frame(40, 24, 0.7, t))
+    for t in range(8):
+        out = den.denoise(flat_frame(40, 24, value, t))
         # the history keeps 16 bits of the pixel's largest channel (rounding <= 2^-16 of it)
-        np.testing.assert_allclose(out, 0.7, rtol=2.0 ** -16)
+        np.testing.assert_allclose(out, value, rtol=2.0 ** -16)
 
 
 def test_static_noisy_sequence_converges_and_beats_both_baselines(make):
