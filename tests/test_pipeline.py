@@ -207,6 +207,23 @@ def test_opencl_equals_numpy_over_a_moving_sequence(cl_device):
     assert x[8, 40, 0] > 5.0  # the emitter keeps its emission
 
 
+def test_large_object_ids_keep_objects_apart(make):
+    """Ids past 16 bits (instance << 16 | object) are folded on the device: 1 and 0x10000, which a plain
+    id ^ (id >> 16) merges, must stay two objects: where the id under a still pixel changes, its history
+    restarts (length 1); elsewhere it goes on."""
+    w, h = 48, 16
+    den = make(w, h)
+    ids = np.full((h, w), 1, np.uint32)
+    for t in range(3):
+        f = flat_frame(w, h, 0.7, t)
+        if t == 2:
+            ids = ids.copy()
+            ids[:, 20:] = 0x10000
+        den.denoise(Frame(f.color, dataclasses.replace(f.gbuffer, object_id=ids), index=t))
+    length = den.history_length()
+    assert np.all(length[:, 20:] == 1) and np.all(length[:, :20] == 3)
+
+
 def test_bad_input_raises_naming_the_field(make):
     den = make(32, 24)
     good, _ = synthetic.scene(32, 24, 0)
