@@ -7,11 +7,11 @@ remodulate -> read back.
 Device memory (planar buffers, n = W*H): two scratch colour buffers (3n float, one doubles as the
 upload staging area), two variance planes that first hold the motion vectors, the colour history
 (7 bytes a pixel: three 16-bit fractions and a shared exponent), two moment buffers (m1, m2 float,
-length half), two G-buffers (depth float, normal half3, 16-bit id: current and previous) and, once a
-frame brings one, the albedo's history (two buffers of 4 half planes, with albedo_accumulate; this
-frame's albedo arrives in planes 0-2 of one): 83 bytes per pixel, 99 with an albedo (89 without
-albedo_accumulate: a half3 albedo buffer), plus 8 bytes per antilag_block^2 block once history
-exists. The emission has no buffer (it is uploaded where it is consumed).
+length half), two G-buffers (depth float, normal half3: current and previous) and, once a frame
+brings them, two 16-bit id planes and the albedo's history (two buffers of 4 half planes, with
+albedo_accumulate; this frame's albedo arrives in planes 0-2 of one): 79 bytes per pixel, 83 with
+ids, 99 with ids and an albedo (89 without albedo_accumulate: a half3 albedo buffer), plus 8 bytes
+per antilag_block^2 block once history exists. The emission has no buffer (it is uploaded where it is consumed).
 """
 
 from __future__ import annotations
@@ -67,8 +67,8 @@ class Buffers:
                                pack_history: three 16-bit fraction planes and a byte plane of shared exponents)
       moments[2]    10n bytes  m1, m2 (float planes), history length (a half plane): [parity] this frame's,
                                [1 - parity] the last one's
-      depth[2], normal[2] (half3), ids[2] (16-bit, pack_ids): this frame's and the last frame's G-buffer,
-                               same parity rule
+      depth[2], normal[2] (half3), ids[2] (16-bit, pack_ids; allocated by the first frame with ids): this
+                               frame's and the last frame's G-buffer, same parity rule
     Transient, one frame:
       scratch[2]    3n float   illumination, its accumulation, the à-trous ping-pong, the output
       motion        8n bytes   the motion vectors until accumulation has read them
@@ -92,7 +92,7 @@ class Buffers:
     moments: list
     depth: list
     normal: list
-    ids: list
+    ids: list | None
     motion: object
     variance: list
     albedo: object = None
@@ -128,7 +128,7 @@ class Denoiser:
             self.buffers = Buffers(
                 history=self._alloc(7 * n), scratch=[self._alloc(12 * n), self._alloc(12 * n)],
                 moments=[self._alloc(10 * n), self._alloc(10 * n)], depth=[self._alloc(4 * n), self._alloc(4 * n)],
-                normal=[self._alloc(6 * n), self._alloc(6 * n)], ids=[self._alloc(2 * n), self._alloc(2 * n)],
+                normal=[self._alloc(6 * n), self._alloc(6 * n)], ids=None,
                 motion=motion, variance=[motion.get_sub_region(0, 4 * n), motion.get_sub_region(off, 4 * n)])
         self._parity = 0  # which of the [2] buffers hold this frame's data
         self._has_history = False
@@ -220,6 +220,8 @@ class Denoiser:
         if g.emission is not None:  # no buffer of its own: held by scratch[0] until subtract_emission reads it
             upload(b.scratch[0], g.emission)
         if g.object_id is not None:
+            if b.ids is None:
+                b.ids = [self._alloc(2 * self.n), self._alloc(2 * self.n)]
             upload(stage, g.object_id)
             self.passes.pack_ids(stage, b.ids[cur])
         upload(b.depth[cur], g.depth)

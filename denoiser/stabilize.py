@@ -140,7 +140,7 @@ class Stabilizer:
             self._len = [self._alloc(4 * n), self._alloc(4 * n)]
             self._depth = [self._alloc(4 * n), self._alloc(4 * n)]
             self._normal = [self._alloc(6 * n), self._alloc(6 * n)]
-            self._ids = [self._alloc(2 * n), self._alloc(2 * n)]  # 16-bit (pack_ids)
+            self._ids = None  # 16-bit (pack_ids), allocated by the first frame with ids
             self._hist = self._alloc(16 * n)
             b = self._settings.relight_block
             self._grid = (-(-self.width // b), -(-self.height // b)) if b else (1, 1)
@@ -179,6 +179,8 @@ class Stabilizer:
                                 params.PACK.params.pack(n=n))
             cl.enqueue_copy(q, self._depth[cur], np.ascontiguousarray(g.depth))
             if has_ids:  # through the staging buffer, folded to 16 bits
+                if self._ids is None:
+                    self._ids = [self._alloc(2 * n), self._alloc(2 * n)]
                 cl.enqueue_copy(q, self._cur, np.ascontiguousarray(g.object_id))
                 self.device.enqueue(self._pack_ids, (-(-n // self.device.vector_width),), self._cur, self._ids[cur],
                                     params.PACK.params.pack(n=n))
@@ -191,8 +193,9 @@ class Stabilizer:
             rows = (-(-self.width // self.device.vector_width), self.height)
             if self._has_history:
                 self.device.enqueue(self._reproj, rows, self._out[prev], self._len[prev], self._motion,
-                                    self._depth[cur], self._normal[cur], self._ids[cur], self._depth[prev],
-                                    self._normal[prev], self._ids[prev], self._hist, struct)
+                                    self._depth[cur], self._normal[cur], self._ids[cur] if has_ids else None,
+                                    self._depth[prev], self._normal[prev],
+                                    self._ids[prev] if has_ids and self._had_ids else None, self._hist, struct)
                 if self.settings.relight_block > 0:
                     self.device.enqueue(self._ratio_k, self._grid, self._cur, self._hist, self._ratio, struct)
             self.device.enqueue(self._stab, rows, self._cur, self._hist, self._ratio, self._depth[cur],

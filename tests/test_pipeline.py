@@ -240,23 +240,27 @@ def test_bad_input_raises_naming_the_field(make):
 
 def test_memory_and_sequence_helpers(cl_device):
     """memory_bytes() is exactly the inventory the pipeline's docstring states (64x48: no alignment padding):
-    83 bytes per pixel, 99 with an albedo, 89 with one but no albedo_accumulate; the emission adds nothing."""
+    79 bytes per pixel, 83 with ids, 99 with ids and an albedo, 89 with both but no albedo_accumulate; the
+    emission adds nothing."""
     n, blocks = 64 * 48, (64 // 4) * (48 // 4)
     den = Denoiser(64, 48, device=cl_device)
     # 2 scratch float3, history (3 x 16-bit + 8-bit exponent), 2 x (m1, m2 float + length half),
-    # 2 x (depth, half3 normal, 16-bit id), motion
-    assert den.memory_bytes() == (24 + 7 + 20 + 8 + 12 + 4 + 8) * n == 83 * n
+    # 2 x (depth, half3 normal), motion
+    assert den.memory_bytes() == (24 + 7 + 20 + 8 + 12 + 8) * n == 79 * n
     f, _ = synthetic.scene(64, 48, 0)  # albedo and ids, no emission
     f = Frame(f.color + 0.5, dataclasses.replace(f.gbuffer, emission=np.full((48, 64, 3), 0.5, F)), index=0)
     den.denoise(f)
-    # + the albedo's history (2 x 4 half planes; this frame's albedo arrives in planes 0-2 of one of them)
-    assert den.memory_bytes() == 99 * n
+    # + 2 x 16-bit ids, the albedo's history (2 x 4 half planes; this frame's albedo arrives in planes 0-2 of one)
+    assert den.memory_bytes() == (79 + 4 + 16) * n
     den.denoise(f)  # + the temporal gradient's lambda and relighting ratio, two floats per block, once history exists
     assert DenoiserSettings().antilag_block == 4 and den.memory_bytes() == 99 * n + 8 * blocks
     assert den.memory_bytes() / n <= 100  # the budget, with albedo, emission and ids
     flat = Denoiser(64, 48, DenoiserSettings(albedo_accumulate=False), device=cl_device)
     flat.denoise(f)
-    assert flat.memory_bytes() == 89 * n  # + the albedo (half3)
+    assert flat.memory_bytes() == 89 * n  # + ids, the albedo (half3)
+    no_ids = Denoiser(64, 48, device=cl_device)
+    no_ids.denoise(Frame(f.color, dataclasses.replace(f.gbuffer, object_id=None), index=0))
+    assert no_ids.memory_bytes() == 95 * n  # + the albedo's history only
     seq = synthetic.sequence(20, 10, 2)
     outs = list(denoise_sequence([f for f, _ in seq], device=cl_device))
     assert len(outs) == 2 and outs[0].shape == (10, 20, 3)

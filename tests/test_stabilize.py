@@ -103,9 +103,14 @@ def test_a_smooth_change_of_lighting_does_not_lag(make):
 
 
 def test_a_stabiliser_without_relighting_holds_no_ratio_plane(cl_device):
-    """relight_block 0: no ratio pass, one float for the (unread) ratio argument; 92 bytes per pixel."""
-    assert Stabilizer(40, 24, StabilizerSettings(relight_block=0), device=cl_device).memory_bytes() == 92 * 40 * 24 + 4
-    assert Stabilizer(40, 24, device=cl_device).memory_bytes() == 92 * 40 * 24 + 4 * 5 * 3  # 8x8 blocks
+    """relight_block 0: no ratio pass, one float for the (unread) ratio argument; 88 bytes per pixel, 92
+    once a frame brings object ids (two 16-bit planes)."""
+    assert Stabilizer(40, 24, StabilizerSettings(relight_block=0), device=cl_device).memory_bytes() == 88 * 40 * 24 + 4
+    st = Stabilizer(40, 24, device=cl_device)
+    assert st.memory_bytes() == 88 * 40 * 24 + 4 * 5 * 3  # 8x8 blocks
+    f, _ = synthetic.scene(40, 24, 0)  # with ids
+    st.step(f, f.color)
+    assert st.memory_bytes() == 92 * 40 * 24 + 4 * 5 * 3
     with pytest.raises(AttributeError):
         Stabilizer(8, 8, device=cl_device).settings = StabilizerSettings(relight_block=2)
 
