@@ -90,7 +90,7 @@ def main(argv=None):
         oidn = "- | - | - | -" if o is None else (f"{o:.0f} | {oc:.0f} | {o / r['ms_per_frame']:.1f}x | "
                                                    f"{oc / r['cpu_ms_per_frame']:.1f}x")
         print(f"| {r['size']} | {cells} | {r['ms_per_frame']:.1f} | {r['ms_per_megapixel']:.1f} | "
-              f"{r['cpu_ms_per_frame']:.0f} | {r['cpu_ms_per_frame'] / cores:.0f} | {r['bytes_per_pixel']:.0f} "
+              f"{r['cpu_ms_per_frame']:.0f} | {r['cpu_ms_per_frame'] / cores:.0f} | {r['bytes_per_pixel']:.1f} "
               f"| {oidn} |")
     mpx = [r["ms_per_megapixel"] for r in rows]
     print(f"\nms per megapixel spread: {min(mpx):.1f} .. {max(mpx):.1f} "
