@@ -167,23 +167,21 @@ inline floatV load_row(const __global float *p, int x, int y, int W, intV *insid
 #define LOAD_SCALAR(q) (*(q))
 LOAD_ROW_AS(load_row_half, half, floatV, float, VLOAD_HALF, LOAD_HALF_AS_FLOAT)
 LOAD_ROW_AS(load_row_int, int, intV, int, VLOAD, LOAD_SCALAR)
-#if VW == 1
-#define VLOAD_USHORT_AS_INT(q) ((int)*(q))
-#else
-#define VLOAD_USHORT_AS_INT(q) CAT(convert_int, VW)(VLOAD(q))
-#endif
-#define LOAD_USHORT_AS_INT(q) ((int)*(q))
+/* Row loads of 16-bit and 8-bit planes (ids, the history's fractions and exponents), widened. */
 #if VW == 1
 #define CONVERT_USHORTV convert_ushort
 #define CONVERT_UCHARV convert_uchar
+#define VLOAD_USHORT_AS_INT(q) ((int)*(q))
 #define VLOAD_USHORT_AS_FLOAT(q) ((float)*(q))
 #define VLOAD_UCHAR_AS_INT(q) ((int)*(q))
 #else
 #define CONVERT_USHORTV CAT(convert_ushort, VW)
 #define CONVERT_UCHARV CAT(convert_uchar, VW)
+#define VLOAD_USHORT_AS_INT(q) CONVERT_INTV(VLOAD(q))
 #define VLOAD_USHORT_AS_FLOAT(q) CONVERT_FLOATV(VLOAD(q))
 #define VLOAD_UCHAR_AS_INT(q) CONVERT_INTV(VLOAD(q))
 #endif
+#define LOAD_USHORT_AS_INT(q) ((int)*(q))
 #define LOAD_USHORT_AS_FLOAT(q) ((float)*(q))
 #define LOAD_UCHAR_AS_INT(q) ((int)*(q))
 LOAD_ROW_AS(load_row_ushort, ushort, floatV, float, VLOAD_USHORT_AS_FLOAT, LOAD_USHORT_AS_FLOAT)
