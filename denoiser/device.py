@@ -320,5 +320,10 @@ class BufferPool:
         self.buffers.append(b)
         return b
 
+    def free(self, buf) -> None:
+        """Release one of this pool's buffers (a buffer whose size no longer fits the settings)."""
+        self.buffers = [b for b in self.buffers if b is not buf]
+        buf.release()
+
     def nbytes(self) -> int:
         return int(sum(b.size for b in self.buffers))

@@ -133,8 +133,10 @@ class Passes:
         return -(-self.W // b), -(-self.H // b)
 
     def temporal_gradient(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_moments,
-                          grad, s: DenoiserSettings):
-        """lambda, then the relighting ratio, per block (gradient.cl) into `grad` (2 x gradient_grid floats)."""
+                          grad, s: DenoiserSettings, has_state: bool = False):
+        """lambda, the relighting ratio, then the adaptive gate's change statistic, per block (gradient.cl)
+        into `grad` (3 x gradient_grid floats). has_state: its third plane holds the statistic of the last
+        frame, on the same block grid (it is read, then updated)."""
         vw, b = self.device.vector_width, int(s.antilag_block)
         grid = (-(-self.W // vw), -(-self.H // b)) if vw > 1 and vw % b == 0 else self.gradient_grid(s)
         self._launch(params.GRADIENT, grid, locals(), W=self.W, H=self.H,
@@ -142,7 +144,9 @@ class Passes:
                      depth_tol=s.reproj_depth_tolerance, depth_rel=s.reproj_depth_relative,
                      normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight, block=s.antilag_block,
                      min_history=s.variance_min_history, noise_k=s.antilag_noise_k, gain=s.antilag_gain,
-                     relight_strength=s.antilag_relight_strength, relight_max=s.antilag_relight_max)
+                     relight_strength=s.antilag_relight_strength, relight_max=s.antilag_relight_max,
+                     relight_adaptive=s.antilag_relight_adaptive, has_state=has_state,
+                     relight_memory=s.antilag_relight_memory)
 
     def temporal_accumulate(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
                             prev_color, prev_moments, out_color, moments, has_history: bool,

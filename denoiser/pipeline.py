@@ -79,8 +79,8 @@ class Buffers:
       albedo_hist[2] 4n half  accumulated albedo R, G, B and its luminance's second moment (parity rule);
                               this frame's albedo is uploaded into planes 0-2 of [parity] and accumulated in
                               place; demodulation and remodulation derive the albedo they use from it
-    Once history exists (with antilag): antilag, two floats per antilag_block^2 pixels (the gradient's lambda
-      plane, then its relighting ratio plane)
+    Once history exists (with antilag): antilag, three floats per antilag_block^2 pixels (the gradient's
+      lambda plane, its relighting ratio plane, then the adaptive gate's change statistic, kept between frames)
     Aliases (same memory, never live at once):
       staging       = scratch[1]: host uploads land here before packing (albedo, normal, ids) and demodulation
       variance[0/1] = two 4n sub-regions of `motion`, written only after accumulation
@@ -134,6 +134,7 @@ class Denoiser:
         self._has_history = False
         self._had_ids = False
         self._albedo_hist_ok = False  # the last frame accumulated an albedo (so albedo_hist[prev] is valid)
+        self._antilag_grid, self._antilag_state = None, False  # the gradient buffer's block grid; its e is valid
         self._last_var = None
         self.frames = 0
 
@@ -258,14 +259,19 @@ class Denoiser:
         has_history = self._has_history and s.temporal
         antilag = None
         if has_history and s.antilag:
-            if b.antilag is None:
-                gw, gh = self.passes.gradient_grid(s)
-                b.antilag = self._alloc(8 * gw * gh)  # lambda, then the relighting ratio
+            grid = self.passes.gradient_grid(s)
+            if b.antilag is None or self._antilag_grid != grid:  # a new antilag_block: a new grid, no state
+                if b.antilag is not None:
+                    self._pool.free(b.antilag)
+                b.antilag = self._alloc(12 * grid[0] * grid[1])  # lambda, the relighting ratio, the gate's e
+                self._antilag_grid, self._antilag_state = grid, False
             antilag = b.antilag
             self.passes.temporal_gradient(
                 f.illum, b.motion if f.has_motion else None, b.depth[cur], b.normal[cur],
                 b.ids[cur] if f.has_ids else None, b.depth[prev], b.normal[prev],
-                b.ids[prev] if (f.has_ids and self._had_ids) else None, b.moments[prev], antilag, s)
+                b.ids[prev] if (f.has_ids and self._had_ids) else None, b.moments[prev], antilag, s,
+                has_state=self._antilag_state)
+        self._antilag_state = antilag is not None  # the gate's statistic is only valid from one frame to the next
         self.passes.temporal_accumulate(
             f.illum, b.motion if f.has_motion else None, b.depth[cur], b.normal[cur], b.ids[cur] if f.has_ids else None,
             b.depth[prev], b.normal[prev], b.ids[prev] if (f.has_ids and self._had_ids) else None, b.history,

@@ -265,13 +265,17 @@ def clamp_history(hcol, illum, depth, acc, s: DenoiserSettings):
 
 
 def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_moments,
-                      s: DenoiserSettings):
-    """gradient.cl: lambda and the relighting ratio per block of antilag_block^2 pixels, (2, ceil(H/B),
-    ceil(W/B)). Over a block's pixels
+                      s: DenoiserSettings, prev_state=None):
+    """gradient.cl: lambda, the relighting ratio and the adaptive gate's change statistic e per block of
+    antilag_block^2 pixels, (3, ceil(H/B), ceil(W/B)). Over a block's pixels
     whose 2x2 footprint passes the back-projection tests and whose history is at least variance_min_history
     frames long: C, H = means of this frame's luminance and of
-    the reprojected m1, se = sqrt(mean reprojected variance m2 - m1^2 / count);
-    lambda = clamp(gain * max(|C - H| - noise_k * se, 0) / max(C, H), 0, 1)."""
+    the reprojected m1, r = se^2 = mean reprojected variance m2 - m1^2 / count;
+    lambda = clamp(gain * max(|C - H| - noise_k * se, 0) / max(C, H), 0, 1);
+    ratio = clamp(1 + strength (C - H) / H, 1 / max, max), strength = relight_strength times, with
+    relight_adaptive, q / (q + r), q = max(e_prev - r, 0) (0 without prev_state, last frame's e plane);
+    then e = e_prev + (1 - memory) ((C - H)^2 - e_prev) (C - H)^2 without a state; blocks with no
+    counted pixel keep e_prev)."""
     h, w = depth.shape
     b = int(s.antilag_block)
     gh, gw = -(-h // b), -(-w // b)
@@ -292,13 +296,23 @@ def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal
     cnt, sc, sv, sh = blocks(np.ones((h, w), F)), blocks(lum), blocks(hvar), blocks(hist)
     inv = F(1) / np.maximum(cnt, F(1))
     c, hh = sc * inv, sh * inv
-    se = np.sqrt(sv * inv * inv)
+    r = (sv * inv * inv).astype(F)
+    se = np.sqrt(r)
     excess = np.maximum(np.abs(c - hh) - F(s.antilag_noise_k) * se, F(0))
     lam = np.clip(F(s.antilag_gain) * excess / np.maximum(np.maximum(c, hh), FLT_MIN), F(0), F(1))
+    d = (c - hh).astype(F)
+    e_prev = np.zeros((gh, gw), F) if prev_state is None else prev_state.astype(F)
+    strength = np.full((gh, gw), F(s.antilag_relight_strength), F)
+    e = e_prev
+    if s.antilag_relight_adaptive:
+        q = np.maximum(e_prev - r, F(0)) if prev_state is not None else np.zeros((gh, gw), F)
+        strength = strength * (q / np.maximum(q + r, FLT_MIN))
+        e_new = e_prev + F(1 - F(s.antilag_relight_memory)) * (d * d - e_prev) if prev_state is not None else d * d
+        e = np.where(cnt > 0, e_new, e_prev)
     mx = F(s.antilag_relight_max)
-    ratio = np.clip(F(1) + F(s.antilag_relight_strength) * (c - hh) / np.where(hh > 0, hh, F(1)), F(1) / mx, mx)
+    ratio = np.clip(F(1) + strength * d / np.where(hh > 0, hh, F(1)), F(1) / mx, mx)
     ratio = np.where((cnt > 0) & (hh > 0), ratio, F(1))
-    return np.stack([np.where(cnt > 0, lam, F(0)), ratio]).astype(F)
+    return np.stack([np.where(cnt > 0, lam, F(0)), ratio, e]).astype(F)
 
 
 def antilag_at(grad, h: int, w: int, b: int):
@@ -552,6 +566,7 @@ class ReferenceDenoiser:
         self._prev = None
         self._albedo_hist = None  # (H,W,4) accumulated albedo + its luminance's second moment, or None
         self._last_var = self._last_len = None
+        self._grad_state = None  # the adaptive relighting gate's per-block change statistic of the last frame
 
     def reset(self) -> None:
         self._has_history = False
@@ -598,8 +613,12 @@ class ReferenceDenoiser:
         pmom = self._mom if has_history else np.zeros(illum.shape, F)
         grad = None
         if has_history and s.antilag:
+            state, b = self._grad_state, int(s.antilag_block)
+            if state is not None and state.shape != (-(-self.height // b), -(-self.width // b)):
+                state = None  # a new antilag_block: a new block grid
             grad = temporal_gradient(illum, g.motion, depth, normal, ids, prev[0], prev[1],
-                                     prev[2] if ids is not None else None, pmom, s)
+                                     prev[2] if ids is not None else None, pmom, s, state)
+        self._grad_state = None if grad is None else grad[2]
         integ, mom = temporal_accumulate(illum, g.motion, depth, normal, ids, prev[0], prev[1],
                                          prev[2] if ids is not None else None, hist, pmom, has_history, s, grad)
         mom[..., 2] = to_half(mom[..., 2])  # the history length is stored as half

@@ -82,21 +82,35 @@ class DenoiserSettings:
                                 "its current mean (what 1-spp noise alone would give).")
     antilag_gain: float = _f(1.0, 0.0, 100.0, "lambda = clamp(gain * excess / max(C, H), 0, 1): the blend factor "
                              "goes toward 1 by lambda, the history length shrinks by (1 - lambda).")
-    antilag_relight: bool = field(default=False, metadata={"doc": "Relight the history by the temporal gradient "
+    antilag_relight: bool = field(default=True, metadata={"doc": "Relight the history by the temporal gradient "
                                   "(kernels/denoise/gradient.cl): each block's reprojected history (colour and "
-                                  "first moment; the second by the square) is scaled by 1 + strength (C - H) / H, "
+                                  "first moment; the second by the square) is scaled by 1 + s (C - H) / H, "
                                   "bilinear between block centres, before the clamp and the blend, so the block "
-                                  "means follow a moving light faster than the per-pixel blend. On (strength 0.5): "
-                                  "light-sweep +2.0 dB, fence +1.1, cornell-moving +0.35, the other three -0.02 "
-                                  "to +0.06, temporal error -4% to +8%. Needs antilag. Off by default: on a still "
-                                  "synthetic scene with sparse, skewed 1-spp noise (most samples 0) and 4x4 blocks "
-                                  "it adds low-frequency noise (RMSE 1.47x the gradient's without it; "
-                                  "tests/test_antilag.py)."})
-    antilag_relight_strength: float = _f(0.5, 0.0, 1.0, "How far a block's history mean moves toward this "
-                                         "frame's per frame, on top of the per-pixel blend (0.35: light-sweep "
-                                         "0.5 dB less, still-scene RMSE +17%). Linear in this frame's mean, so "
-                                         "no drift on a still scene: a noise threshold instead made the skewed "
-                                         "1-spp block means drift up to 20% too bright.")
+                                  "means follow a moving light faster than the per-pixel blend. s = "
+                                  "antilag_relight_strength, times the adaptive gate below when "
+                                  "antilag_relight_adaptive is on. Needs antilag."})
+    antilag_relight_strength: float = _f(0.75, 0.0, 1.0, "The largest strength s of the relighting: 1 would "
+                                         "move a block's history mean all the way to this frame's (with the "
+                                         "adaptive gate fully open). Linear in this frame's mean, so no drift on "
+                                         "a still scene: a noise threshold instead made the skewed 1-spp block "
+                                         "means drift up to 20% too bright. 1: light-sweep +0.3 dB, fence +0.1, "
+                                         "but a still synthetic scene's brightness moves up to 5.3% in a frame "
+                                         "(0.75: 3.0%); 0.5: light-sweep -0.5 dB, fence -0.2.")
+    antilag_relight_adaptive: bool = field(default=True, metadata={"doc": "Scale the relighting strength per "
+                                           "block by q / (q + r), a Kalman-style gain: r = the block mean's "
+                                           "noise variance (the standard error squared), q = max(e - r, 0), e = "
+                                           "a running mean of past squared block changes (C - H)^2 over the "
+                                           "earlier frames only, so the gate does not depend on this frame's "
+                                           "noise (no drift). Where the lighting keeps changing, e >> r and the "
+                                           "block follows at once; on a still scene e ~ r and the history keeps "
+                                           "its length. Off (with strength 0.5, as it first shipped): light-sweep "
+                                           "31.15 vs 31.05 dB on, fence 29.80 vs 29.53, but temporal error up to "
+                                           "9% higher and a still synthetic 1-spp scene's RMSE 1.47x the "
+                                           "gradient's without relighting, against 1.07x with the gate."})
+    antilag_relight_memory: float = _f(0.7, 0.0, 0.99, "Per-frame decay of the adaptive gate's running mean e "
+                                       "of squared block changes: e = m e + (1 - m) (C - H)^2 after it is used. "
+                                       "0.5 (at strength 1): light-sweep +0.04 dB, still-scene RMSE 1.18x "
+                                       "instead of 1.09x; 0.85: light-sweep -0.2 dB, fence -0.15.")
     antilag_relight_max: float = _f(4.0, 1.0, 1000.0, "The ratio is limited to [1 / max, max] (a dark block's "
                                     "history against one lucky 1-spp path).")
 

@@ -64,6 +64,8 @@ GROUPS: dict[str, str] = {
     "antilag_gain": "antilag",
     "antilag_relight": "antilag",
     "antilag_relight_strength": "antilag",
+    "antilag_relight_adaptive": "antilag",
+    "antilag_relight_memory": "antilag",
     "antilag_relight_max": "antilag",
     "clamp_gated": "clamping",
     "clamp_radius": "clamping",

@@ -39,7 +39,7 @@ def brightness(outs, seq, t):
 
 def test_history_follows_a_light_change(impl):
     seq = light_switch()
-    base = DenoiserSettings(clamp_history=False)
+    base = DenoiserSettings(clamp_history=False, antilag_relight=False)
     on, off = run(impl, base, seq), run(impl, base.replace(antilag=False), seq)
     for t in (SWITCH + 1, SWITCH + 3):
         lag_on, lag_off = abs(1 - brightness(on, seq, t)), abs(1 - brightness(off, seq, t))
@@ -47,8 +47,9 @@ def test_history_follows_a_light_change(impl):
 
 
 def test_a_static_scene_is_left_alone(impl):
+    """The gradient's lambda alone (relighting has its own static-scene test below)."""
     seq = light_switch(gain=1.0)
-    base = DenoiserSettings(clamp_history=False)
+    base = DenoiserSettings(clamp_history=False, antilag_relight=False)
     on, off = run(impl, base, seq), run(impl, base.replace(antilag=False), seq)
     for t in range(4, N):
         assert abs(brightness(on, seq, t) - brightness(off, seq, t)) < 0.05
@@ -76,26 +77,60 @@ def test_the_gated_clamp_still_follows_a_light_change(impl):
     assert abs(1 - brightness(gated, seq, t)) < 0.8 * abs(1 - brightness(none, seq, t))
 
 
+def light_ramp(rate: float = 1.1, seed: int = 3):
+    """The static synthetic scene; from frame SWITCH on its light grows by `rate` every frame (a light
+    that keeps changing, like a light moving across the scene)."""
+    out = []
+    for t in range(N):
+        f, clean = synthetic.scene(W, H, t, seed=seed, firefly_rate=0)
+        hit = np.isfinite(f.gbuffer.depth)
+        k = F(rate ** max(0, t - SWITCH + 1))
+        color, clean = f.color.copy(), clean.copy()
+        color[hit] *= k
+        clean[hit] *= k
+        out.append((Frame(color, f.gbuffer, index=t), clean, hit))
+    return out
+
+
 def test_relighting_follows_a_light_change_at_once(impl):
-    """With antilag_relight the block means of the history follow the light at once: one frame after the
-    light doubles the output is at 0.93 of the new level (measured), against 0.72 with the gradient's
-    blend alone."""
+    """The fixed-strength relighting (0.5, no gate) follows a step at once: one frame after the light
+    doubles the output is at 0.93 of the new level (measured), against 0.72 with the gradient's blend
+    alone."""
     seq = light_switch()
-    base = DenoiserSettings(clamp_history=False)
-    on, off = run(impl, base.replace(antilag_relight=True), seq), run(impl, base, seq)
+    base = DenoiserSettings(clamp_history=False, antilag_relight_adaptive=False, antilag_relight_strength=0.5)
+    on, off = run(impl, base, seq), run(impl, base.replace(antilag_relight=False), seq)
     for t in (SWITCH + 1, SWITCH + 2):
         assert brightness(on, seq, t) > 0.9 and abs(1 - brightness(on, seq, t)) < 0.5 * abs(1 - brightness(off, seq, t))
 
 
+def test_adaptive_relighting_follows_a_lasting_change(impl):
+    """The adaptive gate opens where the block means keep changing more than their noise: under a light
+    that brightens 10% a frame, the default relighting lags less than the gradient's blend alone (mean
+    lag 0.77x measured on this very sparse synthetic noise, where the gate opens least; the fixed
+    strength, 0.36x, buys it with the still-scene noise of the next test)."""
+    seq = light_ramp()
+    base = DenoiserSettings(clamp_history=False)
+    on, off = run(impl, base, seq), run(impl, base.replace(antilag_relight=False), seq)
+    lag_on, lag_off = (np.mean([abs(1 - brightness(x, seq, t)) for t in range(SWITCH + 2, N)]) for x in (on, off))
+    assert lag_on < 0.85 * lag_off, (lag_on, lag_off)
+
+
 def test_relighting_does_not_drift_on_a_static_scene(impl):
-    """The ratio is linear in the block's 1-spp mean, so on a still scene the output's brightness stays
-    within 5% of the gradient's without relighting in every frame (measured at most 4.8%); its cost
-    there is low-frequency noise (RMSE 1.47x measured), bounded here."""
+    """The ratio is linear in the block's 1-spp mean (and the adaptive gate is built from earlier frames
+    only), so on a still scene the output's brightness stays within 5% of the gradient's without
+    relighting in every frame (at most 3.0% measured with the gate, 4.8% without). The fixed
+    strength's cost there is low-frequency noise (RMSE 1.47x measured); the adaptive gate stays mostly
+    shut on a still scene and keeps it near the gradient's alone (1.07x measured)."""
     seq = light_switch(gain=1.0)
     base = DenoiserSettings(clamp_history=False)
-    on, off = run(impl, base.replace(antilag_relight=True), seq), run(impl, base, seq)
-    for t in range(4, N):
-        assert abs(brightness(on, seq, t) - brightness(off, seq, t)) < 0.05, t
+    off = run(impl, base.replace(antilag_relight=False), seq)
+    adaptive = run(impl, base, seq)
+    fixed = run(impl, base.replace(antilag_relight_adaptive=False, antilag_relight_strength=0.5), seq)
     hit, clean = seq[-1][2], seq[-1][1]
-    err_on, err_off = (np.sqrt(np.mean((x[-1][hit] - clean[hit]) ** 2)) for x in (on, off))
-    assert err_on < 1.6 * err_off
+    err_off = np.sqrt(np.mean((off[-1][hit] - clean[hit]) ** 2))
+    for on in (adaptive, fixed):
+        for t in range(4, N):
+            assert abs(brightness(on, seq, t) - brightness(off, seq, t)) < 0.05, t
+    err_adaptive, err_fixed = (np.sqrt(np.mean((x[-1][hit] - clean[hit]) ** 2)) for x in (adaptive, fixed))
+    assert err_fixed < 1.6 * err_off
+    assert err_adaptive < 1.2 * err_off and err_adaptive < 0.85 * err_fixed, (err_adaptive, err_fixed, err_off)

@@ -246,17 +246,20 @@ def test_albedo_accumulate(case, has_history, motion_kind):
         assert (colourful & (d_acc > 0.01) & (d_grey > 0.01)).any()
 
 
-@pytest.mark.parametrize("block,gated,motion_kind,relight", [(2, False, "random", True), (4, True, "smooth", True),
-                                                             (4, False, "random", False), (7, True, "smooth", True),
-                                                             (4, True, "smooth", False)])
-def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight):
-    """gradient.cl (lambda and the relighting ratio per block) and temporal.cl reading them, against
-    their twins. Half the previous frame's history is darker than the current frame (a light came on
-    there), so lambda is 0 in some blocks and large in others, and the ratio is below 1 in some and
-    at its limit in others."""
+@pytest.mark.parametrize("block,gated,motion_kind,relight,adaptive", [
+    (2, False, "random", True, False), (4, True, "smooth", True, True), (4, False, "random", False, False),
+    (7, True, "smooth", True, False), (4, True, "smooth", False, False), (2, False, "random", True, True),
+    (7, False, "smooth", True, True)])
+def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight, adaptive):
+    """gradient.cl (lambda, the relighting ratio and the adaptive gate's statistic per block) and
+    temporal.cl reading them, against their twins. Half the previous frame's history is darker than the
+    current frame (a light came on there), so lambda is 0 in some blocks and large in others, and the
+    fixed-strength ratio is below 1 in some and at its limit in others. A second frame then reads the
+    first one's statistic (the adaptive gate opens where the change goes on)."""
     hx, rng, depth, normal, ids, motion = case
     h, w = hx.H, hx.W
-    s = DenoiserSettings(antilag_block=block, clamp_gated=gated, antilag_relight=relight)
+    s = DenoiserSettings(antilag_block=block, clamp_gated=gated, antilag_relight=relight,
+                         antilag_relight_adaptive=adaptive, antilag_relight_strength=0.5 if not adaptive else 1.0)
     if motion_kind == "smooth":  # the vectorised path (block 2 and 4 divide VW = 16); random: per pixel
         motion = np.empty((h, w, 2), F)
         motion[...] = (0.37, -0.61)
@@ -273,7 +276,7 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight)
     prev_ids = ids.copy()
     prev_ids[rng.random((h, w)) < 0.1] += 1
     gw, gh = hx.passes.gradient_grid(s)
-    grad = hx.buf(nbytes=8 * gw * gh)
+    grad = hx.buf(nbytes=12 * gw * gh)
     args = (hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.ids(ids) if use_ids else None,
             hx.buf(prev_depth.astype(F)), hx.half_planes(prev_normal), hx.ids(prev_ids) if use_ids else None)
     il = hx.planes(illum)
@@ -281,7 +284,7 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight)
     ids_t, prev_ids_t = (ids, prev_ids) if use_ids else (None, None)
     want = ref.temporal_gradient(illum, motion, depth, normal, ids_t, prev_depth.astype(F), prev_normal, prev_ids_t,
                                  prev_mom, s)
-    got = hx.read_raw(grad, (2, gh, gw))
+    got = hx.read_raw(grad, (3, gh, gw))
     close(got, want, rtol=1e-3, atol=1e-4)
     prev_color = ref.history_decode(*ref.history_encode(rng.random((h, w, 3)).astype(F)))
     out_c, out_m = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=12 * w * h)
@@ -293,7 +296,16 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight)
     close_moments(hx.read_moments(out_m), want_m, rtol=1e-3, atol=1e-4)
     if h * w > 1000:
         assert (want[0] == 0).any() and (want[0] > 0.3).any()
-        assert (want[1] < 1).any() and (want[1] > 1.5).any() and (want[1] == s.antilag_relight_max).any()
+        if not adaptive:
+            assert (want[1] < 1).any() and (want[1] > 1.5).any() and (want[1] == s.antilag_relight_max).any()
+    # the next frame: the light keeps rising in the left half, the rest stays; the gate reads e
+    illum2 = (illum * np.where(np.arange(w)[None, :, None] < w // 2, F(1.5), F(1))).astype(F)
+    hx.passes.temporal_gradient(hx.planes(illum2), *args, hx.moments(prev_mom), grad, s, has_state=True)
+    want2 = ref.temporal_gradient(illum2, motion, depth, normal, ids_t, prev_depth.astype(F), prev_normal, prev_ids_t,
+                                  prev_mom, s, prev_state=want[2])
+    close(hx.read_raw(grad, (3, gh, gw)), want2, rtol=1e-3, atol=1e-4)
+    if adaptive and h * w > 1000:  # the gate is closed without a state, open (partly) with one
+        assert (want[1] == 1).all() and (want2[1] > 1.05).any()
 
 
 def test_temporal_without_history_starts_every_pixel_at_one(case):

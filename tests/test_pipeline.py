@@ -252,8 +252,8 @@ def test_memory_and_sequence_helpers(cl_device):
     den.denoise(f)
     # + 2 x 16-bit ids, the albedo's history (2 x 4 half planes; this frame's albedo arrives in planes 0-2 of one)
     assert den.memory_bytes() == (79 + 4 + 16) * n
-    den.denoise(f)  # + the temporal gradient's lambda and relighting ratio, two floats per block, once history exists
-    assert DenoiserSettings().antilag_block == 4 and den.memory_bytes() == 99 * n + 8 * blocks
+    den.denoise(f)  # + the gradient's lambda, relighting ratio and gate statistic: 3 floats a block, with history
+    assert DenoiserSettings().antilag_block == 4 and den.memory_bytes() == 99 * n + 12 * blocks
     assert den.memory_bytes() / n <= 100  # the budget, with albedo, emission and ids
     flat = Denoiser(64, 48, DenoiserSettings(albedo_accumulate=False), device=cl_device)
     flat.denoise(f)

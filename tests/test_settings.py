@@ -48,9 +48,11 @@ CHANGES = {
     "antilag_noise_k": (0.0, {}),
     "antilag_gain": (10.0, {"antilag_noise_k": 0.0}),
     "clamp_gated": (True, {}),
-    "antilag_relight": (True, {}),
-    "antilag_relight_strength": (1.0, {"antilag_relight": True}),
-    "antilag_relight_max": (1.01, {"antilag_relight": True}),
+    "antilag_relight": (False, {"antilag_relight_adaptive": False}),
+    "antilag_relight_strength": (0.2, {"antilag_relight_adaptive": False}),
+    "antilag_relight_adaptive": (False, {}),
+    "antilag_relight_memory": (0.0, {"variance_min_history": 1}),
+    "antilag_relight_max": (1.01, {"antilag_relight_adaptive": False}),
 }
 
 

@@ -11,18 +11,26 @@
  *   a block of 16 samples with no lucky path is all black and would read as "the light went out");
  *   excess = max(|C - H| - noise_k * s, 0): the part of the change that noise does not explain;
  *   lambda = clamp(gain * excess / max(C, H), 0, 1)   (0: history holds; 1: the signal is new);
- *   ratio = 1 + relight_strength (C - H) / H, limited to [1 / relight_max, max]: the factor that
- *   relights the block's history (1 without one). It is linear in C, so 1-spp noise, however skewed,
- *   moves it as often up as down: no drift on a still scene (a noise threshold here, like lambda's,
- *   would let the rare bright blocks through and not the many slightly dark ones).
+ *   ratio = 1 + strength (C - H) / H, limited to [1 / relight_max, max]: the factor that relights the
+ *   block's history (1 without one). It is linear in C, so 1-spp noise, however skewed, moves it as
+ *   often up as down: no drift on a still scene (a noise threshold here, like lambda's, would let the
+ *   rare bright blocks through and not the many slightly dark ones).
+ *   strength = relight_strength, with relight_adaptive times the gain q / (q + r) of a one-state
+ *   Kalman filter: r = s^2, the noise variance of C; q = max(e - r, 0), the part of the past squared
+ *   changes noise does not explain; e = the running mean of (C - H)^2 over the earlier frames (kept
+ *   in the third plane, then updated: e += (1 - relight_memory) ((C - H)^2 - e)). The gate is built
+ *   from earlier frames only, so it is independent of this frame's noise and the ratio stays linear
+ *   in C: where the lighting keeps changing the block follows at once, on a still scene the gate
+ *   stays near 0 and the history keeps its low noise. e is per screen block, not reprojected: under
+ *   camera motion it describes the neighbourhood the block showed a frame ago.
  * temporal.cl reads lambda bilinearly per pixel and raises its blend factor toward 1 by it and
  * shortens the history length by it (A-SVGF's use of the gradient, Schied et al. 2018), so a
  * changed region converges to the new signal in a frame or two instead of 1 / alpha frames.
  * temporal.cl also scales the reprojected history by the ratio (with has_relight), so a moving light
  * is followed without discarding the history's low noise.
  * Buffers: illum 3 planes (n = W*H); prev_moments m1, m2 float planes, then the length as a half plane
- * (LEN_PLANE); grad two planes of one float
- * per block (lambda, then ratio), row-major over ceil(W / block) x ceil(H / block).
+ * (LEN_PLANE); grad three planes of one float per block (lambda, ratio, then e, read and written),
+ * row-major over ceil(W / block) x ceil(H / block).
  * Launch: where block divides VW (> 1) a work-item owns VW / block blocks side by side (VW adjacent
  * pixels of each of the block's rows: vector loads where their footprints are adjacent), grid
  * ceil(W / VW) x ceil(H / block); else one block per work-item, grid ceil(W / block) x ceil(H / block). */
@@ -61,22 +69,34 @@ inline int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIEN
     return 1;
 }
 
-/* lambda and the relighting ratio of block k (of G) from its sums (count, sum of l, of m1, of the
- * variances): grad[k] = lambda, grad[G + k] = ratio. */
+/* lambda, the relighting ratio and the change statistic of block k (of G) from its sums (count, sum of
+ * l, of m1, of the variances): grad[k] = lambda, grad[G + k] = ratio, grad[2G + k] = e. The gate's e
+ * of the earlier frames is read before this frame's change updates it (the same work-item owns the
+ * block in both frames). */
 inline void store_block(__global float *grad, int k, int G, float cnt, float sc, float sh, float sv,
                         const GradientParams p)
 {
     float lam = 0.0f, ratio = 1.0f;
+    float e = p.has_state ? grad[2 * G + k] : 0.0f;
     if (cnt > 0.0f) {
         const float c = sc / cnt, h = sh / cnt;
-        const float se = sqrt(sv / cnt / cnt);
+        const float r = sv / cnt / cnt;
+        const float se = sqrt(r);
         const float excess = fmax(fabs(c - h) - p.noise_k * se, 0.0f);
         lam = clamp(p.gain * excess / fmax(fmax(c, h), FLT_MIN), 0.0f, 1.0f);
+        const float d = c - h;
+        float strength = p.relight_strength;
+        if (p.relight_adaptive) {
+            const float q = p.has_state ? fmax(e - r, 0.0f) : 0.0f;
+            strength *= q / fmax(q + r, FLT_MIN);
+            e = p.has_state ? e + (1.0f - p.relight_memory) * (d * d - e) : d * d;
+        }
         if (h > 0.0f)
-            ratio = clamp(1.0f + p.relight_strength * (c - h) / h, 1.0f / p.relight_max, p.relight_max);
+            ratio = clamp(1.0f + strength * d / h, 1.0f / p.relight_max, p.relight_max);
     }
     grad[k] = lam;
     grad[G + k] = ratio;
+    grad[2 * G + k] = e;
 }
 
 __kernel void temporal_gradient(GRADIENT_ARGS)
