@@ -96,10 +96,10 @@ GRADIENT_PARAMS = ParamStruct("GradientParams", _image([
     ("min_history", f32, "least history length of a counted pixel (DenoiserSettings.variance_min_history)"),
     ("noise_k", f32, "change ignored up to this many standard errors (DenoiserSettings.antilag_noise_k)"),
     ("gain", f32, "lambda per unit of relative change (DenoiserSettings.antilag_gain)"),
-    ("relight_strength", f32, "ratio = 1 + strength (C - H) / H (DenoiserSettings.antilag_relight_strength)"),
+    ("relight_strength", f32, "ratio = 1 + strength (C - H) / H, times the gate (antilag_relight_strength)"),
     ("relight_max", f32, "the ratio's limit (DenoiserSettings.antilag_relight_max)"),
     ("relight_adaptive", i32, "1: the strength is scaled by q / (q + r) (DenoiserSettings.antilag_relight_adaptive)"),
-    ("has_state", i32, "1: the grad buffer's third plane holds last frame's change statistic, same block grid"),
+    ("has_state", i32, "1: the grad buffer's third plane holds last frame's change statistic (< 0: none)"),
     ("relight_memory", f32, "decay of the change statistic per frame (DenoiserSettings.antilag_relight_memory)"),
 ]))
 ALBEDO_PARAMS = ParamStruct("AlbedoParams", _image([

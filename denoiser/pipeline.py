@@ -10,7 +10,7 @@ upload staging area), two variance planes that first hold the motion vectors, th
 length half), two G-buffers (depth float, normal half3: current and previous) and, once a frame
 brings them, two 16-bit id planes and the albedo's history (two buffers of 4 half planes, with
 albedo_accumulate; this frame's albedo arrives in planes 0-2 of one): 79 bytes per pixel, 83 with
-ids, 99 with ids and an albedo (89 without albedo_accumulate: a half3 albedo buffer), plus 8 bytes
+ids, 99 with ids and an albedo (89 without albedo_accumulate: a half3 albedo buffer), plus 12 bytes
 per antilag_block^2 block once history exists. The emission has no buffer (it is uploaded where it is consumed).
 """
 
@@ -260,7 +260,7 @@ class Denoiser:
         antilag = None
         if has_history and s.antilag:
             grid = self.passes.gradient_grid(s)
-            if b.antilag is None or self._antilag_grid != grid:  # a new antilag_block: a new grid, no state
+            if b.antilag is None or self._antilag_grid != grid:  # a new block grid (antilag_block): no state
                 if b.antilag is not None:
                     self._pool.free(b.antilag)
                 b.antilag = self._alloc(12 * grid[0] * grid[1])  # lambda, the relighting ratio, the gate's e

@@ -272,10 +272,11 @@ def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal
     frames long: C, H = means of this frame's luminance and of
     the reprojected m1, r = se^2 = mean reprojected variance m2 - m1^2 / count;
     lambda = clamp(gain * max(|C - H| - noise_k * se, 0) / max(C, H), 0, 1);
-    ratio = clamp(1 + strength (C - H) / H, 1 / max, max), strength = relight_strength times, with
-    relight_adaptive, q / (q + r), q = max(e_prev - r, 0) (0 without prev_state, last frame's e plane);
-    then e = e_prev + (1 - memory) ((C - H)^2 - e_prev) (C - H)^2 without a state; blocks with no
-    counted pixel keep e_prev)."""
+    ratio = clamp(1 + strength (C - H) / H, 1 / max, max), strength = relight_strength, with
+    relight_adaptive times q / (q + r), q = max(e_prev - r, 0), e_prev = prev_state (last frame's e
+    plane, or None). e_prev < 0 means none: q = 0 (the gate is shut) and e = (C - H)^2; else
+    e = e_prev + (1 - memory) ((C - H)^2 - e_prev). e = -1 where the block counted no pixel and
+    everywhere without relight_adaptive."""
     h, w = depth.shape
     b = int(s.antilag_block)
     gh, gw = -(-h // b), -(-w // b)
@@ -301,14 +302,15 @@ def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal
     excess = np.maximum(np.abs(c - hh) - F(s.antilag_noise_k) * se, F(0))
     lam = np.clip(F(s.antilag_gain) * excess / np.maximum(np.maximum(c, hh), FLT_MIN), F(0), F(1))
     d = (c - hh).astype(F)
-    e_prev = np.zeros((gh, gw), F) if prev_state is None else prev_state.astype(F)
     strength = np.full((gh, gw), F(s.antilag_relight_strength), F)
-    e = e_prev
+    e = np.full((gh, gw), F(-1), F)
     if s.antilag_relight_adaptive:
-        q = np.maximum(e_prev - r, F(0)) if prev_state is not None else np.zeros((gh, gw), F)
+        e_prev = np.full((gh, gw), F(-1), F) if prev_state is None else prev_state.astype(F)
+        known = e_prev >= 0
+        q = np.where(known, np.maximum(e_prev - r, F(0)), F(0))
         strength = strength * (q / np.maximum(q + r, FLT_MIN))
-        e_new = e_prev + F(1 - F(s.antilag_relight_memory)) * (d * d - e_prev) if prev_state is not None else d * d
-        e = np.where(cnt > 0, e_new, e_prev)
+        e_new = np.where(known, e_prev + F(1 - F(s.antilag_relight_memory)) * (d * d - e_prev), d * d)
+        e = np.where(cnt > 0, e_new, F(-1))
     mx = F(s.antilag_relight_max)
     ratio = np.clip(F(1) + strength * d / np.where(hh > 0, hh, F(1)), F(1) / mx, mx)
     ratio = np.where((cnt > 0) & (hh > 0), ratio, F(1))
@@ -615,7 +617,7 @@ class ReferenceDenoiser:
         if has_history and s.antilag:
             state, b = self._grad_state, int(s.antilag_block)
             if state is not None and state.shape != (-(-self.height // b), -(-self.width // b)):
-                state = None  # a new antilag_block: a new block grid
+                state = None  # a new block grid (antilag_block): no state
             grad = temporal_gradient(illum, g.motion, depth, normal, ids, prev[0], prev[1],
                                      prev[2] if ids is not None else None, pmom, s, state)
         self._grad_state = None if grad is None else grad[2]

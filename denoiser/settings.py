@@ -94,8 +94,8 @@ class DenoiserSettings:
                                          "adaptive gate fully open). Linear in this frame's mean, so no drift on "
                                          "a still scene: a noise threshold instead made the skewed 1-spp block "
                                          "means drift up to 20% too bright. 1: light-sweep +0.3 dB, fence +0.1, "
-                                         "but a still synthetic scene's brightness moves up to 5.3% in a frame "
-                                         "(0.75: 3.0%); 0.5: light-sweep -0.5 dB, fence -0.2.")
+                                         "but a still synthetic scene's brightness moves up to 6.8% in a frame "
+                                         "(0.75: 4.2%); 0.5: light-sweep -0.5 dB, fence -0.2.")
     antilag_relight_adaptive: bool = field(default=True, metadata={"doc": "Scale the relighting strength per "
                                            "block by q / (q + r), a Kalman-style gain: r = the block mean's "
                                            "noise variance (the standard error squared), q = max(e - r, 0), e = "
@@ -104,13 +104,13 @@ class DenoiserSettings:
                                            "noise (no drift). Where the lighting keeps changing, e >> r and the "
                                            "block follows at once; on a still scene e ~ r and the history keeps "
                                            "its length. Off (with strength 0.5, as it first shipped): light-sweep "
-                                           "31.15 vs 31.05 dB on, fence 29.80 vs 29.53, but temporal error up to "
+                                           "31.15 vs 31.13 dB on, fence 29.80 vs 29.59, but temporal error up to "
                                            "9% higher and a still synthetic 1-spp scene's RMSE 1.47x the "
-                                           "gradient's without relighting, against 1.07x with the gate."})
+                                           "gradient's without relighting, against 1.05x with the gate."})
     antilag_relight_memory: float = _f(0.7, 0.0, 0.99, "Per-frame decay of the adaptive gate's running mean e "
                                        "of squared block changes: e = m e + (1 - m) (C - H)^2 after it is used. "
-                                       "0.5 (at strength 1): light-sweep +0.04 dB, still-scene RMSE 1.18x "
-                                       "instead of 1.09x; 0.85: light-sweep -0.2 dB, fence -0.15.")
+                                       "0.5 (at strength 1, numpy twin): light-sweep +0.04 dB, still-scene RMSE "
+                                       "1.18x instead of 1.09x; 0.85: light-sweep -0.2 dB, fence -0.15.")
     antilag_relight_max: float = _f(4.0, 1.0, 1000.0, "The ratio is limited to [1 / max, max] (a dark block's "
                                     "history against one lucky 1-spp path).")
 

@@ -106,7 +106,7 @@ def test_relighting_follows_a_light_change_at_once(impl):
 def test_adaptive_relighting_follows_a_lasting_change(impl):
     """The adaptive gate opens where the block means keep changing more than their noise: under a light
     that brightens 10% a frame, the default relighting lags less than the gradient's blend alone (mean
-    lag 0.77x measured on this very sparse synthetic noise, where the gate opens least; the fixed
+    lag 0.73x measured on this very sparse synthetic noise, where the gate opens least; the fixed
     strength, 0.36x, buys it with the still-scene noise of the next test)."""
     seq = light_ramp()
     base = DenoiserSettings(clamp_history=False)
@@ -118,9 +118,9 @@ def test_adaptive_relighting_follows_a_lasting_change(impl):
 def test_relighting_does_not_drift_on_a_static_scene(impl):
     """The ratio is linear in the block's 1-spp mean (and the adaptive gate is built from earlier frames
     only), so on a still scene the output's brightness stays within 5% of the gradient's without
-    relighting in every frame (at most 3.0% measured with the gate, 4.8% without). The fixed
+    relighting in every frame (at most 4.2% measured with the gate, 4.8% without). The fixed
     strength's cost there is low-frequency noise (RMSE 1.47x measured); the adaptive gate stays mostly
-    shut on a still scene and keeps it near the gradient's alone (1.07x measured)."""
+    shut on a still scene and keeps it near the gradient's alone (1.05x measured)."""
     seq = light_switch(gain=1.0)
     base = DenoiserSettings(clamp_history=False)
     off = run(impl, base.replace(antilag_relight=False), seq)
@@ -134,3 +134,29 @@ def test_relighting_does_not_drift_on_a_static_scene(impl):
     err_adaptive, err_fixed = (np.sqrt(np.mean((x[-1][hit] - clean[hit]) ** 2)) for x in (adaptive, fixed))
     assert err_fixed < 1.6 * err_off
     assert err_adaptive < 1.2 * err_off and err_adaptive < 0.85 * err_fixed, (err_adaptive, err_fixed, err_off)
+
+
+def test_the_gate_state_on_both_implementations(cl_device):
+    """The adaptive gate's per-block state (e) across frames, on the device and the numpy twin: a light
+    that keeps brightening (the gate opens), with a reset (the state is dropped: the frames after it
+    equal a fresh denoiser's exactly) and a new antilag_block mid-stream (a new block grid)."""
+    seq = light_ramp(rate=1.15)
+    s = DenoiserSettings(variance_min_history=1)  # blocks count from the second frame: the gate works early
+    dev, twin, fresh = Denoiser(W, H, s, device=cl_device), ReferenceDenoiser(W, H, s), None
+    no_relight = ReferenceDenoiser(W, H, s.replace(antilag_relight=False))
+    opened = False
+    for t, (f, _, _) in enumerate(seq):
+        if t == 14:
+            dev.reset()
+            twin.reset()
+            fresh = Denoiser(W, H, s, device=cl_device)
+        if t == 17:
+            s5 = s.replace(antilag_block=5)
+            dev.settings, twin.settings, fresh.settings = s5, s5, s5
+        x, y = dev.denoise(f), twin.denoise(f)
+        np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-4 * float(np.abs(y).max()))
+        if fresh is not None:
+            np.testing.assert_array_equal(x, fresh.denoise(f))
+        if t < 14:  # the gate opened: the output is not the one without relighting
+            opened |= not np.allclose(y, no_relight.denoise(f), rtol=1e-3)
+    assert opened

@@ -269,6 +269,7 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight,
     # the history's variance (the noise allowance) varies: m2 = m1^2 (1 + noise)
     prev_mom = np.stack([m1, m1 * m1 * (1 + rng.random((h, w)).astype(F)), rng.integers(0, 40, (h, w)).astype(F)],
                         -1).astype(F)
+    prev_mom[:14, :14, 2] = 0  # a corner without history: its blocks count no pixel (lambda 0, ratio 1, no e)
     prev_normal = normal.copy()
     turned = rng.random((h, w)) < 0.15  # some taps fail the normal test
     prev_normal[turned] = ref.to_half(-normal[turned])
@@ -298,14 +299,22 @@ def test_temporal_gradient_and_antilag(case, block, gated, motion_kind, relight,
         assert (want[0] == 0).any() and (want[0] > 0.3).any()
         if not adaptive:
             assert (want[1] < 1).any() and (want[1] > 1.5).any() and (want[1] == s.antilag_relight_max).any()
-    # the next frame: the light keeps rising in the left half, the rest stays; the gate reads e
+    # the next frame: the light keeps rising in the left half, the rest stays; the gate reads a stored
+    # e: last frame's, half of it replaced by random values and a fifth by "none" (-1)
     illum2 = (illum * np.where(np.arange(w)[None, :, None] < w // 2, F(1.5), F(1))).astype(F)
+    state = np.where(rng.random((gh, gw)) < 0.5, want[2], (rng.random((gh, gw)) * 2 * want[2].max()).astype(F))
+    state = np.where(rng.random((gh, gw)) < 0.2, F(-1), state).astype(F)
+    grad = hx.buf(np.concatenate([got[:2].ravel(), state.ravel()]).astype(F))
     hx.passes.temporal_gradient(hx.planes(illum2), *args, hx.moments(prev_mom), grad, s, has_state=True)
     want2 = ref.temporal_gradient(illum2, motion, depth, normal, ids_t, prev_depth.astype(F), prev_normal, prev_ids_t,
-                                  prev_mom, s, prev_state=want[2])
+                                  prev_mom, s, prev_state=state)
     close(hx.read_raw(grad, (3, gh, gw)), want2, rtol=1e-3, atol=1e-4)
-    if adaptive and h * w > 1000:  # the gate is closed without a state, open (partly) with one
-        assert (want[1] == 1).all() and (want2[1] > 1.05).any()
+    if not adaptive:
+        assert (want2[2] == -1).all()  # no e is kept
+    elif h >= 14 and w >= 14:
+        assert want2[2][0, 0] == -1 and (want2[2] >= 0).any()  # none where no pixel counted, else kept
+        if h * w > 1000:  # the gate is closed without a state, open (partly) with one
+            assert (want[1] == 1).all() and (want2[1] > 1.05).any()
 
 
 def test_temporal_without_history_starts_every_pixel_at_one(case):

@@ -22,7 +22,9 @@
  *   from earlier frames only, so it is independent of this frame's noise and the ratio stays linear
  *   in C: where the lighting keeps changing the block follows at once, on a still scene the gate
  *   stays near 0 and the history keeps its low noise. e is per screen block, not reprojected: under
- *   camera motion it describes the neighbourhood the block showed a frame ago.
+ *   camera motion it describes the neighbourhood the block showed a frame ago. e = -1 means none:
+ *   the first counted frame of a block (after a start, a reset, a frame in which it counted no pixel)
+ *   keeps the gate shut and starts e at (C - H)^2.
  * temporal.cl reads lambda bilinearly per pixel and raises its blend factor toward 1 by it and
  * shortens the history length by it (A-SVGF's use of the gradient, Schied et al. 2018), so a
  * changed region converges to the new signal in a frame or two instead of 1 / alpha frames.
@@ -72,12 +74,11 @@ inline int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIEN
 /* lambda, the relighting ratio and the change statistic of block k (of G) from its sums (count, sum of
  * l, of m1, of the variances): grad[k] = lambda, grad[G + k] = ratio, grad[2G + k] = e. The gate's e
  * of the earlier frames is read before this frame's change updates it (the same work-item owns the
- * block in both frames). */
+ * block in both frames). e < 0: none (no state, the block counted no pixel, or the gate is off). */
 inline void store_block(__global float *grad, int k, int G, float cnt, float sc, float sh, float sv,
                         const GradientParams p)
 {
-    float lam = 0.0f, ratio = 1.0f;
-    float e = p.has_state ? grad[2 * G + k] : 0.0f;
+    float lam = 0.0f, ratio = 1.0f, e = -1.0f;
     if (cnt > 0.0f) {
         const float c = sc / cnt, h = sh / cnt;
         const float r = sv / cnt / cnt;
@@ -87,9 +88,10 @@ inline void store_block(__global float *grad, int k, int G, float cnt, float sc,
         const float d = c - h;
         float strength = p.relight_strength;
         if (p.relight_adaptive) {
-            const float q = p.has_state ? fmax(e - r, 0.0f) : 0.0f;
+            const float e_prev = p.has_state ? grad[2 * G + k] : -1.0f;
+            const float q = e_prev >= 0.0f ? fmax(e_prev - r, 0.0f) : 0.0f;
             strength *= q / fmax(q + r, FLT_MIN);
-            e = p.has_state ? e + (1.0f - p.relight_memory) * (d * d - e) : d * d;
+            e = e_prev >= 0.0f ? e_prev + (1.0f - p.relight_memory) * (d * d - e_prev) : d * d;
         }
         if (h > 0.0f)
             ratio = clamp(1.0f + strength * d / h, 1.0f / p.relight_max, p.relight_max);
