@@ -13,18 +13,23 @@ F = np.float32
 W, H, N, SWITCH = 64, 48, 20, 10
 
 
-def light_switch(gain: float = 2.0, seed: int = 3):
-    """The static synthetic scene; from frame SWITCH on its light is `gain` times brighter."""
+def lit_sequence(light_at, seed: int = 3):
+    """The static synthetic scene with its hits scaled by light_at(t) in frame t: (frame, clean, hit)."""
     out = []
     for t in range(N):
         f, clean = synthetic.scene(W, H, t, seed=seed, firefly_rate=0)
         hit = np.isfinite(f.gbuffer.depth)
-        k = F(gain) if t >= SWITCH else F(1)
+        k = F(light_at(t))
         color, clean = f.color.copy(), clean.copy()
         color[hit] *= k
         clean[hit] *= k
         out.append((Frame(color, f.gbuffer, index=t), clean, hit))
     return out
+
+
+def light_switch(gain: float = 2.0, seed: int = 3):
+    """The static synthetic scene; from frame SWITCH on its light is `gain` times brighter."""
+    return lit_sequence(lambda t: gain if t >= SWITCH else 1, seed)
 
 
 def run(impl, settings, seq):
@@ -80,16 +85,7 @@ def test_the_gated_clamp_still_follows_a_light_change(impl):
 def light_ramp(rate: float = 1.1, seed: int = 3):
     """The static synthetic scene; from frame SWITCH on its light grows by `rate` every frame (a light
     that keeps changing, like a light moving across the scene)."""
-    out = []
-    for t in range(N):
-        f, clean = synthetic.scene(W, H, t, seed=seed, firefly_rate=0)
-        hit = np.isfinite(f.gbuffer.depth)
-        k = F(rate ** max(0, t - SWITCH + 1))
-        color, clean = f.color.copy(), clean.copy()
-        color[hit] *= k
-        clean[hit] *= k
-        out.append((Frame(color, f.gbuffer, index=t), clean, hit))
-    return out
+    return lit_sequence(lambda t: rate ** max(0, t - SWITCH + 1), seed)
 
 
 def test_relighting_follows_a_light_change_at_once(impl):
