@@ -20,9 +20,15 @@ import zlib
 import numpy as np
 import OpenEXR
 
+try:
+    from isal import isal_zlib
+except ImportError:  # pragma: no cover - isal is an install dependency
+    isal_zlib = None
+
 from denoiser.frame import Frame, GBuffer
 from denoiser.io import COMPRESSIONS, DecodeBudgetError, FrameFormatError, read_frame
 from denoiser.io.canonical import image_channels
+from denoiser.io.encode import encode_scanline, fast_encoding
 from server import rawframe
 from server.errors import ApiError
 
@@ -35,7 +41,8 @@ FRAME_TYPES = (*EXR_TYPES, RAW_TYPE)
 ENCODINGS = ("identity", "gzip")
 """Content-Encoding of a frame response (``encoding=``) and of a request body."""
 GZIP_LEVEL = 1
-"""zlib level of gzip responses: the fastest (frames are noise-like; higher levels gain little)."""
+"""Deflate level of gzip responses: the fastest (frames are noise-like; higher levels gain little). ISA-L's
+level 1 when the ``isal`` package is installed (an install dependency), else zlib's."""
 CANONICAL_PIXEL_BYTES = 76
 """Bytes per pixel of a canonical frame with every channel (19) in float32."""
 
@@ -91,7 +98,8 @@ def decode_frame(data: bytes, index: int, *, max_size: tuple[int, int],
 def encode_image(rgb: np.ndarray, aovs: dict[str, np.ndarray] | None = None, half: bool = True,
                  compression: str = "zip", stats: dict | None = None) -> bytes:
     """An EXR with ``R G B`` (+ ``<aov>.Y``), half unless `half` is False; `compression` is a key of
-    ``denoiser.io.COMPRESSIONS`` (ZIP costs ~15 ms at 640x360 on one core, ``none`` ~1 ms).
+    ``denoiser.io.COMPRESSIONS`` (at 640x360, ZIP costs ~12 CPU ms with :mod:`denoiser.io.encode`,
+    ``none`` ~3 ms, after ~8 ms of half conversion).
 
     Half values are clamped to ±65504 (NaN -> 0), never written as inf; with a `stats` dict,
     ``stats["clamped"]`` is set to how many values that changed (0 for float output).
@@ -99,6 +107,8 @@ def encode_image(rgb: np.ndarray, aovs: dict[str, np.ndarray] | None = None, hal
     ch, clamped = image_channels(rgb, aovs, half)
     if stats is not None:
         stats["clamped"] = clamped
+    if fast_encoding(compression):  # NONE/ZIP/ZIPS: ISA-L deflate, ~3x faster than OpenEXR's ZIP
+        return encode_scanline(ch, compression)
     header = {"compression": COMPRESSIONS[compression], "type": OpenEXR.scanlineimage}
     buf = io.BytesIO()
     with OpenEXR.File(header, ch) as f:
@@ -162,7 +172,8 @@ def inflate(data: bytes, limit: int) -> bytes:
 
 def gzip_bytes(data: bytes) -> bytes:
     """`data` as one gzip member (RFC 1952) at :data:`GZIP_LEVEL`."""
-    c = zlib.compressobj(GZIP_LEVEL, zlib.DEFLATED, 31)  # 16 + 15: a gzip header and trailer
+    lib = zlib if isal_zlib is None else isal_zlib  # ISA-L: ~10x zlib's speed on half-float frames
+    c = lib.compressobj(GZIP_LEVEL, lib.DEFLATED, 31)  # 16 + 15: a gzip header and trailer
     return c.compress(data) + c.flush()
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import OpenEXR
 
 from denoiser.frame import Frame, GBuffer
+from denoiser.io.encode import encode_scanline, fast_encoding
 
 COMPRESSIONS = {
     "none": OpenEXR.NO_COMPRESSION,
@@ -94,10 +95,13 @@ def _write(path: str | os.PathLike, channels: dict[str, np.ndarray], compression
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = part_path(path)
     try:
-        pixels = {k: np.ascontiguousarray(v) for k, v in channels.items()}
-        threads = {} if num_threads < 0 else {"num_threads": num_threads}  # < 0: OpenEXR's global count
-        with OpenEXR.File(header, pixels, **threads) as f:
-            f.write(str(tmp))
+        if fast_encoding(compression):  # NONE/ZIP/ZIPS: our encoder, ISA-L deflate (denoiser.io.encode)
+            tmp.write_bytes(encode_scanline(channels, compression, windows))
+        else:
+            pixels = {k: np.ascontiguousarray(v) for k, v in channels.items()}
+            threads = {} if num_threads < 0 else {"num_threads": num_threads}  # < 0: OpenEXR's global count
+            with OpenEXR.File(header, pixels, **threads) as f:
+                f.write(str(tmp))
         os.replace(tmp, path)  # a reader never sees a half-written file
     except BaseException:  # disk full, interrupted...: no half-written .part is left behind
         remove_part(path)
@@ -156,7 +160,9 @@ def write_image(path, rgb: np.ndarray, aovs: dict[str, np.ndarray] | None = None
 
     Half (the default) clamps to ±65504 and sets NaN to 0; returns how many values that changed.
     `windows` (data window, display window) places the pixels as in the source (overscan, crops); by
-    default both are ``(0, 0)-(w-1, h-1)``. `num_threads`: OpenEXR's encoding threads (-1: its global count).
+    default both are ``(0, 0)-(w-1, h-1)``. `num_threads`: OpenEXR's encoding threads (-1: its global count),
+    for the compressions :mod:`denoiser.io.encode` does not write (NONE, ZIP and ZIPS are written there,
+    on this thread).
     """
     ch, clamped = image_channels(rgb, aovs, half)
     _write(path, ch, compression, windows, num_threads)
