@@ -120,6 +120,7 @@ class RenderUnit:
     seed: int = 0
     max_depth: int = 4
     half: bool = False
+    gbuffer: str = "centre"  # tracer.PathTracer's G-buffer ray: "centre" or "sample"
 
     @property
     def id(self) -> str:
@@ -343,7 +344,8 @@ RENDER_CHUNK = 8  # frames a render unit traces when no chunk is given: a tracer
 
 def render_units(name: str, scene: str, frames: Iterable[int], output: str, *, size: tuple[int, int],
                  spp: int = 1, reference_spp: int | None = None, reference_out: str | None = None, seed: int = 0,
-                 max_depth: int = 4, half: bool = False, chunk: int | None = None) -> list[RenderUnit]:
+                 max_depth: int = 4, half: bool = False, chunk: int | None = None,
+                 gbuffer: str = "centre") -> list[RenderUnit]:
     """`frames` of `scene` as units of `chunk` frames (default `RENDER_CHUNK`), writing to the patterns
     `output` (and `reference_out`). PlanError naming the argument for a bad pattern or chunk."""
     if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
@@ -353,6 +355,10 @@ def render_units(name: str, scene: str, frames: Iterable[int], output: str, *, s
         raise PlanError("frames: nothing to render")
     if (reference_spp is None) != (reference_out is None):
         raise PlanError("reference_spp: goes with reference_out")
+    from tracer.pathtracer import GBUFFER_RAYS
+
+    if gbuffer not in GBUFFER_RAYS:
+        raise PlanError(f"gbuffer: expected one of {', '.join(GBUFFER_RAYS)}, got {gbuffer!r}")
     try:
         outs = [str(frame_path(output, f, "output")) for f in frames]
         refs = [str(frame_path(reference_out, f, "reference_out")) for f in frames] if reference_out else []
@@ -363,7 +369,7 @@ def render_units(name: str, scene: str, frames: Iterable[int], output: str, *, s
     for a in range(0, len(frames), step):
         b = min(a + step, len(frames))
         units.append(RenderUnit(name, scene, tuple(UnitFrame(frames[k], {}, outs[k]) for k in range(a, b)),
-                                tuple(size), spp, reference_spp, tuple(refs[a:b]), seed, max_depth, half))
+                                tuple(size), spp, reference_spp, tuple(refs[a:b]), seed, max_depth, half, gbuffer))
     return units
 
 

@@ -272,8 +272,9 @@ def run_render_unit(unit: RenderUnit, settings=None, device: str | None = None, 
         dev = Device.select(device) if device else Device.default()
         sc = scenes.get(unit.scene)
         w, h = unit.size
-        pt = PathTracer(sc, w, h, max_depth=unit.max_depth, seed=unit.seed, device=dev)
-        ref = (PathTracer(sc, w, h, max_depth=unit.max_depth, seed=reference_seed(unit.seed), device=dev)
+        pt = PathTracer(sc, w, h, max_depth=unit.max_depth, seed=unit.seed, gbuffer=unit.gbuffer, device=dev)
+        ref = (PathTracer(sc, w, h, max_depth=unit.max_depth, seed=reference_seed(unit.seed), gbuffer=unit.gbuffer,
+                          device=dev)
                if unit.reference_spp else None)
         res.setup_s = time.perf_counter() - t0
         res.device = dev.describe()

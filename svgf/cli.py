@@ -665,11 +665,14 @@ def compare(test, ref, frames, skip, noisy, sheet, plot, sheet_frames, json_path
               help="Bounces after the first hit.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed (same seed, same image).")
 @click.option("--half", is_flag=True, help="Write colour and G-buffer as half floats.")
+@click.option("--gbuffer", type=click.Choice(["centre", "sample"]), default="centre", show_default=True,
+              help="G-buffer ray: through the pixel centre (noise-free), or through colour sample 0's jittered "
+                   "point (1-sample AOVs, as Blender Cycles writes them).")
 @click.option("--device", default=None, help="Device spec (P:D or name substring); default SVGF_DEVICE/auto.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress bar or summary.")
 @_cluster_options(warmup=False)
 def render(scene, list_scenes, frames, spp, size, output, reference_spp, reference_out, max_depth, seed, half,
-           device, quiet, **kw) -> None:
+           gbuffer, device, quiet, **kw) -> None:
     """Path-trace built-in SCENE (OpenCL, noisy + G-buffer + motion) to canonical EXRs."""
     _require("tracer", "tqdm")
     from svgf.jobs.args import parse_frames, parse_size
@@ -700,13 +703,13 @@ def render(scene, list_scenes, frames, spp, size, output, reference_spp, referen
     cl = _cluster_args(kw)
     if cl is not None:
         _render_units(cl, scene, frame_list, output, spp, (w, h), reference_spp, reference_out, seed, max_depth,
-                      half, device, quiet)
+                      half, device, quiet, gbuffer)
         return
     try:
         written = render_sequence(scene, frame_list, output, spp=spp, size=(w, h),
                                   reference_spp=reference_spp, reference_out=reference_out, device=device,
-                                  seed=seed, max_depth=max_depth,
-                                  half=half, progress=None if not quiet else False,
+                                  seed=seed, max_depth=max_depth, half=half, gbuffer=gbuffer,
+                                  progress=None if not quiet else False,
                                   echo=None if quiet else click.echo)
     except ValueError as exc:
         raise click.UsageError(_flagged(exc, _RENDER_FLAGS)) from exc
@@ -715,7 +718,7 @@ def render(scene, list_scenes, frames, spp, size, output, reference_spp, referen
 
 
 def _render_units(cl, scene, frames, output, spp, size, reference_spp, reference_out, seed, max_depth, half, device,
-                  quiet) -> None:
+                  quiet, gbuffer="centre") -> None:
     """`svgf render --cluster`: the frames as units of cluster/ (each traces its frames as svgf render does)."""
     from cluster.plan import Plan, PlanError, render_units
     from cluster.unit import run_render_unit
@@ -723,7 +726,7 @@ def _render_units(cl, scene, frames, output, spp, size, reference_spp, reference
     try:
         units = render_units(scene, scene, frames, output, size=size, spp=spp, reference_spp=reference_spp,
                              reference_out=reference_out, seed=seed, max_depth=max_depth, half=half,
-                             chunk=cl["chunk"])
+                             gbuffer=gbuffer, chunk=cl["chunk"])
     except PlanError as exc:
         raise click.UsageError(_flagged(exc, {**_RENDER_FLAGS, "chunk": "--chunk"})) from exc
     summary = _run_units(Plan(units, [], frames_total=len(frames)), cl, quiet, device=device, unit_fn=run_render_unit)

@@ -243,3 +243,20 @@ def test_a_cluster_without_ray_names_the_extra(data, tmp_path, capsys, monkeypat
     with pytest.raises(RuntimeError, match=r"needs Ray.*\[cluster\]"):
         run_batch(plan([shot(shots["s0"], str(tmp_path / "o_####.exr"))]), "auto")
     assert not list(tmp_path.glob("o_*"))
+
+
+def test_render_units_carry_the_gbuffer_ray(tmp_path):
+    """A render unit traces with the G-buffer ray it was planned with (svgf render --gbuffer ... --cluster)."""
+    from cluster.plan import PlanError, render_units
+    from cluster.unit import run_render_unit
+    from denoiser.io.canonical import read_canonical
+
+    units = render_units("c", "cornell", [1, 2], str(tmp_path / "f_####.exr"), size=(24, 16), max_depth=0,
+                         gbuffer="sample")
+    assert [u.gbuffer for u in units] == ["sample"]
+    run_render_unit(units[0])
+    for f in (1, 2):
+        fr = read_canonical(tmp_path / f"f_{f:04d}.exr")
+        np.testing.assert_array_equal(fr.color, fr.gbuffer.emission)  # depth 0: the sample's own first hit
+    with pytest.raises(PlanError, match="gbuffer: expected one of centre, sample"):
+        render_units("c", "cornell", [1], str(tmp_path / "g_####.exr"), size=(24, 16), gbuffer="jitter")

@@ -31,6 +31,19 @@ def test_render_writes_canonical_sequence_and_references(tmp_path, cl_device):
         assert not np.array_equal(a.color, b.color)
 
 
+def test_render_gbuffer_from_the_colour_sample(tmp_path, cl_device):
+    from denoiser.io.canonical import read_canonical
+
+    out = tmp_path / "frame_####.exr"
+    r = CliRunner().invoke(cli, ["render", "cornell", "--frames", "1", "--size", "32x24", "--depth", "0",
+                                 "--gbuffer", "sample", "-o", str(out), "--quiet"])
+    assert r.exit_code == 0, r.output
+    f = read_canonical(tmp_path / "frame_0001.exr")
+    np.testing.assert_array_equal(f.color, f.gbuffer.emission)  # depth 0: the colour is what the ray hit
+    r = CliRunner().invoke(cli, ["render", "cornell", "--gbuffer", "jittered", "-o", str(out)])
+    assert r.exit_code != 0 and "centre" in r.output and "sample" in r.output
+
+
 def test_render_argument_errors(tmp_path):
     run = CliRunner().invoke
     assert run(cli, ["render"]).exit_code != 0

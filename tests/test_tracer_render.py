@@ -227,6 +227,39 @@ def test_gbuffer_fields_follow_the_contract(tracer_cls):
                                rtol=1e-6)
 
 
+def test_sample_gbuffer_is_what_the_colour_sample_saw(tracer_cls):
+    """gbuffer="sample": the G-buffer ray is colour sample 0's, so at depth 0 (emission seen directly,
+    sky on a miss) the 1-spp colour *is* the emission pass, pixel for pixel; through the pixel centre
+    it is not, at the light's and the sky's edges. The colour itself does not change."""
+    sc = scenes.get("cornell")
+    centre = tracer_cls(sc, 48, 32, max_depth=0).render(2)
+    sample = tracer_cls(sc, 48, 32, max_depth=0, gbuffer="sample").render(2)
+    np.testing.assert_array_equal(sample.color, centre.color)
+    np.testing.assert_array_equal(sample.color, sample.gbuffer.emission)
+    assert (centre.color != centre.gbuffer.emission).any()  # the light's edge pixels
+    # with bounces, colour minus the sample's emission is the (non-negative) light the surface reflects
+    bounced = tracer_cls(sc, 48, 32, gbuffer="sample").render(2)
+    assert (bounced.color - bounced.gbuffer.emission).min() >= 0.0
+    # positions lie on the jittered rays: inside their own pixel, not at its centre
+    pt = tracer_cls(sc, 48, 32, gbuffer="sample")
+    f = pt.render(3)
+    hit = ~f.gbuffer.miss_mask()
+    px, depth = pt.camera(3).project(f.gbuffer.position)
+    ys, xs = np.nonzero(hit)
+    off = px[hit] - np.stack([xs, ys], axis=-1)
+    assert (off > -1e-3).all() and (off < 1 + 1e-3).all()
+    assert np.abs(off - 0.5).max() > 0.4 and np.abs(off - 0.5).mean() > 0.15  # jittered, not centred
+    np.testing.assert_allclose(depth[hit], f.gbuffer.depth[hit], rtol=1e-4)
+    # another frame, another jitter; the same frame again, the same one
+    again = pt.render(3)
+    np.testing.assert_array_equal(again.gbuffer.position, f.gbuffer.position)
+    assert (pt.render(4).gbuffer.position != f.gbuffer.position).any()
+    # a static scene and camera still have zero motion
+    np.testing.assert_allclose(pt.render(5).gbuffer.motion, 0.0, atol=1e-3)
+    with pytest.raises(ValueError, match="gbuffer: expected one of centre, sample"):
+        tracer_cls(sc, 8, 8, gbuffer="jittered")
+
+
 def _brute_depth(scene, cam: Camera, frame=1):
     """Numpy brute force: linear depth of the closest triangle through every pixel centre."""
     tris = []

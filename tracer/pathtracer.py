@@ -35,6 +35,8 @@ from tracer.scene import KINDS, Scene
 PROGRAM = "trace.cl"
 INST_STRIDE = 8  # float4 rows per instance, as in kernels/trace_common.h
 CHUNK_SPP = 16  # samples per kernel launch (keeps a launch short on GPUs with watchdogs)
+GBUFFER_RAYS = ("centre", "sample")
+"""Where the G-buffer's one ray per pixel goes: the pixel centre, or colour sample 0's jittered point."""
 
 
 @dataclass
@@ -51,14 +53,20 @@ class PathTracer:
 
     max_depth: bounces after the primary hit (default 4). rr_depth: first bounce at which Russian
     roulette may end a path. seed: the same seed gives the same image (per frame, pixel, sample).
+    gbuffer: ``"centre"`` (default) traces the G-buffer through each pixel centre (noise-free,
+    aliased like a rasteriser's); ``"sample"`` through the jittered point of colour sample 0, so that
+    at 1 spp the G-buffer is the one the colour sample saw, as in a production renderer's AOVs.
     """
 
     def __init__(self, scene: Scene, width: int, height: int, *, max_depth: int = 4, rr_depth: int = 3,
-                 seed: int = 0, device=None):
+                 seed: int = 0, gbuffer: str = "centre", device=None):
         if width < 1 or height < 1:
             raise ValueError(f"size: expected positive width and height, got {width}x{height}")
         if max_depth < 0:
             raise ValueError(f"max_depth: expected >= 0, got {max_depth}")
+        if gbuffer not in GBUFFER_RAYS:
+            raise ValueError(f"gbuffer: expected one of {', '.join(GBUFFER_RAYS)}, got {gbuffer!r}")
+        self.gbuffer = gbuffer
         from denoiser.device import Device
 
         self.scene = scene
@@ -250,8 +258,9 @@ class PathTracer:
         scene_args = (self._b_nodes, self._b_packs, self._b_tris, self._b_tnorm, self._b_tinfo, self._b_mats, inst,
                       np.int32(len(self._groups)))
         self._k_gbuf.set_args(*scene_args, cam, np.int32(self.width), np.int32(self.height), sz, sh,
-                              o["depth"], o["normal"], o["albedo"], o["position"], o["emission"],
-                              o["object_id"], o["motion"])
+                              np.uint32(self.seed), np.uint32(frame_index & 0xFFFFFFFF),
+                              np.int32(self.gbuffer == "sample"), o["depth"], o["normal"], o["albedo"],
+                              o["position"], o["emission"], o["object_id"], o["motion"])
         self.device.enqueue(self._k_gbuf, (self.width, self.height))
         n = self.width * self.height
         host = {"depth": np.empty(n, np.float32), "normal": np.empty((n, 3), np.float32),

@@ -1,5 +1,6 @@
-/* Path tracer: noise-free G-buffer through the pixel centre (trace_gbuffer) and jittered path
- * samples accumulated into a radiance buffer (trace_paths). Layouts: trace_common.h.
+/* Path tracer: a G-buffer from one primary ray per pixel, through the pixel centre or through colour
+ * sample 0's jittered point (trace_gbuffer), and jittered path samples accumulated into a radiance
+ * buffer (trace_paths). Layouts: trace_common.h.
  *
  * Integrator (one sample): next-event estimation to emissive triangles + BSDF sampling, combined
  * with the power heuristic; Russian roulette from bounce `rr_depth`; at most `max_depth` bounces,
@@ -61,16 +62,24 @@ inline float power_heuristic(float a, float b)
     return a2 / fmax(a2 + b2, 1e-30f);
 }
 
+/* One primary ray per pixel: through the pixel centre, or (jitter != 0) through the same jittered
+ * point as colour sample 0 of trace_paths, so that a 1-spp frame's G-buffer describes the surface its
+ * colour sample saw (as a renderer's 1-sample AOVs do). Motion is from that point. */
 __kernel void trace_gbuffer(SCENE_ARGS, __global const float4 *cam, int width, int height, float4 sky_zenith,
-                            float4 sky_horizon, __global float *depth, __global float *normal, __global float *albedo,
-                            __global float *position, __global float *emission, __global uint *object_id,
-                            __global float *motion)
+                            float4 sky_horizon, uint seed, uint frame, int jitter, __global float *depth,
+                            __global float *normal, __global float *albedo, __global float *position,
+                            __global float *emission, __global uint *object_id, __global float *motion)
 {
     int x = get_global_id(0), y = get_global_id(1);
     if (x >= width || y >= height)
         return;
     int pix = y * width + x;
     float2 centre = (float2)(x + 0.5f, y + 0.5f);
+    if (jitter) {
+        uint rng = rng_init(seed, frame, (uint)pix, 0u, 0u); /* trace_paths' bounce-0 stream of sample 0 */
+        float jx = rng_next(&rng), jy = rng_next(&rng);
+        centre = (float2)(x + jx, y + jy);
+    }
     float3 o = cam[0].xyz;
     float3 d = camera_dir(cam, centre.x, centre.y, width, height);
     Hit h;

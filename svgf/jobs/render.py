@@ -11,14 +11,16 @@ from svgf.jobs.sequence import frame_path
 
 def render_sequence(scene: str, frames: Iterable[int], output: str, *, spp: int = 1, size=(640, 360),
                     reference_spp: int | None = None, reference_out: str | None = None, device=None,
-                    seed: int = 0, max_depth: int = 4, half: bool = False, progress: bool | None = None,
-                    echo: Callable[[str], None] | None = None) -> list[Path]:
+                    seed: int = 0, max_depth: int = 4, half: bool = False, gbuffer: str = "centre",
+                    progress: bool | None = None, echo: Callable[[str], None] | None = None) -> list[Path]:
     """Render `frames` of built-in `scene` with `spp` samples to `output` (a ``####`` pattern).
 
     With `reference_spp`, also writes an `reference_spp`-sample render of each frame to
-    `reference_out` (the same G-buffer, colour averaged over many samples; seeded
-    `tracer.reference_seed(seed)` so its noise is independent of the noisy input). `device`: a
-    `Device`, a spec string or None. ValueError (naming the argument) for a bad one.
+    `reference_out` (colour averaged over many samples, seeded `tracer.reference_seed(seed)` so its
+    noise is independent of the noisy input; the same G-buffer with ``gbuffer="centre"``, its own
+    sample 0's with ``"sample"``). `device`: a
+    `Device`, a spec string or None. `gbuffer`: ``"centre"`` or ``"sample"`` (`tracer.PathTracer`).
+    ValueError (naming the argument) for a bad one.
     Progress: a tqdm bar when `progress` (default: stderr is a TTY). Returns the written paths.
     """
     from denoiser.device import Device
@@ -40,10 +42,10 @@ def render_sequence(scene: str, frames: Iterable[int], output: str, *, spp: int 
         device = Device.select(device) if device else Device.default()
     sc = scenes.get(scene)
     w, h = size
-    pt = PathTracer(sc, w, h, max_depth=max_depth, seed=seed, device=device)
+    pt = PathTracer(sc, w, h, max_depth=max_depth, seed=seed, gbuffer=gbuffer, device=device)
     ref = None
     if reference_spp:
-        ref = PathTracer(sc, w, h, max_depth=max_depth, seed=reference_seed(seed), device=device)
+        ref = PathTracer(sc, w, h, max_depth=max_depth, seed=reference_seed(seed), gbuffer=gbuffer, device=device)
     if echo:
         echo(f"{pt.describe()} on {device.describe()}")
     if progress is None:
