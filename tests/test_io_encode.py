@@ -93,6 +93,19 @@ def test_uncompressed_output_is_openexrs_to_the_byte():
 
 
 @pytest.mark.skipif(not fast_encoding("zip"), reason="isal is not installed")
+@pytest.mark.parametrize("compression", ENCODED)
+def test_lines_encoded_in_groups_give_the_same_file(monkeypatch, compression):
+    """The scan lines are encoded GROUP_LINES at a time: any group size writes the same bytes."""
+    ch = _channels(75, 19, seed=4)
+    whole = encode_scanline(ch, compression)  # 75 lines: one group
+    for group in (16, 32, 48):
+        monkeypatch.setattr(encode, "GROUP_LINES", group)
+        assert encode_scanline(ch, compression) == whole, group
+    got, *_ = _read_openexr(whole)
+    assert all(np.array_equal(got[k].view(np.uint8), a.view(np.uint8)) for k, a in ch.items())
+
+
+@pytest.mark.skipif(not fast_encoding("zip"), reason="isal is not installed")
 def test_big_endian_arrays_are_written_little_endian():
     ch = {"R": np.arange(60, dtype=">f4").reshape(6, 10), "id": np.arange(60, dtype=">u4").reshape(6, 10)}
     got, *_ = _read_openexr(encode_scanline(ch, "zip"))
@@ -127,6 +140,12 @@ def test_zip_chunks_deflate_or_are_stored_as_they_are():
     ({"R": np.zeros((4, 4), np.float64)}, "zip", None, "float64"),
     ({"R": np.zeros((4, 4), np.float16)}, "piz", None, "'piz' is not one of"),
     ({"R": np.zeros((4, 4), np.float16)}, "zip", ((0, 0, 4, 3), (0, 0, 3, 3)), "5x4, the image 4x4"),
+    ({"R": np.zeros((0, 4), np.float16)}, "zip", None, "4x0, an EXR holds at least one pixel"),
+    ({"R": np.zeros((3, 0), np.float16)}, "none", None, "0x3, an EXR holds at least one pixel"),
+    ({"": np.zeros((2, 2), np.float16)}, "zip", None, "1 to 255 bytes"),
+    ({"x" * 256: np.zeros((2, 2), np.float16)}, "zip", None, "1 to 255 bytes"),
+    ({"R": np.zeros((2, 2), np.float16)}, "zip", ((0, 0, 1, 1), (0, 0, -1, 5)), "display window"),
+    ({"R": np.zeros((2, 2), np.float16)}, "zip", ((2**31 - 1, 0, 2**31, 1), (0, 0, 1, 1)), "int32"),
 ])
 @pytest.mark.skipif(not fast_encoding("zip"), reason="isal is not installed")
 def test_bad_input_is_refused(channels, compression, windows, words):
@@ -155,10 +174,15 @@ def test_write_image_goes_through_it_and_falls_back_to_openexr(tmp_path, monkeyp
     assert not list(tmp_path.glob("*.part"))
 
 
-def test_gzip_answers_are_gzip():
-    from server.codec import gzip_bytes
+@pytest.mark.parametrize("isal", [True, False])
+def test_gzip_answers_are_gzip(monkeypatch, isal):
+    from server import codec
 
+    if not isal:
+        monkeypatch.setattr(codec, "isal_zlib", None)  # zlib's deflate, as without the isal package
+    elif codec.isal_zlib is None:
+        pytest.skip("isal is not installed")
     data = np.random.default_rng(2).random(5000).astype(np.float16).tobytes() + bytes(20000)
-    packed = gzip_bytes(data)
+    packed = codec.gzip_bytes(data)
     assert packed[:2] == b"\x1f\x8b" and len(packed) < len(data)
     assert gzip.decompress(packed) == data

@@ -33,15 +33,21 @@ def test_render_writes_canonical_sequence_and_references(tmp_path, cl_device):
 
 def test_render_gbuffer_from_the_colour_sample(tmp_path, cl_device):
     from denoiser.io.canonical import read_canonical
+    from tracer.pathtracer import GBUFFER_RAYS
 
-    out = tmp_path / "frame_####.exr"
+    out, ref = tmp_path / "frame_####.exr", tmp_path / "ref" / "frame_####.exr"
     r = CliRunner().invoke(cli, ["render", "cornell", "--frames", "1", "--size", "32x24", "--depth", "0",
-                                 "--gbuffer", "sample", "-o", str(out), "--quiet"])
+                                 "--seed", "7", "--gbuffer", "sample", "-o", str(out), "--reference-spp", "2",
+                                 "--reference-out", str(ref), "--quiet"])
     assert r.exit_code == 0, r.output
     f = read_canonical(tmp_path / "frame_0001.exr")
     np.testing.assert_array_equal(f.color, f.gbuffer.emission)  # depth 0: the colour is what the ray hit
+    rf = read_canonical(tmp_path / "ref" / "frame_0001.exr")  # the reference's G-buffer: its own sample 0
+    assert (rf.gbuffer.position != f.gbuffer.position).any()
     r = CliRunner().invoke(cli, ["render", "cornell", "--gbuffer", "jittered", "-o", str(out)])
     assert r.exit_code != 0 and "centre" in r.output and "sample" in r.output
+    opt = next(p for p in cli.commands["render"].params if p.name == "gbuffer")
+    assert tuple(opt.type.choices) == GBUFFER_RAYS
 
 
 def test_render_argument_errors(tmp_path):

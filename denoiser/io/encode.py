@@ -37,8 +37,12 @@ except ImportError:  # pragma: no cover - isal is an install dependency; OpenEXR
 ZIP_LEVEL = 1
 """ISA-L's compression level for ZIP chunks (0-3; 1 compresses about as well as zlib's level 1)."""
 
+GROUP_LINES = 256
+"""Scan lines converted and deflated at a time (whole chunks: a multiple of 16)."""
+
 _MAGIC = b"\x76\x2f\x31\x01"
 _LONG_NAMES = 0x400
+_MAX_NAME = 255  # bytes of a channel name in a long-name file (31 otherwise)
 _COMPRESSION_IDS = {"none": 0, "zips": 2, "zip": 3}
 _LINES = {"none": 1, "zips": 1, "zip": 16}
 _PIXEL_TYPES = {np.dtype(np.uint32): 0, np.dtype(np.float16): 1, np.dtype(np.float32): 2}
@@ -95,9 +99,12 @@ def encode_scanline(channels: dict[str, np.ndarray], compression: str = "zip",
     uint32 array, all one shape), compressed with `compression` (one of :data:`ENCODED`).
 
     `windows` (data window, display window; xMin, yMin, xMax, yMax inclusive) place the pixels; by
-    default both are (0, 0)-(w-1, h-1). ValueError for an empty channel set, mixed shapes, another
-    dtype or compression, or a data window of another size than the arrays; RuntimeError when ISA-L
-    is not installed (see :func:`fast_encoding`)."""
+    default both are (0, 0)-(w-1, h-1). ValueError for an empty channel set or image, a channel name
+    that is empty or over 255 bytes, mixed shapes, another dtype or compression, a data window of
+    another size than the arrays or a window outside int32 or upside down; RuntimeError when ISA-L is
+    not installed (see :func:`fast_encoding`). The scan lines are converted and deflated
+    :data:`GROUP_LINES` at a time, so the memory taken beside the arrays is the output's plus a few
+    such groups."""
     if _deflate is None:
         raise RuntimeError("the isal package is not installed: write with OpenEXR instead")
     if compression not in _COMPRESSION_IDS:
@@ -105,6 +112,9 @@ def encode_scanline(channels: dict[str, np.ndarray], compression: str = "zip",
     if not channels:
         raise ValueError("channels: an EXR needs at least one channel")
     names = sorted(channels)
+    for n in names:
+        if not 1 <= len(n.encode()) <= _MAX_NAME:
+            raise ValueError(f"channel {n!r}: a channel name takes 1 to {_MAX_NAME} bytes")
     arrays = [np.asarray(channels[n]) for n in names]
     shapes = {a.shape for a in arrays}
     if len(shapes) != 1 or len(arrays[0].shape) != 2:
@@ -113,49 +123,55 @@ def encode_scanline(channels: dict[str, np.ndarray], compression: str = "zip",
         if a.dtype.newbyteorder("=") not in _PIXEL_TYPES:  # either byte order: written little-endian
             raise ValueError(f"channel {n}: expected float16, float32 or uint32 pixels, got {a.dtype.name}")
     h, w = arrays[0].shape
+    if h < 1 or w < 1:
+        raise ValueError(f"channels: the image is {w}x{h}, an EXR holds at least one pixel")
     if windows is None:
         windows = ((0, 0, w - 1, h - 1), (0, 0, w - 1, h - 1))
     data_window, display_window = (tuple(int(v) for v in b) for b in windows)
+    for name, box in (("data", data_window), ("display", display_window)):
+        if len(box) != 4 or not all(-2**31 <= v < 2**31 for v in box) or box[2] < box[0] or box[3] < box[1]:
+            raise ValueError(f"windows: the {name} window {box} is not (xMin, yMin, xMax, yMax) with "
+                             "xMin <= xMax, yMin <= yMax in int32")
     if (data_window[2] - data_window[0] + 1, data_window[3] - data_window[1] + 1) != (w, h):
         raise ValueError(f"windows: the data window {data_window} is {data_window[2] - data_window[0] + 1}x"
                          f"{data_window[3] - data_window[1] + 1}, the image {w}x{h}")
     types = [_PIXEL_TYPES[a.dtype.newbyteorder("=")] for a in arrays]
     header = _header(names, types, compression, data_window, display_window)
 
+    arrays = [a.astype(a.dtype.newbyteorder("<"), copy=False) for a in arrays]
     widths = [w * a.dtype.itemsize for a in arrays]
     line = sum(widths)
-    raw = np.empty((h, line), np.uint8)  # scan line by scan line, each channel's samples in turn
-    x = 0
-    for a, nb in zip(arrays, widths, strict=True):
-        raw[:, x:x + nb] = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")).view(np.uint8).reshape(h, nb)
-        x += nb
-
     lines = _LINES[compression]
-    starts = range(0, h, lines)
-    if compression == "none":
-        chunks = [raw[y:y + 1].reshape(-1) for y in starts]
-    else:
-        full = h // lines
+    group = max(lines, GROUP_LINES - GROUP_LINES % lines)  # whole chunks per group
+    chunks: list[bytes] = []
+    for g0 in range(0, h, group):
+        g1 = min(g0 + group, h)
+        raw = np.empty((g1 - g0, line), np.uint8)  # scan line by scan line, each channel's samples in turn
+        x = 0
+        for a, nb in zip(arrays, widths, strict=True):
+            raw[:, x:x + nb] = np.ascontiguousarray(a[g0:g1]).view(np.uint8).reshape(g1 - g0, nb)
+            x += nb
+        if compression == "none":
+            chunks += [raw[y].tobytes() for y in range(g1 - g0)]
+            continue
+        full = (g1 - g0) // lines
         coded = [] if full == 0 else list(_zip_rows(raw[:full * lines].reshape(full, lines * line)))
-        if full * lines < h:
+        if full * lines < g1 - g0:
             coded += list(_zip_rows(raw[full * lines:].reshape(1, -1)))
-        chunks = []
         for i, d in enumerate(coded):
             packed = _deflate.compress(d, ZIP_LEVEL)
-            chunks.append(packed if len(packed) < d.size else raw[i * lines:(i + 1) * lines].reshape(-1))
+            chunks.append(packed if len(packed) < d.size else raw[i * lines:(i + 1) * lines].tobytes())
 
-    table_end = len(header) + 8 * len(chunks)
     offsets = np.empty(len(chunks), "<u8")
     parts = [header, b"", *([b""] * (2 * len(chunks)))]
-    pos = table_end
-    for i, (y, c) in enumerate(zip(starts, chunks, strict=True)):
+    pos = len(header) + 8 * len(chunks)
+    for i, c in enumerate(chunks):
         offsets[i] = pos
-        size = c.size if isinstance(c, np.ndarray) else len(c)
-        parts[2 + 2 * i] = struct.pack("<ii", data_window[1] + y, size)
+        parts[2 + 2 * i] = struct.pack("<ii", data_window[1] + i * lines, len(c))
         parts[3 + 2 * i] = c
-        pos += 8 + size
+        pos += 8 + len(c)
     parts[1] = offsets.tobytes()
     return b"".join(parts)
 
 
-__all__ = ["ENCODED", "ZIP_LEVEL", "encode_scanline", "fast_encoding"]
+__all__ = ["ENCODED", "GROUP_LINES", "ZIP_LEVEL", "encode_scanline", "fast_encoding"]
