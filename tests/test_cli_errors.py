@@ -16,7 +16,7 @@ from exr_craft import data_window_at, flip_bit, zip_bomb
 
 import denoiser.io.canonical as canonical
 from datasets_gen.synthetic import scene
-from denoiser.io import read_exr, write_canonical
+from denoiser.io import encode, read_exr, write_canonical
 from svgf.cli import cli
 
 W, H = 16, 12
@@ -100,10 +100,34 @@ class _DiskFull:
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(target))
 
 
+def _disk_full_bytes(path, data):
+    """canonical._write_bytes whose writes stop half-way with ENOSPC (after `_DiskFull.after` good ones)."""
+    if _DiskFull.after > 0:
+        _DiskFull.after -= 1
+        return _real_write_bytes(path, data)
+    with open(path, "wb") as fh:
+        fh.write(data[: len(data) // 2])
+    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+
+_real_write_bytes = canonical._write_bytes
+
+
+def _fail_writes(monkeypatch, writer: str, openexr_file=_DiskFull, write_bytes=_disk_full_bytes) -> None:
+    """Make the output writes fail: the project's encoder (denoiser.io.encode) or OpenEXR's writer."""
+    if writer == "openexr":
+        monkeypatch.setattr(encode, "_deflate", None)  # as without isal: every write goes through OpenEXR
+        monkeypatch.setattr(canonical.OpenEXR, "File", openexr_file)
+    else:
+        assert encode.fast_encoding("zip"), "isal is an install dependency"
+        monkeypatch.setattr(canonical, "_write_bytes", write_bytes)
+
+
+@pytest.mark.parametrize("writer", ["encode", "openexr"])
 @pytest.mark.parametrize("after", [0, 1])
-def test_disk_full_is_a_clean_error_and_leaves_no_part(seq, tmp_path, monkeypatch, after):
+def test_disk_full_is_a_clean_error_and_leaves_no_part(seq, tmp_path, monkeypatch, after, writer):
     monkeypatch.setattr(_DiskFull, "after", after)
-    monkeypatch.setattr(canonical.OpenEXR, "File", _DiskFull)
+    _fail_writes(monkeypatch, writer)
     out = tmp_path / "out"
     code, text, exc = run("denoise", seq / "frame_####.exr", "-o", out, "--reference", "-q")
     failed = out / f"frame_{after + 1:04d}.exr"
@@ -113,7 +137,8 @@ def test_disk_full_is_a_clean_error_and_leaves_no_part(seq, tmp_path, monkeypatc
     assert sorted(p.name for p in out.iterdir()) == [f"frame_{t:04d}.exr" for t in range(1, after + 1)]
 
 
-def test_write_image_removes_its_part_when_interrupted(tmp_path, monkeypatch):
+@pytest.mark.parametrize("writer", ["encode", "openexr"])
+def test_write_image_removes_its_part_when_interrupted(tmp_path, monkeypatch, writer):
     from denoiser.io import write_image
 
     class Interrupted(_DiskFull):
@@ -122,7 +147,12 @@ def test_write_image_removes_its_part_when_interrupted(tmp_path, monkeypatch):
                 fh.write(b"partial")
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(canonical.OpenEXR, "File", Interrupted)
+    def interrupted(path, data):
+        with open(path, "wb") as fh:
+            fh.write(data[:10])
+        raise KeyboardInterrupt
+
+    _fail_writes(monkeypatch, writer, openexr_file=Interrupted, write_bytes=interrupted)
     with pytest.raises(KeyboardInterrupt):
         write_image(tmp_path / "o.exr", np.ones((4, 4, 3), np.float32))
     assert list(tmp_path.iterdir()) == []

@@ -78,6 +78,12 @@ Window = tuple[int, int, int, int]
 """An EXR box: xMin, yMin, xMax, yMax (inclusive)."""
 
 
+def _write_bytes(path: Path, data: bytes) -> None:
+    """Write an encoded file's bytes to `path` (its ``.part``): where the encoder's output meets the disk."""
+    with open(path, "wb") as fh:
+        fh.write(data)
+
+
 def _write(path: str | os.PathLike, channels: dict[str, np.ndarray], compression: str,
            windows: tuple[Window, Window] | None = None, num_threads: int = -1) -> None:
     if compression not in COMPRESSIONS:
@@ -96,7 +102,7 @@ def _write(path: str | os.PathLike, channels: dict[str, np.ndarray], compression
     tmp = part_path(path)
     try:
         if fast_encoding(compression):  # NONE/ZIP/ZIPS: our encoder, ISA-L deflate (denoiser.io.encode)
-            tmp.write_bytes(encode_scanline(channels, compression, windows))
+            _write_bytes(tmp, encode_scanline(channels, compression, windows))
         else:
             pixels = {k: np.ascontiguousarray(v) for k, v in channels.items()}
             threads = {} if num_threads < 0 else {"num_threads": num_threads}  # < 0: OpenEXR's global count
