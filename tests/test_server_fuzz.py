@@ -62,12 +62,19 @@ schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
 @schema.parametrize()
 @settings(max_examples=MAX_EXAMPLES, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 def test_no_server_errors(case):
+    SENT[case.media_type] = SENT.get(case.media_type, 0) + 1
     case.call_and_validate(checks=[not_a_server_error])
 
 
+SENT: dict[str | None, int] = {}
+"""Requests sent by test_no_server_errors, by body media type."""
+
+
 def test_fuzzing_reached_the_denoiser():
-    """The generated EXR bodies are real frames often enough that denoising itself was fuzzed."""
+    """The generated EXR bodies are real frames often enough that denoising itself was fuzzed, and raw
+    bodies were sent too. (How many raw bodies reach the raw decoder depends on timing: a session
+    whose TTL ran out answers session_not_found before its body is read.)"""
     text = APP.state.metrics.render(0, 0)
-    print(next(line for line in text.splitlines() if "frames_total{endpoint=\"stateless" in line))
+    print(next(line for line in text.splitlines() if "frames_total{endpoint=\"stateless" in line), SENT)
     assert 'svgf_frames_total{endpoint="stateless"} 0' not in text, text
-    assert 'svgf_errors_total{kind="invalid_raw_frame"}' in text, text  # raw bodies were generated too
+    assert SENT.get(rawframe.MEDIA_TYPE, 0) >= 1, SENT  # raw bodies were generated too (4 of ~1000 here)
