@@ -233,7 +233,7 @@ def decode_planes(data: bytes | bytearray | memoryview, *, max_size: tuple[int, 
         name, dt = p.get("name"), p.get("dtype")
         if not isinstance(name, str) or not name:
             raise _bad(f"{where}name: {name!r}, expected a plane name")
-        if dt not in DTYPES:
+        if not isinstance(dt, str) or dt not in DTYPES:  # (a list or object is unhashable: no `in` test)
             raise _bad(f"{where}dtype: {dt!r} (plane {name!r}), expected one of {', '.join(DTYPES)}")
         ch, off = _int(p, "channels", where), _int(p, "offset", where)
         if not 1 <= ch <= 4:

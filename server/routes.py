@@ -187,7 +187,8 @@ async def read_body(request: Request, limit: int, types: tuple[str, ...] = EXR_T
     cfg = request.app.state.config
     buf = await read_limited(request.receive, limit, too_big, cfg.body_chunk_timeout_s, cfg.body_timeout_s)
     if not buf:
-        raise ApiError(400, "empty_body", "body: empty; send one EXR frame")
+        raw = ctype is not None and ctype.split(";")[0].strip().lower() == RAW_TYPE
+        raise ApiError(400, "empty_body", f"body: empty; send one {'raw' if raw else 'EXR'} frame")
     return buf
 
 

@@ -77,4 +77,5 @@ def test_fuzzing_reached_the_denoiser():
     text = APP.state.metrics.render(0, 0)
     print(next(line for line in text.splitlines() if "frames_total{endpoint=\"stateless" in line), SENT)
     assert 'svgf_frames_total{endpoint="stateless"} 0' not in text, text
-    assert SENT.get(rawframe.MEDIA_TYPE, 0) >= 1, SENT  # raw bodies were generated too (4 of ~1000 here)
+    assert SENT.get(rawframe.MEDIA_TYPE, 0) >= 1, SENT  # raw bodies were generated too (4 of ~1000 here;
+    # test_server_raw_fuzz fuzzes them with many cases)
