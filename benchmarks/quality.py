@@ -92,6 +92,8 @@ def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
         ("svgf, relighting off" if d.antilag_relight else "svgf, relighting on",
          d.replace(antilag=True, antilag_relight=not d.antilag_relight)),
     ]
+    out.append(("svgf, energy correction off" if d.energy_block else "svgf, energy correction on",
+                d.replace(energy_block=0 if d.energy_block else 8)))
     if d.antilag_relight and d.antilag_relight_adaptive:  # the gate's own row: the fixed strength before it
         out.append(("svgf, relighting without its gate (strength 0.5)",
                     d.replace(antilag_relight_adaptive=False, antilag_relight_strength=0.5)))

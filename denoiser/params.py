@@ -61,6 +61,9 @@ MODULATE_PARAMS = ParamStruct("ModulateParams", [
     ("max_rel_std", f32, "relative albedo deviation of full demodulation (DenoiserSettings.albedo_max_rel_std)"),
     ("fade", f32, "width of the fade past it, in units of max_rel_std (DenoiserSettings.albedo_fade)"),
     ("min_luma", f32, "albedo luminance below which demodulation fades out (DenoiserSettings.albedo_min_luminance)"),
+    ("W", i32, "remodulate: image width in pixels (rows of the energy grid)"),
+    ("energy_block", i32, "remodulate: block size of the energy ratios to multiply by, 0: none "
+                          "(DenoiserSettings.energy_block)"),
 ])
 OUTLIER_PARAMS = ParamStruct("OutlierParams", _image([
     ("radius", i32, "window radius (DenoiserSettings.outlier_radius)"),
@@ -119,6 +122,12 @@ VARIANCE_PARAMS = ParamStruct("VarianceParams", _image([
     ("sigma_luminance", f32, "DenoiserSettings.sigma_luminance"),
     ("eps_depth", f32, "DenoiserSettings.eps_depth"),
 ]))
+ENERGY_PARAMS = ParamStruct("EnergyParams", _image([
+    ("block", i32, "block size in pixels (DenoiserSettings.energy_block)"),
+    ("min_history", f32, "least history length of a counted pixel (DenoiserSettings.variance_min_history)"),
+    ("max_ratio", f32, "the ratio's limit (DenoiserSettings.energy_max)"),
+    ("finish", i32, "0: write each block's luminance sum; 1: turn the stored sums into ratios"),
+]))
 ATROUS_PARAMS = ParamStruct("AtrousParams", _image([
     ("step", i32, "tap spacing of this iteration (1, 2, 4, ...)"),
     ("sigma_depth", f32, "DenoiserSettings.sigma_depth"),
@@ -144,7 +153,9 @@ PACK_IDS = KernelSpec("pack.cl", "pack_ids", ("src", "dst"), ELEMENT_PARAMS)
 SUBTRACT_EMISSION = KernelSpec("demodulate.cl", "subtract_emission", ("color", "emission", "depth"),
                                MODULATE_PARAMS)
 DEMODULATE = KernelSpec("demodulate.cl", "demodulate", ("color", "albedo", "depth", "illum"), MODULATE_PARAMS)
-REMODULATE = KernelSpec("remodulate.cl", "remodulate", ("illum", "albedo", "depth", "out"), MODULATE_PARAMS)
+REMODULATE = KernelSpec("remodulate.cl", "remodulate", ("illum", "albedo", "depth", "energy", "out"),
+                        MODULATE_PARAMS)
+ENERGY = KernelSpec("energy.cl", "energy_blocks", ("illum", "depth", "moments", "blocks"), ENERGY_PARAMS)
 OUTLIER = KernelSpec("outlier.cl", "outlier_removal", ("src", "depth", "dst"), OUTLIER_PARAMS)
 TEMPORAL = KernelSpec("temporal.cl", "temporal_accumulate",
                         ("illum", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
@@ -160,7 +171,7 @@ VARIANCE = KernelSpec("variance.cl", "estimate_variance",
 ATROUS = KernelSpec("atrous.cl", "atrous", ("color", "variance", "depth", "normal", "out_color", "out_var"),
                     ATROUS_PARAMS)
 KERNELS = (PACK, PACK_HISTORY, PACK_IDS, ALBEDO, SUBTRACT_EMISSION, DEMODULATE, REMODULATE, OUTLIER, GRADIENT, TEMPORAL,
-           VARIANCE, ATROUS)
+           VARIANCE, ATROUS, ENERGY)
 """The SVGF pipeline's kernels (built by every `Passes`)."""
 
 STABILIZE_PARAMS = ParamStruct("StabilizeParams", _image([

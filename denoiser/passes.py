@@ -110,16 +110,33 @@ class Passes:
         self._launch(params.DEMODULATE, self.grid_1d, locals(), **self._modulation(albedo, accumulated, False, s))
 
     def remodulate(self, illum, albedo, depth, out, s: DenoiserSettings, out_holds_emission: bool = False,
-                   accumulated: bool = False):
+                   accumulated: bool = False, energy=None):
         """Planar illumination -> interleaved `out`; with `out_holds_emission`, `out` holds the (interleaved
-        float32) emission on entry, which is added. `albedo`, `accumulated`: as for demodulate."""
+        float32) emission on entry, which is added. `albedo`, `accumulated`: as for demodulate. `energy`: the
+        ratios of `energy_blocks` (finish=1) on the energy_block grid, multiplied in first (None: none)."""
         self._launch(params.REMODULATE, self.grid_1d, locals(),
-                     **self._modulation(albedo, accumulated, out_holds_emission, s))
+                     **self._modulation(albedo, accumulated, out_holds_emission, s, energy is not None))
 
-    def _modulation(self, albedo, accumulated: bool, has_emission: bool, s: DenoiserSettings) -> dict:
+    def _modulation(self, albedo, accumulated: bool, has_emission: bool, s: DenoiserSettings,
+                    energy: bool = False) -> dict:
         return dict(n=self.n, has_albedo=0 if albedo is None else 2 if accumulated else 1,
                     has_emission=bool(has_emission), albedo_eps=s.albedo_epsilon, max_rel_std=s.albedo_max_rel_std,
-                    fade=s.albedo_fade, min_luma=s.albedo_min_luminance)
+                    fade=s.albedo_fade, min_luma=s.albedo_min_luminance, W=self.W,
+                    energy_block=int(s.energy_block) if energy else 0)
+
+    # -- step 6b ---------------------------------------------------------------------------------------
+    def energy_grid(self, s: DenoiserSettings) -> tuple[int, int]:
+        """(blocks across, blocks down) of the energy correction."""
+        b = int(s.energy_block)
+        return -(-self.W // b), -(-self.H // b)
+
+    def energy_blocks(self, illum, depth, moments, blocks, s: DenoiserSettings, finish: bool):
+        """Per energy_block^2 block (energy.cl) of the hits with at least variance_min_history frames (the
+        history length plane of `moments`): finish False writes the luminance sum of planar `illum` into
+        `blocks` (one float per block); finish True divides the stored sum by that of `illum`, limited to
+        [1 / energy_max, energy_max] (1 where either sum is not positive), in place."""
+        self._launch(params.ENERGY, self.energy_grid(s), locals(), W=self.W, H=self.H, block=int(s.energy_block),
+                     min_history=s.variance_min_history, max_ratio=s.energy_max, finish=finish)
 
     # -- step 2 --------------------------------------------------------------------------------------
     def outlier_removal(self, src, depth, dst, s: DenoiserSettings):

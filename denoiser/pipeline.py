@@ -2,6 +2,7 @@
 
 Per frame: upload -> demodulate -> outlier removal -> back projection + temporal accumulation ->
 variance -> N à-trous iterations (iteration `feedback_tap` becomes the colour history) ->
+energy correction (per block, the accumulated illumination's luminance sum over the filtered one's) ->
 remodulate -> read back.
 
 Device memory (planar buffers, n = W*H): two scratch colour buffers (3n float, one doubles as the
@@ -11,7 +12,8 @@ length half), two G-buffers (depth float, normal half3: current and previous) an
 brings them, two 16-bit id planes and the albedo's history (two buffers of 4 half planes, with
 albedo_accumulate; this frame's albedo arrives in planes 0-2 of one): 79 bytes per pixel, 83 with
 ids, 99 with ids and an albedo (89 without albedo_accumulate: a half3 albedo buffer), plus 12 bytes
-per antilag_block^2 block once history exists. The emission has no buffer (it is uploaded where it is consumed).
+per antilag_block^2 block once history exists and 4 per energy_block^2 block. The emission has no
+buffer (it is uploaded where it is consumed).
 """
 
 from __future__ import annotations
@@ -81,6 +83,8 @@ class Buffers:
                               place; demodulation and remodulation derive the albedo they use from it
     Once history exists (with antilag): antilag, three floats per antilag_block^2 pixels (the gradient's
       lambda plane, its relighting ratio plane, then the adaptive gate's change statistic, kept between frames)
+    With energy_block > 0 and à-trous: energy, one float per energy_block^2 pixels (a frame's accumulated
+      luminance sums, then its ratios; allocated by the first frame)
     Aliases (same memory, never live at once):
       staging       = scratch[1]: host uploads land here before packing (albedo, normal, ids) and demodulation
       variance[0/1] = two 4n sub-regions of `motion`, written only after accumulation
@@ -98,6 +102,7 @@ class Buffers:
     albedo: object = None
     albedo_hist: list | None = None
     antilag: object = None
+    energy: object = None
 
 
 class Denoiser:
@@ -135,6 +140,7 @@ class Denoiser:
         self._had_ids = False
         self._albedo_hist_ok = False  # the last frame accumulated an albedo (so albedo_hist[prev] is valid)
         self._antilag_grid, self._antilag_state = None, False  # the gradient buffer's block grid; its e is valid
+        self._energy_grid = None  # the energy buffer's block grid
         self._last_var = None
         self.frames = 0
 
@@ -278,6 +284,15 @@ class Denoiser:
             b.moments[prev], f.free, b.moments[cur], has_history, s, antilag=antilag)
         f.integ, f.other = f.free, f.illum  # the current illumination is dead from here on
         f.final = f.integ
+        if s.energy_block > 0 and s.effective_iterations > 0:  # the sums before à-trous overwrites f.integ
+            grid = self.passes.energy_grid(s)
+            if b.energy is None or self._energy_grid != grid:
+                if b.energy is not None:
+                    self._pool.free(b.energy)
+                b.energy = self._alloc(4 * grid[0] * grid[1])
+                self._energy_grid = grid
+            self.passes.energy_blocks(f.integ, b.depth[cur], b.moments[cur], b.energy, s, finish=False)
+            f.energy = b.energy
         if s.temporal and s.effective_feedback_tap < 0:  # after accumulation has read the old history
             self.passes.pack_history(f.integ, b.history)
 
@@ -298,6 +313,8 @@ class Denoiser:
                 p.pack_history(cout, b.history)
             cin, vin = cout, vout
         f.final, f.final_var = cin, vin
+        if f.energy is not None:
+            p.energy_blocks(f.final, b.depth[cur], b.moments[cur], f.energy, s, finish=True)
 
     def _remodulate(self, f: _Frame) -> np.ndarray:
         """Remodulate into a scratch buffer that is not the result, and read it back (blocking)."""
@@ -305,7 +322,8 @@ class Denoiser:
         if f.emission is not None:  # uploaded a second time, into the output it is added to (f holds the array)
             self.device.cl.enqueue_copy(self.device.queue, out_buf, f.emission, is_blocking=False)
         self.passes.remodulate(f.final, f.albedo, self.buffers.depth[f.cur], out_buf, self.settings,
-                               out_holds_emission=f.emission is not None, accumulated=f.albedo_accumulated)
+                               out_holds_emission=f.emission is not None, accumulated=f.albedo_accumulated,
+                               energy=f.energy)
         out = np.empty((self.height, self.width, 3), np.float32)
         self.device.cl.enqueue_copy(self.device.queue, out, out_buf, is_blocking=True)
         return out
@@ -335,6 +353,7 @@ class _Frame:
     other: object = None
     final: object = None
     final_var: object = None
+    energy: object = None  # the energy buffer when this frame is corrected
 
 
 def denoise_sequence(frames, settings: DenoiserSettings | None = None, device: Device | None = None):

@@ -473,6 +473,25 @@ def atrous(color, var, depth, normal, step: int, s: DenoiserSettings):
             np.where(use, sv * inv * inv, var).astype(F))
 
 
+def energy_sums(illum, depth, length, b: int, min_history: float):
+    """energy.cl with finish 0: per block of b x b pixels, the luminance sum of the hits whose history
+    length (`length`, this frame's) is at least `min_history`. (ceil(H / b), ceil(W / b))."""
+    h, w = depth.shape
+    gh, gw = -(-h // b), -(-w // b)
+    p = np.zeros((gh * b, gw * b), F)
+    p[:h, :w] = np.where(hit_mask(depth) & (length >= F(min_history)), luminance(illum), F(0))
+    return p.reshape(gh, b, gw, b).sum(axis=(1, 3), dtype=F)
+
+
+def energy_ratio(before, illum, depth, length, b: int, min_history: float, max_ratio: float):
+    """energy.cl with finish 1: `before` (energy_sums of the accumulated illumination) over the same sums
+    of the filtered `illum`, within [1 / max_ratio, max_ratio]; 1 where either sum is not positive."""
+    after = energy_sums(illum, depth, length, b, min_history)
+    ok = (before > 0) & (after > 0)
+    mx = F(max_ratio)
+    return np.where(ok, np.clip(before / np.where(ok, after, F(1)), F(1) / mx, mx), F(1)).astype(F)
+
+
 def relight_ratio(cur, hu, acc, b: int, tolerance: float, limit: float):
     """stabilize.cl's stabilize_ratio: per block of b x b pixels, r = the sum of luminance(cur) over the
     sum of luminance(hu) on the pixels with a history (`acc`), 1 where that sum is not positive; then
@@ -628,12 +647,18 @@ class ReferenceDenoiser:
         new_hist = integ if tap < 0 else None
         final, final_var = integ, None
         if s.effective_iterations > 0:
+            eb = int(s.energy_block)
+            before = energy_sums(integ, depth, mom[..., 2], eb, s.variance_min_history) if eb > 0 else None
             c, v = estimate_variance(integ, mom, depth, normal, s)
             for it in range(s.effective_iterations):
                 c, v = atrous(c, v, depth, normal, 1 << it, s)
                 if it == tap:
                     new_hist = c
             final, final_var = c, v
+            if before is not None:
+                gain = antilag_at(energy_ratio(before, c, depth, mom[..., 2], eb, s.variance_min_history,
+                                               s.energy_max), self.height, self.width, eb)
+                final = np.where(hit_mask(depth)[..., None], c * gain[..., None], c).astype(F)
         out = remodulate(final, albedo, emission, depth, s.albedo_epsilon)
         self._hist = None if new_hist is None else history_decode(*history_encode(new_hist))  # as stored
         self._mom, self._prev = mom, (depth, normal, ids)

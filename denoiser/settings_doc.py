@@ -34,7 +34,8 @@ GROUP_TITLES: dict[str, tuple[str, str]] = {
                 "history follow there."),
     "clamping": ("History clamping", "Pulling the reprojected colour history toward the current frame."),
     "variance": ("Variance", "The per-pixel luminance variance that steers the luminance edge-stopping weight."),
-    "atrous": ("À-trous wavelet filter", "Iterations, feedback and the three edge-stopping weights."),
+    "atrous": ("À-trous wavelet filter", "Iterations, feedback, the three edge-stopping weights and the energy "
+               "correction after it."),
 }
 
 GROUPS: dict[str, str] = {
@@ -79,6 +80,8 @@ GROUPS: dict[str, str] = {
     "sigma_luminance": "atrous",
     "eps_depth": "atrous",
     "eps_luminance": "atrous",
+    "energy_block": "atrous",
+    "energy_max": "atrous",
 }
 """Field name -> group key of :data:`GROUP_TITLES`."""
 

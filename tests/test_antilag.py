@@ -52,9 +52,11 @@ def test_history_follows_a_light_change(impl):
 
 
 def test_a_static_scene_is_left_alone(impl):
-    """The gradient's lambda alone (relighting has its own static-scene test below)."""
+    """The gradient's lambda alone (relighting has its own static-scene test below). The energy correction
+    is off too: it holds the filtered image to the accumulated one's level, which is what this compares
+    (with it on, both sides follow their accumulation: here up to 6.9% and 1.3% bright)."""
     seq = light_switch(gain=1.0)
-    base = DenoiserSettings(clamp_history=False, antilag_relight=False)
+    base = DenoiserSettings(clamp_history=False, antilag_relight=False, energy_block=0)
     on, off = run(impl, base, seq), run(impl, base.replace(antilag=False), seq)
     for t in range(4, N):
         assert abs(brightness(on, seq, t) - brightness(off, seq, t)) < 0.05

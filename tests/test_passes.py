@@ -8,7 +8,7 @@ import pytest
 from cl_helpers import F, Harness, heavy_tailed, interleaved, random_gbuffer
 
 from denoiser import reference as ref
-from denoiser.settings import DenoiserSettings
+from denoiser.settings import LUMINANCE_WEIGHTS, DenoiserSettings
 
 SIZES = [(37, 23), (64, 16), (5, 3), (1, 1), (130, 9)]
 RTOL, ATOL = 1e-4, 1e-5
@@ -361,6 +361,58 @@ def test_atrous(case, step):
     want_c, want_v = ref.atrous(color, var, depth, normal, step, s)
     close(hx.read(oc, 3), want_c)
     close(hx.read(ov, 1), want_v)
+
+
+@pytest.mark.parametrize("block,max_ratio,min_history", [(8, 1.25, 4), (3, 4.0, 4), (1, 1.5, 1), (64, 1.25, 2)])
+def test_energy_correction(case, block, max_ratio, min_history):
+    """energy_blocks' sums and ratios, and remodulate multiplying by them (bilinear), against the twin."""
+    hx, rng, depth, *_ = case
+    h, w = hx.H, hx.W
+    s = DenoiserSettings(energy_block=block, energy_max=max_ratio, variance_min_history=min_history)
+    acc = heavy_tailed(rng, (h, w, 3), 0.3) + F(0.05)
+    filt = (acc * rng.uniform(0.4, 1.8, (h, w, 1))).astype(F)  # some blocks past the limit, some within it
+    filt[: h // 2, : w // 3] = 0  # blocks with nothing filtered: ratio 1
+    mom = np.stack([acc[..., 0], acc[..., 0] ** 2, rng.integers(0, 8, (h, w)).astype(F)], -1)
+    length = ref.to_half(mom[..., 2])
+    mb, zb = hx.moments(mom), hx.buf(depth)
+    gw, gh = hx.passes.energy_grid(s)
+    blocks = hx.buf(nbytes=4 * gw * gh)
+    hx.passes.energy_blocks(hx.planes(acc), zb, mb, blocks, s, finish=False)
+    sums = ref.energy_sums(acc, depth, length, block, min_history)
+    assert sums.shape == (gh, gw)
+    close(hx.read_raw(blocks, (gh, gw)), sums)
+    hx.passes.energy_blocks(hx.planes(filt), zb, mb, blocks, s, finish=True)
+    ratio = hx.read_raw(blocks, (gh, gw))
+    want = ref.energy_ratio(sums, filt, depth, length, block, min_history, max_ratio)
+    close(ratio, want)
+    assert ratio.min() >= 1 / max_ratio - 1e-6 and ratio.max() <= max_ratio + 1e-6
+    counted = (ref.energy_sums(filt, depth, length, block, min_history) > 0) & (sums > 0)
+    np.testing.assert_array_equal(ratio[~counted], 1.0)  # nothing to compare: left alone
+    out = hx.buf(nbytes=12 * w * h)
+    hx.passes.remodulate(hx.planes(filt), None, zb, out, s, energy=blocks)
+    gain = ref.antilag_at(want, h, w, block)
+    hit = ref.hit_mask(depth)
+    close(hx.read_raw(out, (h, w, 3)), np.where(hit[..., None], filt * gain[..., None], filt))
+
+
+def test_energy_ratio_restores_block_sums():
+    """With one block, what the ratio is for: the corrected image has the accumulated one's luminance
+    sum over the counted pixels (independently of how the twin computes it)."""
+    rng = np.random.default_rng(3)
+    h, w = 8, 8
+    depth = np.ones((h, w), F)
+    depth[0, :3] = np.inf
+    length = np.full((h, w), 10, F)
+    length[7, :] = 1  # too young: not counted
+    acc = rng.random((h, w, 3)).astype(F)
+    filt = (acc * 0.9).astype(F)
+    filt[7] *= 5  # a bright young row does not move the ratio
+    ratio = ref.energy_ratio(ref.energy_sums(acc, depth, length, 8, 4), filt, depth, length, 8, 4, 1.25)
+    counted = np.isfinite(depth) & (length >= 4)
+    weights = np.array(LUMINANCE_WEIGHTS, np.float64)
+    np.testing.assert_allclose(float(ratio[0, 0]) * (filt[counted] @ weights).sum(), (acc[counted] @ weights).sum(),
+                               rtol=1e-5)
+    np.testing.assert_allclose(ratio[0, 0], 1 / 0.9, rtol=1e-5)
 
 
 def test_atrous_structured_edge_and_sky(cl_device):

@@ -241,8 +241,10 @@ def test_bad_input_raises_naming_the_field(make):
 def test_memory_and_sequence_helpers(cl_device):
     """memory_bytes() is exactly the inventory the pipeline's docstring states (64x48: no alignment padding):
     79 bytes per pixel, 83 with ids, 99 with ids and an albedo, 89 with both but no albedo_accumulate; the
-    emission adds nothing."""
+    emission adds nothing; 4 bytes per energy block from the first frame, 12 per gradient block with history."""
     n, blocks = 64 * 48, (64 // 4) * (48 // 4)
+    energy = 4 * (64 // 8) * (48 // 8)
+    assert DenoiserSettings().energy_block == 8
     den = Denoiser(64, 48, device=cl_device)
     # 2 scratch float3, history (3 x 16-bit + 8-bit exponent), 2 x (m1, m2 float + length half),
     # 2 x (depth, half3 normal), motion
@@ -251,16 +253,19 @@ def test_memory_and_sequence_helpers(cl_device):
     f = Frame(f.color + 0.5, dataclasses.replace(f.gbuffer, emission=np.full((48, 64, 3), 0.5, F)), index=0)
     den.denoise(f)
     # + 2 x 16-bit ids, the albedo's history (2 x 4 half planes; this frame's albedo arrives in planes 0-2 of one)
-    assert den.memory_bytes() == (79 + 4 + 16) * n
+    assert den.memory_bytes() == (79 + 4 + 16) * n + energy
     den.denoise(f)  # + the gradient's lambda, relighting ratio and gate statistic: 3 floats a block, with history
-    assert DenoiserSettings().antilag_block == 4 and den.memory_bytes() == 99 * n + 12 * blocks
+    assert DenoiserSettings().antilag_block == 4 and den.memory_bytes() == 99 * n + 12 * blocks + energy
     assert den.memory_bytes() / n <= 100  # the budget, with albedo, emission and ids
     flat = Denoiser(64, 48, DenoiserSettings(albedo_accumulate=False), device=cl_device)
     flat.denoise(f)
-    assert flat.memory_bytes() == 89 * n  # + ids, the albedo (half3)
+    assert flat.memory_bytes() == 89 * n + energy  # + ids, the albedo (half3)
     no_ids = Denoiser(64, 48, device=cl_device)
     no_ids.denoise(Frame(f.color, dataclasses.replace(f.gbuffer, object_id=None), index=0))
-    assert no_ids.memory_bytes() == 95 * n  # + the albedo's history only
+    assert no_ids.memory_bytes() == 95 * n + energy  # + the albedo's history only
+    off = Denoiser(64, 48, DenoiserSettings(energy_block=0), device=cl_device)
+    off.denoise(f)
+    assert off.memory_bytes() == 99 * n  # no energy buffer when the correction is off
     seq = synthetic.sequence(20, 10, 2)
     outs = list(denoise_sequence([f for f, _ in seq], device=cl_device))
     assert len(outs) == 2 and outs[0].shape == (10, 20, 3)
@@ -285,6 +290,33 @@ def test_other_vector_widths_match_numpy(cl_device, vw):
             np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5 * float(np.abs(y).max()))
             # lengths are fractional where the temporal gradient shortened them: equal to float rounding
             np.testing.assert_allclose(a.history_length(), b.history_length(), rtol=2.0 ** -10, atol=1e-5)
+
+
+def test_energy_correction_takes_back_the_filters_darkening(make):
+    """A still, uniform surface under heavy-tailed 1-spp-like noise (one lucky sample in ten): à-trous
+    alone leaves the image clearly darker than the accumulated one it filters (its luminance weights
+    favour the many dark samples); the energy correction takes most of that back, all of it where its
+    limit allows, and never overshoots."""
+    w, h = 64, 48
+    normal = np.zeros((h, w, 3), F)
+    normal[..., 2] = 1
+    g = GBuffer(normal=normal, depth=np.full((h, w), 4.0, F))
+
+    def final_mean(s):
+        rng = np.random.default_rng(5)
+        den = make(w, h, s)
+        for t in range(12):
+            c = np.where(rng.random((h, w)) < 0.1, rng.exponential(7.5, (h, w)), 0.0).astype(F)
+            out = den.denoise(Frame(np.repeat(c[..., None], 3, -1), g, index=t))
+        return float(out.mean())
+
+    acc = final_mean(DenoiserSettings.temporal_only())
+    off = final_mean(DenoiserSettings(energy_block=0))
+    on = final_mean(DenoiserSettings())
+    wide = final_mean(DenoiserSettings(energy_max=4.0))
+    assert off < 0.9 * acc, (off, acc)  # the premise: the filter darkens
+    assert on - off > 0.5 * (acc - off) and on < acc, (off, on, acc)
+    assert abs(wide - acc) < 0.02 * acc, (wide, acc)
 
 
 def test_emitter_darker_than_its_emission_does_not_spread_negative_light(make):

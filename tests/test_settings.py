@@ -37,6 +37,8 @@ CHANGES = {
     "sigma_luminance": (0.5, {}),
     "eps_depth": (5.0, {}),
     "eps_luminance": (0.5, {}),
+    "energy_block": (0, {}),
+    "energy_max": (1.01, {}),
     "albedo_epsilon": (0.2, {}),
     "albedo_accumulate": (False, {}),
     "alpha_albedo": (1.0, {"albedo_max_rel_std": 0.01}),
