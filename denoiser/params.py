@@ -61,7 +61,7 @@ MODULATE_PARAMS = ParamStruct("ModulateParams", [
     ("max_rel_std", f32, "relative albedo deviation of full demodulation (DenoiserSettings.albedo_max_rel_std)"),
     ("fade", f32, "width of the fade past it, in units of max_rel_std (DenoiserSettings.albedo_fade)"),
     ("min_luma", f32, "albedo luminance below which demodulation fades out (DenoiserSettings.albedo_min_luminance)"),
-    ("W", i32, "remodulate: image width in pixels (rows of the energy grid)"),
+    ("W", i32, "remodulate: image width in pixels (to place each pixel on the energy grid)"),
     ("energy_block", i32, "remodulate: block size of the energy ratios to multiply by, 0: none "
                           "(DenoiserSettings.energy_block)"),
 ])

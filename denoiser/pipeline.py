@@ -284,7 +284,8 @@ class Denoiser:
             b.moments[prev], f.free, b.moments[cur], has_history, s, antilag=antilag)
         f.integ, f.other = f.free, f.illum  # the current illumination is dead from here on
         f.final = f.integ
-        if s.energy_block > 0 and s.effective_iterations > 0:  # the sums before à-trous overwrites f.integ
+        # the sums before à-trous overwrites f.integ (none without history: no length reaches a minimum above 1)
+        if s.energy_block > 0 and s.effective_iterations > 0 and (s.temporal or s.variance_min_history <= 1):
             grid = self.passes.energy_grid(s)
             if b.energy is None or self._energy_grid != grid:
                 if b.energy is not None:

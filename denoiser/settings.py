@@ -142,11 +142,11 @@ class DenoiserSettings:
     eps_depth: float = _f(1e-3, 1e-9, 10.0, "Guard of the depth weight's denominator (depth units).")
     eps_luminance: float = _f(1e-10, 1e-12, 1.0, "Guard of the luminance weight's denominator.")
     energy_block: int = _f(8, 0, 64, "Block size (pixels per side) of the energy correction after à-trous "
-                           "(kernels/denoise/energy.cl), 0 = off: each block's filtered illumination is scaled "
-                           "so that its luminance sum over the pixels with at least variance_min_history frames "
-                           "is that of the accumulated (unfiltered) illumination, bilinear between block "
-                           "centres. The edge-stopping weights are not symmetric (each pixel's own variance "
-                           "scales its luminance weight), so the filter drifts toward the dark samples of 1-spp "
+                           "(kernels/denoise/energy.cl), 0 = off: each block's filtered illumination is scaled by "
+                           "the ratio of the accumulated (unfiltered) to the filtered luminance sum over its "
+                           "pixels with at least variance_min_history frames, bilinear between block centres. "
+                           "The edge-stopping weights are not symmetric (each pixel's own variance scales its "
+                           "luminance weight), so the filter drifts toward the dark samples of 1-spp "
                            "noise; measured 8 best (4: sharper, more flicker).")
     energy_max: float = _f(1.25, 1.0, 100.0, "The energy correction's ratio is limited to [1 / this, this].")
 

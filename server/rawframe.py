@@ -26,6 +26,7 @@ planes do not overlap and the body ends where the last plane ends.
 from __future__ import annotations
 
 import json
+import reprlib
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -169,10 +170,27 @@ def encode_image(rgb: np.ndarray, aovs: Mapping[str, np.ndarray] | None = None, 
     return encode_planes(w, h, planes, {k: dt for k in planes}, buffer=buffer)
 
 
+MAX_INT = 2 ** 62
+"""Largest width, height, channel count or offset a header may hold (beyond it: 400, before any arithmetic)."""
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother, _REPR.maxlist, _REPR.maxdict = 2, 40, 40, 4, 4
+
+
+def _show(v) -> str:
+    """A short repr of a header value for an error message: nested values and long strings cut, and
+    nothing (an integer past Python's digit limit, a deep nesting) that fails to print."""
+    try:
+        return _REPR.repr(v)
+    except (ValueError, RecursionError):
+        return f"a JSON {type(v).__name__}"
+
+
 def _int(header: dict, key: str, where: str) -> int:
     v = header.get(key)
     if isinstance(v, bool) or not isinstance(v, int):
-        raise _bad(f"{where}{key}: {v!r}, expected an integer")
+        raise _bad(f"{where}{key}: {_show(v)}, expected an integer")
+    if abs(v) > MAX_INT:
+        raise _bad(f"{where}{key}: an integer of {v.bit_length()} bits, expected at most 2^62")
     return v
 
 
@@ -206,11 +224,13 @@ def decode_planes(data: bytes | bytearray | memoryview, *, max_size: tuple[int, 
         header = json.loads(bytes(buf[PREFIX.size:PREFIX.size + hlen]).decode("utf-8"), parse_constant=no_constant)
     except (UnicodeDecodeError, ValueError) as exc:
         raise _bad(f"the header is not UTF-8 JSON ({exc})") from None
+    except RecursionError:
+        raise _bad("the header nests JSON arrays or objects too deeply (a header is a flat object)") from None
     if not isinstance(header, dict):
         raise _bad(f"the header is a JSON {type(header).__name__}, expected an object with width, height, planes")
     extra = sorted(set(header) - {"width", "height", "planes"})
     if extra:
-        raise _bad(f"header: unknown key(s) {', '.join(map(repr, extra))}; expected width, height, planes")
+        raise _bad(f"header: unknown key(s) {', '.join(map(_show, extra))}; expected width, height, planes")
     w, h = _int(header, "width", "header."), _int(header, "height", "header.")
     if w < 1 or h < 1:
         raise _bad(f"header: width {w} x height {h}, expected both >= 1")
@@ -219,28 +239,28 @@ def decode_planes(data: bytes | bytearray | memoryview, *, max_size: tuple[int, 
                              f"{max_size[0]} x max_height={max_size[1]} (SVGF_MAX_WIDTH/SVGF_MAX_HEIGHT)")
     planes = header.get("planes")
     if not isinstance(planes, list) or not planes:
-        raise _bad(f"header.planes: {planes!r}, expected a non-empty list of {{name, dtype, channels, offset}}")
+        raise _bad(f"header.planes: {_show(planes)}, expected a non-empty list of {{name, dtype, channels, offset}}")
     start = _align(PREFIX.size + hlen)
     rows, decoded = [], 0
     for i, p in enumerate(planes):
         where = f"header.planes[{i}]."
         if not isinstance(p, dict):
-            raise _bad(f"header.planes[{i}]: {p!r}, expected an object with name, dtype, channels, offset")
+            raise _bad(f"header.planes[{i}]: {_show(p)}, expected an object with name, dtype, channels, offset")
         extra = sorted(set(p) - {"name", "dtype", "channels", "offset"})
         if extra:
-            raise _bad(f"{where[:-1]}: unknown key(s) {', '.join(map(repr, extra))}; expected name, dtype, "
+            raise _bad(f"{where[:-1]}: unknown key(s) {', '.join(map(_show, extra))}; expected name, dtype, "
                        "channels, offset")
         name, dt = p.get("name"), p.get("dtype")
         if not isinstance(name, str) or not name:
-            raise _bad(f"{where}name: {name!r}, expected a plane name")
+            raise _bad(f"{where}name: {_show(name)}, expected a plane name")
         if not isinstance(dt, str) or dt not in DTYPES:  # (a list or object is unhashable: no `in` test)
-            raise _bad(f"{where}dtype: {dt!r} (plane {name!r}), expected one of {', '.join(DTYPES)}")
+            raise _bad(f"{where}dtype: {_show(dt)} (plane {_show(name)}), expected one of {', '.join(DTYPES)}")
         ch, off = _int(p, "channels", where), _int(p, "offset", where)
         if not 1 <= ch <= 4:
-            raise _bad(f"{where}channels: {ch} (plane {name!r}), expected 1 to 4")
+            raise _bad(f"{where}channels: {ch} (plane {_show(name)}), expected 1 to 4")
         size = DTYPES[dt].itemsize
         if off < 0 or off % size:
-            raise _bad(f"{where}offset: {off} (plane {name!r}), expected a non-negative multiple of {size} "
+            raise _bad(f"{where}offset: {off} (plane {_show(name)}), expected a non-negative multiple of {size} "
                        f"(the size of a {dt} sample)")
         nbytes = w * h * ch * size
         decoded += w * h * ch * 4
@@ -252,14 +272,14 @@ def decode_planes(data: bytes | bytearray | memoryview, *, max_size: tuple[int, 
     names = [r[2] for r in rows]
     twice = sorted({x for x in names if names.count(x) > 1})
     if twice:
-        raise RawFormatError(422, "invalid_frame", f"body: plane(s) {', '.join(map(repr, twice))} appear more "
+        raise RawFormatError(422, "invalid_frame", f"body: plane(s) {', '.join(map(_show, twice))} appear more "
                              "than once; expected each plane once")
     rows.sort()
     end_a, name_a = 0, ""
     for off_b, end_b, name_b, *_ in rows:
         if off_b < end_a:
-            raise _bad(f"planes {name_a!r} and {name_b!r} overlap ({name_b!r} starts at {off_b}, inside "
-                       f"{name_a!r}, which ends at {end_a}); expected disjoint planes")
+            raise _bad(f"planes {_show(name_a)} and {_show(name_b)} overlap ({_show(name_b)} starts at {off_b}, inside "
+                       f"{_show(name_a)}, which ends at {end_a}); expected disjoint planes")
         if end_b > end_a:
             end_a, name_a = end_b, name_b
     end = max(r[1] for r in rows)
@@ -279,13 +299,13 @@ def decode_planes(data: bytes | bytearray | memoryview, *, max_size: tuple[int, 
 def _check(raw: RawFrame, expect: Mapping[str, int], kinds: Mapping[str, tuple[str, ...]], required) -> None:
     for name, a in raw.planes.items():
         if name not in expect:
-            raise RawFormatError(422, "invalid_frame", f"body: plane {name!r} is not one of "
+            raise RawFormatError(422, "invalid_frame", f"body: plane {_show(name)} is not one of "
                                  f"{', '.join(expect)}")
         if a.shape[2] != expect[name]:
-            raise RawFormatError(422, "invalid_frame", f"body: plane {name!r} has {a.shape[2]} channels, "
+            raise RawFormatError(422, "invalid_frame", f"body: plane {_show(name)} has {a.shape[2]} channels, "
                                  f"expected {expect[name]}")
         if raw.dtypes[name] not in kinds[name]:
-            raise RawFormatError(422, "invalid_frame", f"body: plane {name!r} is {raw.dtypes[name]}, expected "
+            raise RawFormatError(422, "invalid_frame", f"body: plane {_show(name)} is {raw.dtypes[name]}, expected "
                                  f"{' or '.join(kinds[name])}")
     missing = [k for k in required if k not in raw.planes]
     if missing:

@@ -66,6 +66,21 @@ def test_a_static_scene_is_left_alone(impl):
     assert err_on < 1.15 * err_off
 
 
+def test_the_energy_correction_keeps_a_static_scene_at_its_accumulated_level(impl):
+    """With the defaults on the static scene the correction moves the output toward the accumulated
+    (temporal-only) level, never past it by more than 1%."""
+    seq = light_switch(gain=1.0)
+    on, off = run(impl, DenoiserSettings(), seq), run(impl, DenoiserSettings(energy_block=0), seq)
+    acc = run(impl, DenoiserSettings.temporal_only(), seq)
+    gaps_on, gaps_off = [], []
+    for t in range(4, N):
+        b_on, b_off, b_acc = brightness(on, seq, t), brightness(off, seq, t), brightness(acc, seq, t)
+        assert b_on < b_acc + 0.01, (t, b_on, b_acc)
+        gaps_on.append(abs(b_acc - b_on))
+        gaps_off.append(abs(b_acc - b_off))
+    assert np.mean(gaps_on) < 0.5 * np.mean(gaps_off), (gaps_on, gaps_off)
+
+
 def test_the_gated_clamp_does_not_darken_a_static_scene(impl):
     """Unbiased history: with clamp_gated a static scene converges to its mean brightness; the always-on
     clamp toward each frame's 3x3 1-spp neighbourhood (darker than its mean at 1 spp) settles darker."""

@@ -319,6 +319,28 @@ def test_energy_correction_takes_back_the_filters_darkening(make):
     assert abs(wide - acc) < 0.02 * acc, (wide, acc)
 
 
+def test_energy_correction_follows_settings_changes_on_both_implementations(cl_device):
+    """A moving sequence with energy_block changed mid-stream (a new block grid: the buffer is
+    reallocated), switched off, then on again with another limit: device and twin agree every frame, and
+    the output is the uncorrected one exactly while the correction is off."""
+    w, h = 45, 29
+    seq = synthetic.sequence(w, h, 10, speed=1.0, seed=8)
+    plan = [DenoiserSettings()] * 4 + [DenoiserSettings(energy_block=5)] * 2 + \
+        [DenoiserSettings(energy_block=0)] * 2 + [DenoiserSettings(energy_max=1.05)] * 2
+    dev, twin = Denoiser(w, h, plan[0], device=cl_device), ReferenceDenoiser(w, h, plan[0])
+    plain = Denoiser(w, h, DenoiserSettings(energy_block=0), device=cl_device)
+    changed = 0
+    for (f, _), s in zip(seq, plan, strict=True):
+        dev.settings = twin.settings = s
+        x, y = dev.denoise(f), twin.denoise(f)
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5 * float(np.abs(y).max()))
+        p = plain.denoise(f)
+        if s.energy_block == 0:
+            np.testing.assert_array_equal(x, p)
+        changed += int(np.abs(x - p).max() > 1e-4 * float(np.abs(p).max()))
+    assert changed >= 4  # (frames without enough history are left alone)
+
+
 def test_emitter_darker_than_its_emission_does_not_spread_negative_light(make):
     """An emitter (albedo 0) whose noisy colour is below its emission must not turn into -1e4 of
     demodulated radiance that the filter spreads over its neighbours."""

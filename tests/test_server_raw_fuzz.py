@@ -67,7 +67,10 @@ def _rebuild(header: dict | bytes, data: bytes, fix_len: bool = True, hlen_delta
     return prefix + text + bytes(start - 12 - len(text)) + data
 
 
+HUGE = st.sampled_from([2**62, 2**62 + 1, 2**63, -2**63, 10**4299 - 2, -10**4299])
+"""Integers past the header's bound, up to Python's digit limit for printing (4300 digits)."""
 JSON_VALUES = st.one_of(st.none(), st.booleans(), st.integers(-2**40, 2**40), st.sampled_from([0, 1, 3, 4, 5, 64]),
+                        HUGE,
                         st.floats(allow_nan=False), st.text(max_size=8),
                         st.sampled_from(["half", "float32", "uint32", "color", "depth", "float64"]),
                         st.lists(st.integers(0, 4), max_size=3), st.dictionaries(st.text(max_size=4),
@@ -84,7 +87,7 @@ def mutated(draw) -> tuple[bytes, str, bytes]:
     data = body[start:]
     kind = draw(st.sampled_from(["truncate", "extend", "magic", "version", "flags", "padding", "samples",
                                  "header_value", "plane_value", "drop_plane", "repeat_plane", "add_plane",
-                                 "header_len", "header_bytes", "garbage"]))
+                                 "header_len", "header_bytes", "deep", "garbage"]))
     out = bytearray(body)
     if kind == "truncate":
         out = out[:draw(st.integers(0, len(body) - 1))]
@@ -131,12 +134,19 @@ def mutated(draw) -> tuple[bytes, str, bytes]:
         for _ in range(draw(st.integers(1, 4))):
             text[draw(st.integers(0, len(text) - 1))] = draw(st.integers(0, 255))
         out = _rebuild(bytes(text), data)
+    elif kind == "deep":  # a value nested past (or just within) what the JSON parser recurses into
+        d = draw(st.sampled_from([50, 900, 5000]))
+        key = draw(st.sampled_from(["width", "planes"]))
+        value = ("[" * d + "]" * d) if draw(st.booleans()) else ('{"a":' * d + "1" + "}" * d)
+        rest = {k: v for k, v in header.items() if k != key}
+        text = json.dumps(rest)[:-1] + f', "{key}": {value}}}'
+        out = _rebuild(text.encode(), data)
     else:  # garbage after a valid magic
         out = bytearray(rawframe.MAGIC + draw(st.binary(max_size=300)))
     return bytes(out), kind, body
 
 
-ALWAYS_400 = ("truncate", "extend", "magic", "version", "flags", "garbage")
+ALWAYS_400 = ("truncate", "extend", "magic", "version", "flags", "deep", "garbage")
 """Mutations that always make an unparsable body (garbage: a prefix with a random header length)."""
 UNCHANGED = ("padding",)
 """Mutations that must not change the decoded frame."""
@@ -192,7 +202,7 @@ def test_the_mutations_reach_every_outcome():
         seen.setdefault(kind, set()).add(outcome)
 
     collect()
-    assert len(seen) == 15, sorted(seen)
+    assert len(seen) == 16, sorted(seen)
     header_edits = set().union(*(seen[k] for k in ("header_value", "plane_value", "drop_plane", "repeat_plane",
                                                    "add_plane")))
     assert header_edits == {200, 400, 422}, seen

@@ -8,8 +8,9 @@
  * colour). */
 #include "common.h"
 
-/* energy.cl's ratio at the VW pixels from i0, bilinear between block centres: block_lerp's arithmetic,
- * with the block coordinates computed for all lanes at once. Lanes within one row (the usual case) take
+/* energy.cl's ratio at the VW pixels from i0, bilinear between block centres: block_lerp's arithmetic
+ * (with a multiply by 1 / B for its division: the same for power-of-two B, within a rounding otherwise),
+ * the block coordinates computed for all lanes at once. Lanes within one row (the usual case) take
  * the grid values by a select per block column they span (VW / B + 2 at most); lanes that wrap onto
  * the next row read the grid per lane. */
 inline floatV energy_gain(const __global float *g, int i0, int n, int W, int B)
@@ -33,8 +34,8 @@ inline floatV energy_gain(const __global float *g, int i0, int n, int W, int B)
     floatV e00, e01, e10, e11;
     if (x0 + VW <= W) { /* one row: v0, v1 are the same in every lane */
         const int r0 = LANE0(v0) * GW, r1 = LANE0(v1) * GW;
-        const int c0 = (int)clamp(((float)x0 + 0.5f) * inv - 0.5f, 0.0f, (float)(GW - 1));
-        const int c1 = (int)clamp(((float)(x0 + VW - 1) + 0.5f) * inv - 0.5f, 0.0f, (float)(GW - 1));
+        /* lane 0's column and every one the others can reach ((VW - 1) / B further, one more for rounding) */
+        const int c0 = LANE0(u0), c1 = min(c0 + (VW - 1) / B + 2, GW - 1);
         e00 = e01 = e10 = e11 = 0.0f;
         for (int c = c0; c <= c1; ++c) {
             const int d = min(c + 1, GW - 1);
