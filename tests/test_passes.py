@@ -395,6 +395,28 @@ def test_energy_correction(case, block, max_ratio, min_history):
     close(hx.read_raw(out, (h, w, 3)), np.where(hit[..., None], filt * gain[..., None], filt))
 
 
+@pytest.mark.parametrize("vw", [1, 8])
+def test_energy_gain_at_other_vector_widths(cl_device, vw):
+    """remodulate's energy gain at VW = 1 (the GPU code path: one pixel per work-item) and 8, on widths
+    within one work-item's row, wrapping once and narrower than VW, against the twin."""
+    from denoiser import Device
+
+    dev = Device.select(cl_device.info.spec, vector_width=vw)
+    for w, h, block in ((37, 11, 8), (64, 5, 3), (5, 7, 2), (1, 9, 4)):
+        rng = np.random.default_rng(w + 100 * h)
+        depth, *_ = random_gbuffer(rng, h, w)
+        hx = Harness(dev, w, h)
+        s = DenoiserSettings(energy_block=block)
+        gw, gh = hx.passes.energy_grid(s)
+        ratio = rng.uniform(0.8, 1.25, (gh, gw)).astype(F)
+        illum = rng.random((h, w, 3)).astype(F)
+        out = hx.buf(nbytes=12 * w * h)
+        hx.passes.remodulate(hx.planes(illum), None, hx.buf(depth), out, s, energy=hx.buf(ratio))
+        gain = ref.antilag_at(ratio, h, w, block)
+        want = np.where(ref.hit_mask(depth)[..., None], illum * gain[..., None], illum)
+        close(hx.read_raw(out, (h, w, 3)), want)
+
+
 def test_energy_ratio_restores_block_sums():
     """With one block, what the ratio is for: the corrected image has the accumulated one's luminance
     sum over the counted pixels (independently of how the twin computes it)."""
