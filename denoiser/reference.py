@@ -77,6 +77,16 @@ def _pick_gradient(zc, zm, okm, zp, okp):
     return np.where(okm & okp, both, g).astype(F)
 
 
+def block_sums(a: np.ndarray, mask: np.ndarray, b: int) -> np.ndarray:
+    """The sum of the (H,W) `a` over the `mask` pixels of each b x b block (the last row and column of
+    blocks may be partial). (ceil(H / b), ceil(W / b)) float32."""
+    h, w = a.shape
+    gh, gw = -(-h // b), -(-w // b)
+    p = np.zeros((gh * b, gw * b), F)
+    p[:h, :w] = np.where(mask, a, F(0))
+    return p.reshape(gh, b, gw, b).sum(axis=(1, 3), dtype=F)
+
+
 def depth_gradient(depth: np.ndarray):
     """(dz/dx, dz/dy): the one-sided difference of smaller magnitude, 0 without a valid neighbour."""
     with np.errstate(invalid="ignore"):
@@ -290,9 +300,7 @@ def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal
     hvar = np.where(ok, np.maximum(hm2 / sw - hist * hist, F(0)), F(0)).astype(F)
 
     def blocks(a):
-        p = np.zeros((gh * b, gw * b), F)
-        p[:h, :w] = np.where(ok, a, F(0))
-        return p.reshape(gh, b, gw, b).sum(axis=(1, 3), dtype=F)
+        return block_sums(a, ok, b)
 
     cnt, sc, sv, sh = blocks(np.ones((h, w), F)), blocks(lum), blocks(hvar), blocks(hist)
     inv = F(1) / np.maximum(cnt, F(1))
@@ -476,11 +484,7 @@ def atrous(color, var, depth, normal, step: int, s: DenoiserSettings):
 def energy_sums(illum, depth, length, b: int, min_history: float):
     """energy.cl with finish 0: per block of b x b pixels, the luminance sum of the hits whose history
     length (`length`, this frame's) is at least `min_history`. (ceil(H / b), ceil(W / b))."""
-    h, w = depth.shape
-    gh, gw = -(-h // b), -(-w // b)
-    p = np.zeros((gh * b, gw * b), F)
-    p[:h, :w] = np.where(hit_mask(depth) & (length >= F(min_history)), luminance(illum), F(0))
-    return p.reshape(gh, b, gw, b).sum(axis=(1, 3), dtype=F)
+    return block_sums(luminance(illum), hit_mask(depth) & (length >= F(min_history)), b)
 
 
 def energy_ratio(before, illum, depth, length, b: int, min_history: float, max_ratio: float):
