@@ -25,6 +25,15 @@ SVGF vs OIDN is also broken down per frame and by pixel class (history < 4 frame
 disoccluded, vs the rest) and by scene object, to say where SVGF loses and why; every method by pixel
 class too (``analysis.psnr_by_class``: metal, edges, misses, changed lighting, static, moving; defined
 above `edge_mask` below and in the JSON's ``analysis.class_definitions``), a table per scene in the Markdown.
+
+Flicker is judged above the reference's own: a reference rendered with finite samples changes from frame
+to frame by its noise, so even a perfect output has a temporal error against it. With OIDN, every reference
+frame is also denoised by OIDN (nearly noise-free) and that sequence's temporal error is the floor
+(``analysis.reference_flicker``); ``analysis.excess_temporal`` is each method's temporal error minus it and
+``analysis.excess_temporal_vs_oidn`` that excess over OIDN's. The per-scene target lines (`targets`) are the
+quality issue's: realtime within 1 dB of OIDN, brightness within 1%, excess flicker <= 0.6x OIDN's, better
+than temporal-only and spatial-only; the quality preset >= OIDN + 0.5 dB, FLIP <= OIDN's, excess flicker <=
+0.5x; and across the scenes of a run, SVGF's FLIP <= OIDN's on at least half (`summary_targets`).
 """
 
 from __future__ import annotations
@@ -409,11 +418,18 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
     class_pixels = {c: 0 for c in CLASSES}
     metal_frames = 0
     past_refs: list = []  # (reference colour, reference G-buffer, motion) of the previous frames, newest first
+    floor_rows: list[float] = []  # the reference's own flicker, every scored frame (with OIDN: reference_floor)
+    floor_prev = None
     t_seq = time.perf_counter()
     for k, f in enumerate(frames):
         frame = read_canonical(ds_root / frame_path(seq["noisy"], f), index=f)
         ref_frame = read_canonical(ds_root / frame_path(seq["reference"], f), index=f)
         ref = ref_frame.color
+        if oidn:  # OIDN on the reference: about what a noise-free output would be, to measure the reference's flicker
+            floor_out = tonemap(oidn_denoise(ref_frame, quality="high"))
+            if k >= warmup and floor_prev is not None:
+                floor_rows.append(metrics.temporal_error(floor_out, floor_prev[0], tonemap(ref), floor_prev[1]))
+            floor_prev = (floor_out, tonemap(ref))
         outs: dict[str, np.ndarray] = {}
         for name, s in ms:
             t0 = time.perf_counter()
@@ -495,6 +511,7 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
                 "psnr_by_region": {m: {k: pooled(v) for k, v in reg.items()} for m, reg in region.items()
                                    if reg["history"]},
                 "psnr_by_object": {}}
+    analysis.update(reference_floor(mean, floor_rows))
     if rows.get("oidn"):
         sv, oi = rows["svgf"], rows["oidn"]
         analysis["frames_oidn_better_psnr"] = [a["frame"] for a, b in zip(sv, oi, strict=True) if b["psnr"] > a["psnr"]]
@@ -547,8 +564,42 @@ def _f(v, nd=2):
     return "inf" if np.isinf(v) else f"{v:.{nd}f}"
 
 
+def reference_floor(mean: dict, floor_rows: list[float]) -> dict:
+    """The reference's own flicker and each method's flicker above it.
+
+    A reference rendered with finite samples has noise of its own, which changes every frame: a perfect
+    output would still score ``mean |(o_t - o_t-1) - (r_t - r_t-1)| > 0`` against it. `floor_rows` is that
+    floor per scored frame, estimated by denoising the reference itself (OIDN), which is nearly noise-free;
+    ``excess_temporal`` is a method's temporal error minus it, and ``excess_temporal_vs_oidn`` that excess over
+    OIDN's (the issue's flicker targets). Empty without a floor (OIDN not run)."""
+    if not floor_rows:
+        return {}
+    floor = float(np.mean(floor_rows))
+    excess = {n: (m["temporal"] - floor if m.get("temporal") is not None else None) for n, m in mean.items()}
+    base = excess.get("oidn")
+    return {"reference_flicker": floor, "excess_temporal": excess,
+            "excess_temporal_vs_oidn": {n: (e / base if e is not None and base and base > 0 else None)
+                                        for n, e in excess.items()}}
+
+
+# The quality issue's targets per scene (realtime = "svgf", the defaults; quality = "quality preset")
+REALTIME_MAX_BEHIND_DB = 1.0
+REALTIME_MAX_EXCESS_FLICKER = 0.6
+QUALITY_MIN_AHEAD_DB = 0.5
+QUALITY_MAX_EXCESS_FLICKER = 0.5
+MAX_BRIGHTNESS_ERROR = 0.01
+
+
+def _yes(ok: bool) -> str:
+    return "yes" if ok else "NO"
+
+
 def targets(res: dict) -> list[str]:
-    """The issue's targets: SVGF beats temporal-only and spatial-only on PSNR and FLIP; temporal <= 0.5x OIDN's."""
+    """The quality issue's per-scene targets, each "…: yes" or "…: NO" with the figures: SVGF (realtime) beats
+    temporal-only and spatial-only on PSNR and FLIP, is within 1 dB of OIDN, has a mean brightness within 1% of
+    the reference and at most 0.6x OIDN's excess flicker (above the reference's own); the quality preset is at
+    least 0.5 dB above OIDN with a FLIP at or below OIDN's and at most 0.5x its excess flicker. The flicker
+    lines need the reference's floor (`reference_floor`), else they compare the raw temporal errors."""
     m = res["mean"]
     s = m.get("svgf")
     out = []
@@ -556,13 +607,55 @@ def targets(res: dict) -> list[str]:
         if base not in m or "svgf" not in m:
             continue
         ok = s["psnr"] > m[base]["psnr"] and s["flip"] < m[base]["flip"]
-        out.append(f"SVGF beats {base} on PSNR and FLIP: {'yes' if ok else 'NO'} "
+        out.append(f"SVGF beats {base} on PSNR and FLIP: {_yes(ok)} "
                    f"({_f(s['psnr'])} vs {_f(m[base]['psnr'])} dB, {_f(s['flip'], 4)} vs {_f(m[base]['flip'], 4)})")
-    if s and "oidn" in m and m["oidn"]["temporal"]:
-        r = s["temporal"] / m["oidn"]["temporal"]
-        out.append(f"SVGF temporal error <= 0.5x OIDN's: {'yes' if r <= 0.5 else 'NO'} ({r:.2f}x: "
-                   f"{_f(s['temporal'], 4)} vs {_f(m['oidn']['temporal'], 4)})")
-    return out
+    if s and s.get("brightness") is not None:
+        b = s["brightness"]
+        out.append(f"SVGF mean brightness within {100 * MAX_BRIGHTNESS_ERROR:g}% of the reference: "
+                   f"{_yes(abs(b - 1) <= MAX_BRIGHTNESS_ERROR)} ({b:.3f})")
+    o = m.get("oidn")
+    if not s or not o:
+        return out
+    d = s["psnr"] - o["psnr"]
+    out.append(f"SVGF within {REALTIME_MAX_BEHIND_DB:g} dB of OIDN: {_yes(d >= -REALTIME_MAX_BEHIND_DB)} "
+               f"({d:+.2f} dB: {_f(s['psnr'])} vs {_f(o['psnr'])})")
+    a = res.get("analysis", {})
+    ratios, floor = a.get("excess_temporal_vs_oidn"), a.get("reference_flicker")
+
+    def flicker(name: str, label: str, limit: float) -> str | None:
+        t, to = m[name].get("temporal"), o.get("temporal")
+        if t is None or not to:
+            return None
+        if ratios and ratios.get(name) is not None:
+            r = ratios[name]
+            return (f"{label} excess flicker <= {limit:g}x OIDN's: {_yes(r <= limit)} ({r:.2f}x: temporal error "
+                    f"{_f(t, 4)} vs {_f(to, 4)}, the reference's own {_f(floor, 4)})")
+        r = t / to
+        return f"{label} temporal error <= {limit:g}x OIDN's (no floor known): {_yes(r <= limit)} ({r:.2f}x)"
+
+    out.append(flicker("svgf", "SVGF", REALTIME_MAX_EXCESS_FLICKER))
+    qp = m.get("quality preset")
+    if qp:
+        d = qp["psnr"] - o["psnr"]
+        out.append(f"quality preset >= OIDN + {QUALITY_MIN_AHEAD_DB:g} dB: {_yes(d >= QUALITY_MIN_AHEAD_DB)} "
+                   f"({d:+.2f} dB)")
+        if qp.get("flip") is not None and o.get("flip") is not None:
+            out.append(f"quality preset FLIP <= OIDN's: {_yes(qp['flip'] <= o['flip'])} "
+                       f"({_f(qp['flip'], 4)} vs {_f(o['flip'], 4)})")
+        out.append(flicker("quality preset", "quality preset", QUALITY_MAX_EXCESS_FLICKER))
+    return [t for t in out if t is not None]
+
+
+def summary_targets(seqs: list[dict]) -> list[str]:
+    """The across-scenes target: SVGF's FLIP at or below OIDN's on at least half the scenes."""
+    pairs = [(s["scene"], s["mean"]["svgf"]["flip"], s["mean"]["oidn"]["flip"]) for s in seqs
+             if "svgf" in s["mean"] and "oidn" in s["mean"]
+             and s["mean"]["svgf"].get("flip") is not None and s["mean"]["oidn"].get("flip") is not None]
+    if not pairs:
+        return []
+    won = [sc for sc, a, b in pairs if a <= b]
+    return [f"SVGF FLIP <= OIDN's on at least half the scenes: {_yes(2 * len(won) >= len(pairs))} "
+            f"({len(won)}/{len(pairs)}{': ' + ', '.join(won) if won else ''})"]
 
 
 def markdown(result: dict) -> str:
@@ -580,6 +673,11 @@ def markdown(result: dict) -> str:
             m = s["mean"][n]
             cells += [_f(m["psnr"]), _f(m["flip"], 4), _f(m["temporal"], 4)]
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    floors = [(s["scene"], s["analysis"].get("reference_flicker")) for s in seqs]
+    if any(f is not None for _, f in floors):
+        lines += ["", "The references' own flicker (OIDN on the reference, the temporal error a noise-free output "
+                      "would score): " + ", ".join(f"{sc} {_f(f, 4)}" for sc, f in floors) + "."]
+    lines += [f"- {t}" for t in summary_targets(seqs)]
     for s in seqs:
         lines += ["", f"### {s['scene']}: {len(s['scored'])} scored frames ({s['scored'][0]}-{s['scored'][-1]}), "
                       f"reference {s['reference_spp']} spp, mean motion {_f(s['mean_motion_px'])} px/frame", "",

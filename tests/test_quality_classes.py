@@ -404,3 +404,104 @@ def test_class_table_names_the_largest_deficit(q):
     assert "| misses (0.0%) | - | - | - | - |" in lines
     assert lines[-1] == "- SVGF's largest deficit against OIDN by class: edges (-3.50 dB)"
     assert q.class_table({"mean": {}, "analysis": {}}) == []  # an older run's JSON: no table
+
+
+# --- the reference's own flicker and the issue's targets ---------------------------------------------------------
+
+def test_the_reference_floor_is_what_a_noise_free_output_scores(q, cl_device, tmp_path, monkeypatch):
+    """The floor is measured on the denoised reference (OIDN there; a stand-in that returns the noise-free truth
+    here): it must equal that truth's temporal error against the noisy reference, computed here from the files."""
+    frames, warmup = list(range(1, 8)), 3
+    rng = np.random.default_rng(5)
+    truth = {t: _reference(t) for t in frames}
+    ref_of, noisy_of = {}, {}
+    for t in frames:
+        gb = _gbuffer(t)
+        ref_of[t] = (truth[t] * rng.uniform(0.9, 1.1, truth[t].shape)).astype(F)  # a finite-sample reference
+        noisy_of[t] = (truth[t] * rng.uniform(0.2, 1.8, truth[t].shape)).astype(F)
+        write_canonical(tmp_path / "s" / "noisy" / f"frame_{t:04d}.exr", Frame(noisy_of[t], gb, index=t))
+        write_canonical(tmp_path / "s" / "reference" / f"frame_{t:04d}.exr", Frame(ref_of[t], gb, index=t))
+    seen = []
+
+    def stand_in(frame, quality="high", aux="noisy"):
+        t = frame.index
+        is_ref = np.array_equal(frame.color, read_frame(tmp_path / "s" / "reference" / f"frame_{t:04d}.exr").color)
+        seen.append(is_ref)
+        return truth[t].copy() if is_ref else frame.color.copy()  # the "oidn" rows are then the noisy input
+
+    monkeypatch.setattr(q, "oidn_denoise", stand_in)
+    manifest = {"width": W, "height": H, "frames": frames, "warmup": warmup}
+    seq = {"scene": "floor-test", "reference_spp": 16, "noisy": "s/noisy/frame_####.exr",
+           "reference": "s/reference/frame_####.exr"}
+    res = q.score_sequence(tmp_path, manifest, seq, cl_device, flip_every=100, oidn=True, echo=lambda s: None)
+    assert any(seen) and not all(seen)
+    a = res["analysis"]
+    want = np.mean([np.mean(np.abs((tonemap(truth[t]) - tonemap(truth[t - 1]))
+                                   - (tonemap(ref_of[t]) - tonemap(ref_of[t - 1]))))
+                    for t in frames[warmup:]])
+    assert a["reference_flicker"] == pytest.approx(want, rel=1e-5)
+    assert a["reference_flicker"] > 0.003  # the reference's noise is really there
+    for n, m in res["mean"].items():
+        assert a["excess_temporal"][n] == pytest.approx(m["temporal"] - want, rel=1e-4, abs=1e-7), n
+    assert a["excess_temporal_vs_oidn"]["noisy"] == pytest.approx(1.0)  # the stand-in's "oidn" is the input
+    assert a["excess_temporal_vs_oidn"]["svgf"] < 1.0
+    lines = q.targets(res)
+    assert any(t.startswith("SVGF excess flicker <= 0.6x OIDN's: ") and "the reference's own" in t for t in lines)
+    assert any(t.startswith("quality preset excess flicker <= 0.5x OIDN's: ") for t in lines)
+    md = q.markdown({"dataset": "t", "width": W, "height": H, "warmup": warmup, "flip_every": 100,
+                     "sequences": [res]})
+    assert f"floor-test {a['reference_flicker']:.4f}" in md
+    # without OIDN there is no floor, and the targets compare raw temporal errors
+    assert q.reference_floor(res["mean"], []) == {}
+
+
+def _result(svgf, oidn, quality=None, spatial=None, floor=None):
+    mean = {"svgf": dict(zip(("psnr", "flip", "temporal", "brightness"), svgf, strict=True)),
+            "oidn": dict(zip(("psnr", "flip", "temporal", "brightness"), oidn, strict=True))}
+    if quality:
+        mean["quality preset"] = dict(zip(("psnr", "flip", "temporal", "brightness"), quality, strict=True))
+    if spatial:
+        mean["spatial only"] = dict(zip(("psnr", "flip", "temporal", "brightness"), spatial, strict=True))
+    return {"scene": "x", "mean": mean, "analysis": {}}
+
+
+def test_targets_say_yes_and_no_at_the_issue_thresholds(q):
+    def by_start(lines):
+        return {t.split(":")[0]: t.split(": ", 1)[1] for t in lines}
+
+    # realtime 0.9 dB behind, brightness 0.995, excess 0.002 / 0.004 = 0.5x; quality +0.6 dB, lower FLIP, 0.25x
+    res = _result((30.1, 0.10, 0.006, 0.995), (31.0, 0.11, 0.008, 1.0), quality=(31.6, 0.105, 0.005, 1.0),
+                  spatial=(29.0, 0.12, 0.009, 1.0))
+    res["analysis"] = q.reference_floor(res["mean"], [0.004, 0.004])
+    got = by_start(q.targets(res))
+    assert got["SVGF beats spatial only on PSNR and FLIP"].startswith("yes")
+    assert got["SVGF mean brightness within 1% of the reference"].startswith("yes")
+    assert got["SVGF within 1 dB of OIDN"].startswith("yes (-0.90 dB")
+    assert got["SVGF excess flicker <= 0.6x OIDN's"].startswith("yes (0.50x")
+    assert got["quality preset >= OIDN + 0.5 dB"].startswith("yes (+0.60 dB)")
+    assert got["quality preset FLIP <= OIDN's"].startswith("yes")
+    assert got["quality preset excess flicker <= 0.5x OIDN's"].startswith("yes (0.25x")
+    # just past each threshold
+    res = _result((29.9, 0.12, 0.0066, 1.011), (31.0, 0.11, 0.008, 1.0), quality=(31.4, 0.115, 0.00608, 1.0),
+                  spatial=(29.0, 0.11, 0.009, 1.0))
+    res["analysis"] = q.reference_floor(res["mean"], [0.004])
+    got = by_start(q.targets(res))
+    assert got["SVGF beats spatial only on PSNR and FLIP"].startswith("NO")  # FLIP 0.12 vs 0.11
+    assert got["SVGF mean brightness within 1% of the reference"].startswith("NO (1.011)")
+    assert got["SVGF within 1 dB of OIDN"].startswith("NO (-1.10 dB")
+    assert got["SVGF excess flicker <= 0.6x OIDN's"].startswith("NO (0.65x")
+    assert got["quality preset >= OIDN + 0.5 dB"].startswith("NO (+0.40 dB)")
+    assert got["quality preset FLIP <= OIDN's"].startswith("NO")
+    assert got["quality preset excess flicker <= 0.5x OIDN's"].startswith("NO (0.52x")
+    # no floor known (OIDN not run on the references): the raw ratio, said so
+    res["analysis"] = {}
+    got = by_start(q.targets(res))
+    assert got["SVGF temporal error <= 0.6x OIDN's (no floor known)"].startswith("NO (0.82x)")
+
+
+def test_flip_at_or_below_oidns_on_half_the_scenes(q):
+    seqs = [dict(_result((30, f, 0.01, 1), (31, 0.10, 0.01, 1)), scene=n) for n, f in
+            (("a", 0.09), ("b", 0.10), ("c", 0.11), ("d", 0.12))]
+    assert q.summary_targets(seqs) == ["SVGF FLIP <= OIDN's on at least half the scenes: yes (2/4: a, b)"]
+    assert q.summary_targets(seqs[2:]).pop().startswith("SVGF FLIP <= OIDN's on at least half the scenes: NO (0/2")
+    assert q.summary_targets([dict(_result((30, None, 0.01, 1), (31, 0.1, 0.01, 1)), scene="e")]) == []
