@@ -71,7 +71,12 @@ class DenoiserSettings:
                                        "|z_prev - z| <= t * (|dz/dx| + |dz/dy|) + r * z: this is t.")
     reproj_depth_relative: float = _f(0.03, 0.0, 1.0, "The r of the depth test: tolerated relative depth change "
                                       "between frames (camera or object motion along the view axis).")
-    reproj_normal_cos: float = _f(0.9, -1.0, 1.0, "A history tap passes the normal test when dot(n, n_prev) >= this.")
+    reproj_normal_cos: float = _f(0.5, -1.0, 1.0, "A history tap passes the normal test when dot(n, n_prev) >= "
+                                  "this (0.5: 60 degrees). A 1-sample G-buffer's normal on thin or curved geometry "
+                                  "(Blender's, jittered) turns by more than 25 degrees between frames where the "
+                                  "surface does not change, and 0.9 threw that history away: pan-thin 29.83 vs 29.59 "
+                                  "dB (quality preset 31.62 vs 31.52), 3% less flicker; mirrors -0.02 dB, the other "
+                                  "four unchanged; 0.0 gained pan-thin 0.07 dB more and cost room 0.03.")
     reproj_min_weight: float = _f(0.01, 0.0, 1.0, "Bilinear weight sum of the passing taps below which the 2x2 "
                                   "footprint counts as failed (then the 3x3 fallback is tried).")
 
