@@ -142,7 +142,11 @@ class DenoiserSettings:
                            "-1 = the unfiltered accumulated colour (measured best: the filter's bias towards the "
                            "dark samples of 1-spp noise accumulates when fed back).")
     sigma_depth: float = _f(1.0, 0.0, 1000.0, "sigma_z of w_z = |dz| / (sigma_z |grad z . dp| + eps_depth).")
-    sigma_normal: int = _f(128, 0, 1024, "Integer exponent of w_n = max(0, n . n')^sigma_n (repeated squaring).")
+    sigma_normal: int = _f(64, 0, 1024, "Integer exponent of w_n = max(0, n . n')^sigma_n (repeated squaring). 64 "
+                           "rather than Schied et al.'s 128: a 1-sample, jittered normal (Blender's) on curved or "
+                           "thin geometry cut the filter off there; on blender-small 64 gained 0.08-0.14 dB "
+                           "(mirrors, light-sweep, pan-thin) with equal or lower flicker and the tracer's scenes "
+                           "within 0.01 dB; 32 gained pan-thin 0.3 dB but lost mirrors 0.03 and cornell-moving 0.05.")
     sigma_luminance: float = _f(4.0, 0.01, 1000.0, "sigma_l of w_l = |dl| / (sigma_l sqrt(g3x3(Var)) + eps_luminance).")
     eps_depth: float = _f(1e-3, 1e-9, 10.0, "Guard of the depth weight's denominator (depth units).")
     eps_luminance: float = _f(1e-10, 1e-12, 1.0, "Guard of the luminance weight's denominator.")

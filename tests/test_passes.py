@@ -463,8 +463,9 @@ def test_atrous_structured_edge_and_sky(cl_device):
 
 def test_sigma_normal_is_a_build_constant(cl_device):
     hx = Harness(cl_device, 8, 4)
-    with pytest.raises(ValueError, match="sigma_normal: these kernels were built for 128"):
-        hx.passes.atrous(None, None, None, None, None, None, 1, DenoiserSettings(sigma_normal=64))
+    built = DenoiserSettings().sigma_normal
+    with pytest.raises(ValueError, match=f"sigma_normal: these kernels were built for {built}"):
+        hx.passes.atrous(None, None, None, None, None, None, 1, DenoiserSettings(sigma_normal=2 * built))
 
 
 def test_reference_pow_int_and_exp2_cut():

@@ -14,6 +14,7 @@ import pytest
 from fastapi.testclient import TestClient
 from test_server_support import FakeDenoiser, FakeEngine, frame_bytes
 
+from denoiser.settings import DenoiserSettings
 from server.app import create_app
 from server.config import ServerConfig
 from server.engine import WorkerLost
@@ -146,7 +147,8 @@ def test_sigma_normal_only_from_the_allowed_set():
             seen.add(settings.sigma_normal)
             return super().denoiser(width, height, settings)
 
-    cfg = ServerConfig(warmup=False, allowed_sigma_normal=(16, 64))
+    assert DenoiserSettings().sigma_normal == 64  # the default is always allowed too
+    cfg = ServerConfig(warmup=False, allowed_sigma_normal=(16, 128))
     with TestClient(create_app(cfg, engine=Recording())) as c:
         codes = {}
         for v in range(0, 41):
@@ -157,14 +159,14 @@ def test_sigma_normal_only_from_the_allowed_set():
                 d = _err(r, 422, "invalid_settings")
                 assert "sigma_normal" in d and "SVGF_ALLOWED_SIGMA_NORMAL" in d and "16, 64, 128" in d
         assert codes[16] == 200
-        assert c.post("/v1/denoise", content=frame_bytes(8, 8), headers=EXR).status_code == 200  # default 128
+        assert c.post("/v1/denoise", content=frame_bytes(8, 8), headers=EXR).status_code == 200  # default 64
         _err(c.post("/v1/sessions", json={"width": 4, "height": 4, "settings": {"sigma_normal": 100}}),
              422, "invalid_settings")
-        r = c.post("/v1/sessions", json={"width": 4, "height": 4, "settings": {"sigma_normal": 64}})
+        r = c.post("/v1/sessions", json={"width": 4, "height": 4, "settings": {"sigma_normal": 128}})
         assert r.status_code == 201, r.text
     assert seen <= {16, 64, 128}, seen
     c = ServerConfig.from_env({"SVGF_ALLOWED_SIGMA_NORMAL": "8, 32"})
-    assert c.allowed_sigma_normal == (8, 32) and c.sigma_normal_choices == (8, 32, 128)
+    assert c.allowed_sigma_normal == (8, 32) and c.sigma_normal_choices == (8, 32, 64)
     with pytest.raises(ValueError, match="SVGF_ALLOWED_SIGMA_NORMAL"):
         ServerConfig(allowed_sigma_normal=(2000,))
 
