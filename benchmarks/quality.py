@@ -28,9 +28,10 @@ above `edge_mask` below and in the JSON's ``analysis.class_definitions``), a tab
 
 Flicker is judged above the reference's own: a reference rendered with finite samples changes from frame
 to frame by its noise, so even a perfect output has a temporal error against it. With OIDN, every reference
-frame is also denoised by OIDN (nearly noise-free) and that sequence's temporal error is the floor
-(``analysis.reference_flicker``); ``analysis.excess_temporal`` is each method's temporal error minus it and
-``analysis.excess_temporal_vs_oidn`` that excess over OIDN's. The per-scene target lines (`targets`) are the
+frame is also denoised by OIDN (nearly noise-free; what it keeps of the reference's noise makes the floor a
+little low) and that sequence's temporal error is the floor (``analysis.reference_flicker``);
+``analysis.excess_temporal`` is each method's temporal error minus it and ``analysis.excess_temporal_vs_oidn``
+that excess over OIDN's. The per-scene target lines (`targets`) are the
 quality issue's: realtime within 1 dB of OIDN, brightness within 1%, excess flicker <= 0.6x OIDN's, better
 than temporal-only and spatial-only; the quality preset >= OIDN + 0.5 dB, FLIP <= OIDN's, excess flicker <=
 0.5x; and across the scenes of a run, SVGF's FLIP <= OIDN's on at least half (`summary_targets`).
@@ -425,7 +426,7 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
         frame = read_canonical(ds_root / frame_path(seq["noisy"], f), index=f)
         ref_frame = read_canonical(ds_root / frame_path(seq["reference"], f), index=f)
         ref = ref_frame.color
-        if oidn:  # OIDN on the reference: about what a noise-free output would be, to measure the reference's flicker
+        if oidn and k >= warmup - 1:  # OIDN on the reference: about a noise-free output, for the reference's flicker
             floor_out = tonemap(oidn_denoise(ref_frame, quality="high"))
             if k >= warmup and floor_prev is not None:
                 floor_rows.append(metrics.temporal_error(floor_out, floor_prev[0], tonemap(ref), floor_prev[1]))
@@ -569,16 +570,19 @@ def reference_floor(mean: dict, floor_rows: list[float]) -> dict:
 
     A reference rendered with finite samples has noise of its own, which changes every frame: a perfect
     output would still score ``mean |(o_t - o_t-1) - (r_t - r_t-1)| > 0`` against it. `floor_rows` is that
-    floor per scored frame, estimated by denoising the reference itself (OIDN), which is nearly noise-free;
-    ``excess_temporal`` is a method's temporal error minus it, and ``excess_temporal_vs_oidn`` that excess over
-    OIDN's (the issue's flicker targets). Empty without a floor (OIDN not run)."""
+    floor per scored frame, estimated by denoising the reference itself (OIDN). OIDN keeps a little of the
+    reference's noise, so the estimate is somewhat low and the excesses somewhat high (a conservative judge).
+    ``excess_temporal`` is a method's temporal error minus it (0 when below it), and ``excess_temporal_vs_oidn``
+    that excess over OIDN's (the issue's flicker targets; None where OIDN's is 0). Empty without a floor (OIDN
+    not run)."""
     if not floor_rows:
         return {}
     floor = float(np.mean(floor_rows))
-    excess = {n: (m["temporal"] - floor if m.get("temporal") is not None else None) for n, m in mean.items()}
+    excess = {n: (max(m["temporal"] - floor, 0.0) if m.get("temporal") is not None else None)
+              for n, m in mean.items()}
     base = excess.get("oidn")
     return {"reference_flicker": floor, "excess_temporal": excess,
-            "excess_temporal_vs_oidn": {n: (e / base if e is not None and base and base > 0 else None)
+            "excess_temporal_vs_oidn": {n: (e / base if e is not None and base else None)
                                         for n, e in excess.items()}}
 
 
@@ -588,6 +592,7 @@ REALTIME_MAX_EXCESS_FLICKER = 0.6
 QUALITY_MIN_AHEAD_DB = 0.5
 QUALITY_MAX_EXCESS_FLICKER = 0.5
 MAX_BRIGHTNESS_ERROR = 0.01
+_TOL = 1e-9  # a figure exactly at a threshold meets it (0.99 brightness, -1.00 dB)
 
 
 def _yes(ok: bool) -> str:
@@ -612,12 +617,12 @@ def targets(res: dict) -> list[str]:
     if s and s.get("brightness") is not None:
         b = s["brightness"]
         out.append(f"SVGF mean brightness within {100 * MAX_BRIGHTNESS_ERROR:g}% of the reference: "
-                   f"{_yes(abs(b - 1) <= MAX_BRIGHTNESS_ERROR)} ({b:.3f})")
+                   f"{_yes(abs(b - 1) <= MAX_BRIGHTNESS_ERROR + _TOL)} ({b:.3f})")
     o = m.get("oidn")
     if not s or not o:
         return out
     d = s["psnr"] - o["psnr"]
-    out.append(f"SVGF within {REALTIME_MAX_BEHIND_DB:g} dB of OIDN: {_yes(d >= -REALTIME_MAX_BEHIND_DB)} "
+    out.append(f"SVGF within {REALTIME_MAX_BEHIND_DB:g} dB of OIDN: {_yes(d >= -REALTIME_MAX_BEHIND_DB - _TOL)} "
                f"({d:+.2f} dB: {_f(s['psnr'])} vs {_f(o['psnr'])})")
     a = res.get("analysis", {})
     ratios, floor = a.get("excess_temporal_vs_oidn"), a.get("reference_flicker")
@@ -628,16 +633,19 @@ def targets(res: dict) -> list[str]:
             return None
         if ratios and ratios.get(name) is not None:
             r = ratios[name]
-            return (f"{label} excess flicker <= {limit:g}x OIDN's: {_yes(r <= limit)} ({r:.2f}x: temporal error "
+            return (f"{label} excess flicker <= {limit:g}x OIDN's: {_yes(r <= limit + _TOL)} ({r:.2f}x: temporal error "
                     f"{_f(t, 4)} vs {_f(to, 4)}, the reference's own {_f(floor, 4)})")
+        if floor is not None:  # OIDN's own flicker is at the floor: no ratio to judge by
+            return (f"{label} excess flicker <= {limit:g}x OIDN's: NO (OIDN's temporal error {_f(to, 4)} is at the "
+                    f"reference's own {_f(floor, 4)}; {label}'s {_f(t, 4)})")
         r = t / to
-        return f"{label} temporal error <= {limit:g}x OIDN's (no floor known): {_yes(r <= limit)} ({r:.2f}x)"
+        return f"{label} temporal error <= {limit:g}x OIDN's (no floor known): {_yes(r <= limit + _TOL)} ({r:.2f}x)"
 
     out.append(flicker("svgf", "SVGF", REALTIME_MAX_EXCESS_FLICKER))
     qp = m.get("quality preset")
     if qp:
         d = qp["psnr"] - o["psnr"]
-        out.append(f"quality preset >= OIDN + {QUALITY_MIN_AHEAD_DB:g} dB: {_yes(d >= QUALITY_MIN_AHEAD_DB)} "
+        out.append(f"quality preset >= OIDN + {QUALITY_MIN_AHEAD_DB:g} dB: {_yes(d >= QUALITY_MIN_AHEAD_DB - _TOL)} "
                    f"({d:+.2f} dB)")
         if qp.get("flip") is not None and o.get("flip") is not None:
             out.append(f"quality preset FLIP <= OIDN's: {_yes(qp['flip'] <= o['flip'])} "

@@ -114,8 +114,8 @@ def test_scoreboard_on_ci_tiny_end_to_end(ci_tiny, tmp_path, cl_device):
     assert "| svgf |" in md and "SVGF beats temporal only" in md
     if q.oidn_available():  # the reference's own flicker, from OIDN on the reference frames, and flicker above it
         a = s["analysis"]
-        assert 0 < a["reference_flicker"] < mean["noisy"]["temporal"]
-        assert a["excess_temporal_vs_oidn"]["oidn"] == 1.0
+        assert 0 < a["reference_flicker"] < min(mean["noisy"]["temporal"], mean["oidn"]["temporal"])
+        assert 0 < a["excess_temporal_vs_oidn"]["svgf"] < a["excess_temporal_vs_oidn"]["noisy"]
         assert "SVGF excess flicker <= 0.6x OIDN's" in md and "The references' own flicker" in md
     js = json.loads((tmp_path / "quality_ci-tiny.json").read_text())
     assert js["sequences"][0]["per_frame"]["svgf"][0]["frame"] == 5

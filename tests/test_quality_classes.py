@@ -493,7 +493,22 @@ def test_targets_say_yes_and_no_at_the_issue_thresholds(q):
     assert got["quality preset >= OIDN + 0.5 dB"].startswith("NO (+0.40 dB)")
     assert got["quality preset FLIP <= OIDN's"].startswith("NO")
     assert got["quality preset excess flicker <= 0.5x OIDN's"].startswith("NO (0.52x")
+    # exactly at a threshold meets it; a method at or below the floor has no excess
+    res = _result((30.0, 0.10, 0.003, 0.99), (31.0, 0.11, 0.008, 1.0), quality=(31.5, 0.11, 0.004, 1.0))
+    res["analysis"] = q.reference_floor(res["mean"], [0.004])
+    assert res["analysis"]["excess_temporal"]["svgf"] == 0.0
+    got = by_start(q.targets(res))
+    assert got["SVGF mean brightness within 1% of the reference"].startswith("yes (0.990)")
+    assert got["SVGF within 1 dB of OIDN"].startswith("yes (-1.00 dB")
+    assert got["SVGF excess flicker <= 0.6x OIDN's"].startswith("yes (0.00x")
+    assert got["quality preset >= OIDN + 0.5 dB"].startswith("yes (+0.50 dB)")
+    # OIDN itself at the floor: no ratio, and no pass
+    res["analysis"] = q.reference_floor(res["mean"], [0.009])
+    assert res["analysis"]["excess_temporal_vs_oidn"]["svgf"] is None
+    assert by_start(q.targets(res))["SVGF excess flicker <= 0.6x OIDN's"].startswith(
+        "NO (OIDN's temporal error 0.0080 is at the reference's own 0.0090")
     # no floor known (OIDN not run on the references): the raw ratio, said so
+    res = _result((29.9, 0.12, 0.0066, 1.011), (31.0, 0.11, 0.008, 1.0), quality=(31.4, 0.115, 0.00608, 1.0))
     res["analysis"] = {}
     got = by_start(q.targets(res))
     assert got["SVGF temporal error <= 0.6x OIDN's (no floor known)"].startswith("NO (0.82x)")
