@@ -131,10 +131,16 @@ class DenoiserSettings:
     clamp_k: float = _f(1.5, 0.0, 100.0, "History is clamped to mu +- k sigma of the current window (YCoCg).")
 
     # --- variance -------------------------------------------------------------------------------
-    variance_min_history: int = _f(4, 1, 255, "Below this history length the variance is estimated spatially "
+    variance_min_history: int = _f(2, 1, 255, "Below this history length the variance is estimated spatially "
                                    "(bilateral) instead of from the temporal moments, and boosted by "
-                                   "variance_min_history / n.")
-    variance_radius: int = _f(3, 1, 5, "Radius of the spatial variance estimate (3 = 7x7).")
+                                   "variance_min_history / n. The temporal gradient and the energy correction count "
+                                   "only pixels with at least this many frames. 2 rather than SVGF's 4: under changing "
+                                   "light the gradient keeps histories short, and 4 left those pixels to a 4x-boosted "
+                                   "spatial estimate and out of the block statistics (with variance_radius 2: "
+                                   "light-sweep +0.32 dB and 8% less flicker, fence +0.19, room +0.15, mirrors +0.08, "
+                                   "cornell-moving +0.05, pan-thin 0; 3: about half that; 5: worse).")
+    variance_radius: int = _f(2, 1, 5, "Radius of the spatial variance estimate (2 = 5x5; with variance_min_history "
+                              "2, 3 scored within 0.02 dB of it and 1 within 0.01).")
 
     # --- à-trous edge-stopping ------------------------------------------------------------------
     atrous_iterations: int = _f(4, 0, 8, "À-trous iterations (steps 1, 2, 4, ...).")
