@@ -427,10 +427,10 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
         ref_frame = read_canonical(ds_root / frame_path(seq["reference"], f), index=f)
         ref = ref_frame.color
         if oidn and k >= warmup - 1:  # OIDN on the reference: about a noise-free output, for the reference's flicker
-            floor_out = tonemap(oidn_denoise(ref_frame, quality="high"))
+            floor_out, ref_tm = tonemap(oidn_denoise(ref_frame, quality="high")), tonemap(ref)
             if k >= warmup and floor_prev is not None:
-                floor_rows.append(metrics.temporal_error(floor_out, floor_prev[0], tonemap(ref), floor_prev[1]))
-            floor_prev = (floor_out, tonemap(ref))
+                floor_rows.append(metrics.temporal_error(floor_out, floor_prev[0], ref_tm, floor_prev[1]))
+            floor_prev = (floor_out, ref_tm)
         outs: dict[str, np.ndarray] = {}
         for name, s in ms:
             t0 = time.perf_counter()

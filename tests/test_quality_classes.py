@@ -455,63 +455,51 @@ def test_the_reference_floor_is_what_a_noise_free_output_scores(q, cl_device, tm
     assert q.reference_floor(res["mean"], []) == {}
 
 
-def _result(svgf, oidn, quality=None, spatial=None, floor=None):
-    mean = {"svgf": dict(zip(("psnr", "flip", "temporal", "brightness"), svgf, strict=True)),
-            "oidn": dict(zip(("psnr", "flip", "temporal", "brightness"), oidn, strict=True))}
-    if quality:
-        mean["quality preset"] = dict(zip(("psnr", "flip", "temporal", "brightness"), quality, strict=True))
-    if spatial:
-        mean["spatial only"] = dict(zip(("psnr", "flip", "temporal", "brightness"), spatial, strict=True))
-    return {"scene": "x", "mean": mean, "analysis": {}}
+def _result(svgf, oidn, quality=None, spatial=None):
+    """A scored sequence's means from (psnr, flip, temporal, brightness) tuples."""
+    rows = {"svgf": svgf, "oidn": oidn, "quality preset": quality, "spatial only": spatial}
+    return {"scene": "x", "analysis": {},
+            "mean": {n: dict(zip(("psnr", "flip", "temporal", "brightness"), v, strict=True))
+                     for n, v in rows.items() if v}}
+
+
+def _expect(lines, starts: dict[str, str]) -> None:
+    """Each target line named by its text before the colon starts (after ": ") as given."""
+    got = {t.split(":")[0]: t.split(": ", 1)[1] for t in lines}
+    for name, start in starts.items():
+        assert got[name].startswith(start), (name, got[name])
 
 
 def test_targets_say_yes_and_no_at_the_issue_thresholds(q):
-    def by_start(lines):
-        return {t.split(":")[0]: t.split(": ", 1)[1] for t in lines}
-
+    spatial, brightness, behind = ("SVGF beats spatial only on PSNR and FLIP", "SVGF mean brightness within 1% of the "
+                                   "reference", "SVGF within 1 dB of OIDN")
+    flicker, ahead, qflip, qflicker = ("SVGF excess flicker <= 0.6x OIDN's", "quality preset >= OIDN + 0.5 dB",
+                                       "quality preset FLIP <= OIDN's", "quality preset excess flicker <= 0.5x OIDN's")
     # realtime 0.9 dB behind, brightness 0.995, excess 0.002 / 0.004 = 0.5x; quality +0.6 dB, lower FLIP, 0.25x
     res = _result((30.1, 0.10, 0.006, 0.995), (31.0, 0.11, 0.008, 1.0), quality=(31.6, 0.105, 0.005, 1.0),
                   spatial=(29.0, 0.12, 0.009, 1.0))
     res["analysis"] = q.reference_floor(res["mean"], [0.004, 0.004])
-    got = by_start(q.targets(res))
-    assert got["SVGF beats spatial only on PSNR and FLIP"].startswith("yes")
-    assert got["SVGF mean brightness within 1% of the reference"].startswith("yes")
-    assert got["SVGF within 1 dB of OIDN"].startswith("yes (-0.90 dB")
-    assert got["SVGF excess flicker <= 0.6x OIDN's"].startswith("yes (0.50x")
-    assert got["quality preset >= OIDN + 0.5 dB"].startswith("yes (+0.60 dB)")
-    assert got["quality preset FLIP <= OIDN's"].startswith("yes")
-    assert got["quality preset excess flicker <= 0.5x OIDN's"].startswith("yes (0.25x")
-    # just past each threshold
+    _expect(q.targets(res), {spatial: "yes", brightness: "yes", behind: "yes (-0.90 dB", flicker: "yes (0.50x",
+                             ahead: "yes (+0.60 dB)", qflip: "yes", qflicker: "yes (0.25x"})
+    # just past each threshold (spatial only: FLIP 0.12 vs 0.11)
     res = _result((29.9, 0.12, 0.0066, 1.011), (31.0, 0.11, 0.008, 1.0), quality=(31.4, 0.115, 0.00608, 1.0),
                   spatial=(29.0, 0.11, 0.009, 1.0))
     res["analysis"] = q.reference_floor(res["mean"], [0.004])
-    got = by_start(q.targets(res))
-    assert got["SVGF beats spatial only on PSNR and FLIP"].startswith("NO")  # FLIP 0.12 vs 0.11
-    assert got["SVGF mean brightness within 1% of the reference"].startswith("NO (1.011)")
-    assert got["SVGF within 1 dB of OIDN"].startswith("NO (-1.10 dB")
-    assert got["SVGF excess flicker <= 0.6x OIDN's"].startswith("NO (0.65x")
-    assert got["quality preset >= OIDN + 0.5 dB"].startswith("NO (+0.40 dB)")
-    assert got["quality preset FLIP <= OIDN's"].startswith("NO")
-    assert got["quality preset excess flicker <= 0.5x OIDN's"].startswith("NO (0.52x")
+    _expect(q.targets(res), {spatial: "NO", brightness: "NO (1.011)", behind: "NO (-1.10 dB", flicker: "NO (0.65x",
+                             ahead: "NO (+0.40 dB)", qflip: "NO", qflicker: "NO (0.52x"})
     # exactly at a threshold meets it; a method at or below the floor has no excess
     res = _result((30.0, 0.10, 0.003, 0.99), (31.0, 0.11, 0.008, 1.0), quality=(31.5, 0.11, 0.004, 1.0))
     res["analysis"] = q.reference_floor(res["mean"], [0.004])
     assert res["analysis"]["excess_temporal"]["svgf"] == 0.0
-    got = by_start(q.targets(res))
-    assert got["SVGF mean brightness within 1% of the reference"].startswith("yes (0.990)")
-    assert got["SVGF within 1 dB of OIDN"].startswith("yes (-1.00 dB")
-    assert got["SVGF excess flicker <= 0.6x OIDN's"].startswith("yes (0.00x")
-    assert got["quality preset >= OIDN + 0.5 dB"].startswith("yes (+0.50 dB)")
+    _expect(q.targets(res), {brightness: "yes (0.990)", behind: "yes (-1.00 dB", flicker: "yes (0.00x",
+                             ahead: "yes (+0.50 dB)"})
     # OIDN itself at the floor: no ratio, and no pass
     res["analysis"] = q.reference_floor(res["mean"], [0.009])
     assert res["analysis"]["excess_temporal_vs_oidn"]["svgf"] is None
-    assert by_start(q.targets(res))["SVGF excess flicker <= 0.6x OIDN's"].startswith(
-        "NO (OIDN's temporal error 0.0080 is at the reference's own 0.0090")
+    _expect(q.targets(res), {flicker: "NO (OIDN's temporal error 0.0080 is at the reference's own 0.0090"})
     # no floor known (OIDN not run on the references): the raw ratio, said so
     res = _result((29.9, 0.12, 0.0066, 1.011), (31.0, 0.11, 0.008, 1.0), quality=(31.4, 0.115, 0.00608, 1.0))
-    res["analysis"] = {}
-    got = by_start(q.targets(res))
-    assert got["SVGF temporal error <= 0.6x OIDN's (no floor known)"].startswith("NO (0.82x)")
+    _expect(q.targets(res), {"SVGF temporal error <= 0.6x OIDN's (no floor known)": "NO (0.82x)"})
 
 
 def test_flip_at_or_below_oidns_on_half_the_scenes(q):
