@@ -58,7 +58,8 @@ class Passes:
         self.grid_1d = (-(-self.n // vw),)  # elementwise kernels: VW consecutive pixels
         d = build_defines()
         # the normal weight's exponent is a build constant (its squaring loop unrolls): one program per value
-        filt = {**d, "SIGMA_NORMAL": str(int(settings.sigma_normal))}
+        filt = {**d, "SIGMA_NORMAL": str(int(settings.sigma_normal)),
+                "SIGMA_NORMAL_BITS": str(int(settings.sigma_normal).bit_length())}
         self.sigma_normal = int(settings.sigma_normal)
         # (pass name, event) of each launch when the device queue has profiling on (benchmarks)
         self.events: list | None = [] if device.profiling else None

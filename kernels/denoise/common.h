@@ -10,6 +10,7 @@
  *   LUM_R/G/B   luminance weights (DenoiserSettings.LUMINANCE_WEIGHTS)
  *   WEIGHT_EXP2_MIN  log2 of the floor of the edge-stopping exponential
  *   SIGMA_NORMAL  integer exponent of the normal weight (DenoiserSettings.sigma_normal)
+ *   SIGMA_NORMAL_BITS  its bit length (the squaring loop's trip count)
  *   HISTORY_UNORM, HISTORY_EXP_MIN/MAX/BIAS  the colour history's format (pack.cl's pack_history)
  *   ID_HASH     the multiplier of the object ids' fold to 16 bits (pack.cl's pack_ids)
  */
@@ -91,12 +92,16 @@ inline floatV fast_exp2(floatV x)
     return p * AS_FLOATV((i + 127) << 23);
 }
 
-/* b^e for an integer e >= 0 by repeated squaring (exact same products as the numpy twin). */
-inline floatV pow_int(floatV b, int e)
+/* b^e for an integer 0 <= e < 2^bits by repeated squaring (exact same products as the numpy twin).
+ * With build constants for e and bits (SIGMA_NORMAL, SIGMA_NORMAL_BITS) the loop unrolls and its bit
+ * tests fold away, leaving only the squarings and products e needs; a loop on e itself (while e: ...,
+ * e >>= 1) stayed a branchy loop in LLVM, 7 iterations a tap for 64. */
+inline floatV pow_int(floatV b, int e, int bits)
 {
     floatV r = 1.0f;
-    for (; e; e >>= 1) {
-        if (e & 1)
+#pragma unroll
+    for (int i = 0; i < bits; i++) {
+        if ((e >> i) & 1)
             r *= b;
         b *= b;
     }
@@ -109,7 +114,7 @@ inline floatV pow_int(floatV b, int e)
 #ifdef SIGMA_NORMAL
 inline floatV edge_weight(floatV nd, floatV wz, floatV wl)
 {
-    return pow_int(fmax(nd, 0.0f), SIGMA_NORMAL) * fast_exp2(-(wz + wl) * M_LOG2E_F);
+    return pow_int(fmax(nd, 0.0f), SIGMA_NORMAL, SIGMA_NORMAL_BITS) * fast_exp2(-(wz + wl) * M_LOG2E_F);
 }
 
 /* The edge-stopping weight of one filter tap at offset (dx, dy) (variance estimate, à-trous): the
