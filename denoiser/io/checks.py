@@ -169,16 +169,26 @@ def _flat(normal: np.ndarray | None, depth: np.ndarray | None) -> np.ndarray:
     d = np.where(np.isfinite(depth) & (depth > 0), depth, np.nan).astype(np.float32)
     c = d[1:-1, 1:-1]
     inner = np.isfinite(c)
+    tol = FLAT_DEPTH * c
+    # the normal's planes contiguous (a strided (H, W, 3) slice costs ~5x per operation); the dot product
+    # summed x + y + z, in float32, as before
+    planes = None if normal is None else [np.ascontiguousarray(normal[..., k], np.float32) for k in range(3)]
+    centre = None if planes is None else [q[1:-1, 1:-1] for q in planes]
+    diff, dot, tmp = (np.empty_like(c) for _ in range(3))
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             if dy == 0 and dx == 0:
                 continue
-            nb = d[1 + dy:h - 1 + dy, 1 + dx:w - 1 + dx]
+            sl = (slice(1 + dy, h - 1 + dy), slice(1 + dx, w - 1 + dx))
             with np.errstate(invalid="ignore"):
-                inner &= np.abs(nb - c) <= FLAT_DEPTH * c
-            if normal is not None:
-                sl = (slice(1 + dy, h - 1 + dy), slice(1 + dx, w - 1 + dx))
-                dot = sum(normal[sl + (k,)] * normal[1:-1, 1:-1, k] for k in range(3))
+                np.subtract(d[sl], c, out=diff)
+                np.abs(diff, out=diff)
+                inner &= diff <= tol
+            if planes is not None:
+                np.multiply(planes[0][sl], centre[0], out=dot)
+                for k in (1, 2):
+                    np.multiply(planes[k][sl], centre[k], out=tmp)
+                    dot += tmp
                 inner &= dot >= FLAT_NORMAL
     ok[1:-1, 1:-1] = inner
     return ok
