@@ -33,7 +33,7 @@
 #define ALBEDO_PASS albedo, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_albedo, prev_moments, p
 
 /* One pixel: where the vector path below does not apply (incoherent motion, a failed 2x2 footprint). */
-inline void albedo_pixel(const int x, const int y, ALBEDO_ARGS)
+INLINE void albedo_pixel(const int x, const int y, ALBEDO_ARGS)
 {
     const int W = p.W, H = p.H, n = W * H, i = y * W + x;
     const float3 cur = load3h(albedo, i, n);

@@ -24,6 +24,18 @@
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
 
+/* INLINE: the helpers here and in the kernels are always inlined on CPUs (VW > 1). PoCL's LLVM kept
+ * some as calls, and a call passes its vector arguments through the stack: row_tap_weight copied its
+ * 448-byte RowSurface (seven 16-wide vectors) once per footprint tap, and the back-projection kernels
+ * spent about 30% longer (720p, PoCL 3.1, skylake-avx512). atrous.cl's atrous_taps stays a plain
+ * inline: it is expanded twice, and inlined both times its kernel did not get faster. GPUs (VW 1)
+ * keep the compiler's choice. */
+#if VW > 1
+#define INLINE inline __attribute__((always_inline))
+#else
+#define INLINE inline
+#endif
+
 #if VW == 1
 typedef float floatV;
 typedef int intV;
@@ -65,8 +77,8 @@ typedef CAT(int, VW) intV;
 /* true lanes are all-ones (-1) in vectors and 1 for VW == 1: select() and & work for both */
 #define TRUE_V ((intV)(-1))
 
-inline float luminance(float r, float g, float b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
-inline floatV luminance_v(floatV r, floatV g, floatV b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
+INLINE float luminance(float r, float g, float b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
+INLINE floatV luminance_v(floatV r, floatV g, floatV b) { return LUM_R * r + LUM_G * g + LUM_B * b; }
 
 /* 2^max(x, WEIGHT_EXP2_MIN) for x <= 127. WEIGHT_EXP2_MIN (a host define, about -50) floors the
  * edge-stopping weights: 2^-50 is nothing beside the centre's weight, and the floor keeps w and w^2
@@ -74,7 +86,7 @@ inline floatV luminance_v(floatV r, floatV g, floatV b) { return LUM_R * r + LUM
  * reduction, then the degree-6 Taylor series of 2^f = e^(f ln 2) on [-1/2, 1/2] (relative error
  * < 2e-7). Written out because PoCL's vector exp is a library call that costs as much as the rest
  * of an à-trous tap. The coefficients are (ln 2)^k / k!, not tuning constants. */
-inline floatV fast_exp2(floatV x)
+INLINE floatV fast_exp2(floatV x)
 {
     const floatV xc = fmax(x, WEIGHT_EXP2_MIN);
     /* round to nearest without a library call: adding 1.5 * 2^23 leaves the integer in the low
@@ -96,7 +108,7 @@ inline floatV fast_exp2(floatV x)
  * With build constants for e and bits (SIGMA_NORMAL, SIGMA_NORMAL_BITS) the loop unrolls and its bit
  * tests fold away, leaving only the squarings and products e needs; a loop on e itself (while e: ...,
  * e >>= 1) stayed a branchy loop in LLVM, 7 iterations a tap for 64. */
-inline floatV pow_int(floatV b, int e, int bits)
+INLINE floatV pow_int(floatV b, int e, int bits)
 {
     floatV r = 1.0f;
 #pragma unroll
@@ -112,7 +124,7 @@ inline floatV pow_int(floatV b, int e, int bits)
  * and the à-trous filter. sigma_n is the build constant SIGMA_NORMAL (DenoiserSettings.sigma_normal),
  * so the squaring loop unrolls. */
 #ifdef SIGMA_NORMAL
-inline floatV edge_weight(floatV nd, floatV wz, floatV wl)
+INLINE floatV edge_weight(floatV nd, floatV wz, floatV wl)
 {
     return pow_int(fmax(nd, 0.0f), SIGMA_NORMAL, SIGMA_NORMAL_BITS) * fast_exp2(-(wz + wl) * M_LOG2E_F);
 }
@@ -121,7 +133,7 @@ inline floatV edge_weight(floatV nd, floatV wz, floatV wl)
  * depth term |zc - z| / (sigma_z |grad z . (dx, dy)| + eps_z), the luminance term |lc - l| * inv_phi_l
  * (inv_phi_l = 1 / (sigma_l sqrt(Var) + eps_l), or 1 / sigma_l without variance), the normal term
  * max(0, nd)^sigma_n; 0 for taps outside the image, misses and back-facing normals. */
-inline floatV edge_tap(floatV zc, floatV z, floatV gx, floatV gy, int dx, int dy, float sigma_depth, float eps_depth,
+INLINE floatV edge_tap(floatV zc, floatV z, floatV gx, floatV gy, int dx, int dy, float sigma_depth, float eps_depth,
                        floatV lc, floatV l, floatV inv_phi_l, floatV nd, intV inside)
 {
     const floatV wz = fabs(zc - z) / (sigma_depth * fabs(gx * (float)dx + gy * (float)dy) + eps_depth);
@@ -130,10 +142,10 @@ inline floatV edge_tap(floatV zc, floatV z, floatV gx, floatV gy, int dx, int dy
 }
 #endif
 
-inline int is_miss(float z) { return !(z < MISS_DEPTH); }
+INLINE int is_miss(float z) { return !(z < MISS_DEPTH); }
 
 /* Lanes of x0 + LANES inside [0, W). */
-inline intV lanes_inside(int x0, int W)
+INLINE intV lanes_inside(int x0, int W)
 {
     intV xs = (intV)(x0) + LANES;
     return (xs >= 0) & (xs < W);
@@ -142,7 +154,7 @@ inline intV lanes_inside(int x0, int W)
 /* VW consecutive values of row y of plane p starting at column x (which may stick out of the
  * image): one vector load when the segment is inside, else a clamped gather. *inside gets the
  * lanes whose column is inside [0, W). */
-inline floatV load_row(const __global float *p, int x, int y, int W, intV *inside)
+INLINE floatV load_row(const __global float *p, int x, int y, int W, intV *inside)
 {
     const __global float *row = p + (size_t)y * W;
     if (x >= 0 && x + VW <= W) {
@@ -158,7 +170,7 @@ inline floatV load_row(const __global float *p, int x, int y, int W, intV *insid
 
 /* The same row load for half planes (read as float) and int planes, without the mask. */
 #define LOAD_ROW_AS(NAME, T, RET, TMP, LOADV, LOAD1)          \
-    inline RET NAME(const __global T *p, int x, int y, int W) \
+    INLINE RET NAME(const __global T *p, int x, int y, int W) \
     {                                                         \
         const __global T *row = p + (size_t)y * W;            \
         if (x >= 0 && x + VW <= W)                            \
@@ -195,13 +207,13 @@ LOAD_ROW_AS(load_row_uchar, uchar, intV, int, VLOAD_UCHAR_AS_INT, LOAD_UCHAR_AS_
 /* The colour history (pack.cl's pack_history): per pixel three 16-bit fractions q (planes 0-2) and
  * one shared 8-bit exponent e (plane 3, bytes, biased by HISTORY_EXP_BIAS): c = ldexp(q / HISTORY_UNORM, e). */
 #define HISTORY_EXP(h, n) ((const __global uchar *)((h) + 3 * (n)))
-inline float3 load_history(const __global ushort *h, int j, int n)
+INLINE float3 load_history(const __global ushort *h, int j, int n)
 {
     const int e = (int)HISTORY_EXP(h, n)[j] - HISTORY_EXP_BIAS;
     return ldexp((float3)(h[j], h[n + j], h[2 * n + j]) * (1.0f / HISTORY_UNORM), e);
 }
 
-inline void load_row_history(const __global ushort *h, int x, int y, int W, int n, floatV *r, floatV *g, floatV *b)
+INLINE void load_row_history(const __global ushort *h, int x, int y, int W, int n, floatV *r, floatV *g, floatV *b)
 {
     const intV e = load_row_uchar(HISTORY_EXP(h, n), x, y, W) - HISTORY_EXP_BIAS;
     *r = ldexp(load_row_ushort(h, x, y, W) * (1.0f / HISTORY_UNORM), e);
@@ -216,7 +228,7 @@ LOAD_ROW_AS(load_row_id, ushort, intV, int, VLOAD_USHORT_AS_INT, LOAD_USHORT_AS_
  * `a` (planes 0-2: R, G, B; plane 3: the second moment m2 of its luminance l):
  *   rel = sqrt(max(m2 - l^2, 0)) / max(l, min_luma), w = clamp(1 - (rel / max_rel_std - 1) / fade, 0, 1)
  *   * clamp(l / min_luma, 0, 1), g = max(l, min_luma), eff = g + w (acc - g). */
-inline void stable_albedo(const __global half *a, int i0, int n, float max_rel_std, float fade, float min_luma,
+INLINE void stable_albedo(const __global half *a, int i0, int n, float max_rel_std, float fade, float min_luma,
                           floatV *eff)
 {
     const floatV r = load_row_half(a, i0, 0, n), g = load_row_half(a + n, i0, 0, n),
@@ -237,7 +249,7 @@ inline void stable_albedo(const __global half *a, int i0, int n, float max_rel_s
 #define LEN_PLANE_OUT(m, n) ((__global half *)((m) + 2 * (n)))
 
 /* The three planes (n values apart) of a colour image, VW pixels of row y from column x. */
-inline void load_row3(const __global float *p, int n, int x, int y, int W, floatV *r, floatV *g, floatV *b,
+INLINE void load_row3(const __global float *p, int n, int x, int y, int W, floatV *r, floatV *g, floatV *b,
                       intV *inside)
 {
     *r = load_row(p, x, y, W, inside);
@@ -249,7 +261,7 @@ inline void load_row3(const __global float *p, int n, int x, int y, int W, float
  * whole pixels at p. A full group with VW = 16 is six two-source shuffles (the index vectors only say
  * which float goes where); a partial group (the image's last) and other widths go through private
  * arrays, repeating the last pixel on load and writing only `count` pixels on store. */
-inline void load_rgb(const __global float *p, int count, floatV *r, floatV *g, floatV *b)
+INLINE void load_rgb(const __global float *p, int count, floatV *r, floatV *g, floatV *b)
 {
 #if VW == 1
     *r = p[0];
@@ -281,7 +293,7 @@ inline void load_rgb(const __global float *p, int count, floatV *r, floatV *g, f
 #endif
 }
 
-inline void store_rgb(__global float *p, int count, floatV r, floatV g, floatV b)
+INLINE void store_rgb(__global float *p, int count, floatV r, floatV g, floatV b)
 {
 #if VW == 1
     p[0] = r;
@@ -322,7 +334,7 @@ inline void store_rgb(__global float *p, int count, floatV r, floatV g, floatV b
 
 /* Store the lanes of v that fall inside the row (as float, as half). */
 #define STORE_ROW_AS(NAME, T, STOREV, STORE1)                      \
-    inline void NAME(__global T *p, int x, int y, int W, floatV v) \
+    INLINE void NAME(__global T *p, int x, int y, int W, floatV v) \
     {                                                              \
         __global T *row = p + (size_t)y * W;                       \
         if (x + VW <= W) {                                         \
@@ -346,7 +358,7 @@ STORE_ROW_AS(store_row_half, half, VSTORE_HALF, STORE_FLOAT_AS_HALF)
 STORE_ROW_AS(store_row_ushort, ushort, VSTORE_AS_USHORT, STORE_AS_USHORT)
 STORE_ROW_AS(store_row_uchar, uchar, VSTORE_AS_UCHAR, STORE_AS_UCHAR)
 
-inline void store_row3(__global float *p, int n, int x, int y, int W, floatV r, floatV g, floatV b)
+INLINE void store_row3(__global float *p, int n, int x, int y, int W, floatV r, floatV g, floatV b)
 {
     store_row(p, x, y, W, r);
     store_row(p + n, x, y, W, g);
@@ -356,7 +368,7 @@ inline void store_row3(__global float *p, int n, int x, int y, int W, floatV r, 
 /* A per-block quantity g (row-major over ceil(W / B) x ceil(H / B) blocks) at pixel (x, y): bilinear
  * between the block centres, clamped at the borders (the temporal gradient's lambda in temporal.cl,
  * the stabiliser's relighting ratio in stabilize.cl). */
-inline float block_lerp(const __global float *g, int x, int y, int W, int H, int B)
+INLINE float block_lerp(const __global float *g, int x, int y, int W, int H, int B)
 {
     const int GW = (W + B - 1) / B, GH = (H + B - 1) / B;
     const float u = clamp(((float)x + 0.5f) / (float)B - 0.5f, 0.0f, (float)(GW - 1));
@@ -386,7 +398,7 @@ inline float block_lerp(const __global float *g, int x, int y, int W, int H, int
 
 /* One-sided depth difference with the smaller magnitude (robust at silhouettes); 0 when neither
  * neighbour is a valid surface. Both the scalar and the vector version use exactly this rule. */
-inline float pick_gradient(float zc, float zm, int okm, float zp, int okp)
+INLINE float pick_gradient(float zc, float zm, int okm, float zp, int okp)
 {
     float dm = zc - zm, dp = zp - zc;
     if (okm && okp)
@@ -398,7 +410,7 @@ inline float pick_gradient(float zc, float zm, int okm, float zp, int okp)
     return 0.0f;
 }
 
-inline floatV pick_gradient_v(floatV zc, floatV zm, intV okm, floatV zp, intV okp)
+INLINE floatV pick_gradient_v(floatV zc, floatV zm, intV okm, floatV zp, intV okp)
 {
     floatV dm = zc - zm, dp = zp - zc;
     floatV both = select(dp, dm, fabs(dm) <= fabs(dp));
@@ -408,7 +420,7 @@ inline floatV pick_gradient_v(floatV zc, floatV zm, intV okm, floatV zp, intV ok
 }
 
 /* Screen-space depth gradient (dz/dx, dz/dy) at pixel (x, y) of depth plane z. */
-inline float2 depth_gradient(const __global float *z, int x, int y, int W, int H)
+INLINE float2 depth_gradient(const __global float *z, int x, int y, int W, int H)
 {
     size_t i = (size_t)y * W + x;
     float zc = z[i];
@@ -419,7 +431,7 @@ inline float2 depth_gradient(const __global float *z, int x, int y, int W, int H
 }
 
 /* Vector version for the VW pixels at (x0.., y); zc is their depth. */
-inline void depth_gradient_v(const __global float *z, int x0, int y, int W, int H, floatV zc, floatV *gx, floatV *gy)
+INLINE void depth_gradient_v(const __global float *z, int x0, int y, int W, int H, floatV zc, floatV *gx, floatV *gy)
 {
     intV inl, inr, dummy;
     floatV zl = load_row(z, x0 - 1, y, W, &inl);
@@ -439,9 +451,9 @@ inline void depth_gradient_v(const __global float *z, int x0, int y, int W, int 
 #define TAP_CONSISTENT(zp, z, ztol, nd, normal_cos) \
     (((zp) < MISS_DEPTH) & (fabs((zp) - (z)) <= (ztol)) & ((nd) >= (normal_cos)))
 
-inline floatV ycocg_y(floatV r, floatV g, floatV b) { return 0.25f * r + 0.5f * g + 0.25f * b; }
-inline floatV ycocg_co(floatV r, floatV g, floatV b) { return 0.5f * r - 0.5f * b; }
-inline floatV ycocg_cg(floatV r, floatV g, floatV b) { return -0.25f * r + 0.5f * g - 0.25f * b; }
+INLINE floatV ycocg_y(floatV r, floatV g, floatV b) { return 0.25f * r + 0.5f * g + 0.25f * b; }
+INLINE floatV ycocg_co(floatV r, floatV g, floatV b) { return 0.5f * r - 0.5f * b; }
+INLINE floatV ycocg_cg(floatV r, floatV g, floatV b) { return -0.25f * r + 0.5f * g - 0.25f * b; }
 
 /* The history clamp box of VW pixels: mu +- k sigma of the YCoCg colour over the hits of each one's
  * (2r+1)^2 window; `lit` is false where that window is black (mean luma 0: it says nothing about the
@@ -456,7 +468,7 @@ typedef struct {
     int lit;
 } ClampBox;
 
-inline ClampBoxV no_clamp_box_v(void)
+INLINE ClampBoxV no_clamp_box_v(void)
 {
     ClampBoxV b;
     for (int c = 0; c < 3; ++c)
@@ -465,7 +477,7 @@ inline ClampBoxV no_clamp_box_v(void)
     return b;
 }
 
-inline ClampBoxV clamp_box_v(const __global float *illum, const __global float *depth, int x0, int y, int W, int H,
+INLINE ClampBoxV clamp_box_v(const __global float *illum, const __global float *depth, int x0, int y, int W, int H,
                              int radius, float k)
 {
     const int n = W * H;
@@ -509,7 +521,7 @@ inline ClampBoxV clamp_box_v(const __global float *illum, const __global float *
 }
 
 /* Lane k of a box (for the per-pixel path). */
-inline ClampBox clamp_box_lane(const ClampBoxV b, int k)
+INLINE ClampBox clamp_box_lane(const ClampBoxV b, int k)
 {
     ClampBox out;
 #if VW == 1
@@ -532,14 +544,14 @@ inline ClampBox clamp_box_lane(const ClampBoxV b, int k)
 }
 
 /* One pixel's RGB as YCoCg (the scalar form of ycocg_y / ycocg_co / ycocg_cg). */
-inline float3 ycocg3(float3 v)
+INLINE float3 ycocg3(float3 v)
 {
     return (float3)(0.25f * v.x + 0.5f * v.y + 0.25f * v.z, 0.5f * v.x - 0.5f * v.z,
                     -0.25f * v.x + 0.5f * v.y - 0.25f * v.z);
 }
 
 /* The history colour clamped into the box, in YCoCg, where the box is lit (one pixel, VW pixels). */
-inline float3 clamp_to_box(float3 c, const ClampBox b)
+INLINE float3 clamp_to_box(float3 c, const ClampBox b)
 {
     if (!b.lit)
         return c;
@@ -548,7 +560,7 @@ inline float3 clamp_to_box(float3 c, const ClampBox b)
     return (float3)(y + co - cg, y + cg, y - co - cg);
 }
 
-inline void clamp_to_box_v(floatV *r, floatV *g, floatV *b, const ClampBoxV box)
+INLINE void clamp_to_box_v(floatV *r, floatV *g, floatV *b, const ClampBoxV box)
 {
     const floatV y = clamp(ycocg_y(*r, *g, *b), box.lo[0], box.hi[0]);
     const floatV co = clamp(ycocg_co(*r, *g, *b), box.lo[1], box.hi[1]);
@@ -560,7 +572,7 @@ inline void clamp_to_box_v(floatV *r, floatV *g, floatV *b, const ClampBoxV box)
 
 /* --- back projection, per pixel (temporal.cl, stabilize.cl) -------------------------------------- */
 
-inline float3 load3h(const __global half *p, int i, int n)
+INLINE float3 load3h(const __global half *p, int i, int n)
 {
     return (float3)(vload_half(0, p + i), vload_half(0, p + n + i), vload_half(0, p + 2 * n + i));
 }
@@ -575,7 +587,7 @@ typedef struct {
     float fx, fy;  /* bilinear weights of its right and bottom taps */
 } Reprojection;
 
-inline Reprojection reproject(int x, int y, int W, int H, const __global float *depth, const __global half *normal,
+INLINE Reprojection reproject(int x, int y, int W, int H, const __global float *depth, const __global half *normal,
                               const __global ushort *ids, const __global float *motion, int has_ids, int has_motion,
                               float depth_tol, float depth_rel)
 {
@@ -597,14 +609,14 @@ inline Reprojection reproject(int x, int y, int W, int H, const __global float *
 }
 
 /* Tap t (0..3) of the 2x2 footprint: its pixel, and its bilinear weight. */
-inline int2 footprint_tap(const Reprojection r, int t) { return (int2)((int)r.bx + (t & 1), (int)r.by + (t >> 1)); }
-inline float footprint_weight(const Reprojection r, int t)
+INLINE int2 footprint_tap(const Reprojection r, int t) { return (int2)((int)r.bx + (t & 1), (int)r.by + (t >> 1)); }
+INLINE float footprint_weight(const Reprojection r, int t)
 {
     return ((t & 1) ? r.fx : 1.0f - r.fx) * ((t >> 1) ? r.fy : 1.0f - r.fy);
 }
 
 /* Whether previous-frame pixel j is the same surface (TAP_CONSISTENT and, with ids, the same object). */
-inline int tap_matches(const Reprojection r, int j, int n, const __global float *prev_depth,
+INLINE int tap_matches(const Reprojection r, int j, int n, const __global float *prev_depth,
                        const __global half *prev_normal, const __global ushort *prev_ids, int has_ids, float normal_cos)
 {
     return TAP_CONSISTENT(prev_depth[j], r.z, r.ztol, dot(r.nc, load3h(prev_normal, j, n)), normal_cos) &&
@@ -614,7 +626,7 @@ inline int tap_matches(const Reprojection r, int j, int n, const __global float 
 /* Tap t of back-projection pass `pass` of one pixel (0: the 2x2 bilinear footprint, 4 taps; 1: the 3x3
  * pixels around q, 9 taps, equal weights): 1 with its index *j in the previous frame and its weight *w
  * when it lies inside the frame and passes tap_matches, else 0. */
-inline int history_tap(const Reprojection r, int pass, int t, int W, int H, int n, const __global float *prev_depth,
+INLINE int history_tap(const Reprojection r, int pass, int t, int W, int H, int n, const __global float *prev_depth,
                        const __global half *prev_normal, const __global ushort *prev_ids, int has_ids, float normal_cos,
                        int *j, float *w)
 {
@@ -631,7 +643,7 @@ inline int history_tap(const Reprojection r, int pass, int t, int W, int H, int 
 /* --- motion, per row (temporal.cl, albedo.cl) -------------------------------------------------- */
 
 /* Motion of the VW pixels at (x0.., y): interleaved (x, y) pairs, split with even/odd swizzles. */
-inline void load_motion(const __global float *motion, int x0, int y, int W, floatV *mx, floatV *my)
+INLINE void load_motion(const __global float *motion, int x0, int y, int W, floatV *mx, floatV *my)
 {
     const __global float *p = motion + 2 * ((size_t)y * W + x0);
 #if VW == 1
@@ -665,7 +677,7 @@ typedef struct {
     int ix0, iy0, coherent;
 } RowFootprint;
 
-inline RowFootprint row_footprint(const __global float *motion, int has_motion, int x0, int y, int W)
+INLINE RowFootprint row_footprint(const __global float *motion, int has_motion, int x0, int y, int W)
 {
     floatV mx = 0.0f, my = 0.0f;
     if (has_motion)
@@ -688,7 +700,7 @@ typedef struct {
     intV hit, id;
 } RowSurface;
 
-inline RowSurface row_surface(const __global float *depth, const __global half *normal, const __global ushort *ids,
+INLINE RowSurface row_surface(const __global float *depth, const __global half *normal, const __global ushort *ids,
                               int has_ids, int x0, int y, int W, int H, floatV z, intV hit, float depth_tol,
                               float depth_rel)
 {
@@ -708,7 +720,7 @@ inline RowSurface row_surface(const __global float *depth, const __global half *
 
 /* The bilinear weight of tap t (0..3) at (tx, ty) of every lane's footprint, 0 where the tap is
  * outside or not the same surface (TAP_CONSISTENT and, with ids, the same object). */
-inline floatV row_tap_weight(const RowSurface s, const RowFootprint f, int t, int tx, int ty,
+INLINE floatV row_tap_weight(const RowSurface s, const RowFootprint f, int t, int tx, int ty,
                              const __global float *prev_depth, const __global half *prev_normal,
                              const __global ushort *prev_ids, int has_ids, float normal_cos, int W, int n)
 {

@@ -45,7 +45,7 @@
         __global float *grad, const GradientParams p
 
 /* Pixel (x, y): 1 if its 2x2 footprint passes (then its luminance, reprojected m1 and variance), else 0. */
-inline int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIENT_ARGS)
+INLINE int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIENT_ARGS)
 {
     const int W = p.W, H = p.H, n = W * H, i = y * W + x;
     if (is_miss(depth[i]))
@@ -75,7 +75,7 @@ inline int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIEN
  * l, of m1, of the variances): grad[k] = lambda, grad[G + k] = ratio, grad[2G + k] = e. The gate's e
  * of the earlier frames is read before this frame's change updates it (the same work-item owns the
  * block in both frames). e < 0: none (no state, the block counted no pixel, or the gate is off). */
-inline void store_block(__global float *grad, int k, int G, float cnt, float sc, float sh, float sv,
+INLINE void store_block(__global float *grad, int k, int G, float cnt, float sc, float sh, float sv,
                         const GradientParams p)
 {
     float lam = 0.0f, ratio = 1.0f, e = -1.0f;

@@ -13,7 +13,7 @@
  * the block coordinates computed for all lanes at once. Lanes within one row (the usual case) take
  * the grid values by a select per block column they span (VW / B + 2 at most); lanes that wrap onto
  * the next row read the grid per lane. */
-inline floatV energy_gain(const __global float *g, int i0, int n, int W, int B)
+INLINE floatV energy_gain(const __global float *g, int i0, int n, int W, int B)
 {
     const int H = n / W, GW = (W + B - 1) / B, GH = (H + B - 1) / B, y0 = i0 / W, x0 = i0 - y0 * W;
     const float inv = 1.0f / (float)B;

@@ -28,10 +28,10 @@
  * one float plane; ratio one float per block, row-major over ceil(W / B) x ceil(H / B). */
 #include "common.h"
 
-inline float3 load_rgb3(const __global float *c, int j) { return (float3)(c[3 * j], c[3 * j + 1], c[3 * j + 2]); }
+INLINE float3 load_rgb3(const __global float *c, int j) { return (float3)(c[3 * j], c[3 * j + 1], c[3 * j + 2]); }
 
 /* The clamp box of pixel (x, y) of the interleaved image c (a hit). */
-inline ClampBox rgb_box(const __global float *c, const __global float *depth, int x, int y, int W, int H, int radius,
+INLINE ClampBox rgb_box(const __global float *c, const __global float *depth, int x, int y, int W, int H, int radius,
                         float k)
 {
     float3 s = (float3)(0.0f), q = (float3)(0.0f);
@@ -55,7 +55,7 @@ inline ClampBox rgb_box(const __global float *c, const __global float *depth, in
     return b;
 }
 
-inline void reproject_pixel(int x, int y, const __global float *prev_out, const __global float *prev_len,
+INLINE void reproject_pixel(int x, int y, const __global float *prev_out, const __global float *prev_len,
                             const __global float *motion, const __global float *depth, const __global half *normal,
                             const __global ushort *ids, const __global float *prev_depth,
                             const __global half *prev_normal, const __global ushort *prev_ids, __global float *hist,
@@ -123,7 +123,7 @@ __kernel void stabilize_ratio(const __global float *cur, const __global float *h
         clamp(1.0f + copysign(fmax(fabs(d) - p.relight_tolerance, 0.0f), d), 1.0f / p.relight_max, p.relight_max);
 }
 
-inline void stabilize_pixel(int x, int y, const __global float *cur, const __global float *hist,
+INLINE void stabilize_pixel(int x, int y, const __global float *cur, const __global float *hist,
                             const __global float *ratio, const __global float *depth, __global float *out,
                             __global float *out_len, const StabilizeParams p)
 {

@@ -30,7 +30,7 @@ typedef struct {
     float m1, m2, len;
 } History;
 
-inline float3 load3(const __global float *p, int i, int n) { return (float3)(p[i], p[n + i], p[2 * n + i]); }
+INLINE float3 load3(const __global float *p, int i, int n) { return (float3)(p[i], p[n + i], p[2 * n + i]); }
 
 #define TEMPORAL_ARGS                                                                                         \
     const __global float *illum, const __global float *motion, const __global float *depth,                   \
@@ -43,11 +43,11 @@ inline float3 load3(const __global float *p, int i, int n) { return (float3)(p[i
         out_color, moments, p
 
 /* Where the gradient's ratio plane starts in the antilag buffer (after one lambda per block). */
-inline int relight_plane(int W, int H, int B) { return ((W + B - 1) / B) * ((H + B - 1) / B); }
+INLINE int relight_plane(int W, int H, int B) { return ((W + B - 1) / B) * ((H + B - 1) / B); }
 
 /* The whole step for one pixel: used where the vector path below does not apply (incoherent
  * motion, a failed 2x2 footprint). `box` is this pixel's clamp box, computed with its neighbours'. */
-inline void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORAL_ARGS)
+INLINE void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORAL_ARGS)
 {
     const int W = p.W, H = p.H;
     const int n = W * H, i = y * W + x;
