@@ -170,11 +170,12 @@ def _flat(normal: np.ndarray | None, depth: np.ndarray | None) -> np.ndarray:
     c = d[1:-1, 1:-1]
     inner = np.isfinite(c)
     tol = FLAT_DEPTH * c
-    # the normal's planes contiguous (a strided (H, W, 3) slice costs ~5x per operation); the dot product
-    # summed x + y + z, in float32, as before
-    planes = None if normal is None else [np.ascontiguousarray(normal[..., k], np.float32) for k in range(3)]
+    # the normal's planes contiguous (a strided (H, W, 3) slice costs ~2x per operation); the dot product
+    # summed x + y + z in the normal's own dtype, as before
+    planes = None if normal is None else [np.ascontiguousarray(normal[..., k]) for k in range(3)]
     centre = None if planes is None else [q[1:-1, 1:-1] for q in planes]
-    diff, dot, tmp = (np.empty_like(c) for _ in range(3))
+    diff = np.empty_like(c)
+    dot, tmp = (None, None) if planes is None else (np.empty(c.shape, planes[0].dtype) for _ in range(2))
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             if dy == 0 and dx == 0:

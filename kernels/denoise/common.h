@@ -24,12 +24,12 @@
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
 
-/* INLINE: the helpers here and in the kernels are always inlined on CPUs (VW > 1). PoCL's LLVM kept
+/* INLINE: the helpers here and in the kernels are always inlined when VW > 1 (CPUs). PoCL's LLVM kept
  * some as calls, and a call passes its vector arguments through the stack: row_tap_weight copied its
- * 448-byte RowSurface (seven 16-wide vectors) once per footprint tap, and the back-projection kernels
- * spent about 30% longer (720p, PoCL 3.1, skylake-avx512). atrous.cl's atrous_taps stays a plain
- * inline: it is expanded twice, and inlined both times its kernel did not get faster. GPUs (VW 1)
- * keep the compiler's choice. */
+ * 448-byte RowSurface (seven 16-wide vectors) once per footprint tap; inlined, the back-projection
+ * kernels take 20-31% less time (720p, PoCL 3.0 and 3.1, skylake-avx512). atrous.cl's atrous_taps
+ * stays a plain inline: it is expanded twice, and inlined both times its kernel did not get faster.
+ * With VW 1 (GPUs) the compiler chooses. */
 #if VW > 1
 #define INLINE inline __attribute__((always_inline))
 #else
