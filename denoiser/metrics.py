@@ -81,7 +81,8 @@ def brightness(test: np.ndarray, ref: np.ndarray) -> float:
     what a biased history (a clamp toward a darker-than-mean 1-spp neighbourhood) gets wrong."""
     t, r = _pair(test, ref)
     w = np.asarray(LUMINANCE_WEIGHTS, np.float64)
-    lt, lr = float(np.mean(t @ w)), float(np.mean(r @ w))
+    # weighted channel sums, not t @ w: a matrix-vector product runs OpenBLAS's threads (see checks.py)
+    lt, lr = (float(np.mean(a[..., 0] * w[0] + a[..., 1] * w[1] + a[..., 2] * w[2])) for a in (t, r))
     return lt / lr if lr > 0 else float("nan")
 
 

@@ -229,7 +229,12 @@ def noise_correlation(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.
         return None
     x -= x.mean()
     y -= y.mean()
-    return float(x @ y / np.sqrt(float(x @ x) * float(y @ y)))
+    # sums of products, not x @ y: a float64 dot this long runs OpenBLAS's threaded ddot, whose worker
+    # threads then spin and took CPU from the OpenCL denoiser (benchmarks/io_overhead.py, 640x360, 2
+    # cores, two runs each: streamed overhead wall +53/+57% and CPU +50/+55% with it, +44/+45% and
+    # +40/+34% without)
+    sxy, sxx, syy = (float(np.sum(a * b)) for a, b in ((x, y), (x, x), (y, y)))
+    return sxy / np.sqrt(sxx * syy)
 
 
 def run_checks(plan, arrays: Mapping[str, np.ndarray | None], source: str, index: int,
