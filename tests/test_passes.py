@@ -437,6 +437,27 @@ def test_energy_ratio_restores_block_sums():
     np.testing.assert_allclose(ratio[0, 0], 1 / 0.9, rtol=1e-5)
 
 
+@pytest.mark.parametrize("sigma_normal", [0, 1, 7, 100, 1023, 1024])
+def test_atrous_every_normal_exponent(cl_device, sigma_normal):
+    """The normal weight's exponent is a build constant and pow_int's squaring loop runs its bit length
+    (SIGMA_NORMAL_BITS): exponents with one bit, several, all ten low bits, the largest allowed and 0
+    (no normal weight) each give the twin's weights. The normals vary a little within each region, so
+    nd^sigma_n spans (0, 1] and every bit of the exponent changes the result."""
+    w, h = 37, 23
+    rng = np.random.default_rng(sigma_normal + 1)
+    depth, normal, *_ = random_gbuffer(rng, h, w)
+    s = DenoiserSettings(sigma_normal=sigma_normal)
+    hx = Harness(cl_device, w, h, s)
+    color = heavy_tailed(rng, (h, w, 3), 0.3)
+    var = (rng.random((h, w)) * 2).astype(F)
+    normal = ref.to_half(normal)
+    oc, ov = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=4 * w * h)
+    hx.passes.atrous(hx.planes(color), hx.buf(var), hx.buf(depth), hx.half_planes(normal), oc, ov, 1, s)
+    want_c, want_v = ref.atrous(color, var, depth, normal, 1, s)
+    close(hx.read(oc, 3), want_c)
+    close(hx.read(ov, 1), want_v)
+
+
 def test_atrous_structured_edge_and_sky(cl_device):
     """Two planes meeting at a depth edge plus a sky band: nothing leaks across, sky passes through."""
     w, h = 48, 20
