@@ -5,6 +5,7 @@ misbehave (trickled bodies, unfinished headers, silent connections). Needs no Op
 from __future__ import annotations
 
 import json
+import re
 import select
 import signal
 import socket
@@ -52,6 +53,31 @@ def _read_all(s: socket.socket, limit_s: float = 10.0) -> bytes:
     raise AssertionError(f"the server did not close the connection within {limit_s} s; got {out[:200]!r}")
 
 
+def _read_response(s: socket.socket, limit_s: float = 10.0) -> bytes:
+    """One response: its head, then as many body bytes as its Content-Length says (or what came before
+    the server closed, or within `limit_s` seconds). The head and the body may come in separate
+    segments, so one recv() is not enough."""
+    out = b""
+    deadline = time.monotonic() + limit_s
+    while time.monotonic() < deadline:
+        head, sep, body = out.partition(b"\r\n\r\n")
+        if sep:
+            m = re.search(rb"(?im)^content-length:\s*(\d+)", head)
+            if m and len(body) >= int(m.group(1)):
+                return out
+        ready, _, _ = select.select([s], [], [], max(0.0, deadline - time.monotonic()))
+        if not ready:
+            break
+        try:
+            chunk = s.recv(65536)
+        except ConnectionResetError:
+            break
+        if not chunk:
+            break
+        out += chunk
+    return out
+
+
 def _json_body(raw: bytes) -> dict:
     return json.loads(raw.split(b"\r\n\r\n", 1)[1])
 
@@ -81,7 +107,7 @@ def test_trickled_body_408_and_the_session_turn_is_passed_on(live):
             break
         ready, _, _ = select.select([s], [], [], 0.2)
         if ready:
-            answer = s.recv(65536)
+            answer = _read_response(s)
             break
     s.close()
     assert answer.startswith(b"HTTP/1.1 408"), answer[:200]

@@ -233,7 +233,7 @@ def noise_correlation(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.
     # threads then spin and took CPU from the OpenCL denoiser (benchmarks/io_overhead.py, 640x360, 2
     # cores, two runs each: streamed overhead wall +53/+57% and CPU +50/+55% with it, +44/+45% and
     # +40/+34% without)
-    sxy, sxx, syy = (float(np.sum(a * b)) for a, b in ((x, y), (x, x), (y, y)))
+    sxy, sxx, syy = (float(np.sum(p * q)) for p, q in ((x, y), (x, x), (y, y)))
     return sxy / np.sqrt(sxx * syy)
 
 
