@@ -35,11 +35,12 @@ def _connect(url: str) -> socket.socket:
     return s
 
 
-def _read_all(s: socket.socket, limit_s: float = 10.0) -> bytes:
-    """Everything the server sends until it closes (at most `limit_s` seconds; then what came)."""
+def _receive(s: socket.socket, limit_s: float, complete=None) -> tuple[bytes, bool]:
+    """What the server sends within `limit_s` seconds, until it closes or `complete(received)` holds:
+    (the bytes, whether the server closed the connection)."""
     out = b""
     deadline = time.monotonic() + limit_s
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and not (complete and complete(out)):
         ready, _, _ = select.select([s], [], [], max(0.0, deadline - time.monotonic()))
         if not ready:
             break
@@ -48,34 +49,30 @@ def _read_all(s: socket.socket, limit_s: float = 10.0) -> bytes:
         except ConnectionResetError:
             break
         if not chunk:
-            return out
+            return out, True
         out += chunk
+    return out, False
+
+
+def _read_all(s: socket.socket, limit_s: float = 10.0) -> bytes:
+    """Everything the server sends until it closes (at most `limit_s` seconds; then what came)."""
+    out, closed = _receive(s, limit_s)
+    if closed:
+        return out
     raise AssertionError(f"the server did not close the connection within {limit_s} s; got {out[:200]!r}")
 
 
+def _whole_response(raw: bytes) -> bool:
+    """A head and as many body bytes as its Content-Length says."""
+    head, sep, body = raw.partition(b"\r\n\r\n")
+    m = re.search(rb"(?im)^content-length:\s*(\d+)", head) if sep else None
+    return m is not None and len(body) >= int(m.group(1))
+
+
 def _read_response(s: socket.socket, limit_s: float = 10.0) -> bytes:
-    """One response: its head, then as many body bytes as its Content-Length says (or what came before
-    the server closed, or within `limit_s` seconds). The head and the body may come in separate
-    segments, so one recv() is not enough."""
-    out = b""
-    deadline = time.monotonic() + limit_s
-    while time.monotonic() < deadline:
-        head, sep, body = out.partition(b"\r\n\r\n")
-        if sep:
-            m = re.search(rb"(?im)^content-length:\s*(\d+)", head)
-            if m and len(body) >= int(m.group(1)):
-                return out
-        ready, _, _ = select.select([s], [], [], max(0.0, deadline - time.monotonic()))
-        if not ready:
-            break
-        try:
-            chunk = s.recv(65536)
-        except ConnectionResetError:
-            break
-        if not chunk:
-            break
-        out += chunk
-    return out
+    """One response, head and body (or what came before the server closed, or within `limit_s`
+    seconds). The head and the body may come in separate segments, so one recv() is not enough."""
+    return _receive(s, limit_s, _whole_response)[0]
 
 
 def _json_body(raw: bytes) -> dict:
