@@ -173,8 +173,58 @@ class GBuffer:
 
 
 @dataclass(frozen=True)
+class Reshade:
+    """Re-shaded samples for true temporal gradients (A-SVGF; docs/design.md §4.6): one sample per
+    ``block`` x ``block`` block of the frame, traced again with the *previous* frame's scene (lights,
+    objects) but this frame's camera and random numbers. Where only the camera moved it equals the
+    frame's own colour at that pixel; where the lighting changed it differs by the change alone.
+
+    block: the block size in pixels, 2..16 (the denoiser needs its ``antilag_block``).
+    pixel: (ceil(H/block), ceil(W/block)) int32, the flat index ``y * W + x`` of the block's sample (a
+        pixel of that block), or -1 where the block has none.
+    color: (ceil(H/block), ceil(W/block), 3) float32, that sample's radiance in the previous scene
+        (sanitized like ``Frame.color``). `tracer.PathTracer.render` makes them (``reshade_block``).
+    """
+
+    block: int
+    pixel: np.ndarray
+    color: np.ndarray
+
+    def luminances(self, color: np.ndarray) -> np.ndarray:
+        """(2, GH, GW) float32: the luminance of the frame's `color` at each block's sample (lc), then of
+        the re-shaded sample (lo); -1 in both where the block has none. The denoiser's gradient input."""
+        from denoiser.settings import LUMINANCE_WEIGHTS
+
+        w = np.asarray(LUMINANCE_WEIGHTS, np.float32)
+        has = self.pixel >= 0
+        cur = color.reshape(-1, 3)[np.where(has, self.pixel, 0)]
+        lum = lambda c: c[..., 0] * w[0] + c[..., 1] * w[1] + c[..., 2] * w[2]  # noqa: E731
+        out = np.stack([lum(cur), lum(self.color)]).astype(np.float32)
+        out[:, ~has] = -1.0
+        return out
+
+    def validate(self, height: int, width: int) -> None:
+        if not isinstance(self.block, (int, np.integer)) or not 2 <= int(self.block) <= 16:
+            raise InvalidArgument(f"reshade.block: expected an int in [2, 16], got {self.block!r}")
+        b = int(self.block)
+        gh, gw = -(-height // b), -(-width // b)
+        _check("reshade.pixel", self.pixel, (gh, gw), np.int32)
+        _check("reshade.color", self.color, (gh, gw, 3), np.float32)
+        p = self.pixel
+        x, y = p % width, p // width
+        by, bx = np.indices((gh, gw))
+        inside = (p < 0) | ((p < height * width) & (x // b == bx) & (y // b == by))
+        if not inside.all():
+            k = np.argwhere(~inside)[0]
+            raise InvalidArgument(f"reshade.pixel: block ({k[1]}, {k[0]}) names pixel {int(p[tuple(k)])}, which is "
+                                  f"not inside it (expected y * {width} + x with x // {b} = {k[1]}, y // {b} = {k[0]}, "
+                                  "or -1)")
+
+
+@dataclass(frozen=True)
 class Frame:
-    """One noisy frame: ``color`` (H,W,3) float32 linear HDR radiance, its `GBuffer`, its index.
+    """One noisy frame: ``color`` (H,W,3) float32 linear HDR radiance, its `GBuffer`, its index, and
+    optionally the renderer's re-shaded samples (`Reshade`: true temporal gradients for the anti-lag).
 
     ``stats`` counts the values replaced on construction, per field (``{"color": 3, ...}``): NaN,
     inf and negative colour become 0, colour above :data:`VALUE_CEILING` becomes the ceiling.
@@ -184,6 +234,7 @@ class Frame:
     gbuffer: GBuffer
     index: int = 0
     stats: dict = field(default_factory=dict, compare=False)
+    reshade: Reshade | None = None
 
     def __post_init__(self):
         self.validate()
@@ -193,6 +244,11 @@ class Frame:
         if n:
             stats["color"] = n
         object.__setattr__(self, "color", c)
+        if self.reshade is not None:
+            rc, n = _bounded(self.reshade.color, 0.0, VALUE_CEILING)
+            if n:
+                stats["reshade"] = n
+                object.__setattr__(self, "reshade", Reshade(self.reshade.block, self.reshade.pixel, rc))
         object.__setattr__(self, "stats", stats)
 
     @property
@@ -211,6 +267,11 @@ class Frame:
         _check("color", self.color, (self.gbuffer.height, self.gbuffer.width, 3), np.float32)
         if not isinstance(self.index, (int, np.integer)):
             raise InvalidArgument(f"index: expected an int, got {type(self.index).__name__}")
+        if self.reshade is not None:
+            if not isinstance(self.reshade, Reshade):
+                raise InvalidArgument(f"reshade: expected a denoiser.frame.Reshade or None, got "
+                                      f"{type(self.reshade).__name__}")
+            self.reshade.validate(self.gbuffer.height, self.gbuffer.width)
 
     @property
     def sanitized(self) -> int:

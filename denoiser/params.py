@@ -105,6 +105,12 @@ GRADIENT_PARAMS = ParamStruct("GradientParams", _image([
     ("has_state", i32, "1: the grad buffer's third plane holds last frame's change statistic (< 0: none)"),
     ("relight_memory", f32, "decay of the change statistic per frame (DenoiserSettings.antilag_relight_memory)"),
 ]))
+RESHADE_PARAMS = ParamStruct("ReshadeParams", [
+    ("GW", i32, "blocks across (ceil(W / antilag_block))"),
+    ("GH", i32, "blocks down (ceil(H / antilag_block))"),
+    ("radius", i32, "blocks on each side summed per block (DenoiserSettings.antilag_reshade_radius)"),
+    ("gain", f32, "lambda per unit of relative change (DenoiserSettings.antilag_gain)"),
+])
 ALBEDO_PARAMS = ParamStruct("AlbedoParams", _image([
     ("has_history", i32, "0 on the first frame and after a reset"),
     ("has_motion", i32, "0: zero motion, the motion buffer is not read"),
@@ -163,6 +169,7 @@ TEMPORAL = KernelSpec("temporal.cl", "temporal_accumulate",
 GRADIENT = KernelSpec("gradient.cl", "temporal_gradient",
                       ("illum", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
                        "prev_moments", "grad"), GRADIENT_PARAMS)
+RESHADE = KernelSpec("gradient.cl", "reshade_gradient", ("samples", "grad"), RESHADE_PARAMS)
 ALBEDO = KernelSpec("albedo.cl", "albedo_accumulate",
                       ("albedo", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
                        "prev_albedo", "prev_moments"), ALBEDO_PARAMS)
@@ -170,8 +177,8 @@ VARIANCE = KernelSpec("variance.cl", "estimate_variance",
                         ("color", "moments", "depth", "normal", "out_color", "out_var"), VARIANCE_PARAMS)
 ATROUS = KernelSpec("atrous.cl", "atrous", ("color", "variance", "depth", "normal", "out_color", "out_var"),
                     ATROUS_PARAMS)
-KERNELS = (PACK, PACK_HISTORY, PACK_IDS, ALBEDO, SUBTRACT_EMISSION, DEMODULATE, REMODULATE, OUTLIER, GRADIENT, TEMPORAL,
-           VARIANCE, ATROUS, ENERGY)
+KERNELS = (PACK, PACK_HISTORY, PACK_IDS, ALBEDO, SUBTRACT_EMISSION, DEMODULATE, REMODULATE, OUTLIER, GRADIENT, RESHADE,
+           TEMPORAL, VARIANCE, ATROUS, ENERGY)
 """The SVGF pipeline's kernels (built by every `Passes`)."""
 
 STABILIZE_PARAMS = ParamStruct("StabilizeParams", _image([

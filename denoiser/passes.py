@@ -166,6 +166,13 @@ class Passes:
                      relight_adaptive=s.antilag_relight_adaptive, has_state=has_state,
                      relight_memory=s.antilag_relight_memory)
 
+    def reshade_gradient(self, samples, grad, s: DenoiserSettings):
+        """lambda raised to that of the re-shaded samples (gradient.cl's reshade_gradient) in `grad` (after
+        temporal_gradient); `samples`: the two luminance planes of `Reshade.luminances`."""
+        gw, gh = self.gradient_grid(s)
+        self._launch(params.RESHADE, (gw, gh), locals(), GW=gw, GH=gh, radius=s.antilag_reshade_radius,
+                     gain=s.antilag_gain)
+
     def temporal_accumulate(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids,
                             prev_color, prev_moments, out_color, moments, has_history: bool,
                             s: DenoiserSettings, antilag=None):

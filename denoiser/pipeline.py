@@ -83,6 +83,8 @@ class Buffers:
                               place; demodulation and remodulation derive the albedo they use from it
     Once history exists (with antilag): antilag, three floats per antilag_block^2 pixels (the gradient's
       lambda plane, its relighting ratio plane, then the adaptive gate's change statistic, kept between frames)
+    With antilag_reshade, once a frame carries re-shaded samples: reshade, two floats per antilag_block^2
+      pixels (the samples' luminances, Reshade.luminances; one frame)
     With energy_block > 0 and à-trous: energy, one float per energy_block^2 pixels (a frame's accumulated
       luminance sums, then its ratios; allocated by the first frame)
     Aliases (same memory, never live at once):
@@ -103,6 +105,7 @@ class Buffers:
     albedo_hist: list | None = None
     antilag: object = None
     energy: object = None
+    reshade: object = None
 
 
 class Denoiser:
@@ -182,6 +185,11 @@ class Denoiser:
         if not isinstance(frame, Frame):
             raise InvalidArgument(f"frame: expected a denoiser.Frame, got {type(frame).__name__}")
         frame.validate(self.height, self.width)
+        s = self.settings
+        if frame.reshade is not None and s.antilag and s.antilag_reshade and frame.reshade.block != s.antilag_block:
+            raise InvalidArgument(f"reshade: the frame's samples are one per {frame.reshade.block}x"
+                                  f"{frame.reshade.block} block, the settings' antilag_block is {s.antilag_block} "
+                                  "(render with reshade_block = antilag_block, or set antilag_reshade=False)")
         keep: list = []  # host arrays of the non-blocking uploads stay alive until the final read
         with device_errors(f"denoising frame {frame.index} on {self.device.describe()}"):
             f = self._upload(frame, keep)
@@ -236,7 +244,17 @@ class Denoiser:
             upload(b.motion, g.motion)
         upload(stage, frame.color)
         emission = np.ascontiguousarray(g.emission) if g.emission is not None else None
-        return _Frame(cur, 1 - cur, albedo, emission, g.object_id is not None, g.motion is not None)
+        reshade = None
+        if frame.reshade is not None and s.antilag and s.antilag_reshade and self._has_history and s.temporal:
+            lum = frame.reshade.luminances(frame.color)
+            if b.reshade is None or b.reshade.size != lum.nbytes:
+                if b.reshade is not None:
+                    self._pool.free(b.reshade)
+                b.reshade = self._alloc(lum.nbytes)
+            upload(b.reshade, lum)
+            reshade = b.reshade
+        return _Frame(cur, 1 - cur, albedo, emission, g.object_id is not None, g.motion is not None,
+                      reshade=reshade)
 
     def _demodulate(self, f: _Frame) -> None:
         """Colour (in the staging area) -> illumination in scratch[0], then outlier removal."""
@@ -277,6 +295,8 @@ class Denoiser:
                 b.ids[cur] if f.has_ids else None, b.depth[prev], b.normal[prev],
                 b.ids[prev] if (f.has_ids and self._had_ids) else None, b.moments[prev], antilag, s,
                 has_state=self._antilag_state)
+            if f.reshade is not None:
+                self.passes.reshade_gradient(f.reshade, antilag, s)
         self._antilag_state = antilag is not None  # the gate's statistic is only valid from one frame to the next
         self.passes.temporal_accumulate(
             f.illum, b.motion if f.has_motion else None, b.depth[cur], b.normal[cur], b.ids[cur] if f.has_ids else None,
@@ -355,6 +375,7 @@ class _Frame:
     final: object = None
     final_var: object = None
     energy: object = None  # the energy buffer when this frame is corrected
+    reshade: object = None  # the re-shaded samples' luminances on the device (antilag_reshade), or None
 
 
 def denoise_sequence(frames, settings: DenoiserSettings | None = None, device: Device | None = None):

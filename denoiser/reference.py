@@ -325,6 +325,31 @@ def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal
     return np.stack([np.where(cnt > 0, lam, F(0)), ratio, e]).astype(F)
 
 
+def reshade_gradient(samples, grad, s: DenoiserSettings):
+    """gradient.cl's reshade_gradient: `grad` (temporal_gradient's (3, GH, GW)) with lambda raised to that of
+    the re-shaded samples (`Reshade.luminances`, (2, GH, GW)); a copy. Per block, over the blocks with a
+    sample (lc >= 0) among the (2 r + 1)^2 around it (r = antilag_reshade_radius): lambda = max(lambda,
+    clamp(gain |sum (lc - lo)| / sum max(lc, lo), 0, 1)) where that sum of maxima is > 0."""
+    lc, lo = samples[0].astype(F), samples[1].astype(F)
+    has = lc >= 0
+    gh, gw = lc.shape
+    r = int(s.antilag_reshade_radius)
+
+    def box(a):
+        p = np.pad(np.where(has, a, F(0)).astype(F), r)
+        out = np.zeros((gh, gw), F)
+        for dy in range(2 * r + 1):  # row-major over the window, as the kernel adds
+            for dx in range(2 * r + 1):
+                out += p[dy:dy + gh, dx:dx + gw]
+        return out
+
+    d, m = box(lc - lo), box(np.maximum(lc, lo))
+    out = grad.astype(F).copy()
+    lam = np.clip(F(s.antilag_gain) * np.abs(d) / np.where(m > 0, m, F(1)), F(0), F(1))
+    out[0] = np.where(m > 0, np.maximum(out[0], lam), out[0])
+    return out
+
+
 def antilag_at(grad, h: int, w: int, b: int):
     """common.h's block_lerp over the image: a per-block value (lambda, a relighting ratio) at every
     pixel, bilinear between block centres. (H,W)."""
@@ -616,6 +641,9 @@ class ReferenceDenoiser:
             raise ValueError(f"frame: expected a denoiser.Frame, got {type(frame).__name__}")
         frame.validate(self.height, self.width)
         s, g = self.settings, frame.gbuffer
+        if frame.reshade is not None and s.antilag and s.antilag_reshade and frame.reshade.block != s.antilag_block:
+            raise ValueError(f"reshade: the frame's samples are one per {frame.reshade.block}x{frame.reshade.block} "
+                             f"block, the settings' antilag_block is {s.antilag_block}")
         albedo = to_half(g.albedo) if (s.demodulate and g.albedo is not None) else None
         emission = g.emission  # float32: it is uploaded, never stored as half
         normal = to_half(g.normal)
@@ -643,6 +671,8 @@ class ReferenceDenoiser:
                 state = None  # a new block grid (antilag_block): no state
             grad = temporal_gradient(illum, g.motion, depth, normal, ids, prev[0], prev[1],
                                      prev[2] if ids is not None else None, pmom, s, state)
+            if frame.reshade is not None and s.antilag_reshade:
+                grad = reshade_gradient(frame.reshade.luminances(frame.color), grad, s)
         self._grad_state = None if grad is None else grad[2]
         integ, mom = temporal_accumulate(illum, g.motion, depth, normal, ids, prev[0], prev[1],
                                          prev[2] if ids is not None else None, hist, pmom, has_history, s, grad)

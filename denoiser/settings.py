@@ -118,6 +118,18 @@ class DenoiserSettings:
                                        "1.18x instead of 1.09x; 0.85: light-sweep -0.2 dB, fence -0.15.")
     antilag_relight_max: float = _f(4.0, 1.0, 1000.0, "The ratio is limited to [1 / max, max] (a dark block's "
                                     "history against one lucky 1-spp path).")
+    antilag_reshade: bool = field(default=True, metadata={"doc": "Where a frame carries the renderer's re-shaded "
+                                  "samples (Frame.reshade: one sample per antilag_block^2 block traced again "
+                                  "through the previous frame's scene with the same random numbers, as "
+                                  "tracer.PathTracer.render(reshade_block=...) makes them), raise each block's "
+                                  "lambda to theirs (kernels/denoise/gradient.cl's reshade_gradient, A-SVGF's "
+                                  "true gradients: a change the block means' noise test misses is seen). "
+                                  "bench-quick: fence +0.30 dB, cornell-moving +0.03, room 0. The relighting "
+                                  "ratio stays the block means' (from the samples it cost up to 0.8 dB). "
+                                  "Needs antilag."})
+    antilag_reshade_radius: int = _f(1, 0, 4, "Re-shaded gradients: each block's lambda sums the samples of the "
+                                     "(2 r + 1)^2 blocks around it (one sample per block is too few). 0: "
+                                     "cornell-moving -0.05 dB, fence -0.01; 2: cornell-moving +0.02, fence -0.02.")
 
     # --- outlier removal and history clamping ---------------------------------------------------
     outlier_radius: int = _f(3, 1, 3, "Window radius of outlier removal: 1 = 3x3, 3 = 7x7 (centre excluded).")

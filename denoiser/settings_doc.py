@@ -68,6 +68,8 @@ GROUPS: dict[str, str] = {
     "antilag_relight_adaptive": "antilag",
     "antilag_relight_memory": "antilag",
     "antilag_relight_max": "antilag",
+    "antilag_reshade": "antilag",
+    "antilag_reshade_radius": "antilag",
     "clamp_gated": "clamping",
     "clamp_radius": "clamping",
     "clamp_k": "clamping",

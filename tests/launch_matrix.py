@@ -7,10 +7,11 @@ before each launch group and ``ok WxH <what>`` after it, so the parent can say w
     python tests/launch_matrix.py --device 0:0 --sizes 512x512,1x4096 [--tracer-max-pixels N] [--repeat 2]
 
 Per size: --frames frames through the full pipeline (every kernel: pack, demodulate, outlier removal,
-back projection + accumulation with motion, ids, albedo and emission, variance, à-trous, remodulate),
+back projection + accumulation with motion, ids, albedo and emission, the temporal gradient with
+re-shaded samples, variance, à-trous, remodulate),
 then a spatial-only frame without albedo, ids or motion (the kernels' "buffer absent" paths), then
 two frames through the quality preset's stabiliser, then (up to --tracer-max-pixels) the path
-tracer's G-buffer and path kernels. Outputs must be finite.
+tracer's G-buffer, path and re-shading kernels. Outputs must be finite.
 """
 
 from __future__ import annotations
@@ -23,6 +24,21 @@ import numpy as np
 
 def parse_sizes(spec: str) -> list[tuple[int, int]]:
     return [tuple(int(v) for v in s.lower().split("x")) for s in spec.split(",") if s]
+
+
+def reshade_samples(w: int, h: int, color: np.ndarray, t: int, block: int = 4):
+    """One re-shaded sample per block (reshade_gradient's input), its previous-scene colour a block-varying
+    fraction of the frame's own; every tenth block has none."""
+    from denoiser.frame import Reshade
+
+    gh, gw = -(-h // block), -(-w // block)
+    by, bx = np.indices((gh, gw))
+    x = np.minimum(bx * block + (bx + t) % block, w - 1)
+    y = np.minimum(by * block + (by + 2 * t) % block, h - 1)
+    pixel = np.where((bx + 3 * by) % 10 == 0, -1, y * w + x).astype(np.int32)
+    scale = (0.5 + 0.1 * ((bx + by) % 6)).astype(np.float32)
+    old = color.reshape(-1, 3)[np.maximum(pixel, 0)] * scale[..., None]
+    return Reshade(block, pixel, np.ascontiguousarray(old, dtype=np.float32))
 
 
 def frames(w: int, h: int, count: int, rng):
@@ -45,7 +61,7 @@ def frames(w: int, h: int, count: int, rng):
         motion[..., 1] = -0.75
         color = np.roll(noise, 3 * t, axis=1)
         yield Frame(color, GBuffer(normal=normal, depth=depth, albedo=albedo, emission=emission, object_id=ids,
-                                   motion=motion), index=t)
+                                   motion=motion), index=t, reshade=reshade_samples(w, h, color, t))
 
 
 def check(out: np.ndarray, w: int, h: int, what: str) -> None:
@@ -87,8 +103,10 @@ def run_size(dev, w: int, h: int, tracer_max_pixels: int, count: int, iterations
         step = f"{w}x{h} tracer"
         print("start", step, flush=True)
         pt = PathTracer(scenes.get("cornell"), w, h, max_depth=1, device=dev)
-        fr = pt.render(0)
+        fr = pt.render(1, reshade_block=4)  # the G-buffer, path and re-shading kernels
         check(fr.color, w, h, step)
+        if fr.reshade.color.shape[:2] != (-(-h // 4), -(-w // 4)) or not np.isfinite(fr.reshade.color).all():
+            raise SystemExit(f"bad re-shaded samples {w}x{h}: shape {fr.reshade.color.shape}")
         print("ok", step, flush=True)
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from datasets_gen import synthetic
 from denoiser import Denoiser, DenoiserSettings, Frame, GBuffer
+from denoiser.frame import Reshade
 
 # field -> (a different value, settings it needs to matter)
 CHANGES = {
@@ -46,7 +47,7 @@ CHANGES = {
     "albedo_min_luminance": (1.0, {}),
     "albedo_fade": (100.0, {"albedo_max_rel_std": 0.001}),
     "antilag": (False, {}),
-    "antilag_block": (8, {"antilag_noise_k": 0.0}),
+    "antilag_block": (8, {"antilag_noise_k": 0.0, "antilag_reshade": False}),
     "antilag_noise_k": (0.0, {}),
     "antilag_gain": (10.0, {"antilag_noise_k": 0.0}),
     "clamp_gated": (True, {}),
@@ -55,6 +56,8 @@ CHANGES = {
     "antilag_relight_adaptive": (False, {}),
     "antilag_relight_memory": (0.0, {"variance_min_history": 1}),
     "antilag_relight_max": (1.01, {"antilag_relight_adaptive": False}),
+    "antilag_reshade": (False, {}),
+    "antilag_reshade_radius": (0, {}),
 }
 
 
@@ -76,7 +79,15 @@ def frames():
         normal[26:] /= np.linalg.norm(normal[26:], axis=-1, keepdims=True)
         depth = g.depth * np.float32(1 + 0.01 * f.index)  # a slow dolly: the depth tests matter
         gb = GBuffer(normal=normal, depth=depth, albedo=albedo, object_id=g.object_id, motion=g.motion)
-        out.append(Frame(f.color, gb, index=f.index))
+        # re-shaded samples (antilag_reshade) in the left half (the right half keeps the block means): one
+        # pixel per 4x4 block, its "previous scene" colour darker by an amount that varies per block (so
+        # the window radius matters)
+        by, bx = np.indices((h // 4, w // 4))
+        pixel = ((by * 4 + (bx + f.index) % 4) * w + bx * 4 + by % 4).astype(np.int32)
+        pixel[bx >= 6] = -1
+        scale = np.where(bx < 5, 0.5 + 0.05 * ((bx * 7 + by * 3) % 5), 1.0).astype(np.float32)
+        old = f.color.reshape(-1, 3)[pixel] * scale[..., None]
+        out.append(Frame(f.color, gb, index=f.index, reshade=Reshade(4, pixel, old.astype(np.float32))))
     return out
 
 

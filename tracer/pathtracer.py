@@ -3,6 +3,7 @@
     pt = PathTracer(scenes.get("room"), 640, 360)
     frame = pt.render(5)            # 1 spp noisy colour + noise-free G-buffer + exact motion
     ref = pt.render(5, spp=256)     # reference: the average of 256 samples of the same frame
+    frame = pt.render(5, reshade_block=4)  # + re-shaded samples: true temporal gradients (frame.reshade)
 
 Geometry is split into instances: every static object is baked into one world-space BVH, every
 animated object gets its own object-space BVH, so a frame only updates instance matrices and the
@@ -79,6 +80,7 @@ class PathTracer:
         self._prog = self.device.program(PROGRAM)
         self._k_gbuf = cl.Kernel(self._prog, "trace_gbuffer")
         self._k_path = cl.Kernel(self._prog, "trace_paths")
+        self._k_reshade = cl.Kernel(self._prog, "trace_reshade")
         self._upload_static()
 
     # ---- host-side scene preparation -------------------------------------------------------------
@@ -240,13 +242,67 @@ class PathTracer:
         z, h = self.scene.sky.colors()
         return np.array([*z, 0], np.float32), np.array([*h, 0], np.float32)
 
-    def render(self, frame_index: int, spp: int = 1) -> Frame:
-        """Frame `frame_index`: the average of `spp` path samples per pixel + G-buffer + motion."""
+    def render(self, frame_index: int, spp: int = 1, reshade_block: int = 0) -> Frame:
+        """Frame `frame_index`: the average of `spp` path samples per pixel + G-buffer + motion.
+
+        reshade_block: with 2..16 (and spp 1) the frame also carries `denoiser.frame.Reshade` samples,
+        one per reshade_block^2 block: the true temporal gradients of the denoiser's anti-lag (its
+        ``antilag_block`` must be the same). They cost one path per block (1/16 more rays at 4)."""
         if spp < 1:
             raise ValueError(f"spp: expected >= 1, got {spp}")
+        if reshade_block and not (2 <= reshade_block <= 16 and spp == 1):
+            raise ValueError(f"reshade_block: expected 0 (none) or 2..16 with spp 1, got {reshade_block} "
+                             f"with spp {spp}")
         gbuf = self.render_gbuffer_buffers(frame_index)
         color = self.render_color(frame_index, spp, _buffers=gbuf[1])
-        return self._assemble(frame_index, color, gbuf[0])
+        reshade = self.render_reshade(frame_index, reshade_block) if reshade_block else None
+        return self._assemble(frame_index, color, gbuf[0], reshade)
+
+    def reshade_pixels(self, frame_index: int, block: int) -> np.ndarray:
+        """(ceil(H/block), ceil(W/block)) int32: the flat pixel index of each block's re-shaded sample,
+        uniformly random inside the block (edge blocks: inside the image), drawn from the seed and frame
+        (a fixed position would leave the same pixels unsampled every frame)."""
+        h, w, b = self.height, self.width, int(block)
+        gh, gw = -(-h // b), -(-w // b)
+        rng = np.random.default_rng([self.seed, int(frame_index) & 0xFFFFFFFF, 0x6EADE])
+        by, bx = np.indices((gh, gw))
+        bw = np.minimum(b, w - bx * b)
+        bh = np.minimum(b, h - by * b)
+        x = bx * b + (rng.random((gh, gw)) * bw).astype(np.int64)
+        y = by * b + (rng.random((gh, gw)) * bh).astype(np.int64)
+        return (y * w + x).astype(np.int32)
+
+    def render_reshade(self, frame_index: int, block: int):
+        """`denoiser.frame.Reshade` of frame `frame_index`: sample 0 of one pixel per block (its random
+        numbers, jitter and this frame's camera) traced through the scene of frame ``frame_index - 1``
+        (its object transforms and emitters): trace.cl's trace_reshade."""
+        from denoiser.frame import Reshade
+
+        cl = self.device.cl
+        q = self.device.queue
+        ctx = self.device.context
+        ro = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+        pixels = self.reshade_pixels(frame_index, block)
+        lights, cdf, tlpdf = self._lights(frame_index - 1)
+        cam = np.concatenate([self.camera(frame_index).packed(), self.camera(frame_index - 1).packed()])
+        b_inst = cl.Buffer(ctx, ro, hostbuf=self._instances(frame_index - 1))
+        b_lights, b_cdf, b_tlpdf = (cl.Buffer(ctx, ro, hostbuf=a) for a in (lights, cdf, tlpdf))
+        b_cam = cl.Buffer(ctx, ro, hostbuf=cam)
+        flat = np.ascontiguousarray(pixels.ravel())
+        b_pix = cl.Buffer(ctx, ro, hostbuf=flat)
+        b_out = cl.Buffer(ctx, cl.mem_flags.WRITE_ONLY, size=flat.size * 12)
+        sz, sh = self._sky()
+        self._k_reshade.set_args(self._b_nodes, self._b_packs, self._b_tris, self._b_tnorm, self._b_tinfo,
+                                 self._b_mats, b_inst, np.int32(len(self._groups)), b_lights, b_cdf, b_tlpdf,
+                                 np.int32(len(cdf) if self._emissive else 0), b_cam, np.int32(self.width),
+                                 np.int32(self.height), sz, sh, np.uint32(self.seed),
+                                 np.uint32(frame_index & 0xFFFFFFFF), np.int32(self.max_depth),
+                                 np.int32(self.rr_depth), b_pix, np.int32(flat.size), b_out)
+        self.device.enqueue(self._k_reshade, (flat.size,))
+        out = np.empty((flat.size, 3), np.float32)
+        cl.enqueue_copy(q, out, b_out)
+        q.finish()
+        return Reshade(int(block), pixels, out.reshape(*pixels.shape, 3))
 
     def render_gbuffer_buffers(self, frame_index: int):
         cl = self.device.cl
@@ -299,13 +355,13 @@ class PathTracer:
         self.last_rays = int(rays.sum(dtype=np.int64))
         return out / np.float32(spp)
 
-    def _assemble(self, frame_index: int, color: np.ndarray, host: dict) -> Frame:
+    def _assemble(self, frame_index: int, color: np.ndarray, host: dict, reshade=None) -> Frame:
         h, w = self.height, self.width
         g = GBuffer(normal=host["normal"].reshape(h, w, 3), depth=host["depth"].reshape(h, w),
                     albedo=host["albedo"].reshape(h, w, 3), position=host["position"].reshape(h, w, 3),
                     object_id=host["object_id"].reshape(h, w), motion=host["motion"].reshape(h, w, 2),
                     emission=host["emission"].reshape(h, w, 3))
-        return Frame(color, g, index=int(frame_index))
+        return Frame(color, g, index=int(frame_index), reshade=reshade)
 
     def describe(self) -> str:
         return (f"{self.scene.name}: {self.n_triangles} triangles, {self.n_nodes} 4-wide BVH nodes, "

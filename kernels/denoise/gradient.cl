@@ -208,3 +208,37 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
     }
     store_block(grad, by * GW + bx, GW * GH, cnt, sc, sh, sv, p);
 }
+
+/* Step 3a with the renderer's help: lambda from re-shaded samples (A-SVGF, Schied et al. 2018).
+ * The renderer traced one sample per block twice with the same random numbers and primary ray: in
+ * this frame's scene (the frame's colour at that pixel) and in the previous frame's (Frame.reshade).
+ * Their luminances lc and lo (samples: two planes on the block grid, the host's gather; lc < 0: the
+ * block has no sample) differ only where the scene changed, not by the sampling noise, so a change
+ * too small for the block means' noise test is still seen. Per block, over the blocks with a sample
+ * among the (2 radius + 1)^2 around it (A-SVGF filters its sparse gradients the same way):
+ *   lambda = max(lambda of temporal_gradient, clamp(gain * |sum (lc - lo)| / sum max(lc, lo), 0, 1)).
+ * Only lambda: the samples measure one frame's change, the relighting ratio must undo the history's
+ * whole lag (this frame against the history: temporal_gradient's C / H), and the same samples' ratio
+ * cost cornell-moving 0.8 dB and fence 0.25. temporal_gradient runs first; its ratio and gate state
+ * are left as they are. One work-item per block, grid GW x GH. */
+__kernel void reshade_gradient(const __global float *samples, __global float *grad, const ReshadeParams p)
+{
+    const int GW = p.GW, GH = p.GH, G = GW * GH, R = p.radius;
+    const int bx = get_global_id(0), by = get_global_id(1);
+    if (bx >= GW || by >= GH)
+        return;
+    float d = 0.0f, m = 0.0f;
+    for (int j = max(by - R, 0); j <= min(by + R, GH - 1); ++j) {
+        for (int i = max(bx - R, 0); i <= min(bx + R, GW - 1); ++i) {
+            const float lc = samples[j * GW + i], lo = samples[G + j * GW + i];
+            if (!(lc >= 0.0f))
+                continue;
+            d += lc - lo;
+            m += fmax(lc, lo);
+        }
+    }
+    if (m > 0.0f) {
+        const int k = by * GW + bx;
+        grad[k] = fmax(grad[k], clamp(p.gain * fabs(d) / m, 0.0f, 1.0f));
+    }
+}

@@ -1,6 +1,7 @@
 /* Path tracer: a G-buffer from one primary ray per pixel, through the pixel centre or through colour
  * sample 0's jittered point (trace_gbuffer), and jittered path samples accumulated into a radiance
- * buffer (trace_paths). Layouts: trace_common.h.
+ * buffer (trace_paths); trace_reshade traces chosen samples of a frame again through the previous
+ * frame's scene (true temporal gradients). Layouts: trace_common.h.
  *
  * Integrator (one sample): next-event estimation to emissive triangles + BSDF sampling, combined
  * with the power heuristic; Russian roulette from bounce `rr_depth`; at most `max_depth` bounces,
@@ -210,6 +211,30 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
     return L;
 }
 
+/* The primary ray of sample `sample` of pixel (x, y): its jitter from the bounce-0 stream (the
+ * direction into *d), and the base of the bounce streams b >= 1, pcg_hash(base + b), returned. */
+inline uint primary_ray(__global const float4 *cam, int width, int height, uint seed, uint frame, int x, int y,
+                        uint sample, float3 *d)
+{
+    uint rng = rng_init(seed, frame, (uint)(y * width + x), sample, 0u);
+    float jx = rng_next(&rng), jy = rng_next(&rng);
+    *d = camera_dir(cam, x + jx, y + jy, width, height);
+    return pcg_hash(rng);
+}
+
+/* Sample `sample` of pixel (x, y). trace_paths and trace_reshade both call it, so a re-shaded sample
+ * takes exactly the random numbers and primary ray of the frame's own sample. */
+inline float3 pixel_sample(SCENE_ARGS, __global const float4 *lights, __global const float *lcdf,
+                           __global const float *tlpdf, int n_lights, __global const float4 *cam, int width, int height,
+                           float4 sky_zenith, float4 sky_horizon, uint seed, uint frame, int x, int y, uint sample,
+                           int max_depth, int rr_depth, uint *n_rays)
+{
+    float3 d;
+    uint base = primary_ray(cam, width, height, seed, frame, x, y, sample, &d);
+    return radiance(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, lights, lcdf, tlpdf, n_lights, sky_zenith,
+                    sky_horizon, cam[0].xyz, d, max_depth, rr_depth, base, n_rays);
+}
+
 __kernel void trace_paths(SCENE_ARGS, __global const float4 *lights, __global const float *lcdf,
                           __global const float *tlpdf, int n_lights, __global const float4 *cam, int width, int height,
                           float4 sky_zenith, float4 sky_horizon, uint seed, uint frame, int sample0, int n_samples,
@@ -222,17 +247,42 @@ __kernel void trace_paths(SCENE_ARGS, __global const float4 *lights, __global co
     float3 sum = vload3(pix, accum);
     uint n_rays = 0u;
     for (int k = 0; k < n_samples; ++k) {
-        uint sample = (uint)(sample0 + k);
-        /* bounce 0 stream: the pixel jitter; bounce b >= 1 streams: pcg_hash(base + b) */
-        uint rng = rng_init(seed, frame, (uint)pix, sample, 0u);
-        float jx = rng_next(&rng), jy = rng_next(&rng);
-        uint base = pcg_hash(rng);
-        float3 d = camera_dir(cam, x + jx, y + jy, width, height);
-        float3 L = radiance(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, lights, lcdf, tlpdf, n_lights,
-                            sky_zenith, sky_horizon, cam[0].xyz, d, max_depth, rr_depth, base, &n_rays);
+        float3 L = pixel_sample(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, lights, lcdf, tlpdf, n_lights,
+                                cam, width, height, sky_zenith, sky_horizon, seed, frame, x, y, (uint)(sample0 + k),
+                                max_depth, rr_depth, &n_rays);
         if (isfinite(L.x) && isfinite(L.y) && isfinite(L.z))
             sum += fmax(L, (float3)(0.0f));
     }
     vstore3(sum, pix, accum);
     ray_count[pix] += n_rays; /* rays traced (primary, bounce and shadow), for benchmarks */
+}
+
+/* Re-shading for true temporal gradients (A-SVGF, Schied et al. 2018; our variant: docs/design.md
+ * §4.6): sample 0 of each listed pixel of this frame -- its jitter, its random numbers, this frame's
+ * camera -- traced again through the *previous* frame's scene (`inst`, `lights`, `lcdf`, `tlpdf` of
+ * frame - 1). Where nothing but the camera moved the result equals the frame's own sample bit for
+ * bit; where a light or an object moved the difference is the change, without the sampling noise
+ * that hides it in a block mean. One work-item per entry of `pixels` (a pixel index, or -1: none,
+ * written as 0); `out` gets 3 floats per entry (negative or non-finite radiance as 0, like
+ * trace_paths' accumulation). */
+__kernel void trace_reshade(SCENE_ARGS, __global const float4 *lights, __global const float *lcdf,
+                            __global const float *tlpdf, int n_lights, __global const float4 *cam, int width,
+                            int height, float4 sky_zenith, float4 sky_horizon, uint seed, uint frame, int max_depth,
+                            int rr_depth, __global const int *pixels, int count, __global float *out)
+{
+    int i = get_global_id(0);
+    if (i >= count)
+        return;
+    int pix = pixels[i];
+    float3 L = (float3)(0.0f);
+    if (pix >= 0 && pix < width * height) {
+        uint n_rays = 0u;
+        L = pixel_sample(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, lights, lcdf, tlpdf, n_lights, cam,
+                         width, height, sky_zenith, sky_horizon, seed, frame, pix % width, pix / width, 0u, max_depth,
+                         rr_depth, &n_rays);
+        if (!(isfinite(L.x) && isfinite(L.y) && isfinite(L.z)))
+            L = (float3)(0.0f);
+        L = fmax(L, (float3)(0.0f));
+    }
+    vstore3(L, i, out);
 }

@@ -1,0 +1,169 @@
+"""Re-shaded samples, the true temporal gradients of A-SVGF (Frame.reshade, trace.cl's trace_reshade,
+gradient.cl's reshade_gradient): the tracer's samples cancel the sampling noise exactly where only the
+camera moved, the kernel matches its numpy twin, the denoiser follows a change the block means miss, and
+bad samples are refused before they touch the history."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from cl_helpers import F, Harness
+from test_antilag import SWITCH, H, W, brightness, light_switch
+
+from denoiser import Denoiser, DenoiserSettings, Frame, InvalidArgument, ReferenceDenoiser
+from denoiser import reference as ref
+from denoiser.frame import Reshade
+
+
+def luma(c):
+    return c @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+@pytest.fixture(scope="module")
+def tracer_frames(cl_device):
+    from tracer import PathTracer, scenes
+
+    out = {}
+    for name in ("room", "fence"):  # room: only the camera moves; fence: a light sweeps over it
+        pt = PathTracer(scenes.get(name), 40, 24, max_depth=2, seed=5, device=cl_device)
+        out[name] = (pt, [pt.render(f, reshade_block=4) for f in range(6, 10)])
+    return out
+
+
+def test_the_samples_cancel_the_noise_where_only_the_camera_moved(tracer_frames):
+    for name, (_, frames) in tracer_frames.items():
+        changed = []
+        for fr in frames:
+            r = fr.reshade
+            assert r.block == 4 and r.pixel.shape == (6, 10) and (r.pixel >= 0).all()
+            by, bx = np.indices(r.pixel.shape)
+            assert ((r.pixel % 40) // 4 == bx).all() and ((r.pixel // 40) // 4 == by).all()  # inside its block
+            cur = fr.color.reshape(-1, 3)[r.pixel]
+            changed.append(float(np.mean(np.any(cur != r.color, axis=-1))))
+        if name == "room":  # the same random numbers and primary ray in the same lighting: bit for bit
+            assert max(changed) == 0.0, changed
+        else:
+            assert min(changed) > 0.3, changed
+        # the sample positions move from frame to frame (a fixed one would leave the same pixels unseen)
+        assert (frames[0].reshade.pixel != frames[1].reshade.pixel).mean() > 0.5
+
+
+def test_reshade_needs_one_sample_per_pixel(cl_device):
+    from tracer import PathTracer, scenes
+
+    pt = PathTracer(scenes.get("cornell"), 8, 8, max_depth=1, device=cl_device)
+    with pytest.raises(ValueError, match="reshade_block: expected 0 .* with spp 1, got 4 with spp 2"):
+        pt.render(1, spp=2, reshade_block=4)
+    with pytest.raises(ValueError, match="reshade_block"):
+        pt.render(1, reshade_block=17)
+
+
+@pytest.mark.parametrize("radius", [0, 1, 2])
+@pytest.mark.parametrize("size", [(37, 23), (64, 16), (5, 3), (1, 1)], ids=lambda s: f"{s[0]}x{s[1]}")
+def test_reshade_gradient_matches_numpy(cl_device, size, radius):
+    w, h = size
+    hx = Harness(cl_device, w, h)
+    s = DenoiserSettings(antilag_reshade_radius=radius)
+    gw, gh = hx.passes.gradient_grid(s)
+    rng = np.random.default_rng(w * 31 + h + radius)
+    lc = (rng.random((gh, gw)) ** 3 * 4).astype(F)
+    lo = (lc * rng.choice([1.0, 1.0, 0.5, 2.0, 0.0], (gh, gw))).astype(F)
+    lc[rng.random((gh, gw)) < 0.2] = -1  # blocks without a sample
+    lo[lc < 0] = -1
+    lc[0, 0], lo[0, 0] = 0.0, 0.0  # a black sample: no maximum, no lambda of its own
+    samples = np.stack([lc, lo]).astype(F)
+    grad = np.stack([rng.random((gh, gw)) * 0.5, 1 + rng.random((gh, gw)), rng.random((gh, gw))]).astype(F)
+    buf = hx.buf(grad.ravel().copy())
+    hx.passes.reshade_gradient(hx.buf(samples.ravel().copy()), buf, s)
+    got = hx.read_raw(buf, (3, gh, gw))
+    want = ref.reshade_gradient(samples, grad, s)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(got[1:], grad[1:])  # the ratio and the gate's state are left alone
+    assert (want[0] >= grad[0]).all()
+    if gw * gh > 20:
+        assert (want[0] > grad[0]).any() and (want[0] == grad[0]).any()
+
+
+def reshaded(seq, rate=None, every=1.0):
+    """`seq`'s frames with perfect re-shaded samples: the previous scene's colour is the frame's own,
+    divided by `rate(t)`, the light's gain from frame t - 1 to t (None: no change)."""
+    rng = np.random.default_rng(7)
+    out = []
+    for f, clean, hit in seq:
+        gh, gw = -(-H // 4), -(-W // 4)
+        by, bx = np.indices((gh, gw))
+        pixel = ((by * 4 + rng.integers(0, 4, (gh, gw))) * W + bx * 4 + rng.integers(0, 4, (gh, gw))).astype(np.int32)
+        pixel[rng.random((gh, gw)) >= every] = -1
+        old = f.color.reshape(-1, 3)[np.maximum(pixel, 0)].copy()
+        if rate is not None:
+            old /= F(rate(f.index))
+        out.append((Frame(f.color, f.gbuffer, index=f.index, reshade=Reshade(4, pixel, old.astype(F))), clean, hit))
+    return out
+
+
+def run(impl, settings, seq):
+    den = Denoiser(W, H, settings, device=impl) if impl is not None else ReferenceDenoiser(W, H, settings)
+    return [den.denoise(f) for f, _, _ in seq]
+
+
+def test_the_samples_see_a_change_the_block_means_miss(impl):
+    """A light 1.5x brighter from frame SWITCH on: mostly within the block means' noise allowance (noise_k 2
+    standard errors of a 16-sample 1-spp mean), so without the samples history lags; the samples see the
+    step exactly (lambda = 1 - 1 / 1.5 on that frame) and history follows it faster. Temporal accumulation
+    alone: à-trous with energy_block 0 darkens a young history's heavy-tailed 1-spp mean, which would
+    hide what the gradient does (the energy correction is what undoes that)."""
+    seq = reshaded(light_switch(gain=1.5), rate=lambda t: 1.5 if t == SWITCH else 1.0)
+    base = DenoiserSettings.temporal_only(clamp_history=False, antilag_relight=False, energy_block=0)
+    on, off = run(impl, base, seq), run(impl, base.replace(antilag_reshade=False), seq)
+    for t in (SWITCH + 1, SWITCH + 2):
+        lag_on, lag_off = abs(1 - brightness(on, seq, t)), abs(1 - brightness(off, seq, t))
+        assert lag_on < 0.85 * lag_off, (t, lag_on, lag_off)
+    np.testing.assert_array_equal(on[SWITCH - 1], off[SWITCH - 1])  # no change seen before it: the same
+
+
+def test_samples_that_see_no_change_leave_a_static_scene_alone(impl):
+    """lambda is raised, never lowered: with samples equal to the frame's own the output is the one
+    without samples, bit for bit."""
+    seq = reshaded(light_switch(gain=1.0), every=0.8)
+    s = DenoiserSettings()
+    on, off = run(impl, s, seq), run(impl, s.replace(antilag_reshade=False), seq)
+    for a, b in zip(on, off, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_both_implementations_agree_on_tracer_frames(tracer_frames, cl_device):
+    _, frames = tracer_frames["fence"]
+    s = DenoiserSettings()
+    cl = Denoiser(40, 24, s, device=cl_device)
+    np_ = ReferenceDenoiser(40, 24, s)
+    for fr in frames:
+        a, b = cl.denoise(fr), np_.denoise(fr)
+    np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-3 * float(np.abs(b).max()))
+
+
+def test_bad_samples_are_refused_and_lose_nothing(cl_device):
+    seq = reshaded(light_switch(gain=1.0))
+    f0, f1, f2 = (f for f, _, _ in seq[:3])
+    r = f1.reshade
+    with pytest.raises(InvalidArgument, match=r"reshade.pixel: block \(1, 0\) names pixel 0, which is not inside"):
+        Frame(f1.color, f1.gbuffer, reshade=Reshade(4, np.where(np.arange(r.pixel.size).reshape(r.pixel.shape) == 1,
+                                                                  0, r.pixel).astype(np.int32), r.color))
+    with pytest.raises(InvalidArgument, match="reshade.color: expected shape"):
+        Frame(f1.color, f1.gbuffer, reshade=Reshade(4, r.pixel, r.color[:-1]))
+    with pytest.raises(InvalidArgument, match="reshade.block: expected an int in"):
+        Frame(f1.color, f1.gbuffer, reshade=Reshade(1, r.pixel, r.color))
+    bad = r.color.copy()
+    bad[0, 0] = np.nan
+    assert Frame(f1.color, f1.gbuffer, reshade=Reshade(4, r.pixel, bad)).stats["reshade"] == 3
+    # samples per 8x8 block for a denoiser of 4x4 blocks: refused before anything runs
+    g8, w8 = -(-H // 8), -(-W // 8)
+    by, bx = np.indices((g8, w8))
+    r8 = Reshade(8, (by * 8 * W + bx * 8).astype(np.int32), np.zeros((g8, w8, 3), F))
+    den, clean = Denoiser(W, H, device=cl_device), Denoiser(W, H, device=cl_device)
+    want = [clean.denoise(f) for f in (f0, f1, f2)]
+    den.denoise(f0)
+    with pytest.raises(InvalidArgument, match="one per 8x8 block, the settings' antilag_block is 4"):
+        den.denoise(Frame(f1.color, f1.gbuffer, index=1, reshade=r8))
+    assert den.frames == 1
+    for f, w_ in zip((f1, f2), want[1:], strict=True):
+        np.testing.assert_array_equal(den.denoise(f), w_)
