@@ -118,6 +118,10 @@ def main(argv=None) -> int:
     root = dataset_dir(a.dataset, a.root)
     dev = Device.resolve(a.device)
     kinds = variants(a.extra)
+    if any("antilag_block" in kw for kw in kinds.values()):
+        raise SystemExit("--extra antilag_block: the frames are rendered with one sample per "
+                         f"{DenoiserSettings().antilag_block}x{DenoiserSettings().antilag_block} block (the default "
+                         "antilag_block); another block size needs frames rendered for it")
     result = {seq["scene"]: score_scene(root, man, seq, dev, kinds) for seq in man["sequences"]}
     md = markdown(a.dataset, result)
     print(md)

@@ -213,7 +213,7 @@ class Reshade:
         p = self.pixel
         x, y = p % width, p // width
         by, bx = np.indices((gh, gw))
-        inside = (p < 0) | ((p < height * width) & (x // b == bx) & (y // b == by))
+        inside = (p == -1) | ((p >= 0) & (p < height * width) & (x // b == bx) & (y // b == by))
         if not inside.all():
             k = np.argwhere(~inside)[0]
             raise InvalidArgument(f"reshade.pixel: block ({k[1]}, {k[0]}) names pixel {int(p[tuple(k)])}, which is "

@@ -12,7 +12,8 @@ length half), two G-buffers (depth float, normal half3: current and previous) an
 brings them, two 16-bit id planes and the albedo's history (two buffers of 4 half planes, with
 albedo_accumulate; this frame's albedo arrives in planes 0-2 of one): 79 bytes per pixel, 83 with
 ids, 99 with ids and an albedo (89 without albedo_accumulate: a half3 albedo buffer), plus 12 bytes
-per antilag_block^2 block once history exists and 4 per energy_block^2 block. The emission has no
+per antilag_block^2 block once history exists (8 more with re-shaded samples) and 4 per energy_block^2
+block. The emission has no
 buffer (it is uploaded where it is consumed).
 """
 

@@ -40,6 +40,7 @@ import time
 
 import numpy as np
 
+from denoiser.errors import InvalidArgument
 from denoiser.settings import DenoiserSettings
 from server.engine import RemoteDeviceError, WorkerLost, dummy_frame
 from server.errors import ApiError
@@ -408,6 +409,9 @@ class _TaskDenoiser:
 
     def denoise(self, frame) -> np.ndarray:
         frame.validate(self.height, self.width)
+        if getattr(frame, "reshade", None) is not None:
+            raise InvalidArgument("reshade: re-shaded samples are not carried to the cluster's tasks "
+                                  "(denoise in process with denoiser.Denoiser to use them)")
         planes = {"color": frame.color, **{k: getattr(frame.gbuffer, k) for k in FIELDS}}
         ref = self._engine._task.remote(*self._args, planes, int(frame.index))
         try:

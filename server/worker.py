@@ -39,6 +39,7 @@ from concurrent.futures import TimeoutError as FutureTimeout
 
 import numpy as np
 
+from denoiser.errors import InvalidArgument
 from denoiser.settings import DenoiserSettings
 from server.engine import RemoteDeviceError, WorkerLost
 
@@ -504,6 +505,9 @@ class RemoteDenoiser:
 
     def denoise(self, frame) -> np.ndarray:
         frame.validate(self.height, self.width)
+        if getattr(frame, "reshade", None) is not None:
+            raise InvalidArgument("reshade: re-shaded samples are not carried to the service's worker processes "
+                                  "(denoise in process with denoiser.Denoiser to use them)")
         v = self._views
         present = ["color"]
         v["color"][...] = frame.color

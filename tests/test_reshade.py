@@ -79,7 +79,7 @@ def test_reshade_gradient_matches_numpy(cl_device, size, radius):
     want = ref.reshade_gradient(samples, grad, s)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(got[1:], grad[1:])  # the ratio and the gate's state are left alone
-    assert (want[0] >= grad[0]).all()
+    assert (got[0] >= grad[0]).all()  # lambda is only ever raised
     if gw * gh > 20:
         assert (want[0] > grad[0]).any() and (want[0] == grad[0]).any()
 
@@ -134,11 +134,12 @@ def test_samples_that_see_no_change_leave_a_static_scene_alone(impl):
 def test_both_implementations_agree_on_tracer_frames(tracer_frames, cl_device):
     _, frames = tracer_frames["fence"]
     s = DenoiserSettings()
-    cl = Denoiser(40, 24, s, device=cl_device)
-    np_ = ReferenceDenoiser(40, 24, s)
+    cl, np_, off = Denoiser(40, 24, s, device=cl_device), ReferenceDenoiser(40, 24, s), ReferenceDenoiser(
+        40, 24, s.replace(antilag_reshade=False))
     for fr in frames:
-        a, b = cl.denoise(fr), np_.denoise(fr)
-    np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-3 * float(np.abs(b).max()))
+        a, b, c = cl.denoise(fr), np_.denoise(fr), off.denoise(fr)
+        np.testing.assert_allclose(a, b, rtol=2e-3, atol=2e-3 * float(np.abs(b).max()))
+    assert np.abs(b - c).max() > 1e-4 * float(np.abs(c).max())  # the samples did change something
 
 
 def test_bad_samples_are_refused_and_lose_nothing(cl_device):
@@ -150,6 +151,9 @@ def test_bad_samples_are_refused_and_lose_nothing(cl_device):
                                                                   0, r.pixel).astype(np.int32), r.color))
     with pytest.raises(InvalidArgument, match="reshade.color: expected shape"):
         Frame(f1.color, f1.gbuffer, reshade=Reshade(4, r.pixel, r.color[:-1]))
+    minus2 = np.where(r.pixel == r.pixel[0, 2], -2, r.pixel).astype(np.int32)  # only -1 means "none"
+    with pytest.raises(InvalidArgument, match=r"reshade.pixel: block \(2, 0\) names pixel -2"):
+        Frame(f1.color, f1.gbuffer, reshade=Reshade(4, minus2, r.color))
     with pytest.raises(InvalidArgument, match="reshade.block: expected an int in"):
         Frame(f1.color, f1.gbuffer, reshade=Reshade(1, r.pixel, r.color))
     bad = r.color.copy()

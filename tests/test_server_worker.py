@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from denoiser import Denoiser, DenoiserSettings
+from denoiser import Denoiser, DenoiserSettings, Frame
 from server.app import create_app
 from server.config import ServerConfig
 from server.engine import WorkerLost
@@ -71,6 +71,16 @@ def test_worker_denoiser_equals_the_in_process_one(engine, cl_device):
     f = make_frame(W, H, seed=3, index=9)
     np.testing.assert_array_equal(remote.denoise(f), local.denoise(f))
     assert remote.history_length().max() == 1
+    # re-shaded samples do not travel to the worker: refused, not silently dropped, and nothing is lost
+    from denoiser.frame import Reshade
+
+    gh, gw = -(-H // 4), -(-W // 4)
+    by, bx = np.indices((gh, gw))
+    r = Reshade(4, (by * 4 * W + bx * 4).astype(np.int32), np.zeros((gh, gw, 3), np.float32))
+    g = make_frame(W, H, seed=3, index=10)
+    with pytest.raises(ValueError, match="re-shaded samples are not carried to the service's worker"):
+        remote.denoise(Frame(g.color, g.gbuffer, index=10, reshade=r))
+    np.testing.assert_array_equal(remote.denoise(g), local.denoise(g))
 
 
 def test_killed_worker_loses_history_restarts_and_leaves_no_files(engine):
