@@ -104,6 +104,8 @@ GRADIENT_PARAMS = ParamStruct("GradientParams", _image([
     ("relight_adaptive", i32, "1: the strength is scaled by q / (q + r) (DenoiserSettings.antilag_relight_adaptive)"),
     ("has_state", i32, "1: the grad buffer's third plane holds last frame's change statistic (< 0: none)"),
     ("relight_memory", f32, "decay of the change statistic per frame (DenoiserSettings.antilag_relight_memory)"),
+    ("has_reshade", i32, "1: plane 2 of the reshade buffer holds the re-shaded samples' lambda (reshade_gradient)"),
+    ("reshade_gate", f32, "their lambda that opens the relighting gate fully, 0: none (antilag_reshade_gate)"),
 ]))
 RESHADE_PARAMS = ParamStruct("ReshadeParams", [
     ("GW", i32, "blocks across (ceil(W / antilag_block))"),
@@ -168,8 +170,8 @@ TEMPORAL = KernelSpec("temporal.cl", "temporal_accumulate",
                          "prev_color", "prev_moments", "antilag", "out_color", "moments"), TEMPORAL_PARAMS)
 GRADIENT = KernelSpec("gradient.cl", "temporal_gradient",
                       ("illum", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
-                       "prev_moments", "grad"), GRADIENT_PARAMS)
-RESHADE = KernelSpec("gradient.cl", "reshade_gradient", ("samples", "grad"), RESHADE_PARAMS)
+                       "prev_moments", "grad", "reshade"), GRADIENT_PARAMS)
+RESHADE = KernelSpec("gradient.cl", "reshade_gradient", ("samples",), RESHADE_PARAMS)
 ALBEDO = KernelSpec("albedo.cl", "albedo_accumulate",
                       ("albedo", "motion", "depth", "normal", "ids", "prev_depth", "prev_normal", "prev_ids",
                        "prev_albedo", "prev_moments"), ALBEDO_PARAMS)

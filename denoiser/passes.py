@@ -151,10 +151,11 @@ class Passes:
         return -(-self.W // b), -(-self.H // b)
 
     def temporal_gradient(self, illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_moments,
-                          grad, s: DenoiserSettings, has_state: bool = False):
+                          grad, s: DenoiserSettings, has_state: bool = False, reshade=None):
         """lambda, the relighting ratio, then the adaptive gate's change statistic, per block (gradient.cl)
         into `grad` (3 x gradient_grid floats). has_state: its third plane holds the statistic of the last
-        frame, on the same block grid (it is read, then updated)."""
+        frame, on the same block grid (it is read, then updated). reshade: the buffer `reshade_gradient`
+        filled (its third plane: the re-shaded samples' lambda), or None."""
         vw, b = self.device.vector_width, int(s.antilag_block)
         grid = (-(-self.W // vw), -(-self.H // b)) if vw > 1 and vw % b == 0 else self.gradient_grid(s)
         self._launch(params.GRADIENT, grid, locals(), W=self.W, H=self.H,
@@ -164,11 +165,12 @@ class Passes:
                      min_history=s.variance_min_history, noise_k=s.antilag_noise_k, gain=s.antilag_gain,
                      relight_strength=s.antilag_relight_strength, relight_max=s.antilag_relight_max,
                      relight_adaptive=s.antilag_relight_adaptive, has_state=has_state,
-                     relight_memory=s.antilag_relight_memory)
+                     relight_memory=s.antilag_relight_memory, has_reshade=reshade is not None,
+                     reshade_gate=s.antilag_reshade_gate)
 
-    def reshade_gradient(self, samples, grad, s: DenoiserSettings):
-        """lambda raised to that of the re-shaded samples (gradient.cl's reshade_gradient) in `grad` (after
-        temporal_gradient); `samples`: the two luminance planes of `Reshade.luminances`."""
+    def reshade_gradient(self, samples, s: DenoiserSettings):
+        """The re-shaded samples' lambda per block (gradient.cl's reshade_gradient), before temporal_gradient:
+        `samples` holds 3 planes on the gradient grid, the two of `Reshade.luminances`, then lambda (written)."""
         gw, gh = self.gradient_grid(s)
         self._launch(params.RESHADE, (gw, gh), locals(), GW=gw, GH=gh, radius=s.antilag_reshade_radius,
                      gain=s.antilag_gain)

@@ -275,7 +275,7 @@ def clamp_history(hcol, illum, depth, acc, s: DenoiserSettings):
 
 
 def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal, prev_ids, prev_moments,
-                      s: DenoiserSettings, prev_state=None):
+                      s: DenoiserSettings, prev_state=None, reshade_lam=None):
     """gradient.cl: lambda, the relighting ratio and the adaptive gate's change statistic e per block of
     antilag_block^2 pixels, (3, ceil(H/B), ceil(W/B)). Over a block's pixels
     whose 2x2 footprint passes the back-projection tests and whose history is at least variance_min_history
@@ -286,7 +286,8 @@ def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal
     relight_adaptive times q / (q + r), q = max(e_prev - r, 0), e_prev = prev_state (last frame's e
     plane, or None). e_prev < 0 means none: q = 0 (the gate is shut) and e = (C - H)^2; else
     e = e_prev + (1 - memory) ((C - H)^2 - e_prev). e = -1 where the block counted no pixel and
-    everywhere without relight_adaptive."""
+    everywhere without relight_adaptive. reshade_lam (`reshade_lambda`, or None): lambda is raised to it,
+    and the gate q / (q + r) to at least min(reshade_lam / antilag_reshade_gate, 1) where it is > 0."""
     h, w = depth.shape
     b = int(s.antilag_block)
     gh, gw = -(-h // b), -(-w // b)
@@ -316,20 +317,27 @@ def temporal_gradient(illum, motion, depth, normal, ids, prev_depth, prev_normal
         e_prev = np.full((gh, gw), F(-1), F) if prev_state is None else prev_state.astype(F)
         known = e_prev >= 0
         q = np.where(known, np.maximum(e_prev - r, F(0)), F(0))
-        strength = strength * (q / np.maximum(q + r, FLT_MIN))
+        gate = q / np.maximum(q + r, FLT_MIN)
+        if reshade_lam is not None and s.antilag_reshade_gate > 0:
+            opened = np.minimum(reshade_lam / F(s.antilag_reshade_gate), F(1))
+            gate = np.where(reshade_lam > 0, np.maximum(gate, opened), gate).astype(F)
+        strength = strength * gate
         e_new = np.where(known, e_prev + F(1 - F(s.antilag_relight_memory)) * (d * d - e_prev), d * d)
         e = np.where(cnt > 0, e_new, F(-1))
     mx = F(s.antilag_relight_max)
     ratio = np.clip(F(1) + strength * d / np.where(hh > 0, hh, F(1)), F(1) / mx, mx)
     ratio = np.where((cnt > 0) & (hh > 0), ratio, F(1))
-    return np.stack([np.where(cnt > 0, lam, F(0)), ratio, e]).astype(F)
+    lam = np.where(cnt > 0, lam, F(0))
+    if reshade_lam is not None:
+        lam = np.maximum(lam, reshade_lam)
+    return np.stack([lam, ratio, e]).astype(F)
 
 
-def reshade_gradient(samples, grad, s: DenoiserSettings):
-    """gradient.cl's reshade_gradient: `grad` (temporal_gradient's (3, GH, GW)) with lambda raised to that of
-    the re-shaded samples (`Reshade.luminances`, (2, GH, GW)); a copy. Per block, over the blocks with a
-    sample (lc >= 0) among the (2 r + 1)^2 around it (r = antilag_reshade_radius): lambda = max(lambda,
-    clamp(gain |sum (lc - lo)| / sum max(lc, lo), 0, 1)) where that sum of maxima is > 0."""
+def reshade_lambda(samples, s: DenoiserSettings):
+    """gradient.cl's reshade_gradient: the re-shaded samples' lambda per block, (GH, GW), from their
+    luminances (`Reshade.luminances`, (2, GH, GW)). Over the blocks with a sample (lc >= 0) among the
+    (2 r + 1)^2 around each (r = antilag_reshade_radius): clamp(gain |sum (lc - lo)| / sum max(lc, lo), 0, 1),
+    -1 where that sum of maxima is 0. temporal_gradient's `reshade_lam`."""
     lc, lo = samples[0].astype(F), samples[1].astype(F)
     has = lc >= 0
     gh, gw = lc.shape
@@ -344,10 +352,8 @@ def reshade_gradient(samples, grad, s: DenoiserSettings):
         return out
 
     d, m = box(lc - lo), box(np.maximum(lc, lo))
-    out = grad.astype(F).copy()
     lam = np.clip(F(s.antilag_gain) * np.abs(d) / np.where(m > 0, m, F(1)), F(0), F(1))
-    out[0] = np.where(m > 0, np.maximum(out[0], lam), out[0])
-    return out
+    return np.where(m > 0, lam, F(-1)).astype(F)
 
 
 def antilag_at(grad, h: int, w: int, b: int):
@@ -669,10 +675,12 @@ class ReferenceDenoiser:
             state, b = self._grad_state, int(s.antilag_block)
             if state is not None and state.shape != (-(-self.height // b), -(-self.width // b)):
                 state = None  # a new block grid (antilag_block): no state
-            grad = temporal_gradient(illum, g.motion, depth, normal, ids, prev[0], prev[1],
-                                     prev[2] if ids is not None else None, pmom, s, state)
+            lr = None
             if frame.reshade is not None and s.antilag_reshade:
-                grad = reshade_gradient(frame.reshade.luminances(frame.color), grad, s)
+                lr = reshade_lambda(frame.reshade.luminances(frame.color), s)
+            grad = temporal_gradient(illum, g.motion, depth, normal, ids, prev[0], prev[1],
+                                     prev[2] if ids is not None else None, pmom, s, state, reshade_lam=lr)
+
         self._grad_state = None if grad is None else grad[2]
         integ, mom = temporal_accumulate(illum, g.motion, depth, normal, ids, prev[0], prev[1],
                                          prev[2] if ids is not None else None, hist, pmom, has_history, s, grad)

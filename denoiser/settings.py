@@ -123,10 +123,18 @@ class DenoiserSettings:
                                   "through the previous frame's scene with the same random numbers, as "
                                   "tracer.PathTracer.render(reshade_block=...) makes them), raise each block's "
                                   "lambda to theirs (kernels/denoise/gradient.cl's reshade_gradient, A-SVGF's "
-                                  "true gradients: a change the block means' noise test misses is seen). "
-                                  "bench-quick: fence +0.30 dB, cornell-moving +0.03, room 0. The relighting "
-                                  "ratio stays the block means' (from the samples it cost up to 0.8 dB). "
-                                  "Needs antilag."})
+                                  "true gradients: a change the block means' noise test misses is seen) and "
+                                  "open the relighting gate by it (antilag_reshade_gate). bench-quick, lambda "
+                                  "alone: fence +0.30 dB, cornell-moving +0.03, room 0; with the gate: fence "
+                                  "+0.57, cornell-moving 0. The relighting ratio stays the block means' (from "
+                                  "the samples it cost up to 0.8 dB). Needs antilag."})
+    antilag_reshade_gate: float = _f(0.05, 0.0, 1.0, "Re-shaded gradients also open the relighting gate "
+                                     "(antilag_relight_adaptive): to at least min(lambda_s / g, 1), lambda_s the "
+                                     "samples' lambda, g this (0: they leave the gate alone). A change the samples "
+                                     "see is no noise, so the history is relit at once instead of after the gate's "
+                                     "memory has learned it. bench-quick against 0: fence 30.49 vs 30.22 dB, "
+                                     "cornell-moving 33.89 vs 33.92 with 3% more flicker, room unchanged; 0.1: "
+                                     "fence 30.44; 0.2: fence 30.38, cornell-moving 33.90.")
     antilag_reshade_radius: int = _f(1, 0, 4, "Re-shaded gradients: each block's lambda sums the samples of the "
                                      "(2 r + 1)^2 blocks around it (one sample per block is too few). 0: "
                                      "cornell-moving -0.05 dB, fence -0.01; 2: cornell-moving +0.02, fence -0.02.")

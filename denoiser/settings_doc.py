@@ -70,6 +70,7 @@ GROUPS: dict[str, str] = {
     "antilag_relight_max": "antilag",
     "antilag_reshade": "antilag",
     "antilag_reshade_radius": "antilag",
+    "antilag_reshade_gate": "antilag",
     "clamp_gated": "clamping",
     "clamp_radius": "clamping",
     "clamp_k": "clamping",

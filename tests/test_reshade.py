@@ -58,6 +58,17 @@ def test_reshade_needs_one_sample_per_pixel(cl_device):
         pt.render(1, reshade_block=17)
 
 
+def random_samples(rng, gh, gw):
+    """Re-shaded luminances on a block grid: changes of every size (none, half, double, to black), a fifth
+    of the blocks without a sample, one black sample."""
+    lc = (rng.random((gh, gw)) ** 3 * 4).astype(F)
+    lo = (lc * rng.choice([1.0, 1.0, 0.5, 2.0, 0.0], (gh, gw))).astype(F)
+    lc[rng.random((gh, gw)) < 0.2] = -1  # blocks without a sample
+    lo[lc < 0] = -1
+    lc[0, 0], lo[0, 0] = 0.0, 0.0  # a black sample: no maximum, no lambda of its own
+    return np.stack([lc, lo]).astype(F)
+
+
 @pytest.mark.parametrize("radius", [0, 1, 2])
 @pytest.mark.parametrize("size", [(37, 23), (64, 16), (5, 3), (1, 1)], ids=lambda s: f"{s[0]}x{s[1]}")
 def test_reshade_gradient_matches_numpy(cl_device, size, radius):
@@ -66,22 +77,55 @@ def test_reshade_gradient_matches_numpy(cl_device, size, radius):
     s = DenoiserSettings(antilag_reshade_radius=radius)
     gw, gh = hx.passes.gradient_grid(s)
     rng = np.random.default_rng(w * 31 + h + radius)
-    lc = (rng.random((gh, gw)) ** 3 * 4).astype(F)
-    lo = (lc * rng.choice([1.0, 1.0, 0.5, 2.0, 0.0], (gh, gw))).astype(F)
-    lc[rng.random((gh, gw)) < 0.2] = -1  # blocks without a sample
-    lo[lc < 0] = -1
-    lc[0, 0], lo[0, 0] = 0.0, 0.0  # a black sample: no maximum, no lambda of its own
-    samples = np.stack([lc, lo]).astype(F)
-    grad = np.stack([rng.random((gh, gw)) * 0.5, 1 + rng.random((gh, gw)), rng.random((gh, gw))]).astype(F)
-    buf = hx.buf(grad.ravel().copy())
-    hx.passes.reshade_gradient(hx.buf(samples.ravel().copy()), buf, s)
+    samples = random_samples(rng, gh, gw)
+    buf = hx.buf(np.concatenate([samples.ravel(), np.full(gw * gh, 7.0, F)]))
+    hx.passes.reshade_gradient(buf, s)
     got = hx.read_raw(buf, (3, gh, gw))
-    want = ref.reshade_gradient(samples, grad, s)
-    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
-    np.testing.assert_array_equal(got[1:], grad[1:])  # the ratio and the gate's state are left alone
-    assert (got[0] >= grad[0]).all()  # lambda is only ever raised
+    want = ref.reshade_lambda(samples, s)
+    np.testing.assert_array_equal(got[:2], samples)  # the luminances are read, not written
+    np.testing.assert_allclose(got[2], want, rtol=1e-5, atol=1e-6)
     if gw * gh > 20:
-        assert (want[0] > grad[0]).any() and (want[0] == grad[0]).any()
+        assert (want > 0.3).any() and (radius > 0 or ((want == -1).any() and (want == 0).any()))
+    if radius == 0:  # one block alone: its own relative change
+        lc, lo = samples
+        own = lc > 0
+        np.testing.assert_allclose(want[own], np.abs(lc - lo)[own] / np.maximum(lc, lo)[own], rtol=1e-6)
+
+
+@pytest.mark.parametrize("gate", [0.05, 0.0])
+def test_temporal_gradient_with_samples_matches_numpy(cl_device, gate):
+    """temporal_gradient reading the samples' lambda: lambda raised to it, the adaptive gate opened by it."""
+    from cl_helpers import heavy_tailed, random_gbuffer
+
+    w, h = 48, 32
+    hx = Harness(cl_device, w, h)
+    rng = np.random.default_rng(5)
+    depth, normal, ids, motion = random_gbuffer(rng, h, w)
+    normal = ref.to_half(normal)
+    motion[...] = (0.37, -0.61)
+    s = DenoiserSettings(antilag_reshade_gate=gate)
+    gw, gh = hx.passes.gradient_grid(s)
+    illum = heavy_tailed(rng, (h, w, 3))
+    m1 = ref.luminance(illum) * F(0.8)
+    prev_mom = np.stack([m1, m1 * m1 * 1.5, np.full((h, w), 10, F)], -1).astype(F)
+    samples = random_samples(rng, gh, gw)
+    lam_s = ref.reshade_lambda(samples, s)
+    state = (rng.random((gh, gw)) * 0.01).astype(F)  # a gate mostly shut
+    grad = hx.buf(np.concatenate([np.zeros(2 * gw * gh, F), state.ravel()]))
+    sbuf = hx.buf(np.concatenate([samples.ravel(), np.zeros(gw * gh, F)]))
+    hx.passes.reshade_gradient(sbuf, s)
+    args = (hx.buf(motion), hx.buf(depth), hx.half_planes(normal), hx.ids(ids), hx.buf(depth),
+            hx.half_planes(normal), hx.ids(ids), hx.moments(prev_mom), grad, s)
+    hx.passes.temporal_gradient(hx.planes(illum), *args, has_state=True, reshade=sbuf)
+    got = hx.read_raw(grad, (3, gh, gw))
+    want = ref.temporal_gradient(illum, motion, depth, normal, ids, depth, normal, ids, prev_mom, s,
+                                 prev_state=state, reshade_lam=lam_s)
+    np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-4)
+    plain = ref.temporal_gradient(illum, motion, depth, normal, ids, depth, normal, ids, prev_mom, s,
+                                  prev_state=state)
+    assert (want[0] >= plain[0]).all() and (want[0] > plain[0]).any()
+    opened = (want[1] > plain[1] * 1.01).any()
+    assert opened == (gate > 0)  # the gate opens only with antilag_reshade_gate > 0
 
 
 def reshaded(seq, rate=None, every=1.0):

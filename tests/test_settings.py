@@ -58,6 +58,7 @@ CHANGES = {
     "antilag_relight_max": (1.01, {"antilag_relight_adaptive": False}),
     "antilag_reshade": (False, {}),
     "antilag_reshade_radius": (0, {}),
+    "antilag_reshade_gate": (0.0, {}),
 }
 
 

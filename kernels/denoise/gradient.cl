@@ -42,7 +42,7 @@
     const __global float *illum, const __global float *motion, const __global float *depth,                    \
         const __global half *normal, const __global ushort *ids, const __global float *prev_depth,             \
         const __global half *prev_normal, const __global ushort *prev_ids, const __global float *prev_moments, \
-        __global float *grad, const GradientParams p
+        __global float *grad, const __global float *reshade, const GradientParams p
 
 /* Pixel (x, y): 1 if its 2x2 footprint passes (then its luminance, reprojected m1 and variance), else 0. */
 INLINE int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIENT_ARGS)
@@ -74,10 +74,14 @@ INLINE int gradient_pixel(int x, int y, float *l, float *m1, float *var, GRADIEN
 /* lambda, the relighting ratio and the change statistic of block k (of G) from its sums (count, sum of
  * l, of m1, of the variances): grad[k] = lambda, grad[G + k] = ratio, grad[2G + k] = e. The gate's e
  * of the earlier frames is read before this frame's change updates it (the same work-item owns the
- * block in both frames). e < 0: none (no state, the block counted no pixel, or the gate is off). */
+ * block in both frames). e < 0: none (no state, the block counted no pixel, or the gate is off).
+ * With has_reshade, lr = the re-shaded samples' lambda of the block (reshade_gradient, below; < 0:
+ * none): lambda is raised to it, and the adaptive gate opened to at least clamp(lr / reshade_gate, 0, 1)
+ * (the samples saw the lighting change, noise cannot have: a change of reshade_gate or more opens it). */
 INLINE void store_block(__global float *grad, int k, int G, float cnt, float sc, float sh, float sv,
-                        const GradientParams p)
+                        const __global float *reshade, const GradientParams p)
 {
+    const float lr = p.has_reshade ? reshade[2 * G + k] : -1.0f;
     float lam = 0.0f, ratio = 1.0f, e = -1.0f;
     if (cnt > 0.0f) {
         const float c = sc / cnt, h = sh / cnt;
@@ -90,13 +94,16 @@ INLINE void store_block(__global float *grad, int k, int G, float cnt, float sc,
         if (p.relight_adaptive) {
             const float e_prev = p.has_state ? grad[2 * G + k] : -1.0f;
             const float q = e_prev >= 0.0f ? fmax(e_prev - r, 0.0f) : 0.0f;
-            strength *= q / fmax(q + r, FLT_MIN);
+            float gate = q / fmax(q + r, FLT_MIN);
+            if (lr > 0.0f && p.reshade_gate > 0.0f)
+                gate = fmax(gate, fmin(lr / p.reshade_gate, 1.0f));
+            strength *= gate;
             e = e_prev >= 0.0f ? e_prev + (1.0f - p.relight_memory) * (d * d - e_prev) : d * d;
         }
         if (h > 0.0f)
             ratio = clamp(1.0f + strength * d / h, 1.0f / p.relight_max, p.relight_max);
     }
-    grad[k] = lam;
+    grad[k] = fmax(lam, lr);
     grad[G + k] = ratio;
     grad[2 * G + k] = e;
 }
@@ -128,7 +135,7 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
                     float l = 0.0f, m1 = 0.0f, var = 0.0f;
                     const int ok =
                         x0 + k < W && gradient_pixel(x0 + k, y, &l, &m1, &var, illum, motion, depth, normal, ids,
-                                                     prev_depth, prev_normal, prev_ids, prev_moments, grad, p);
+                                                     prev_depth, prev_normal, prev_ids, prev_moments, grad, reshade, p);
                     al[k] = ok ? l : 0.0f;
                     am[k] = ok ? m1 : 0.0f;
                     av[k] = ok ? var : 0.0f;
@@ -183,7 +190,7 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
                 h += a_h[k];
                 v += a_v[k];
             }
-            store_block(grad, by * GW + bx, GW * GH, c, l, h, v, p);
+            store_block(grad, by * GW + bx, GW * GH, c, l, h, v, reshade, p);
         }
         return;
     }
@@ -198,7 +205,7 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
             float l, m1, var;
             if (x < W && y < H &&
                 gradient_pixel(x, y, &l, &m1, &var, illum, motion, depth, normal, ids, prev_depth, prev_normal,
-                               prev_ids, prev_moments, grad, p)) {
+                               prev_ids, prev_moments, grad, reshade, p)) {
                 sc += l;
                 sh += m1;
                 sv += var;
@@ -206,22 +213,23 @@ __kernel void temporal_gradient(GRADIENT_ARGS)
             }
         }
     }
-    store_block(grad, by * GW + bx, GW * GH, cnt, sc, sh, sv, p);
+    store_block(grad, by * GW + bx, GW * GH, cnt, sc, sh, sv, reshade, p);
 }
 
-/* Step 3a with the renderer's help: lambda from re-shaded samples (A-SVGF, Schied et al. 2018).
- * The renderer traced one sample per block twice with the same random numbers and primary ray: in
- * this frame's scene (the frame's colour at that pixel) and in the previous frame's (Frame.reshade).
- * Their luminances lc and lo (samples: two planes on the block grid, the host's gather; lc < 0: the
- * block has no sample) differ only where the scene changed, not by the sampling noise, so a change
- * too small for the block means' noise test is still seen. Per block, over the blocks with a sample
- * among the (2 radius + 1)^2 around it (A-SVGF filters its sparse gradients the same way):
- *   lambda = max(lambda of temporal_gradient, clamp(gain * |sum (lc - lo)| / sum max(lc, lo), 0, 1)).
- * Only lambda: the samples measure one frame's change, the relighting ratio must undo the history's
- * whole lag (this frame against the history: temporal_gradient's C / H), and the same samples' ratio
- * cost cornell-moving 0.8 dB and fence 0.25. temporal_gradient runs first; its ratio and gate state
- * are left as they are. One work-item per block, grid GW x GH. */
-__kernel void reshade_gradient(const __global float *samples, __global float *grad, const ReshadeParams p)
+/* Step 3a with the renderer's help, run before temporal_gradient: lambda from re-shaded samples (A-SVGF,
+ * Schied et al. 2018). The renderer traced one sample per block twice with the same random numbers and
+ * primary ray: in this frame's scene (the frame's colour at that pixel) and in the previous frame's
+ * (Frame.reshade). Their luminances lc and lo (samples planes 0 and 1 on the block grid, the host's
+ * gather; lc < 0: the block has no sample) differ only where the scene changed, not by the sampling
+ * noise, so a change too small for the block means' noise test is still seen. Per block, over the
+ * blocks with a sample among the (2 radius + 1)^2 around it (A-SVGF filters its sparse gradients the
+ * same way), into plane 2:
+ *   lr = clamp(gain * |sum (lc - lo)| / sum max(lc, lo), 0, 1), or -1 where that sum of maxima is 0.
+ * temporal_gradient raises its lambda to lr and opens its relighting gate by it. The ratio itself stays
+ * the block means' C / H: the samples measure one frame's change, the ratio must undo the history's
+ * whole lag (from the samples it cost cornell-moving 0.8 dB and fence 0.25).
+ * One work-item per block, grid GW x GH. */
+__kernel void reshade_gradient(__global float *samples, const ReshadeParams p)
 {
     const int GW = p.GW, GH = p.GH, G = GW * GH, R = p.radius;
     const int bx = get_global_id(0), by = get_global_id(1);
@@ -237,8 +245,5 @@ __kernel void reshade_gradient(const __global float *samples, __global float *gr
             m += fmax(lc, lo);
         }
     }
-    if (m > 0.0f) {
-        const int k = by * GW + bx;
-        grad[k] = fmax(grad[k], clamp(p.gain * fabs(d) / m, 0.0f, 1.0f));
-    }
+    samples[2 * G + by * GW + bx] = m > 0.0f ? clamp(p.gain * fabs(d) / m, 0.0f, 1.0f) : -1.0f;
 }
