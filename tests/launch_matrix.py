@@ -11,7 +11,7 @@ back projection + accumulation with motion, ids, albedo and emission, the tempor
 re-shaded samples, variance, à-trous, remodulate),
 then a spatial-only frame without albedo, ids or motion (the kernels' "buffer absent" paths), then
 two frames through the quality preset's stabiliser, then (up to --tracer-max-pixels) the path
-tracer's G-buffer, path and re-shading kernels. Outputs must be finite.
+tracer's G-buffer, path (with and without the specular split) and re-shading kernels. Outputs must be finite.
 """
 
 from __future__ import annotations
@@ -107,6 +107,8 @@ def run_size(dev, w: int, h: int, tracer_max_pixels: int, count: int, iterations
         check(fr.color, w, h, step)
         if fr.reshade.color.shape[:2] != (-(-h // 4), -(-w // 4)) or not np.isfinite(fr.reshade.color).all():
             raise SystemExit(f"bad re-shaded samples {w}x{h}: shape {fr.reshade.color.shape}")
+        fr, spec, _ = pt.render_split(1)  # the specular split's path of the same kernel
+        check(spec, w, h, step)
         print("ok", step, flush=True)
 
 

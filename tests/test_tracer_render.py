@@ -424,3 +424,41 @@ def test_room_frame_is_well_formed(tracer_cls):
     f = tracer_cls(scenes.get("room"), 48, 27).render(1)
     assert not f.gbuffer.miss_mask().any()  # closed interior
     assert f.sanitized == 0 and f.color.mean() > 0.01
+
+
+# ---- the specular split ---------------------------------------------------------------------------
+
+def test_specular_split_is_nothing_on_diffuse_and_everything_on_metal(tracer_cls):
+    pt = tracer_cls(scenes.get("cornell"), 32, 24, max_depth=2)
+    f, spec, spec_albedo = pt.render_split(1)
+    np.testing.assert_array_equal(f.color, pt.render(1).color)  # the split does not change the colour
+    assert not spec.any() and not spec_albedo.any()
+    pt = tracer_cls(_ggx_sphere_scene(0.5), 32, 32, max_depth=3, gbuffer="sample")  # the G-buffer of sample 0
+    f, spec, spec_albedo = pt.render_split(1)
+    metal = f.gbuffer.object_id == 1
+    assert metal.mean() > 0.3
+    np.testing.assert_allclose(spec[metal], f.color[metal], rtol=1e-5, atol=1e-7)
+    assert not spec[~metal].any()
+    np.testing.assert_array_equal(spec_albedo[metal], f.gbuffer.albedo[metal])
+
+
+def test_specular_split_of_a_glossy_coat_is_its_microfacet_lobe(tracer_cls):
+    """Under a uniform sky with one bounce, the coat's specular part is the GGX lobe of F0 = specular alone,
+    which a metal of that F0 and roughness renders by itself: the split of the lobe mixture is unbiased."""
+    def ball(material):
+        obj = Object("ball", geometry.icosphere((0, 0, 0), 1.0, 3), material)
+        return Scene("g", [obj], {1: CameraKey((0, 0, 3.2), (0, 0, 0), 45.0)}, sky=Sky((1.0, 1.0, 1.0)))
+
+    coat = tracer_cls(ball(Material((0.5, 0.5, 0.5), "glossy", roughness=0.4, specular=0.04)), 32, 32, max_depth=1)
+    f, spec, spec_albedo = coat.render_split(1, spp=256)
+    metal = tracer_cls(ball(Material((0.04, 0.04, 0.04), "metal", roughness=0.4)), 32, 32, max_depth=1)
+    lobe = metal.render(1, spp=256).color
+    hit = f.gbuffer.object_id == 1
+    inner = hit.copy()  # off the silhouette, where some of a pixel's 256 jittered samples see the sky
+    inner[1:-1, 1:-1] &= hit[:-2, 1:-1] & hit[2:, 1:-1] & hit[1:-1, :-2] & hit[1:-1, 2:]
+    inner[[0, -1], :] = inner[:, [0, -1]] = False
+    assert inner.mean() > 0.3
+    assert spec[inner].mean() == pytest.approx(lobe[inner].mean(), rel=0.02)
+    assert 0 < spec[inner].mean() < 0.5 * f.color[inner].mean()
+    assert (spec <= f.color + 1e-6).all()
+    np.testing.assert_array_equal(spec_albedo[hit], np.float32(0.04))

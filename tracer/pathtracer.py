@@ -224,7 +224,7 @@ class PathTracer:
         rw = mf.READ_WRITE
         self._b_out = {name: cl.Buffer(ctx, rw, size=n * c * 4) for name, c in
                        (("depth", 1), ("normal", 3), ("albedo", 3), ("position", 3), ("emission", 3),
-                        ("object_id", 1), ("motion", 2), ("accum", 3), ("rays", 1))}
+                        ("object_id", 1), ("motion", 2), ("accum", 3), ("rays", 1), ("accum_spec", 3))}
         self.last_rays = 0  # rays traced by the latest render_color (primary + bounce + shadow)
 
     def _frame_buffers(self, frame: int):
@@ -328,8 +328,11 @@ class PathTracer:
         q.finish()
         return host, bufs
 
-    def render_color(self, frame_index: int, spp: int = 1, _buffers=None) -> np.ndarray:
-        """(H,W,3) float32 radiance: the mean of `spp` samples (samples 0..spp-1 of this frame)."""
+    def render_color(self, frame_index: int, spp: int = 1, _buffers=None, split: bool = False):
+        """(H,W,3) float32 radiance: the mean of `spp` samples (samples 0..spp-1 of this frame). With
+        `split`, (radiance, its specular part): what left the first hit by its microfacet lobe (metal, the
+        glossy coat; trace.cl's radiance()), the same samples, so radiance - specular is the diffuse part
+        plus the emission."""
         cl = self.device.cl
         q = self.device.queue
         inst, lights, cdf, tlpdf, cam, n_lights = _buffers or self._frame_buffers(frame_index)
@@ -337,6 +340,8 @@ class PathTracer:
         accum = self._b_out["accum"]
         cl.enqueue_fill_buffer(q, accum, np.float32(0), 0, self.width * self.height * 12)
         cl.enqueue_fill_buffer(q, self._b_out["rays"], np.uint32(0), 0, self.width * self.height * 4)
+        if split:
+            cl.enqueue_fill_buffer(q, self._b_out["accum_spec"], np.float32(0), 0, self.width * self.height * 12)
         scene_args = (self._b_nodes, self._b_packs, self._b_tris, self._b_tnorm, self._b_tinfo, self._b_mats, inst,
                       np.int32(len(self._groups)))
         for s0 in range(0, spp, CHUNK_SPP):
@@ -345,15 +350,38 @@ class PathTracer:
                                   np.int32(self.width), np.int32(self.height), sz, sh,
                                   np.uint32(self.seed), np.uint32(frame_index & 0xFFFFFFFF), np.int32(s0),
                                   np.int32(ns), np.int32(self.max_depth), np.int32(self.rr_depth), accum,
-                                  self._b_out["rays"])
+                                  self._b_out["rays"], np.int32(bool(split)), self._b_out["accum_spec"])
             self.device.enqueue(self._k_path, (self.width, self.height))
         out = np.empty((self.height, self.width, 3), np.float32)
         cl.enqueue_copy(q, out, accum)
+        spec = None
+        if split:
+            spec = np.empty((self.height, self.width, 3), np.float32)
+            cl.enqueue_copy(q, spec, self._b_out["accum_spec"])
         rays = np.empty(self.width * self.height, np.uint32)
         cl.enqueue_copy(q, rays, self._b_out["rays"])
         q.finish()
         self.last_rays = int(rays.sum(dtype=np.int64))
+        if split:
+            return out / np.float32(spp), spec / np.float32(spp)
         return out / np.float32(spp)
+
+    def render_split(self, frame_index: int, spp: int = 1, reshade_block: int = 0):
+        """(frame, specular, specular_albedo): `render`'s frame, the specular part of its colour ((H,W,3),
+        `render_color(split=True)`) and the albedo that part is demodulated by ((H,W,3): metal F0, the
+        glossy coat's F0, 0 on diffuse surfaces and misses). The diffuse part is ``frame.color - specular``
+        (with the emission), its albedo ``frame.gbuffer.albedo - specular_albedo``."""
+        if spp < 1:
+            raise ValueError(f"spp: expected >= 1, got {spp}")
+        gbuf = self.render_gbuffer_buffers(frame_index)
+        color, spec = self.render_color(frame_index, spp, _buffers=gbuf[1], split=True)
+        reshade = self.render_reshade(frame_index, reshade_block) if reshade_block else None
+        frame = self._assemble(frame_index, color, gbuf[0], reshade)
+        table = np.zeros((len(self.scene.objects) + 1, 3), np.float32)
+        for i, o in enumerate(self.scene.objects):
+            m = o.material
+            table[i + 1] = m.albedo if m.kind == "metal" else (m.specular,) * 3 if m.kind == "glossy" else 0.0
+        return frame, spec, table[frame.gbuffer.object_id]
 
     def _assemble(self, frame_index: int, color: np.ndarray, host: dict, reshade=None) -> Frame:
         h, w = self.height, self.width

@@ -114,12 +114,15 @@ __kernel void trace_gbuffer(SCENE_ARGS, __global const float4 *cam, int width, i
     vstore2(prev - centre, pix, motion);
 }
 
-/* one path sample through image point (px, py) */
+/* one path sample through image point (px, py). With `split`, *spec gets the part of the radiance that
+ * left the first hit by its microfacet lobe (metal, the glossy coat): next-event estimation there by the
+ * lobe's part of f, everything after it by the lobe's share of the first BSDF sample's weight (per
+ * channel; an unbiased split of the one-sample lobe mixture). The rest, emission included, is diffuse. */
 inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const float *lcdf,
                        __global const float *tlpdf, int n_lights, float4 sky_zenith, float4 sky_horizon, float3 o,
-                       float3 d, int max_depth, int rr_depth, uint rng_base, uint *n_rays)
+                       float3 d, int max_depth, int rr_depth, uint rng_base, uint *n_rays, int split, float3 *spec)
 {
-    float3 L = (float3)(0.0f), beta = (float3)(1.0f);
+    float3 L = (float3)(0.0f), beta = (float3)(1.0f), share = (float3)(0.0f);
     Hit h;
     *n_rays += 1u;
     if (!scene_intersect(SCENE, o, d, INFINITY, &h, false))
@@ -160,14 +163,19 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
             float3 wi = (float3)(dot(wi_w, t), dot(wi_w, b), dot(wi_w, s.ns));
             if (cos_l > 1e-6f && dot(wi_w, s.ng) > 0.0f && wi.z > 0.0f) {
                 float pdf_b;
-                float3 f = bsdf_eval(m, wo, wi, &pdf_b);
+                float3 f_spec;
+                float3 f = bsdf_eval_split(m, wo, wi, &pdf_b, &f_spec);
                 float pdf_l = tlpdf[ltri] * dist2 / cos_l;
                 if (pdf_b > 0.0f && pdf_l > 0.0f) {
                     Hit sh;
                     *n_rays += 1u;
                     if (!scene_intersect(SCENE, origin, wi_w, dist * (1.0f - 1e-3f), &sh, true)) {
                         float3 le = load_material(mats, tinfo[ltri].x).emission;
-                        L += beta * f * le * (wi.z * power_heuristic(pdf_l, pdf_b) / pdf_l);
+                        float3 c = beta * f * le * (wi.z * power_heuristic(pdf_l, pdf_b) / pdf_l);
+                        L += c;
+                        if (split)
+                            *spec += depth == 1 ? beta * f_spec * le * (wi.z * power_heuristic(pdf_l, pdf_b) / pdf_l)
+                                                : c * share;
                     }
                 }
             }
@@ -177,7 +185,11 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
         float u0 = rng_next(&rng), u1 = rng_next(&rng), u2 = rng_next(&rng);
         float3 wi;
         float pdf_b;
-        float3 w = bsdf_sample(m, wo, u0, u1, u2, &wi, &pdf_b);
+        float3 w;
+        if (split && depth == 1)
+            w = bsdf_sample_split(m, wo, u0, u1, u2, &wi, &pdf_b, &share);
+        else
+            w = bsdf_sample(m, wo, u0, u1, u2, &wi, &pdf_b);
         if (!(pdf_b > 0.0f))
             break;
         d = normalize(wi.x * t + wi.y * b + wi.z * s.ns);
@@ -187,7 +199,10 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
         o = origin;
         *n_rays += 1u;
         if (!scene_intersect(SCENE, o, d, INFINITY, &h, false)) {
-            L += beta * sky(d, sky_zenith, sky_horizon);
+            const float3 c = beta * sky(d, sky_zenith, sky_horizon);
+            L += c;
+            if (split)
+                *spec += c * share;
             break;
         }
         s = surface_at(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
@@ -197,7 +212,10 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
         if (m.emission.x > 0.0f || m.emission.y > 0.0f || m.emission.z > 0.0f) {
             float cos_l = fabs(dot(s.ng, d));
             float pdf_l = tlpdf[h.tri] * h.t * h.t / fmax(cos_l, 1e-12f);
-            L += beta * m.emission * power_heuristic(pdf_b, pdf_l);
+            const float3 c = beta * m.emission * power_heuristic(pdf_b, pdf_l);
+            L += c;
+            if (split)
+                *spec += c * share;
         }
 
         /* 4. Russian roulette on the path throughput */
@@ -227,33 +245,41 @@ inline uint primary_ray(__global const float4 *cam, int width, int height, uint 
 inline float3 pixel_sample(SCENE_ARGS, __global const float4 *lights, __global const float *lcdf,
                            __global const float *tlpdf, int n_lights, __global const float4 *cam, int width, int height,
                            float4 sky_zenith, float4 sky_horizon, uint seed, uint frame, int x, int y, uint sample,
-                           int max_depth, int rr_depth, uint *n_rays)
+                           int max_depth, int rr_depth, uint *n_rays, int split, float3 *spec)
 {
     float3 d;
     uint base = primary_ray(cam, width, height, seed, frame, x, y, sample, &d);
     return radiance(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, lights, lcdf, tlpdf, n_lights, sky_zenith,
-                    sky_horizon, cam[0].xyz, d, max_depth, rr_depth, base, n_rays);
+                    sky_horizon, cam[0].xyz, d, max_depth, rr_depth, base, n_rays, split, spec);
 }
 
 __kernel void trace_paths(SCENE_ARGS, __global const float4 *lights, __global const float *lcdf,
                           __global const float *tlpdf, int n_lights, __global const float4 *cam, int width, int height,
                           float4 sky_zenith, float4 sky_horizon, uint seed, uint frame, int sample0, int n_samples,
-                          int max_depth, int rr_depth, __global float *accum, __global uint *ray_count)
+                          int max_depth, int rr_depth, __global float *accum, __global uint *ray_count, int split,
+                          __global float *accum_spec)
 {
     int x = get_global_id(0), y = get_global_id(1);
     if (x >= width || y >= height)
         return;
     int pix = y * width + x;
     float3 sum = vload3(pix, accum);
+    float3 sum_spec = split ? vload3(pix, accum_spec) : (float3)(0.0f);
     uint n_rays = 0u;
     for (int k = 0; k < n_samples; ++k) {
+        float3 spec = (float3)(0.0f);
         float3 L = pixel_sample(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, lights, lcdf, tlpdf, n_lights,
                                 cam, width, height, sky_zenith, sky_horizon, seed, frame, x, y, (uint)(sample0 + k),
-                                max_depth, rr_depth, &n_rays);
-        if (isfinite(L.x) && isfinite(L.y) && isfinite(L.z))
-            sum += fmax(L, (float3)(0.0f));
+                                max_depth, rr_depth, &n_rays, split, &spec);
+        if (isfinite(L.x) && isfinite(L.y) && isfinite(L.z)) {
+            const float3 l = fmax(L, (float3)(0.0f));
+            sum += l;
+            sum_spec += clamp(spec, (float3)(0.0f), l); /* the same sample's specular part (never above it) */
+        }
     }
     vstore3(sum, pix, accum);
+    if (split) /* the specular part of accum (radiance()'s split) */
+        vstore3(sum_spec, pix, accum_spec);
     ray_count[pix] += n_rays; /* rays traced (primary, bounce and shadow), for benchmarks */
 }
 
@@ -277,9 +303,10 @@ __kernel void trace_reshade(SCENE_ARGS, __global const float4 *lights, __global 
     float3 L = (float3)(0.0f);
     if (pix >= 0 && pix < width * height) {
         uint n_rays = 0u;
+        float3 spec;
         L = pixel_sample(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, lights, lcdf, tlpdf, n_lights, cam,
                          width, height, sky_zenith, sky_horizon, seed, frame, pix % width, pix / width, 0u, max_depth,
-                         rr_depth, &n_rays);
+                         rr_depth, &n_rays, 0, &spec);
         if (!(isfinite(L.x) && isfinite(L.y) && isfinite(L.z)))
             L = (float3)(0.0f);
         L = fmax(L, (float3)(0.0f));

@@ -98,23 +98,72 @@ inline float glossy_pick(Material m, float cos_o)
     return clamp(fs / max(fs + fd, 1e-6f), GLOSSY_PICK_MIN, GLOSSY_PICK_MAX);
 }
 
-/* f(wo, wi) (without the cosine) and the pdf of bsdf_sample producing wi */
-inline float3 bsdf_eval(Material m, float3 wo, float3 wi, float *pdf)
+/* f(wo, wi) (without the cosine) and the pdf of bsdf_sample producing wi; *f_spec gets the part of f
+ * that is the microfacet lobe (all of it for metal, none for diffuse, the coat for glossy) */
+inline float3 bsdf_eval_split(Material m, float3 wo, float3 wi, float *pdf, float3 *f_spec)
 {
     *pdf = 0.0f;
+    *f_spec = (float3)(0.0f);
     if (wo.z <= 0.0f || wi.z <= 0.0f)
         return (float3)(0.0f);
     if (m.kind == MAT_DIFFUSE) {
         *pdf = wi.z / PI_F;
         return m.albedo / PI_F;
     }
-    if (m.kind == MAT_METAL)
-        return ggx_eval(m.albedo, m.alpha, wo, wi, pdf);
+    if (m.kind == MAT_METAL) {
+        *f_spec = ggx_eval(m.albedo, m.alpha, wo, wi, pdf);
+        return *f_spec;
+    }
     float ps = glossy_pick(m, wo.z), pdf_s;
     float3 fs = ggx_eval((float3)(m.spec), m.alpha, wo, wi, &pdf_s);
     float fo = m.spec + (1.0f - m.spec) * pow5(1.0f - wo.z);
     *pdf = ps * pdf_s + (1.0f - ps) * wi.z / PI_F;
+    *f_spec = fs;
     return fs + (1.0f - fo) * m.albedo / PI_F;
+}
+
+inline float3 bsdf_eval(Material m, float3 wo, float3 wi, float *pdf)
+{
+    float3 f_spec;
+    return bsdf_eval_split(m, wo, wi, pdf, &f_spec);
+}
+
+/* the specular albedo of the split passes (trace_gbuffer's spec_albedo): metal F0, glossy the coat's
+ * F0, diffuse 0; the diffuse pass's albedo is gbuffer_albedo minus it */
+inline float3 specular_albedo(Material m)
+{
+    if (m.kind == MAT_METAL)
+        return m.albedo;
+    if (m.kind == MAT_GLOSSY)
+        return (float3)(m.spec);
+    return (float3)(0.0f);
+}
+
+/* bsdf_sample, also writing the share of the returned weight that is the microfacet lobe's (per channel,
+ * 0 where the weight is 0) */
+inline float3 bsdf_sample_split(Material m, float3 wo, float u0, float u1, float u2, float3 *wi, float *pdf,
+                                float3 *spec_share)
+{
+    *pdf = 0.0f;
+    *spec_share = (float3)(0.0f);
+    if (wo.z <= 0.0f)
+        return (float3)(0.0f);
+    bool spec = m.kind == MAT_METAL || (m.kind == MAT_GLOSSY && u0 < glossy_pick(m, wo.z));
+    if (spec) {
+        float3 h = ggx_sample_h(m.alpha, wo, u1, u2);
+        *wi = 2.0f * dot(wo, h) * h - wo;
+    } else {
+        float r = sqrt(u1), phi = 2.0f * PI_F * u2;
+        *wi = (float3)(r * cos(phi), r * sin(phi), sqrt(max(0.0f, 1.0f - u1)));
+    }
+    if ((*wi).z <= 0.0f)
+        return (float3)(0.0f);
+    float3 f_spec;
+    float3 f = bsdf_eval_split(m, wo, *wi, pdf, &f_spec);
+    if (!(*pdf > 0.0f))
+        return (float3)(0.0f);
+    *spec_share = select((float3)(0.0f), f_spec / f, f > 0.0f);
+    return f * ((*wi).z / *pdf);
 }
 
 /* sample wi; returns f·cos/pdf (0 if the sample is invalid) and writes wi and its pdf */
