@@ -7,9 +7,11 @@ sequences of a built dataset.
 
 The diffuse denoiser gets ``color - specular`` (with the emission) demodulated by ``albedo -
 specular_albedo``, the specular one the specular part demodulated by its albedo (metal F0, the glossy
-coat's F0); each keeps its own history. The noisy frames are rendered again with the dataset's seed (the
-same 1-spp colour as its EXRs: checked) and scored against the dataset's references after its warm-up:
-PSNR, PSNR on the pixels with a specular albedo, temporal error. Prints a Markdown table.
+coat's F0); each keeps its own history. No re-shaded samples on either side (the tracer re-shades the
+whole colour, not its parts, so the comparison leaves them out of both). The noisy frames are rendered
+again with the dataset's seed (the same 1-spp colour as its EXRs: checked) and scored against the
+dataset's references after its warm-up: PSNR, PSNR on the pixels with a specular albedo, temporal error.
+Prints a Markdown table.
 """
 
 from __future__ import annotations
@@ -39,8 +41,7 @@ def split_frames(frame, spec, spec_albedo):
     diffuse = GBuffer(normal=g.normal, depth=g.depth, albedo=np.maximum(g.albedo - spec_albedo, 0).astype(np.float32),
                       object_id=g.object_id, motion=g.motion, emission=g.emission)
     specular = GBuffer(normal=g.normal, depth=g.depth, albedo=spec_albedo, object_id=g.object_id, motion=g.motion)
-    return (Frame(np.maximum(frame.color - spec, 0).astype(np.float32), diffuse, index=frame.index,
-                  reshade=frame.reshade),
+    return (Frame(np.maximum(frame.color - spec, 0).astype(np.float32), diffuse, index=frame.index),
             Frame(spec, specular, index=frame.index))
 
 
@@ -78,14 +79,14 @@ def main(argv=None) -> int:
     for seq in man["sequences"]:
         w, h, fr, warmup = man["width"], man["height"], man["frames"], man.get("warmup", 4)
         pt = PathTracer(scenes.get(seq["scene"]), w, h, seed=seq["seed"], device=dev)
-        data = [pt.render_split(f, reshade_block=s0.antilag_block) for f in fr]
+        data = [pt.render_split(f) for f in fr]
         stored = read_canonical(root / frame_path(seq["noisy"], fr[-1])).color
         if np.abs(stored - data[-1][0].color).max() > 1e-3 * max(1.0, float(stored.max())):
             raise SystemExit(f"{seq['scene']}: the frames rendered again differ from the dataset's: build it again")
         refs = [read_canonical(root / frame_path(seq["reference"], f)).color for f in fr]
         masks = [sa.max(axis=-1) > 0 for _, _, sa in data]
         den = Denoiser(w, h, s0, dev)
-        results = {"one denoiser (default)": scores([den.denoise(f) for f, _, _ in data], refs, masks, warmup)}
+        results = {"one denoiser": scores([den.denoise(f) for f, _, _ in data], refs, masks, warmup)}
         for name, kw in variants.items():
             dd, ds = Denoiser(w, h, s0, dev), Denoiser(w, h, s0.replace(**kw), dev)
             outs = []

@@ -373,6 +373,9 @@ class PathTracer:
         (with the emission), its albedo ``frame.gbuffer.albedo - specular_albedo``."""
         if spp < 1:
             raise ValueError(f"spp: expected >= 1, got {spp}")
+        if reshade_block and not (2 <= reshade_block <= 16 and spp == 1):
+            raise ValueError(f"reshade_block: expected 0 (none) or 2..16 with spp 1, got {reshade_block} "
+                             f"with spp {spp}")
         gbuf = self.render_gbuffer_buffers(frame_index)
         color, spec = self.render_color(frame_index, spp, _buffers=gbuf[1], split=True)
         reshade = self.render_reshade(frame_index, reshade_block) if reshade_block else None

@@ -171,11 +171,12 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
                     *n_rays += 1u;
                     if (!scene_intersect(SCENE, origin, wi_w, dist * (1.0f - 1e-3f), &sh, true)) {
                         float3 le = load_material(mats, tinfo[ltri].x).emission;
-                        float3 c = beta * f * le * (wi.z * power_heuristic(pdf_l, pdf_b) / pdf_l);
-                        L += c;
+                        /* L's statement as it always was: a change here would change the fused
+                         * multiply-adds the compiler makes, so the colour's last bits */
+                        L += beta * f * le * (wi.z * power_heuristic(pdf_l, pdf_b) / pdf_l);
                         if (split)
-                            *spec += depth == 1 ? beta * f_spec * le * (wi.z * power_heuristic(pdf_l, pdf_b) / pdf_l)
-                                                : c * share;
+                            *spec += (depth == 1 ? beta * f_spec : beta * f * share) * le *
+                                     (wi.z * power_heuristic(pdf_l, pdf_b) / pdf_l);
                     }
                 }
             }
@@ -199,10 +200,9 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
         o = origin;
         *n_rays += 1u;
         if (!scene_intersect(SCENE, o, d, INFINITY, &h, false)) {
-            const float3 c = beta * sky(d, sky_zenith, sky_horizon);
-            L += c;
+            L += beta * sky(d, sky_zenith, sky_horizon);
             if (split)
-                *spec += c * share;
+                *spec += beta * share * sky(d, sky_zenith, sky_horizon);
             break;
         }
         s = surface_at(nodes, packs, tris, tnorm, tinfo, mats, inst, n_inst, h, o, d);
@@ -212,10 +212,9 @@ inline float3 radiance(SCENE_ARGS, __global const float4 *lights, __global const
         if (m.emission.x > 0.0f || m.emission.y > 0.0f || m.emission.z > 0.0f) {
             float cos_l = fabs(dot(s.ng, d));
             float pdf_l = tlpdf[h.tri] * h.t * h.t / fmax(cos_l, 1e-12f);
-            const float3 c = beta * m.emission * power_heuristic(pdf_b, pdf_l);
-            L += c;
+            L += beta * m.emission * power_heuristic(pdf_b, pdf_l);
             if (split)
-                *spec += c * share;
+                *spec += beta * share * m.emission * power_heuristic(pdf_b, pdf_l);
         }
 
         /* 4. Russian roulette on the path throughput */

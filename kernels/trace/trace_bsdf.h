@@ -128,17 +128,6 @@ inline float3 bsdf_eval(Material m, float3 wo, float3 wi, float *pdf)
     return bsdf_eval_split(m, wo, wi, pdf, &f_spec);
 }
 
-/* the specular albedo of the split passes (trace_gbuffer's spec_albedo): metal F0, glossy the coat's
- * F0, diffuse 0; the diffuse pass's albedo is gbuffer_albedo minus it */
-inline float3 specular_albedo(Material m)
-{
-    if (m.kind == MAT_METAL)
-        return m.albedo;
-    if (m.kind == MAT_GLOSSY)
-        return (float3)(m.spec);
-    return (float3)(0.0f);
-}
-
 /* bsdf_sample, also writing the share of the returned weight that is the microfacet lobe's (per channel,
  * 0 where the weight is 0) */
 inline float3 bsdf_sample_split(Material m, float3 wo, float u0, float u1, float u2, float3 *wi, float *pdf,
