@@ -12,9 +12,9 @@ length half), two G-buffers (depth float, normal half3: current and previous) an
 brings them, two 16-bit id planes and the albedo's history (two buffers of 4 half planes, with
 albedo_accumulate; this frame's albedo arrives in planes 0-2 of one): 79 bytes per pixel, 83 with
 ids, 99 with ids and an albedo (89 without albedo_accumulate: a half3 albedo buffer), plus 12 bytes
-per antilag_block^2 block once history exists (12 more with re-shaded samples) and 4 per energy_block^2
-block. The emission has no
-buffer (it is uploaded where it is consumed).
+per antilag_block^2 block once history exists and 4 per energy_block^2 block. The emission has no
+buffer (it is uploaded where it is consumed), nor have re-shaded samples (they use a scratch buffer
+while it is free).
 """
 
 from __future__ import annotations
@@ -84,8 +84,6 @@ class Buffers:
                               place; demodulation and remodulation derive the albedo they use from it
     Once history exists (with antilag): antilag, three floats per antilag_block^2 pixels (the gradient's
       lambda plane, its relighting ratio plane, then the adaptive gate's change statistic, kept between frames)
-    With antilag_reshade, once a frame carries re-shaded samples: reshade, three floats per antilag_block^2
-      pixels (the samples' luminances, Reshade.luminances, then their lambda; one frame)
     With energy_block > 0 and à-trous: energy, one float per energy_block^2 pixels (a frame's accumulated
       luminance sums, then its ratios; allocated by the first frame)
     Aliases (same memory, never live at once):
@@ -106,7 +104,6 @@ class Buffers:
     albedo_hist: list | None = None
     antilag: object = None
     energy: object = None
-    reshade: object = None
 
 
 class Denoiser:
@@ -245,15 +242,10 @@ class Denoiser:
             upload(b.motion, g.motion)
         upload(stage, frame.color)
         emission = np.ascontiguousarray(g.emission) if g.emission is not None else None
-        reshade = None
+        reshade = None  # uploaded by _reproject_accumulate into the scratch buffer that is free then
         if frame.reshade is not None and s.antilag and s.antilag_reshade and self._has_history and s.temporal:
-            lum = frame.reshade.luminances(frame.color)
-            if b.reshade is None or b.reshade.size != lum.nbytes * 3 // 2:  # + reshade_gradient's lambda plane
-                if b.reshade is not None:
-                    self._pool.free(b.reshade)
-                b.reshade = self._alloc(lum.nbytes * 3 // 2)
-            upload(b.reshade, lum)
-            reshade = b.reshade
+            reshade = frame.reshade.luminances(frame.color)
+            keep.append(reshade)
         return _Frame(cur, 1 - cur, albedo, emission, g.object_id is not None, g.motion is not None,
                       reshade=reshade)
 
@@ -291,13 +283,16 @@ class Denoiser:
                 b.antilag = self._alloc(12 * grid[0] * grid[1])  # lambda, the relighting ratio, the gate's e
                 self._antilag_grid, self._antilag_state = grid, False
             antilag = b.antilag
-            if f.reshade is not None:
-                self.passes.reshade_gradient(f.reshade, s)
+            samples = None
+            if f.reshade is not None:  # the samples' 2 planes + their lambda (3 floats a block) in f.free, which
+                samples = f.free       # nothing reads before temporal_accumulate writes its output there
+                self.device.cl.enqueue_copy(self.device.queue, samples, f.reshade, is_blocking=False)
+                self.passes.reshade_gradient(samples, s)
             self.passes.temporal_gradient(
                 f.illum, b.motion if f.has_motion else None, b.depth[cur], b.normal[cur],
                 b.ids[cur] if f.has_ids else None, b.depth[prev], b.normal[prev],
                 b.ids[prev] if (f.has_ids and self._had_ids) else None, b.moments[prev], antilag, s,
-                has_state=self._antilag_state, reshade=f.reshade)
+                has_state=self._antilag_state, reshade=samples)
         self._antilag_state = antilag is not None  # the gate's statistic is only valid from one frame to the next
         self.passes.temporal_accumulate(
             f.illum, b.motion if f.has_motion else None, b.depth[cur], b.normal[cur], b.ids[cur] if f.has_ids else None,
@@ -376,7 +371,7 @@ class _Frame:
     final: object = None
     final_var: object = None
     energy: object = None  # the energy buffer when this frame is corrected
-    reshade: object = None  # the re-shaded samples' luminances on the device (antilag_reshade), or None
+    reshade: object = None  # the re-shaded samples' luminances (host, Reshade.luminances; antilag_reshade), or None
 
 
 def denoise_sequence(frames, settings: DenoiserSettings | None = None, device: Device | None = None):

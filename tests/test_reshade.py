@@ -173,6 +173,12 @@ def test_samples_that_see_no_change_leave_a_static_scene_alone(impl):
     on, off = run(impl, s, seq), run(impl, s.replace(antilag_reshade=False), seq)
     for a, b in zip(on, off, strict=True):
         np.testing.assert_array_equal(a, b)
+    if impl is not None:  # the samples live in a scratch buffer while it is free: no device memory of their own
+        with_samples, without = Denoiser(W, H, s, device=impl), Denoiser(W, H, s, device=impl)
+        for f, _, _ in seq[:3]:
+            with_samples.denoise(f)
+            without.denoise(Frame(f.color, f.gbuffer, index=f.index))
+        assert with_samples.memory_bytes() == without.memory_bytes()
 
 
 def test_both_implementations_agree_on_tracer_frames(tracer_frames, cl_device):
