@@ -43,6 +43,32 @@ def variants(extra: list[str]) -> dict[str, dict]:
     return out
 
 
+def dataset_arguments(ap: argparse.ArgumentParser, extra_help: str) -> None:
+    """The options of the benchmarks that render a tracer dataset's frames again (this one, split.py)."""
+    ap.add_argument("--dataset", default="bench-quick")
+    ap.add_argument("--root", default=None, help="Datasets folder [SVGF_DATASETS or ./datasets].")
+    ap.add_argument("--device", default=None)
+    ap.add_argument("--extra", action="append", default=[], metavar="FIELD=VALUE[,..]", help=extra_help)
+
+
+def tracer_dataset(a, needs: str) -> tuple[dict, Path]:
+    """(manifest, folder) of the built tracer dataset `a.dataset`; SystemExit naming the fix otherwise."""
+    man = load_manifest(a.dataset, a.root)
+    if man is None:
+        raise SystemExit(f"{a.dataset}: not built (svgf datasets build {a.dataset})")
+    if get(a.dataset).renderer != "tracer":
+        raise SystemExit(f"{a.dataset}: not rendered by our tracer; {needs} it")
+    return man, dataset_dir(a.dataset, a.root)
+
+
+def check_rendered_again(root: Path, seq: dict, frame_index: int, color: np.ndarray) -> None:
+    """SystemExit unless `color`, frame `frame_index` rendered again, is the dataset's noisy frame."""
+    stored = read_canonical(root / frame_path(seq["noisy"], frame_index)).color
+    if np.abs(stored - color).max() > 1e-3 * max(1.0, float(stored.max())):
+        raise SystemExit(f"{seq['scene']}: the frames rendered again differ from the dataset's (another tracer "
+                         "version?): build the dataset again")
+
+
 def _class_psnr(out, ref, mask) -> tuple[float, int]:
     if mask is None or not mask.any():
         return 0.0, 0
@@ -58,10 +84,7 @@ def score_scene(root: Path, man: dict, seq: dict, device, kinds: dict[str, dict]
     s0 = DenoiserSettings()
     pt = PathTracer(scenes.get(seq["scene"]), w, h, seed=seq["seed"], device=device)
     frames = [pt.render(f, reshade_block=s0.antilag_block) for f in fr]
-    stored = read_canonical(root / frame_path(seq["noisy"], fr[-1])).color
-    if np.abs(stored - frames[-1].color).max() > 1e-3 * max(1.0, float(stored.max())):
-        raise SystemExit(f"{seq['scene']}: the frames rendered again differ from the dataset's (another tracer "
-                         "version?): build the dataset again")
+    check_rendered_again(root, seq, fr[-1], frames[-1].color)
     ref_frames = [read_canonical(root / frame_path(seq["reference"], f)) for f in fr]
     refs = [r.color for r in ref_frames]
     changed, past = [], []  # the changed-lighting class, as benchmarks/quality.py defines it
@@ -103,19 +126,10 @@ def markdown(dataset: str, result: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--dataset", default="bench-quick")
-    ap.add_argument("--root", default=None, help="Datasets folder [SVGF_DATASETS or ./datasets].")
-    ap.add_argument("--device", default=None)
-    ap.add_argument("--extra", action="append", default=[], metavar="FIELD=VALUE[,..]",
-                    help="One more variant (DenoiserSettings fields over the defaults).")
+    dataset_arguments(ap, "One more variant (DenoiserSettings fields over the defaults).")
     ap.add_argument("--out", default=None, help="Folder for reshade_<dataset>.md and .json.")
     a = ap.parse_args(argv)
-    man = load_manifest(a.dataset, a.root)
-    if man is None:
-        raise SystemExit(f"{a.dataset}: not built (svgf datasets build {a.dataset})")
-    if get(a.dataset).renderer != "tracer":
-        raise SystemExit(f"{a.dataset}: not rendered by our tracer; re-shaded samples need it")
-    root = dataset_dir(a.dataset, a.root)
+    man, root = tracer_dataset(a, "re-shaded samples need")
     dev = Device.resolve(a.device)
     kinds = variants(a.extra)
     if any("antilag_block" in kw for kw in kinds.values()):

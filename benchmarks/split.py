@@ -25,8 +25,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from quality import parse_extra  # noqa: E402
+from reshade import check_rendered_again, dataset_arguments, tracer_dataset  # noqa: E402
 
-from datasets_gen import dataset_dir, get, load_manifest  # noqa: E402
 from denoiser import Frame, GBuffer, metrics  # noqa: E402
 from denoiser.device import Device  # noqa: E402
 from denoiser.io import read_canonical  # noqa: E402
@@ -60,29 +60,19 @@ def scores(outs, refs, spec_masks, warmup: int) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--dataset", default="bench-quick")
-    ap.add_argument("--root", default=None, help="Datasets folder [SVGF_DATASETS or ./datasets].")
-    ap.add_argument("--device", default=None)
-    ap.add_argument("--extra", action="append", default=[], metavar="FIELD=VALUE[,..]",
-                    help="One more split variant: DenoiserSettings of the specular denoiser over the defaults.")
+    dataset_arguments(ap, "One more split variant: DenoiserSettings of the specular denoiser over the defaults.")
     a = ap.parse_args(argv)
-    man = load_manifest(a.dataset, a.root)
-    if man is None:
-        raise SystemExit(f"{a.dataset}: not built (svgf datasets build {a.dataset})")
-    if get(a.dataset).renderer != "tracer":
-        raise SystemExit(f"{a.dataset}: not rendered by our tracer; the split needs it")
+    man, root = tracer_dataset(a, "the split needs")
     from tracer import PathTracer, scenes
 
-    root, dev, s0 = dataset_dir(a.dataset, a.root), Device.resolve(a.device), DenoiserSettings()
+    dev, s0 = Device.resolve(a.device), DenoiserSettings()
     variants = {"split": {}, **{f"split, specular {e}": parse_extra(e) for e in a.extra}}
     rows = ["| scene | method | PSNR dB | specular pixels dB | temporal error |", "|---|---|---|---|---|"]
     for seq in man["sequences"]:
         w, h, fr, warmup = man["width"], man["height"], man["frames"], man.get("warmup", 4)
         pt = PathTracer(scenes.get(seq["scene"]), w, h, seed=seq["seed"], device=dev)
         data = [pt.render_split(f) for f in fr]
-        stored = read_canonical(root / frame_path(seq["noisy"], fr[-1])).color
-        if np.abs(stored - data[-1][0].color).max() > 1e-3 * max(1.0, float(stored.max())):
-            raise SystemExit(f"{seq['scene']}: the frames rendered again differ from the dataset's: build it again")
+        check_rendered_again(root, seq, fr[-1], data[-1][0].color)
         refs = [read_canonical(root / frame_path(seq["reference"], f)).color for f in fr]
         masks = [sa.max(axis=-1) > 0 for _, _, sa in data]
         den = Denoiser(w, h, s0, dev)

@@ -248,15 +248,20 @@ class PathTracer:
         reshade_block: with 2..16 (and spp 1) the frame also carries `denoiser.frame.Reshade` samples,
         one per reshade_block^2 block: the true temporal gradients of the denoiser's anti-lag (its
         ``antilag_block`` must be the same). They cost one path per block (1/16 more rays at 4)."""
+        return self._render(frame_index, spp, reshade_block, split=False)[0]
+
+    def _render(self, frame_index: int, spp: int, reshade_block: int, split: bool):
+        """(frame, specular part of its colour or None): `render` and `render_split`."""
         if spp < 1:
             raise ValueError(f"spp: expected >= 1, got {spp}")
         if reshade_block and not (2 <= reshade_block <= 16 and spp == 1):
             raise ValueError(f"reshade_block: expected 0 (none) or 2..16 with spp 1, got {reshade_block} "
                              f"with spp {spp}")
         gbuf = self.render_gbuffer_buffers(frame_index)
-        color = self.render_color(frame_index, spp, _buffers=gbuf[1])
+        color = self.render_color(frame_index, spp, _buffers=gbuf[1], split=split)
+        color, spec = color if split else (color, None)
         reshade = self.render_reshade(frame_index, reshade_block) if reshade_block else None
-        return self._assemble(frame_index, color, gbuf[0], reshade)
+        return self._assemble(frame_index, color, gbuf[0], reshade), spec
 
     def reshade_pixels(self, frame_index: int, block: int) -> np.ndarray:
         """(ceil(H/block), ceil(W/block)) int32: the flat pixel index of each block's re-shaded sample,
@@ -371,15 +376,7 @@ class PathTracer:
         `render_color(split=True)`) and the albedo that part is demodulated by ((H,W,3): metal F0, the
         glossy coat's F0, 0 on diffuse surfaces and misses). The diffuse part is ``frame.color - specular``
         (with the emission), its albedo ``frame.gbuffer.albedo - specular_albedo``."""
-        if spp < 1:
-            raise ValueError(f"spp: expected >= 1, got {spp}")
-        if reshade_block and not (2 <= reshade_block <= 16 and spp == 1):
-            raise ValueError(f"reshade_block: expected 0 (none) or 2..16 with spp 1, got {reshade_block} "
-                             f"with spp {spp}")
-        gbuf = self.render_gbuffer_buffers(frame_index)
-        color, spec = self.render_color(frame_index, spp, _buffers=gbuf[1], split=True)
-        reshade = self.render_reshade(frame_index, reshade_block) if reshade_block else None
-        frame = self._assemble(frame_index, color, gbuf[0], reshade)
+        frame, spec = self._render(frame_index, spp, reshade_block, split=True)
         table = np.zeros((len(self.scene.objects) + 1, 3), np.float32)
         for i, o in enumerate(self.scene.objects):
             m = o.material

@@ -128,8 +128,8 @@ inline float3 bsdf_eval(Material m, float3 wo, float3 wi, float *pdf)
     return bsdf_eval_split(m, wo, wi, pdf, &f_spec);
 }
 
-/* bsdf_sample, also writing the share of the returned weight that is the microfacet lobe's (per channel,
- * 0 where the weight is 0) */
+/* sample wi; returns f·cos/pdf (0 if the sample is invalid) and writes wi and its pdf, and the share of
+ * the returned weight that is the microfacet lobe's (per channel, 0 where the weight is 0) */
 inline float3 bsdf_sample_split(Material m, float3 wo, float u0, float u1, float u2, float3 *wi, float *pdf,
                                 float3 *spec_share)
 {
@@ -155,26 +155,11 @@ inline float3 bsdf_sample_split(Material m, float3 wo, float u0, float u1, float
     return f * ((*wi).z / *pdf);
 }
 
-/* sample wi; returns f·cos/pdf (0 if the sample is invalid) and writes wi and its pdf */
+/* bsdf_sample_split without the share (inlined, the compiler drops its computation) */
 inline float3 bsdf_sample(Material m, float3 wo, float u0, float u1, float u2, float3 *wi, float *pdf)
 {
-    *pdf = 0.0f;
-    if (wo.z <= 0.0f)
-        return (float3)(0.0f);
-    bool spec = m.kind == MAT_METAL || (m.kind == MAT_GLOSSY && u0 < glossy_pick(m, wo.z));
-    if (spec) {
-        float3 h = ggx_sample_h(m.alpha, wo, u1, u2);
-        *wi = 2.0f * dot(wo, h) * h - wo;
-    } else {
-        float r = sqrt(u1), phi = 2.0f * PI_F * u2;
-        *wi = (float3)(r * cos(phi), r * sin(phi), sqrt(max(0.0f, 1.0f - u1)));
-    }
-    if ((*wi).z <= 0.0f)
-        return (float3)(0.0f);
-    float3 f = bsdf_eval(m, wo, *wi, pdf);
-    if (!(*pdf > 0.0f))
-        return (float3)(0.0f);
-    return f * ((*wi).z / *pdf);
+    float3 spec_share;
+    return bsdf_sample_split(m, wo, u0, u1, u2, wi, pdf, &spec_share);
 }
 
 #endif
