@@ -158,6 +158,7 @@ class KernelSpec:
 PACK = KernelSpec("pack.cl", "pack_half3", ("src", "dst"), ELEMENT_PARAMS)
 PACK_HISTORY = KernelSpec("pack.cl", "pack_history", ("src", "dst"), ELEMENT_PARAMS)
 PACK_IDS = KernelSpec("pack.cl", "pack_ids", ("src", "dst"), ELEMENT_PARAMS)
+TO_HALF = KernelSpec("pack.cl", "to_half", ("src", "dst"), ELEMENT_PARAMS)
 SUBTRACT_EMISSION = KernelSpec("demodulate.cl", "subtract_emission", ("color", "emission", "depth"),
                                MODULATE_PARAMS)
 DEMODULATE = KernelSpec("demodulate.cl", "demodulate", ("color", "albedo", "depth", "illum"), MODULATE_PARAMS)
@@ -179,8 +180,8 @@ VARIANCE = KernelSpec("variance.cl", "estimate_variance",
                         ("color", "moments", "depth", "normal", "out_color", "out_var"), VARIANCE_PARAMS)
 ATROUS = KernelSpec("atrous.cl", "atrous", ("color", "variance", "depth", "normal", "out_color", "out_var"),
                     ATROUS_PARAMS)
-KERNELS = (PACK, PACK_HISTORY, PACK_IDS, ALBEDO, SUBTRACT_EMISSION, DEMODULATE, REMODULATE, OUTLIER, GRADIENT, RESHADE,
-           TEMPORAL, VARIANCE, ATROUS, ENERGY)
+KERNELS = (PACK, PACK_HISTORY, PACK_IDS, TO_HALF, ALBEDO, SUBTRACT_EMISSION, DEMODULATE, REMODULATE, OUTLIER,
+           GRADIENT, RESHADE, TEMPORAL, VARIANCE, ATROUS, ENERGY)
 """The SVGF pipeline's kernels (built by every `Passes`)."""
 
 STABILIZE_PARAMS = ParamStruct("StabilizeParams", _image([

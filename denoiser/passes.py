@@ -87,6 +87,11 @@ class Passes:
         """uint32 object ids -> 16-bit: low half ^ (high half * ID_HASH), truncated (ids below 65536 unchanged)."""
         self._launch(params.PACK_IDS, self.grid_1d, locals(), n=self.n)
 
+    def to_half(self, src, dst, count: int):
+        """`count` float32 values -> half (nearest even; beyond half's range inf, NaN kept), same order."""
+        vw = self.device.vector_width
+        self._launch(params.TO_HALF, (-(-count // vw),), locals(), n=count)
+
     def pack_history(self, src, dst):
         """Planar float RGB (3 planes) -> the colour history (three 16-bit fraction planes, a byte exponent plane)."""
         self._launch(params.PACK_HISTORY, self.grid_1d, locals(), n=self.n)

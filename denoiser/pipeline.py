@@ -19,6 +19,7 @@ while it is free).
 
 from __future__ import annotations
 
+import inspect
 import logging
 from dataclasses import dataclass
 from typing import Protocol
@@ -45,11 +46,20 @@ class FrameDenoiser(Protocol):
     width: int
     height: int
 
-    def denoise(self, frame: Frame) -> np.ndarray: ...
+    def denoise(self, frame: Frame, half: bool = False) -> np.ndarray: ...
     def reset(self) -> None: ...
     def history_length(self) -> np.ndarray: ...
     def variance(self) -> np.ndarray: ...
     def memory_bytes(self) -> int: ...
+
+
+def denoises_half(den) -> bool:
+    """Whether ``den.denoise`` takes ``half=True`` (Denoiser: converted on its device; ReferenceDenoiser and
+    the quality preset: on the host); other frame denoisers (a remote worker's, a test's) return float32."""
+    try:
+        return "half" in inspect.signature(den.denoise).parameters
+    except (AttributeError, TypeError, ValueError):
+        return False
 
 
 def read_aovs(den: FrameDenoiser, names) -> dict[str, np.ndarray]:
@@ -178,8 +188,12 @@ class Denoiser:
         """The debug outputs `names` (of :data:`AOVS`) of the last frame."""
         return read_aovs(self, names)
 
-    def denoise(self, frame: Frame) -> np.ndarray:
-        """Denoise one frame (the next in the stream) and return (H,W,3) float32 linear radiance."""
+    def denoise(self, frame: Frame, half: bool = False) -> np.ndarray:
+        """Denoise one frame (the next in the stream) and return (H,W,3) float32 linear radiance.
+
+        `half`: return it as float16 instead, converted on the device (round to nearest even, as numpy's
+        ``astype(np.float16)``; values beyond half's range are infinite, NaN stays NaN): for an output
+        stored as half, this spares the host its slow conversion and reads back half the bytes."""
         if not isinstance(frame, Frame):
             raise InvalidArgument(f"frame: expected a denoiser.Frame, got {type(frame).__name__}")
         frame.validate(self.height, self.width)
@@ -194,7 +208,7 @@ class Denoiser:
             self._demodulate(f)
             self._reproject_accumulate(f)
             self._filter(f)
-            out = self._remodulate(f)
+            out = self._remodulate(f, bool(half))
         keep.clear()  # the blocking read in _remodulate finished every queued upload
         self._last_var = f.final_var
         self._had_ids = f.has_ids
@@ -333,15 +347,19 @@ class Denoiser:
         if f.energy is not None:
             p.energy_blocks(f.final, b.depth[cur], b.moments[cur], f.energy, s, finish=True)
 
-    def _remodulate(self, f: _Frame) -> np.ndarray:
-        """Remodulate into a scratch buffer that is not the result, and read it back (blocking)."""
+    def _remodulate(self, f: _Frame, half: bool = False) -> np.ndarray:
+        """Remodulate into a scratch buffer that is not the result, and read it back (blocking); `half`:
+        converted to half first, into f.final (read by nothing after remodulation)."""
         out_buf = f.integ if f.integ is not f.final else f.other
         if f.emission is not None:  # uploaded a second time, into the output it is added to (f holds the array)
             self.device.cl.enqueue_copy(self.device.queue, out_buf, f.emission, is_blocking=False)
         self.passes.remodulate(f.final, f.albedo, self.buffers.depth[f.cur], out_buf, self.settings,
                                out_holds_emission=f.emission is not None, accumulated=f.albedo_accumulated,
                                energy=f.energy)
-        out = np.empty((self.height, self.width, 3), np.float32)
+        if half:
+            self.passes.to_half(out_buf, f.final, 3 * self.n)
+            out_buf = f.final
+        out = np.empty((self.height, self.width, 3), np.float16 if half else np.float32)
         self.device.cl.enqueue_copy(self.device.queue, out, out_buf, is_blocking=True)
         return out
 

@@ -642,7 +642,8 @@ class ReferenceDenoiser:
     def memory_bytes(self) -> int:
         return 0
 
-    def denoise(self, frame: Frame) -> np.ndarray:
+    def denoise(self, frame: Frame, half: bool = False) -> np.ndarray:
+        """Denoiser.denoise's twin: (H,W,3) float32, or float16 with `half` (pack.cl's to_half)."""
         if not isinstance(frame, Frame):
             raise ValueError(f"frame: expected a denoiser.Frame, got {type(frame).__name__}")
         frame.validate(self.height, self.width)
@@ -707,4 +708,7 @@ class ReferenceDenoiser:
         self._last_var, self._last_len = final_var, mom[..., 2].copy()
         self._has_history = True
         self.frames += 1
+        if half:
+            with np.errstate(over="ignore"):  # beyond half's range: inf, as on the device
+                return out.astype(np.float16)
         return out

@@ -240,9 +240,13 @@ class QualityDenoiser:
         self.stabilizer = Stabilizer(width, height, stabilizer, self.settings, device)
         self.device = self.stabilizer.device
 
-    def denoise(self, frame: Frame) -> np.ndarray:
+    def denoise(self, frame: Frame, half: bool = False) -> np.ndarray:
         st = self.stabilizer.settings
-        return self.stabilizer.step(frame, oidn_denoise(frame, st.oidn_quality, st.oidn_aux))
+        out = self.stabilizer.step(frame, oidn_denoise(frame, st.oidn_quality, st.oidn_aux))
+        if half:
+            with np.errstate(over="ignore"):  # beyond half's range: inf (canonical.to_half clamps it)
+                return out.astype(np.float16)
+        return out
 
     def reset(self) -> None:
         self.stabilizer.reset()

@@ -77,5 +77,5 @@ class Engine:
         for s in (settings, settings.replace(temporal=False)):
             den = self.denoiser(16, 16, s)
             den.denoise(dummy_frame(16, 16))
-            den.denoise(dummy_frame(16, 16))
+            den.denoise(dummy_frame(16, 16), half=True)  # (half answers convert on the device: to_half)
         log.info("kernels compiled on %s", self.describe())

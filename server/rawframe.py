@@ -153,10 +153,19 @@ def encode_image(rgb: np.ndarray, aovs: Mapping[str, np.ndarray] | None = None, 
     """A response body: ``color`` (H, W, 3) plus single-channel AOVs (variance, history), half unless
     `half` is False. Half values are clamped to ±65504 (NaN -> 0) as the EXR answers are; with a
     `stats` dict, ``stats["clamped"]`` is how many values that changed. `buffer`: as :func:`encode_planes`."""
-    planes = {"color": np.asarray(rgb, np.float32), **{k: np.asarray(v, np.float32) for k, v in (aovs or {}).items()}}
+    rgb = np.asarray(rgb)
     clamped = 0
+    if half and rgb.dtype == np.float16:  # converted by the denoiser already: only inf and NaN to set
+        from denoiser.io.canonical import to_half  # (the server's side only: clients send float arrays)
+
+        rgb, clamped = to_half(rgb)
+    else:
+        rgb = np.asarray(rgb, np.float32)
+    planes = {"color": rgb, **{k: np.asarray(v, np.float32) for k, v in (aovs or {}).items()}}
     if half:
         for k, a in planes.items():
+            if a.dtype == np.float16:
+                continue
             lo, hi = (a.min(), a.max()) if a.size else (0.0, 0.0)
             if -HALF_MAX <= lo and hi <= HALF_MAX:  # (False when NaN: min/max propagate it)
                 continue

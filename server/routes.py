@@ -27,7 +27,7 @@ from fastapi.responses import PlainTextResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from denoiser.io import COMPRESSIONS
-from denoiser.pipeline import AOVS, read_aovs
+from denoiser.pipeline import AOVS, denoises_half, read_aovs
 from denoiser.settings import DenoiserSettings
 from server import rawframe
 from server.codec import (
@@ -258,6 +258,14 @@ def _outputs(den, out: np.ndarray, aovs: tuple[str, ...]) -> tuple[dict, float]:
     return extra, float(hist.mean()) if hist.size else 0.0
 
 
+def _denoise(den, frame, output: _Output):
+    """`den.denoise(frame)`, in half where the answer is half EXR or raw and the denoiser converts it
+    (in this process: `Denoiser` on its device); else float32."""
+    if output.half and output.kind in ("exr", "raw") and denoises_half(den):
+        return den.denoise(frame, half=True)
+    return den.denoise(frame)
+
+
 class _Output:
     """What a frame request asked to get back: `kind` exr | raw | png, half or float, the EXR compression,
     the PNG preview's (exposure, view), the Content-Encoding."""
@@ -296,7 +304,8 @@ def _decode(request: Request, data: bytes, index: int, cfg, expect=None):
 
 def _frame_response(body: bytes, idx: int, t0: float, t_denoise: float, hist_mean: float, enc: dict,
                     output: _Output) -> Response:
-    """The answer; ``X-Clamped-Values``: output values outside the half range written as ±65504 (NaN as 0)."""
+    """The answer; ``X-Clamped-Values``: output values outside the half range written as ±65504 (NaN as 0;
+    from a colour the device rounded to half, those that rounded past ±65504: not the few just above it)."""
     headers = {"X-Frame-Index": str(idx), "X-Elapsed-Ms": f"{(time.perf_counter() - t0) * 1e3:.2f}",
                "X-Denoise-Ms": f"{t_denoise * 1e3:.2f}", "X-History-Mean": f"{hist_mean:.3f}",
                "X-Clamped-Values": str(int(enc.get("clamped", 0))), "Vary": "Accept, Accept-Encoding"}
@@ -545,7 +554,7 @@ async def post_frame(
                 out = s.denoiser.denoise(frame, index=idx, aovs=aovs)
                 recovery, s.denoiser.recovery = s.denoiser.recovery, None
             else:
-                out = s.denoiser.denoise(frame)
+                out = _denoise(s.denoiser, frame, output)
             extra, hist_mean = _outputs(s.denoiser, out, aovs)
         except ApiError as exc:  # the session's actor refused it (409: another front end ran a later frame)
             s.give_up(idx)
@@ -643,7 +652,7 @@ async def denoise_one(
         t1 = time.perf_counter()
         try:
             den = st.engine.denoiser(frame.width, frame.height, s_eff)
-            out = den.denoise(frame)
+            out = _denoise(den, frame, output)
             extra, hist_mean = _outputs(den, out, aovs)
         except Exception as exc:
             raise _denoise_error(exc, "denoising a stateless frame", st) from exc

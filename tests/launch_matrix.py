@@ -8,7 +8,7 @@ before each launch group and ``ok WxH <what>`` after it, so the parent can say w
 
 Per size: --frames frames through the full pipeline (every kernel: pack, demodulate, outlier removal,
 back projection + accumulation with motion, ids, albedo and emission, the temporal gradient with
-re-shaded samples, variance, à-trous, remodulate),
+re-shaded samples, variance, à-trous, remodulate; the last frame's output converted to half),
 then a spatial-only frame without albedo, ids or motion (the kernels' "buffer absent" paths), then
 two frames through the quality preset's stabiliser, then (up to --tracer-max-pixels) the path
 tracer's G-buffer, path (with and without the specular split) and re-shading kernels. Outputs must be finite.
@@ -76,8 +76,8 @@ def run_size(dev, w: int, h: int, tracer_max_pixels: int, count: int, iterations
     step = f"{w}x{h} pipeline"
     print("start", step, flush=True)
     den = Denoiser(w, h, DenoiserSettings(clamp_history=True, atrous_iterations=iterations), device=dev)
-    for f in frames(w, h, count, rng):
-        check(den.denoise(f), w, h, step)
+    for k, f in enumerate(frames(w, h, count, rng)):
+        check(den.denoise(f, half=k == count - 1), w, h, step)  # the last frame's output converted to half
     print("ok", step, flush=True)
 
     step = f"{w}x{h} spatial, no albedo/ids/motion"

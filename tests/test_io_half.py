@@ -28,6 +28,23 @@ def test_to_half_clamps_and_counts():
     assert none == 0 and (same == 2.5).all()
 
 
+def test_to_half_of_a_half_array_fixes_only_inf_and_nan():
+    """A colour the device converted already (Denoiser.denoise(half=True)): ±inf to ±HALF_MAX and NaN to 0,
+    counted; the same values as converting the float colour, except that 65519 (it rounds to HALF_MAX)
+    is not counted."""
+    rgb = _hot()
+    with np.errstate(over="ignore", invalid="ignore"):
+        pre = rgb.astype(np.float16)
+    h, n = to_half(pre)
+    want, _ = to_half(rgb)
+    assert h.dtype == np.float16 and n == 4
+    np.testing.assert_array_equal(h.view(np.uint16), want.view(np.uint16))
+    assert np.isinf(pre).sum() == 3 and np.isnan(pre).sum() == 1  # the input is left as it was
+    clean = np.full((4, 5, 3), 0.25, np.float16)[:, ::2]  # a strided view is read in place
+    same, none = to_half(clean)
+    assert none == 0 and same is clean
+
+
 def test_write_image_half_never_writes_inf(tmp_path):
     rgb = _hot()
     n = write_image(tmp_path / "o.exr", rgb, {"variance": np.full(rgb.shape[:2], 1e9, np.float32)})

@@ -246,3 +246,53 @@ def test_warm_up_then_reset_gives_the_same_frames(tmp_path, impl):
     for i in (1, 3):
         a, b = (read_color(tmp_path / d / f"frame_{i:04d}.exr") for d in ("warm", "cold"))
         np.testing.assert_array_equal(a, b)
+
+
+def test_half_outputs_are_converted_by_the_denoiser_and_equal_the_hosts_conversion(tmp_path, impl):
+    """A half EXR output without previews: the denoiser returns the colour in half (on the device for
+    OpenCL); the file holds exactly the float result rounded to half, clamped where it is beyond the range."""
+    from denoiser import Denoiser, ReferenceDenoiser
+    from denoiser.io import read_exr, read_frame
+    from denoiser.io.canonical import HALF_MAX
+
+    _seq(tmp_path, range(1, 4))
+    hot = read_frame(tmp_path / "frame_0002.exr")
+    hot.color[:, :8] *= 1e6  # beyond half's range after denoising too
+    write_canonical(tmp_path / "frame_0002.exr", hot)
+    asked = []
+
+    class Recording:
+        def __init__(self, w, h):
+            self.den = Denoiser(w, h, device=impl) if impl is not None else ReferenceDenoiser(w, h)
+
+        def denoise(self, frame, half=False):
+            asked.append(half)
+            return self.den.denoise(frame, half=half)
+
+        def reset(self):
+            self.den.reset()
+
+    job = plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o"))
+    assert job.half_colour()
+    s = run_denoise(job, Recording, warmup=False)
+    assert asked == [True] * 3
+    fresh = Denoiser(16, 12, device=impl) if impl is not None else ReferenceDenoiser(16, 12)
+    beyond = 0
+    for i in (1, 2, 3):
+        want = fresh.denoise(read_frame(tmp_path / f"frame_{i:04d}.exr"))
+        with np.errstate(over="ignore"):
+            beyond += int(np.isinf(want.astype(np.float16)).sum())  # what rounds past the range: clamped
+        want = np.clip(want, -HALF_MAX, HALF_MAX).astype(np.float16)
+        ch = read_exr(tmp_path / "o" / f"frame_{i:04d}.exr")
+        got = np.stack([ch[c] for c in "RGB"], -1)
+        assert got.dtype == np.float16
+        np.testing.assert_array_equal(got.view(np.uint16), want.view(np.uint16))
+    assert s.clamped == beyond > 0
+    # float outputs, or previews (made from the float colour), keep the float result
+    for kw in ({"half": False}, {"preview": "png"}):
+        asked.clear()
+        job = plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / f"o{len(kw)}{sorted(kw)[0]}"),
+                           **kw)
+        assert not job.half_colour()
+        run_denoise(job, Recording, warmup=False)
+        assert asked == [False] * 3

@@ -49,6 +49,26 @@ def test_pack_half3_rounds_like_numpy(case):
     np.testing.assert_array_equal(got, ref.to_half(a))
 
 
+def test_to_half_rounds_like_numpy_at_every_magnitude(case):
+    """pack.cl's to_half (the output for a half image): numpy's astype(float16) bit for bit, subnormal halves,
+    values that round up to the next exponent, and beyond the range (inf) included; NaN stays NaN."""
+    hx, rng, *_ = case
+    n = 3 * hx.W * hx.H
+    a = (rng.normal(size=n) * 10.0 ** rng.uniform(-9, 6, n)).astype(F)  # halves' subnormals to beyond 65504
+    special = [np.nan, np.inf, -np.inf, 65519.0, 65520.0, -0.0, 2.0 ** -25, 2.0 ** -24 * 1.5, 1e-40]
+    a[: min(n, len(special))] = special[: min(n, len(special))]
+    out = hx.buf(np.full(n + 40, 7.0, np.float16))  # 40 values past the end must stay as they are
+    hx.passes.to_half(hx.buf(a), out, n)
+    got = hx.read_raw(out, (n + 40,), np.float16)
+    assert (got[n:] == 7.0).all()
+    got = got[:n]
+    with np.errstate(over="ignore"):
+        want = a.astype(np.float16)
+    nan = np.isnan(want)
+    np.testing.assert_array_equal(np.isnan(got), nan)
+    np.testing.assert_array_equal(got[~nan].view(np.uint16), want[~nan].view(np.uint16))
+
+
 def test_pack_history_matches_numpy_and_keeps_16_bits_at_any_brightness(case):
     from denoiser.passes import HISTORY_EXP_BIAS
 

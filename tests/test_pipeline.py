@@ -207,6 +207,27 @@ def test_opencl_equals_numpy_over_a_moving_sequence(cl_device):
     assert x[8, 40, 0] > 5.0  # the emitter keeps its emission
 
 
+def test_half_output_is_the_float_output_rounded(cl_device):
+    """denoise(frame, half=True), converted on the device, is denoise(frame) rounded to half bit for bit, on
+    both implementations, with the history unchanged by it (the frames after it equal too)."""
+    w, h = 53, 29
+    seq = synthetic.sequence(w, h, 4, speed=2.0, seed=3)
+    for s in (DenoiserSettings(), DenoiserSettings(atrous_iterations=0)):  # (0: the output is accumulation's)
+        for make_den in (lambda s=s: Denoiser(w, h, s, device=cl_device), lambda s=s: ReferenceDenoiser(w, h, s)):
+            a, b = make_den(), make_den()
+            for k, (f, _) in enumerate(seq):
+                x = a.denoise(f)
+                y = b.denoise(f, half=(k % 2 == 0))
+                if k % 2:
+                    np.testing.assert_array_equal(x, y)
+                else:
+                    assert y.dtype == np.float16 and y.shape == (h, w, 3)
+                    np.testing.assert_array_equal(y.view(np.uint16), x.astype(np.float16).view(np.uint16))
+                # the debug outputs of a half frame are those of a float one (the conversion overwrites none)
+                np.testing.assert_array_equal(a.variance(), b.variance())
+                np.testing.assert_array_equal(a.history_length(), b.history_length())
+
+
 def test_large_object_ids_keep_objects_apart(make):
     """Ids past 16 bits (instance << 16 | object) are folded on the device: 1 and 0x10000, which a plain
     id ^ (id >> 16) merges, must stay two objects: where the id under a still pixel changes, its history

@@ -502,6 +502,46 @@ def test_raw_through_the_opencl_engine_equals_the_library(cl_device, where):
             eng.close()
 
 
+@pytest.mark.skipif(have_opencl_pipeline() is not None, reason=str(have_opencl_pipeline()))
+def test_half_answers_are_converted_on_the_device_and_equal_the_float_ones_rounded(cl_device, monkeypatch):
+    """In process, a half answer (raw or EXR) asks the OpenCL denoiser for half (converted on its device);
+    the body is the library's float result rounded to half, bit for bit; float answers ask for float."""
+    from denoiser import Denoiser, DenoiserSettings
+    from denoiser.io import read_exr
+    from denoiser.pipeline import Denoiser as PipelineDenoiser
+    from server.engine import Engine
+
+    asked = []
+    plain = PipelineDenoiser.denoise
+
+    def spy(self, frame, half=False):
+        asked.append(half)
+        return plain(self, frame, half)
+
+    with TestClient(create_app(ServerConfig(warmup=False), engine=Engine(cl_device))) as c:
+        sid = _session(c)
+        local = Denoiser(W, H, DenoiserSettings(), device=cl_device)
+        monkeypatch.setattr(PipelineDenoiser, "denoise", spy)
+        for t, accept in enumerate((rawframe.MEDIA_TYPE, "image/x-exr", rawframe.MEDIA_TYPE)):
+            f = full_frame(seed=5, index=t)
+            sent = rawframe.decode_frame(rawframe.encode_frame(f, "half"), index=t)
+            r = c.post(f"/v1/sessions/{sid}/frames", content=rawframe.encode_frame(f, "half"),
+                       headers={**RAW, "Accept": accept})
+            assert r.status_code == 200, r.text
+            if accept == "image/x-exr":
+                ch = read_exr(r.content)
+                got = np.stack([ch[k] for k in "RGB"], -1)
+            else:
+                got = rawframe.decode_planes(r.content).planes["color"]  # as stored
+            want = plain(local, sent).astype(np.float16)
+            assert got.dtype == np.float16
+            np.testing.assert_array_equal(got.view(np.uint16), want.view(np.uint16))
+        r = c.post(f"/v1/sessions/{sid}/frames?float=true", content=rawframe.encode_frame(full_frame(seed=5, index=3),
+                   "half"), headers={**RAW, "Accept": rawframe.MEDIA_TYPE})
+        assert r.status_code == 200, r.text
+    assert asked == [True, True, True, False]
+
+
 def test_decoding_runs_in_the_pool_and_overlaps(monkeypatch, client):
     """Two sessions' bodies decode at the same time, off the event loop: /healthz answers meanwhile. No
     clock: both decodes must be inside the decoder at once (a barrier), and /healthz must answer while

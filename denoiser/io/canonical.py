@@ -48,8 +48,21 @@ class FrameFormatError(ValueError):
 
 
 def to_half(a: np.ndarray) -> tuple[np.ndarray, int]:
-    """`a` as float16, clamped to ±HALF_MAX with NaN set to 0, and how many values that changed."""
+    """`a` as float16, clamped to ±HALF_MAX with NaN set to 0, and how many values that changed.
+
+    Already float16 (``Denoiser.denoise(frame, half=True)``, converted on the device): only its infinite
+    and NaN values are set and counted; a value rounded to ±HALF_MAX from just above it is not counted."""
     a = np.asarray(a)
+    if a.dtype == np.float16:
+        bits = a.view(np.uint16)
+        special = (bits & 0x7C00) == 0x7C00  # exponent all ones: ±inf or NaN
+        bad = int(np.count_nonzero(special))
+        if bad:
+            a = a.copy()
+            nan = special & ((bits & 0x03FF) != 0)
+            a[special] = np.copysign(np.float16(HALF_MAX), a[special])
+            a[nan] = 0
+        return a, bad
     if a.size and a.dtype.kind == "f" and -HALF_MAX <= a.min() and a.max() <= HALF_MAX:  # NaN fails both
         return a.astype(np.float16), 0  # the common case: two reductions and one cast, no temporaries
     a = np.asarray(a, dtype=np.float32)

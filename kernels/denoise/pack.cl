@@ -8,7 +8,11 @@
  * largest channel m = f 2^e (f in [0.5, 1), frexp) gives a shared exponent e, clamped to
  * [HISTORY_EXP_MIN, HISTORY_EXP_MAX] and stored biased by HISTORY_EXP_BIAS in a byte plane, and each
  * channel is stored as the 16-bit fraction q = rint(c 2^-e HISTORY_UNORM) (negative values as 0):
- * the largest channel to within 2^-16 of itself at any brightness. common.h's load_history reads it. */
+ * the largest channel to within 2^-16 of itself at any brightness. common.h's load_history reads it.
+ * to_half: the output for an image stored as half: n float32 values (the interleaved (H,W,3) result seen
+ * as one row of 3 W H values) -> the same layout in half, rounded to nearest even; values beyond half's
+ * range become infinite and NaN stays NaN (the host clamps and counts those, as it does for its own
+ * conversion). */
 #include "common.h"
 
 __kernel void pack_half3(const __global float *src, __global half *dst, const ElementParams p)
@@ -20,6 +24,16 @@ __kernel void pack_half3(const __global float *src, __global half *dst, const El
     store_row_half(dst, i0, 0, n, r);
     store_row_half(dst + n, i0, 0, n, g);
     store_row_half(dst + 2 * n, i0, 0, n, b);
+}
+
+__kernel void to_half(const __global float *src, __global half *dst, const ElementParams p)
+{
+    const int n = p.n;
+    const int i0 = get_global_id(0) * VW;
+    if (i0 >= n)
+        return;
+    intV inside;
+    store_row_half(dst, i0, 0, n, load_row(src, i0, 0, n, &inside));
 }
 
 __kernel void pack_history(const __global float *src, __global ushort *dst, const ElementParams p)

@@ -42,7 +42,7 @@ from denoiser.io.layout import parse_mapping
 from denoiser.io.preview import PreviewLook, resolve_look, write_png
 from denoiser.io.reader import read_aov_frame, read_frame
 from denoiser.io.writer import windows, write_edited_copy
-from denoiser.pipeline import AOVS, read_aovs
+from denoiser.pipeline import AOVS, denoises_half, read_aovs
 from svgf.jobs.args import parse_frames, parse_index_list
 from svgf.jobs.outputs import (
     OUTPUT_MODES,
@@ -144,6 +144,17 @@ class DenoiseJob:
 
     def layer_names(self) -> list[str | None]:
         return [t.layer for t in self.targets] if self.targets else [None]
+
+    def half_colour(self) -> bool:
+        """Whether every denoised colour this job writes is stored as half (so the denoiser may return it
+        converted): EXR outputs in half, and no previews (those are made from the float colour)."""
+        if not self.half or self.image_format is not None or self.previews or self.layer_previews:
+            return False
+        if self.output_mode == "rgb":
+            return True
+        replace = self.output_mode == "replace"
+        return bool(self.targets) and all((t.replace_type if replace else t.read_type) == "half"
+                                          for t in self.targets)
 
     def mapping_for(self, layer: str | None):
         """The reader's mapping for one view layer (None: the job's mapping as given)."""
@@ -425,6 +436,7 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
     log_key = f"sequence-{id(job)}-{time.monotonic_ns()}"  # the mapping line once per run (and on change)
     n = len(job.items)
     frame_writer = _FrameWriter(job)
+    half = job.half_colour()  # the denoiser converts the colour to half (on the device: Denoiser)
 
     def reader():
         while True:
@@ -492,6 +504,7 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
     for th in readers + writers:
         th.start()
     dens: dict = {}
+    in_half: dict = {}  # layer -> whether its denoiser returns the colour in half (converted on its device)
     first_src = None
     prev_index = None
     gaps = _gap_starts(job)
@@ -513,8 +526,9 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
                 t = time.perf_counter()
                 for layer, fr in frs.items():
                     den = dens[layer] = make_denoiser(fr.width, fr.height)
+                    in_half[layer] = half and denoises_half(den)
                     if warmup:  # the first launches build the kernels: inside the setup time, not the fps
-                        den.denoise(fr)
+                        den.denoise(fr, half=True) if in_half[layer] else den.denoise(fr)
                         den.reset()
                 summ.setup_s = time.perf_counter() - t
             for fr in frs.values():
@@ -532,7 +546,8 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
             for layer, fr in frs.items():
                 summ.sanitized += fr.sanitized
                 den = dens[layer]
-                results[layer] = (den.denoise(fr), read_aovs(den, job.aovs) if job.aovs else {})
+                rgb = den.denoise(fr, half=True) if in_half[layer] else den.denoise(fr)
+                results[layer] = (rgb, read_aovs(den, job.aovs) if job.aovs else {})
             summ.denoise_s += time.perf_counter() - t
             del frs, fr0
             if write_err:
