@@ -100,8 +100,13 @@ class SharedBlock:
             os.close(fd)
 
     def views(self, width: int, height: int) -> dict[str, np.ndarray]:
+        """Each plane's array; ``out_half``: the first half of ``out``'s bytes as (H, W, 3) float16 (a colour
+        the worker's denoiser rounded to half for a half answer)."""
         layout, _ = block_layout(width, height)
-        return {k: np.ndarray(shape, dt, buffer=self.map, offset=off) for k, (off, shape, dt) in layout.items()}
+        v = {k: np.ndarray(shape, dt, buffer=self.map, offset=off) for k, (off, shape, dt) in layout.items()}
+        off, shape, _ = layout["out"]
+        v["out_half"] = np.ndarray(shape, np.float16, buffer=self.map, offset=off)
+        return v
 
     def unlink(self) -> None:
         """Remove the file: the memory stays mapped in both processes and is freed with the last map,
@@ -185,14 +190,22 @@ class _Child:
         self.sessions[key] = (den, block, block.views(width, height))
         return den.memory_bytes()
 
-    def op_denoise(self, key: str, present: tuple[str, ...], index: int) -> int:
+    def op_denoise(self, key: str, present: tuple[str, ...], index: int, half: bool = False) -> tuple[int, bool]:
+        """Denoise the block's frame into ``out`` (float32), or with `half` into ``out_half`` where the
+        denoiser rounds it (on its device); returns (device memory, whether ``out_half`` was written)."""
         from denoiser.frame import Frame, GBuffer
+        from denoiser.pipeline import denoises_half
 
         den, _, v = self.sessions[key]
         gb = GBuffer(**{k: v[k] for k in GBUFFER_FIELDS if k in present})
-        v["out"][...] = den.denoise(Frame(v["color"], gb, index=index))
+        frame = Frame(v["color"], gb, index=index)
+        half = bool(half) and denoises_half(den)
+        if half:
+            v["out_half"][...] = den.denoise(frame, half=True)
+        else:
+            v["out"][...] = den.denoise(frame)
         v["history"][...] = den.history_length()
-        return den.memory_bytes()
+        return den.memory_bytes(), half
 
     def op_variance(self, key: str) -> np.ndarray:
         return self.sessions[key][0].variance()
@@ -503,7 +516,8 @@ class RemoteDenoiser:
             self._block.unlink()  # the child has it mapped (or failed): nothing stays in /dev/shm
         self._history: np.ndarray | None = None
 
-    def denoise(self, frame) -> np.ndarray:
+    def denoise(self, frame, half: bool = False) -> np.ndarray:
+        """The colour (H, W, 3) float32, or with `half` float16 rounded by the worker's denoiser."""
         frame.validate(self.height, self.width)
         if getattr(frame, "reshade", None) is not None:
             raise InvalidArgument("reshade: re-shaded samples are not carried to the service's worker processes "
@@ -516,10 +530,10 @@ class RemoteDenoiser:
             if a is not None:
                 v[k][...] = a
                 present.append(k)
-        self._memory = self._engine._call("denoise", self.key, tuple(present), int(frame.index),
-                                          generation=self.generation)
+        self._memory, in_half = self._engine._call("denoise", self.key, tuple(present), int(frame.index), bool(half),
+                                                   generation=self.generation)
         self._history = v["history"].copy()
-        return v["out"].copy()
+        return v["out_half"].copy() if in_half else v["out"].copy()
 
     def history_length(self) -> np.ndarray:
         if self._history is None:

@@ -503,43 +503,53 @@ def test_raw_through_the_opencl_engine_equals_the_library(cl_device, where):
 
 
 @pytest.mark.skipif(have_opencl_pipeline() is not None, reason=str(have_opencl_pipeline()))
-def test_half_answers_are_converted_on_the_device_and_equal_the_float_ones_rounded(cl_device, monkeypatch):
-    """In process, a half answer (raw or EXR) asks the OpenCL denoiser for half (converted on its device);
-    the body is the library's float result rounded to half, bit for bit; float answers ask for float."""
+@pytest.mark.parametrize("where", ["in process", "worker process"])
+def test_half_answers_are_converted_on_the_device_and_equal_the_float_ones_rounded(cl_device, monkeypatch, where):
+    """A half answer (raw or EXR) asks the denoiser for half (the OpenCL one converts on its device, in this
+    process or in the worker, which writes it into the shared block); the body is the library's float
+    result rounded to half, bit for bit; float answers ask for float."""
     from denoiser import Denoiser, DenoiserSettings
     from denoiser.io import read_exr
     from denoiser.pipeline import Denoiser as PipelineDenoiser
     from server.engine import Engine
+    from server.worker import RemoteDenoiser, WorkerEngine
 
     asked = []
-    plain = PipelineDenoiser.denoise
+    cls = RemoteDenoiser if where == "worker process" else PipelineDenoiser
+    plain, local_denoise = cls.denoise, PipelineDenoiser.denoise
 
     def spy(self, frame, half=False):
         asked.append(half)
         return plain(self, frame, half)
 
-    with TestClient(create_app(ServerConfig(warmup=False), engine=Engine(cl_device))) as c:
-        sid = _session(c)
-        local = Denoiser(W, H, DenoiserSettings(), device=cl_device)
-        monkeypatch.setattr(PipelineDenoiser, "denoise", spy)
-        for t, accept in enumerate((rawframe.MEDIA_TYPE, "image/x-exr", rawframe.MEDIA_TYPE)):
-            f = full_frame(seed=5, index=t)
-            sent = rawframe.decode_frame(rawframe.encode_frame(f, "half"), index=t)
-            r = c.post(f"/v1/sessions/{sid}/frames", content=rawframe.encode_frame(f, "half"),
-                       headers={**RAW, "Accept": accept})
+    eng = WorkerEngine(None, threads=2, deadline_s=60.0) if where == "worker process" else Engine(cl_device)
+    try:
+        with TestClient(create_app(ServerConfig(warmup=False), engine=eng)) as c:
+            sid = _session(c)
+            local = Denoiser(W, H, DenoiserSettings(), device=cl_device)
+            monkeypatch.setattr(cls, "denoise", spy)
+            for t, accept in enumerate((rawframe.MEDIA_TYPE, "image/x-exr", rawframe.MEDIA_TYPE)):
+                f = full_frame(seed=5, index=t)
+                sent = rawframe.decode_frame(rawframe.encode_frame(f, "half"), index=t)
+                r = c.post(f"/v1/sessions/{sid}/frames", content=rawframe.encode_frame(f, "half"),
+                           headers={**RAW, "Accept": accept})
+                assert r.status_code == 200, r.text
+                if accept == "image/x-exr":
+                    ch = read_exr(r.content)
+                    got = np.stack([ch[k] for k in "RGB"], -1)
+                else:
+                    got = rawframe.decode_planes(r.content).planes["color"]  # as stored
+                want = local_denoise(local, sent).astype(np.float16)
+                assert got.dtype == np.float16
+                np.testing.assert_array_equal(got.view(np.uint16), want.view(np.uint16))
+            body = rawframe.encode_frame(full_frame(seed=5, index=3), "half")
+            r = c.post(f"/v1/sessions/{sid}/frames?float=true", content=body,
+                       headers={**RAW, "Accept": rawframe.MEDIA_TYPE})
             assert r.status_code == 200, r.text
-            if accept == "image/x-exr":
-                ch = read_exr(r.content)
-                got = np.stack([ch[k] for k in "RGB"], -1)
-            else:
-                got = rawframe.decode_planes(r.content).planes["color"]  # as stored
-            want = plain(local, sent).astype(np.float16)
-            assert got.dtype == np.float16
-            np.testing.assert_array_equal(got.view(np.uint16), want.view(np.uint16))
-        r = c.post(f"/v1/sessions/{sid}/frames?float=true", content=rawframe.encode_frame(full_frame(seed=5, index=3),
-                   "half"), headers={**RAW, "Accept": rawframe.MEDIA_TYPE})
-        assert r.status_code == 200, r.text
-    assert asked == [True, True, True, False]
+        assert asked == [True, True, True, False]
+    finally:
+        if hasattr(eng, "close"):
+            eng.close()
 
 
 def test_decoding_runs_in_the_pool_and_overlaps(monkeypatch, client):
