@@ -3,7 +3,8 @@
 
 Methods: the noisy input; temporal accumulation only; à-trous spatial only; SVGF with the current
 `DenoiserSettings` defaults; SVGF ablations (outlier removal off, history clamping flipped, no
-demodulation, albedo accumulation, the temporal gradient and its relighting flipped, the other
+demodulation, albedo accumulation, the temporal gradient and its relighting flipped, the re-shaded samples
+flipped (the tracer's datasets carry them: `denoiser.io.canonical.RESHADE_CHANNELS`), the other
 à-trous iteration count of 4/5, the other feedback taps of -1/0/1); Intel OIDN per frame (pyoidn, quality high,
 albedo + normal with OIDN's default noisy-auxiliary model, and the same with ``cleanAux``), and the
 quality preset (OIDN followed by the stabiliser), when pyoidn is installed.
@@ -40,6 +41,7 @@ than temporal-only and spatial-only; the quality preset >= OIDN + 0.5 dB, FLIP <
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import platform
 import sys
 import time
@@ -101,6 +103,9 @@ def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
          d.replace(antilag=not d.antilag)),
         ("svgf, relighting off" if d.antilag_relight else "svgf, relighting on",
          d.replace(antilag=True, antilag_relight=not d.antilag_relight)),
+        # (the tracer's datasets carry re-shaded samples; on others the row equals svgf)
+        ("svgf, re-shaded samples off" if d.antilag_reshade else "svgf, re-shaded samples on",
+         d.replace(antilag_reshade=not d.antilag_reshade)),
     ]
     out.append(("svgf, energy correction off" if d.energy_block else "svgf, energy correction on",
                 d.replace(energy_block=0 if d.energy_block else 8)))
@@ -442,8 +447,9 @@ def score_sequence(ds_root: Path, manifest: dict, seq: dict, device, flip_every:
                 outs[name] = oidn_denoise(frame, quality="high", aux="clean")
             elif s == "quality":
                 outs[name] = stabs[name].step(frame, outs["oidn"])
-            else:
-                outs[name] = dens[name].denoise(frame)
+            else:  # samples for another block than a variant's antilag_block: that variant goes without
+                fits = frame.reshade is None or frame.reshade.block == s.antilag_block
+                outs[name] = dens[name].denoise(frame if fits else dataclasses.replace(frame, reshade=None))
             if k >= warmup:
                 secs[name] += time.perf_counter() - t0
         hist = dens["svgf"].history_length()

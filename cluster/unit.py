@@ -130,6 +130,7 @@ def run_job_unit(unit: Unit, job: dict, settings=None, device: str | None = None
     the command's writer (the same bytes as ``svgf denoise``)."""
     import socket
 
+    from denoiser.io.reader import reshade_block_for
     from svgf.jobs.denoise import make_denoiser_factory, plan_denoise, run_denoise
 
     limit_threads(cpus)
@@ -144,7 +145,8 @@ def run_job_unit(unit: Unit, job: dict, settings=None, device: str | None = None
             from denoiser.device import list_devices
 
             device = gpu_device_spec(gpu_ids, list_devices())
-        plan = plan_denoise(**{**job, "frames": frames_spec([f.index for f in unit.frames]), "force": True})
+        plan = plan_denoise(**{**job, "frames": frames_spec([f.index for f in unit.frames]), "force": True,
+                               "reshade_block": reshade_block_for(settings)})
         make = make_denoiser_factory(settings, device=device, reference=reference, preset=preset)
         summ = run_denoise(plan, make, write_only={f.index for f in unit.frames if f.output is not None})
     finally:
@@ -166,7 +168,7 @@ def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bo
     from pathlib import Path
 
     from denoiser.io.canonical import remove_part, write_image
-    from denoiser.io.reader import read_aov_frame, read_frame
+    from denoiser.io.reader import read_aov_frame, read_frame, reshade_block_for
     from denoiser.io.writer import windows
     from denoiser.pipeline import read_aovs
     from svgf.jobs.denoise import make_denoiser_factory
@@ -188,7 +190,8 @@ def run_unit(unit: Unit, settings=None, device: str | None = None, reference: bo
     def read(k: int):
         f = unit.frames[k]
         if set(f.inputs) == {"frame"}:
-            return read_frame(f.inputs["frame"], index=f.index, mapping=unit.mapping, log_key=log_key)
+            return read_frame(f.inputs["frame"], index=f.index, mapping=unit.mapping, log_key=log_key,
+                              reshade_block=reshade_block_for(settings))
         return read_aov_frame(f.inputs, index=f.index, mapping=unit.mapping, log_key=log_key)
 
     def write(f, rgb, aov):
@@ -253,7 +256,7 @@ def run_render_unit(unit: RenderUnit, settings=None, device: str | None = None, 
 
     from datasets_gen.build import mean_motion
     from denoiser.device import Device, list_devices
-    from denoiser.io.canonical import remove_part, write_canonical
+    from denoiser.io.canonical import RESHADE_BLOCK, remove_part, write_canonical
     from tracer import reference_seed, scenes
     from tracer.pathtracer import PathTracer
 
@@ -283,7 +286,7 @@ def run_render_unit(unit: RenderUnit, settings=None, device: str | None = None, 
                      f"{res.setup_s:.3f} s")
         for k, f in enumerate(unit.frames):
             t = time.perf_counter()
-            frame = pt.render(f.index, spp=unit.spp)
+            frame = pt.render(f.index, spp=unit.spp, reshade_block=RESHADE_BLOCK)
             t1 = time.perf_counter()
             write_canonical(f.output, frame, half=unit.half)
             stat = {"mean_motion_px": mean_motion(frame), "noisy_s": round(t1 - t, 3)}

@@ -98,6 +98,7 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
     "per_frame": {frame: {"mean_motion_px", "noisy_s", "reference_s"}}}}}``."""
     from denoiser.device import Device
     from denoiser.io import read_canonical, write_canonical
+    from denoiser.io.canonical import RESHADE_BLOCK
     from tracer import reference_seed
     from tracer import scenes as scene_lib
     from tracer.pathtracer import PathTracer
@@ -202,7 +203,7 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
             bar = tqdm(todo, desc=f"{ds.name}/{seq.scene}", unit="frame", disable=not progress)
             for k, f in enumerate(bar):
                 t0 = time.perf_counter()
-                frame = pt.render(f, spp=ds.spp)
+                frame = pt.render(f, spp=ds.spp, reshade_block=RESHADE_BLOCK)
                 t1 = time.perf_counter()
                 rf = ref.render(f, spp=seq.reference_spp)
                 t2 = time.perf_counter()
@@ -216,6 +217,13 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
                 _write_manifest(mpath, manifest)
                 if echo and not progress:
                     echo(f"  frame {f} ({k + 1}/{len(todo)}): {t2 - t0:.1f} s")
+        if elsewhere is None:
+            stale = [f for f in ds.frames if _rendered(out, seq.scene, f) and not _has_reshade(out, seq.scene, f)]
+            if stale:
+                if dev is None:
+                    dev = device if isinstance(device, Device) else (Device.select(device) if device
+                                                                      else Device.default())
+                _add_reshade(out, ds, seq, stale, dev, write_canonical, read_canonical, echo)
         _refresh(entry, out, ds, read_canonical)
         _write_manifest(mpath, manifest)
     manifest["complete"] = all(e["complete"] for e in manifest["sequences"])
@@ -225,6 +233,38 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
 
 def _path(out: Path, scene: str, kind: str, frame: int) -> Path:
     return out / layout(scene, kind, frame)
+
+
+def _has_reshade(out: Path, scene: str, frame: int) -> bool:
+    """The noisy frame carries the tracer's re-shaded samples (denoiser.io.canonical.RESHADE_CHANNELS)."""
+    from denoiser.io.canonical import RESHADE_CHANNELS
+    from denoiser.io.header import read_header
+
+    names = {c.name for part in read_header(_path(out, scene, "noisy", frame)).parts for c in part.channels}
+    return all(c in names for c in RESHADE_CHANNELS)
+
+
+def _add_reshade(out: Path, ds: Dataset, seq, frames: list[int], dev, write_canonical, read_canonical, echo) -> None:
+    """Noisy frames rendered before the tracer wrote re-shaded samples get them: each is rendered again at its
+    spp with its samples and rewritten; where the colour differs from the file's (another tracer version),
+    the file's colour is kept and so are its samples' absence (a warning says so). References stay."""
+    from denoiser.io.canonical import RESHADE_BLOCK
+    from tracer import scenes as scene_lib
+    from tracer.pathtracer import PathTracer
+
+    pt = PathTracer(scene_lib.get(seq.scene), ds.width, ds.height, seed=seq.seed, device=dev)
+    kept = []
+    for f in frames:
+        p = _path(out, seq.scene, "noisy", f)
+        old = read_canonical(p, index=f, reshade_block=None)
+        new = pt.render(f, spp=ds.spp, reshade_block=RESHADE_BLOCK)
+        if np.array_equal(old.color, new.color):
+            write_canonical(p, new)
+        else:
+            kept.append(f)
+    if echo:
+        echo(f"{ds.name}/{seq.scene}: re-shaded samples added to {len(frames) - len(kept)} noisy frames"
+             + (f"; frames {kept} were rendered by another tracer version and stay without them" if kept else ""))
 
 
 def _rendered(out: Path, scene: str, frame: int) -> bool:

@@ -86,7 +86,8 @@ def decode_frame(data: bytes, index: int, *, max_size: tuple[int, int],
                        f"{expect[0]}x{expect[1]} (a new resolution needs a new session)")
     budget = default_max_decoded_bytes(max_size) if max_decoded_bytes is None else int(max_decoded_bytes)
     try:
-        return read_frame(data, index=index, max_decoded_bytes=budget)
+        # re-shaded samples (reshade.R/G/B) are not read: the worker processes do not carry them
+        return read_frame(data, index=index, max_decoded_bytes=budget, reshade_block=None)
     except DecodeBudgetError as exc:
         raise ApiError(422, "frame_too_large", exc.explain("the server's max_decoded_bytes")) from exc
     except FrameFormatError as exc:

@@ -545,6 +545,7 @@ def denoise(input, output, frames, mapping, device, reference, preset, aov, prev
 
     from denoiser.io.canonical import FrameFormatError
     from denoiser.io.header import DecodeBudgetError
+    from denoiser.io.reader import reshade_block_for
     from svgf.jobs.denoise import make_denoiser_factory, plan_denoise, run_denoise
     from svgf.jobs.sequence import SequenceError
 
@@ -571,7 +572,8 @@ def denoise(input, output, frames, mapping, device, reference, preset, aov, prev
         job = plan_denoise(inputs, output, frames=frames, aovs=aov, preview=preview, half=not use_float,
                            compression=compression, mapping=list(mapping) or None, reset_at=reset_at,
                            force=force, skip_missing=skip_missing, max_decoded_bytes=budget,
-                           output_mode=output_mode, layers=layers, ocio_config=ocio_config, view=view)
+                           output_mode=output_mode, layers=layers, ocio_config=ocio_config, view=view,
+                           reshade_block=reshade_block_for(settings))
         for p in job.skipped:
             click.echo(f"warning: {p}: missing, skipped", err=True)
         if not quiet:

@@ -154,3 +154,31 @@ def test_demo_renders_denoises_and_writes_outputs(tmp_path, cl_device):
     assert "| svgf |" in (out / "metrics.md").read_text()
     with pytest.raises(ValueError, match="warm-up"):
         run_demo(tmp_path / "x", width=8, height=8, frames=3, echo=lambda s: None)
+
+
+def test_noisy_frames_carry_re_shaded_samples_and_old_ones_get_them(ci_tiny, cl_device):
+    """The tracer's datasets store its re-shaded samples in the noisy EXRs; a frame written before that
+    (no reshade channels) gets them on the next build, its colour unchanged and its reference untouched."""
+    from denoiser.io import read_canonical, write_canonical
+    from denoiser.io.canonical import RESHADE_BLOCK
+    from tracer import scenes
+    from tracer.pathtracer import PathTracer
+
+    root, _ = ci_tiny
+    seq = root / "ci-tiny" / "cornell-moving"
+    p, r = seq / "noisy" / "frame_0004.exr", seq / "reference" / "frame_0004.exr"
+    want = PathTracer(scenes.get("cornell-moving"), 64, 64, seed=0, device=cl_device).render(
+        4, spp=1, reshade_block=RESHADE_BLOCK)
+    got = read_canonical(p, index=4)
+    assert got.reshade is not None and got.reshade.block == RESHADE_BLOCK
+    np.testing.assert_array_equal(got.reshade.pixel, want.reshade.pixel)
+    np.testing.assert_array_equal(got.reshade.color, want.reshade.color)
+    bare = read_canonical(p, index=4, reshade_block=None)
+    assert bare.reshade is None
+    write_canonical(p, bare)  # as an older build wrote it
+    ref_mtime = r.stat().st_mtime_ns
+    build("ci-tiny", root=root, device=cl_device)
+    again = read_canonical(p, index=4)
+    np.testing.assert_array_equal(again.color, got.color)
+    np.testing.assert_array_equal(again.reshade.color, want.reshade.color)
+    assert r.stat().st_mtime_ns == ref_mtime

@@ -221,3 +221,92 @@ def test_bad_samples_are_refused_and_lose_nothing(cl_device):
     assert den.frames == 1
     for f, w_ in zip((f1, f2), want[1:], strict=True):
         np.testing.assert_array_equal(den.denoise(f), w_)
+
+
+def test_samples_round_trip_through_the_canonical_exr(tmp_path, tracer_frames):
+    """write_canonical stores the samples as reshade.R/G/B (float32, NaN without a sample, also in a half
+    file); read_frame and read_canonical give them back bit for bit, grouped by the block asked for."""
+    from denoiser.io import read_frame, write_canonical
+    from denoiser.io.canonical import RESHADE_BLOCK, RESHADE_CHANNELS, read_canonical, read_channels
+
+    assert RESHADE_BLOCK == DenoiserSettings().antilag_block
+    _, frames = tracer_frames["fence"]
+    fr = frames[1]
+    fr = Frame(fr.color, fr.gbuffer, index=fr.index,
+               reshade=Reshade(4, np.where(np.arange(fr.reshade.pixel.size).reshape(fr.reshade.pixel.shape) % 7 == 0,
+                                            -1, fr.reshade.pixel).astype(np.int32), fr.reshade.color))
+    for half in (False, True):
+        p = tmp_path / f"f{half}.exr"
+        write_canonical(p, fr, half=half)
+        ch = read_channels(p)
+        assert all(ch[c].dtype == np.float32 for c in RESHADE_CHANNELS)
+        assert np.isfinite(ch["reshade.R"]).sum() == (fr.reshade.pixel >= 0).sum()
+        for back in (read_frame(p, index=fr.index), read_canonical(p, index=fr.index)):
+            has = fr.reshade.pixel >= 0
+            np.testing.assert_array_equal(back.reshade.pixel, fr.reshade.pixel)
+            np.testing.assert_array_equal(back.reshade.color[has], fr.reshade.color[has])
+    two = read_frame(tmp_path / "fFalse.exr", reshade_block=2)  # finer blocks: each holds at most one
+    assert two.reshade.block == 2 and (two.reshade.pixel >= 0).sum() == (fr.reshade.pixel >= 0).sum()
+    assert read_frame(tmp_path / "fFalse.exr", reshade_block=None).reshade is None
+
+
+def test_samples_for_a_smaller_block_are_skipped_with_a_warning_or_refused(tmp_path, tracer_frames, caplog):
+    from denoiser.io import FrameFormatError, read_frame, write_canonical
+    from denoiser.io.canonical import ReshadeBlockError, read_canonical
+
+    _, frames = tracer_frames["fence"]
+    p = tmp_path / "f.exr"
+    write_canonical(p, frames[0])
+    with caplog.at_level("WARNING", logger="svgf.io"):
+        fr = read_frame(p, reshade_block=8, log_key="seq")
+        read_frame(p, reshade_block=8, log_key="seq")
+    assert fr.reshade is None
+    said = [r.getMessage() for r in caplog.records if "reshade" in r.getMessage()]
+    assert len(said) == 1 and "8x8" in said[0] and "denoising without them" in said[0]
+    with pytest.raises(ReshadeBlockError, match="set antilag_block"):
+        read_canonical(p, reshade_block=8)
+    # a sample finite in some channels only is a broken file
+    from denoiser.io.canonical import _write as write_channels
+    from denoiser.io.canonical import read_channels
+
+    ch = read_channels(p)
+    y, x = np.argwhere(np.isfinite(ch["reshade.R"]))[0]
+    ch["reshade.G"][y, x] = np.nan
+    write_channels(tmp_path / "bad.exr", ch, "zip")
+    with pytest.raises(FrameFormatError, match=r"reshade: pixel .* some of"):
+        read_frame(tmp_path / "bad.exr")
+
+
+def test_svgf_denoise_uses_the_samples_of_its_input(tmp_path, tracer_frames, cl_device):
+    """`svgf denoise` on the tracer's EXRs (with samples) gives what the library gives for the frames with
+    their samples, not without (fence: the samples change the gradient); --no-antilag-reshade reads none."""
+    from click.testing import CliRunner
+
+    from denoiser.io import read_color, write_canonical
+    from svgf.cli import cli
+
+    _, frames = tracer_frames["fence"]
+    for fr in frames:
+        write_canonical(tmp_path / "in" / f"frame_{fr.index:04d}.exr", fr)
+    with_s, without = Denoiser(40, 24, device=cl_device), Denoiser(40, 24, device=cl_device)
+    want = [with_s.denoise(fr) for fr in frames][-1]
+    plain = [without.denoise(Frame(fr.color, fr.gbuffer, index=fr.index)) for fr in frames][-1]
+    assert not np.array_equal(want, plain)
+    for args, expect in (((), want), (("--no-antilag-reshade",), plain)):
+        out = tmp_path / f"out{len(args)}"
+        res = CliRunner().invoke(cli, ["denoise", str(tmp_path / "in" / "frame_####.exr"), "-o", str(out), "--float",
+                                        "-q", *args, *(["--device", cl_device.info.spec] if cl_device else [])])
+        assert res.exit_code == 0, res.output
+        got = read_color(out / f"frame_{frames[-1].index:04d}.exr")
+        np.testing.assert_array_equal(got, expect)
+
+
+def test_the_service_does_not_read_samples_from_exr_bodies(tracer_frames, tmp_path):
+    """Its worker processes do not carry them: an EXR body with reshade channels is denoised without."""
+    from denoiser.io import write_canonical
+    from server.codec import decode_frame
+
+    _, frames = tracer_frames["fence"]
+    write_canonical(tmp_path / "f.exr", frames[0])
+    fr = decode_frame((tmp_path / "f.exr").read_bytes(), 0, max_size=(4096, 4096))
+    assert fr.reshade is None

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import OpenEXR
 
-from denoiser.frame import Frame, GBuffer
+from denoiser.frame import Frame, GBuffer, Reshade
 from denoiser.io.encode import encode_scanline, fast_encoding
 
 COMPRESSIONS = {
@@ -38,13 +38,64 @@ CANONICAL = {
     "emission": ("emission.R", "emission.G", "emission.B"),
 }
 
-
 HALF_MAX = 65504.0
 """The largest finite half float: half outputs are clamped to ±HALF_MAX (a larger value would be inf)."""
 
 
 class FrameFormatError(ValueError):
     """A file that is not a readable frame: names the file and what was wrong."""
+
+
+RESHADE_BLOCK = 4
+"""The block size the tracer's re-shaded samples are rendered and read for by default: the denoiser's default
+``antilag_block`` (tests/test_reshade.py checks the two agree)."""
+
+RESHADE_CHANNELS = ("reshade.R", "reshade.G", "reshade.B")
+"""The renderer's re-shaded samples (`denoiser.frame.Reshade`), optional, float32 at full resolution: each
+sample's radiance in the previous frame's scene at the pixel it was traced for, NaN at every other pixel.
+The reader groups them by the denoiser's ``antilag_block`` (at most one sample per block)."""
+
+
+def reshade_planes(reshade: Reshade, height: int, width: int) -> dict[str, np.ndarray]:
+    """`reshade` as the :data:`RESHADE_CHANNELS` planes (NaN where no sample)."""
+    img = np.full((height * width, 3), np.nan, np.float32)
+    has = reshade.pixel >= 0
+    img[reshade.pixel[has]] = reshade.color[has]
+    img = img.reshape(height, width, 3)
+    return {c: np.ascontiguousarray(img[..., i]) for i, c in enumerate(RESHADE_CHANNELS)}
+
+
+class ReshadeBlockError(FrameFormatError):
+    """Re-shaded samples denser than the block they are read for (rendered for a smaller block)."""
+
+
+def reshade_from_planes(planes, block: int, source: str = "") -> Reshade:
+    """The `Reshade` of the :data:`RESHADE_CHANNELS` planes (R, G, B), one sample per `block` x `block`
+    block; FrameFormatError naming `source` when a block holds more than one (the file was rendered for
+    a smaller block: set antilag_block to it; ReshadeBlockError) or a sample is finite in some channels only."""
+    r, g, b = (np.asarray(p, np.float32) for p in planes)
+    h, w = r.shape
+    finite = [np.isfinite(p) for p in (r, g, b)]
+    has = finite[0] | finite[1] | finite[2]
+    if not np.array_equal(has, finite[0] & finite[1] & finite[2]):
+        y, x = np.argwhere(has & ~(finite[0] & finite[1] & finite[2]))[0]
+        raise FrameFormatError(f"{source}: reshade: pixel ({x}, {y}) has a sample in some of "
+                               f"{', '.join(RESHADE_CHANNELS)} only (expected all three finite, or all NaN)")
+    gh, gw = -(-h // block), -(-w // block)
+    ys, xs = np.nonzero(has)
+    gy, gx = ys // block, xs // block
+    count = np.zeros((gh, gw), np.int32)
+    np.add.at(count, (gy, gx), 1)
+    if (count > 1).any():
+        by, bx = np.argwhere(count > 1)[0]
+        raise ReshadeBlockError(f"{source}: reshade: block ({bx}, {by}) of {block}x{block} pixels holds "
+                               f"{count[by, bx]} samples (expected at most one: rendered for a smaller block? "
+                               "set antilag_block to the renderer's reshade block)")
+    pixel = np.full((gh, gw), -1, np.int32)
+    pixel[gy, gx] = ys * w + xs
+    color = np.zeros((gh, gw, 3), np.float32)
+    color[gy, gx] = np.stack([r[ys, xs], g[ys, xs], b[ys, xs]], -1)
+    return Reshade(int(block), pixel, color)
 
 
 def to_half(a: np.ndarray) -> tuple[np.ndarray, int]:
@@ -150,6 +201,8 @@ def write_canonical(path, frame: Frame, half: bool = False, compression: str = "
         ch["motion.Y"] = g.motion[..., 1].astype(np.float32)
     if g.object_id is not None:
         ch["id"] = g.object_id.astype(np.uint32)
+    if frame.reshade is not None:  # float32 always (NaN marks the pixels without a sample)
+        ch.update(reshade_planes(frame.reshade, *g.depth.shape))
     _write(path, ch, compression)
     return clamped
 
@@ -200,8 +253,10 @@ def read_channels(path) -> dict[str, np.ndarray]:
         raise FrameFormatError(f"{path}: not a readable EXR file ({exc})") from exc
 
 
-def frame_from_channels(ch: dict[str, np.ndarray], index: int = 0, source: str = "") -> Frame:
-    """Build a Frame from canonical channel names; FrameFormatError lists what is there if incomplete."""
+def frame_from_channels(ch: dict[str, np.ndarray], index: int = 0, source: str = "",
+                        reshade_block: int | None = RESHADE_BLOCK) -> Frame:
+    """Build a Frame from canonical channel names; FrameFormatError lists what is there if incomplete.
+    Re-shaded samples (:data:`RESHADE_CHANNELS`) are read per `reshade_block` block (None: not read)."""
 
     def get(name, required):
         names = CANONICAL[name]
@@ -222,9 +277,12 @@ def frame_from_channels(ch: dict[str, np.ndarray], index: int = 0, source: str =
     g = GBuffer(normal=get("normal", True), depth=get("depth", True), albedo=get("albedo", False),
                 position=get("position", False), object_id=get("object_id", False),
                 motion=get("motion", False), emission=get("emission", False))
-    return Frame(color, g, index=index)
+    reshade = None
+    if reshade_block is not None and all(c in ch for c in RESHADE_CHANNELS):
+        reshade = reshade_from_planes([ch[c] for c in RESHADE_CHANNELS], reshade_block, source)
+    return Frame(color, g, index=index, reshade=reshade)
 
 
-def read_canonical(path, index: int = 0) -> Frame:
+def read_canonical(path, index: int = 0, reshade_block: int | None = RESHADE_BLOCK) -> Frame:
     """Read a canonical-layout EXR written by :func:`write_canonical` (or any tool using its names)."""
-    return frame_from_channels(read_channels(path), index=index, source=str(path))
+    return frame_from_channels(read_channels(path), index=index, source=str(path), reshade_block=reshade_block)

@@ -13,13 +13,21 @@ no pass indices) are warned about once per sequence (:mod:`denoiser.io.checks`, 
 
 from __future__ import annotations
 
+import logging
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 
 from denoiser.frame import Frame
-from denoiser.io.canonical import FrameFormatError
+from denoiser.io.canonical import (
+    RESHADE_BLOCK,
+    RESHADE_CHANNELS,
+    FrameFormatError,
+    ReshadeBlockError,
+    reshade_from_planes,
+)
 from denoiser.io.checks import run_checks
 from denoiser.io.exr import describe_source, read_exr
 from denoiser.io.header import MAX_DECODED_BYTES
@@ -39,6 +47,8 @@ from denoiser.io.layout import (
 )
 from denoiser.io.reconstruct import rebuild_normal
 
+log = logging.getLogger("svgf.io")
+
 IMAGE_SUFFIXES = INPUT_SUFFIXES
 """Per-AOV files in these formats are read through OpenImageIO at full precision (:mod:`denoiser.io.images`:
 colours linear or decoded as the file says, normals n*0.5+0.5 from integer files; depth, position, motion
@@ -46,7 +56,8 @@ from float TIFF)."""
 
 
 def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None,
-               max_decoded_bytes: int | None = MAX_DECODED_BYTES, channels: dict | None = None) -> Frame:
+               max_decoded_bytes: int | None = MAX_DECODED_BYTES, channels: dict | None = None,
+               reshade_block: int | None = RESHADE_BLOCK) -> Frame:
     """A `Frame` from an EXR path or its bytes, canonical or Blender layout (auto-detected).
 
     `mapping` (dict or ``"field=chan,chan"`` strings, see :mod:`denoiser.io.layout`) overrides fields.
@@ -55,7 +66,9 @@ def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None,
     file and what was wrong; the header is checked first, and a file whose channels would take more
     than `max_decoded_bytes` decoded (default 4 GiB; None: no limit) is refused before decoding
     (DecodeBudgetError). `channels`: `read_exr(src)` already decoded (one decode for several view
-    layers of the same file: each layer is a `read_frame` with its own mapping).
+    layers of the same file: each layer is a `read_frame` with its own mapping). A canonical file's
+    re-shaded samples (:data:`~denoiser.io.canonical.RESHADE_CHANNELS`) become ``Frame.reshade``, one per
+    `reshade_block` x `reshade_block` block (the denoiser's ``antilag_block``; None: not read).
     """
     name = describe_source(src)
     ch = read_exr(src, max_decoded_bytes) if channels is None else channels
@@ -64,7 +77,42 @@ def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None,
     arrays = _extract(ch, plan)
     _rebuild(arrays, plan)
     run_checks(plan, arrays, name, index, log_key, single_layer=_single_layer(ch))
-    return assemble(arrays, index, name)
+    frame = assemble(arrays, index, name)
+    if reshade_block is not None and plan.layout == "canonical" and all(c in ch for c in RESHADE_CHANNELS):
+        try:
+            return _with_reshade(frame, [ch[c] for c in RESHADE_CHANNELS], reshade_block, name)
+        except ReshadeBlockError as exc:  # usable at another antilag_block: denoise without them, say so once
+            key = log_key or name
+            with _told_lock:
+                first = key not in _told_reshade
+                _told_reshade.add(key)
+            if first:
+                log.warning("%s; denoising without them", exc)
+    return frame
+
+
+_told_reshade: set[str] = set()
+_told_lock = threading.Lock()
+
+
+def reshade_block_for(settings=None) -> int | None:
+    """The block size re-shaded samples are read for under `settings` (a DenoiserSettings; None: the
+    defaults): its ``antilag_block``, or None (not read) where they go unused (antilag or antilag_reshade off)."""
+    if settings is None:
+        return RESHADE_BLOCK
+    return int(settings.antilag_block) if settings.antilag and settings.antilag_reshade else None
+
+
+def _with_reshade(frame: Frame, planes, block: int, source: str) -> Frame:
+    """`frame` with the re-shaded samples of `planes` (validated; their radiance sanitized by `Frame`)."""
+    if planes[0].shape != (frame.height, frame.width):
+        raise FrameFormatError(f"{source}: reshade: planes {planes[0].shape[1]}x{planes[0].shape[0]}, the frame "
+                               f"{frame.width}x{frame.height}")
+    reshade = reshade_from_planes(planes, block, source)
+    try:
+        return Frame(frame.color, frame.gbuffer, index=frame.index, reshade=reshade, stats=frame.stats)
+    except ValueError as exc:
+        raise FrameFormatError(f"{source}: {exc}") from exc
 
 
 def _extract(ch, plan: Plan) -> dict:

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from denoiser.io.canonical import COMPRESSIONS, remove_part, to_half, write_image
+from denoiser.io.canonical import COMPRESSIONS, RESHADE_BLOCK, remove_part, to_half, write_image
 from denoiser.io.exr import read_exr
 from denoiser.io.header import MAX_DECODED_BYTES, check_decode_budget
 from denoiser.io.images import INSTALL_HINT, output_format, write_output
@@ -141,6 +141,7 @@ class DenoiseJob:
     notes: list[str] = field(default_factory=list)  # what was found (view layers), for the user
     look: PreviewLook | None = None  # the previews' (and PNG outputs') OCIO view (None: Reinhard + sRGB)
     image_format: str | None = None  # "tiff", "hdr", "png": outputs written through OpenImageIO; None: EXR
+    reshade_block: int | None = RESHADE_BLOCK  # canonical inputs' re-shaded samples read per block (None: not)
 
     def layer_names(self) -> list[str | None]:
         return [t.layer for t in self.targets] if self.targets else [None]
@@ -177,7 +178,8 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
                  compression: str | None = None, mapping=None, reset_at=None, force: bool = False,
                  skip_missing: bool = False, max_decoded_bytes: int | None = MAX_DECODED_BYTES,
                  output_mode: str | None = None, layers: str | Iterable[str] | None = None,
-                 ocio_config: str | None = None, view: str | None = None) -> DenoiseJob:
+                 ocio_config: str | None = None, view: str | None = None,
+                 reshade_block: int | None = RESHADE_BLOCK) -> DenoiseJob:
     """Resolve inputs and outputs and check them all before any work starts (SequenceError if bad).
 
     `output_mode`: ``rgb``, ``layer`` or ``replace`` (None: ``layer`` for Blender multilayer input, else
@@ -245,6 +247,7 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
                      compression, mapping, parse_index_list(reset_at, "reset_at"), skipped, max_decoded_bytes,
                      mode, targets, colour_key or "frame", layer_outputs, layer_previews, notes, look,
                      image_format)
+    job.reshade_block = reshade_block
     all_inputs = [p for _, paths in items for p in paths.values()]
     check_output_dirs(job.files(), output)
     check_outputs(job.files(), all_inputs, force)
@@ -288,10 +291,10 @@ _END = object()
 
 
 def _read_item(index: int, paths: dict[str, Path], mapping, log_key: str | None = None,
-               max_decoded_bytes: int | None = MAX_DECODED_BYTES):
+               max_decoded_bytes: int | None = MAX_DECODED_BYTES, reshade_block: int | None = RESHADE_BLOCK):
     if set(paths) == {"frame"}:
         return read_frame(paths["frame"], index=index, mapping=mapping, log_key=log_key,
-                          max_decoded_bytes=max_decoded_bytes)
+                          max_decoded_bytes=max_decoded_bytes, reshade_block=reshade_block)
     return read_aov_frame(paths, index=index, mapping=mapping, log_key=log_key,
                           max_decoded_bytes=max_decoded_bytes)
 
@@ -310,7 +313,8 @@ def _read_layers(job: DenoiseJob, index: int, paths: dict[str, Path], log_key: s
             out[layer] = read_frame(paths["frame"], index=index, mapping=job.mapping_for(layer), log_key=key,
                                     channels=channels)
         else:
-            out[layer] = _read_item(index, paths, job.mapping_for(layer), key, job.max_decoded_bytes)
+            out[layer] = _read_item(index, paths, job.mapping_for(layer), key, job.max_decoded_bytes,
+                                    job.reshade_block)
     return out
 
 

@@ -24,7 +24,7 @@ def render_sequence(scene: str, frames: Iterable[int], output: str, *, spp: int 
     Progress: a tqdm bar when `progress` (default: stderr is a TTY). Returns the written paths.
     """
     from denoiser.device import Device
-    from denoiser.io.canonical import write_canonical
+    from denoiser.io.canonical import RESHADE_BLOCK, write_canonical
     from tracer import reference_seed, scenes
     from tracer.pathtracer import PathTracer
 
@@ -54,7 +54,7 @@ def render_sequence(scene: str, frames: Iterable[int], output: str, *, spp: int 
 
     written: list[Path] = []
     for f in tqdm(frames, desc=f"render {scene}", unit="frame", disable=not progress):
-        frame = pt.render(f, spp=spp)
+        frame = pt.render(f, spp=spp, reshade_block=RESHADE_BLOCK)
         p = frame_path(output, f)
         write_canonical(p, frame, half=half)
         written.append(p)
