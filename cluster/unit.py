@@ -286,7 +286,7 @@ def run_render_unit(unit: RenderUnit, settings=None, device: str | None = None, 
                      f"{res.setup_s:.3f} s")
         for k, f in enumerate(unit.frames):
             t = time.perf_counter()
-            frame = pt.render(f.index, spp=unit.spp, reshade_block=RESHADE_BLOCK)
+            frame = pt.render(f.index, spp=unit.spp, reshade_block=RESHADE_BLOCK if unit.spp == 1 else 0)
             t1 = time.perf_counter()
             write_canonical(f.output, frame, half=unit.half)
             stat = {"mean_motion_px": mean_motion(frame), "noisy_s": round(t1 - t, 3)}

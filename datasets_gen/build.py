@@ -203,7 +203,7 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
             bar = tqdm(todo, desc=f"{ds.name}/{seq.scene}", unit="frame", disable=not progress)
             for k, f in enumerate(bar):
                 t0 = time.perf_counter()
-                frame = pt.render(f, spp=ds.spp, reshade_block=RESHADE_BLOCK)
+                frame = pt.render(f, spp=ds.spp, reshade_block=RESHADE_BLOCK if ds.spp == 1 else 0)
                 t1 = time.perf_counter()
                 rf = ref.render(f, spp=seq.reference_spp)
                 t2 = time.perf_counter()
@@ -217,13 +217,16 @@ def build(name: str | Dataset, root=None, device=None, scenes: list[str] | None 
                 _write_manifest(mpath, manifest)
                 if echo and not progress:
                     echo(f"  frame {f} ({k + 1}/{len(todo)}): {t2 - t0:.1f} s")
-        if elsewhere is None:
-            stale = [f for f in ds.frames if _rendered(out, seq.scene, f) and not _has_reshade(out, seq.scene, f)]
+        if render_elsewhere is None and ds.spp == 1:  # (the colour check below is the guard, not the fingerprint)
+            kept = set(entry.get("reshade_kept") or ())  # frames whose colour the tracer does not reproduce here
+            stale = [f for f in ds.frames if f not in kept and _rendered(out, seq.scene, f)
+                     and not _has_reshade(out, seq.scene, f)]
             if stale:
                 if dev is None:
                     dev = device if isinstance(device, Device) else (Device.select(device) if device
                                                                       else Device.default())
-                _add_reshade(out, ds, seq, stale, dev, write_canonical, read_canonical, echo)
+                kept |= set(_add_reshade(out, ds, seq, stale, dev, write_canonical, read_canonical, echo))
+                entry["reshade_kept"] = sorted(kept)
         _refresh(entry, out, ds, read_canonical)
         _write_manifest(mpath, manifest)
     manifest["complete"] = all(e["complete"] for e in manifest["sequences"])
@@ -244,10 +247,12 @@ def _has_reshade(out: Path, scene: str, frame: int) -> bool:
     return all(c in names for c in RESHADE_CHANNELS)
 
 
-def _add_reshade(out: Path, ds: Dataset, seq, frames: list[int], dev, write_canonical, read_canonical, echo) -> None:
-    """Noisy frames rendered before the tracer wrote re-shaded samples get them: each is rendered again at its
-    spp with its samples and rewritten; where the colour differs from the file's (another tracer version),
-    the file's colour is kept and so are its samples' absence (a warning says so). References stay."""
+def _add_reshade(out: Path, ds: Dataset, seq, frames: list[int], dev, write_canonical, read_canonical,
+                 echo) -> list[int]:
+    """Noisy 1-spp frames rendered before the tracer wrote re-shaded samples get them: each is rendered again
+    with its samples and rewritten where the colour is the file's bit for bit; where it differs (another
+    device's rounding), the file stays as it is. Returns those frames (recorded: not tried again). References
+    stay."""
     from denoiser.io.canonical import RESHADE_BLOCK
     from tracer import scenes as scene_lib
     from tracer.pathtracer import PathTracer
@@ -264,7 +269,8 @@ def _add_reshade(out: Path, ds: Dataset, seq, frames: list[int], dev, write_cano
             kept.append(f)
     if echo:
         echo(f"{ds.name}/{seq.scene}: re-shaded samples added to {len(frames) - len(kept)} noisy frames"
-             + (f"; frames {kept} were rendered by another tracer version and stay without them" if kept else ""))
+             + (f"; frames {kept} differ from this device's render and stay without them" if kept else ""))
+    return kept
 
 
 def _rendered(out: Path, scene: str, frame: int) -> bool:

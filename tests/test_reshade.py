@@ -310,3 +310,26 @@ def test_the_service_does_not_read_samples_from_exr_bodies(tracer_frames, tmp_pa
     write_canonical(tmp_path / "f.exr", frames[0])
     fr = decode_frame((tmp_path / "f.exr").read_bytes(), 0, max_size=(4096, 4096))
     assert fr.reshade is None
+
+
+def test_reshade_planes_edge_blocks_inf_and_bad_block():
+    """Blocks cut by the frame's edge keep their samples; an infinite sample is a sample (Frame sanitizes its
+    radiance), NaN is none; a block outside 2..16 is a FrameFormatError."""
+    from denoiser import GBuffer
+    from denoiser.io import FrameFormatError
+    from denoiser.io.canonical import reshade_from_planes
+
+    h, w = 7, 10  # blocks of 4: 2 x 3, the last row and column cut
+    planes = [np.full((h, w), np.nan, np.float32) for _ in range(3)]
+    for p in planes:
+        p[6, 9] = 2.0  # the corner block's only pixel row and column inside the frame
+        p[1, 2] = 0.5
+    planes[0][1, 2] = np.inf
+    rs = reshade_from_planes(planes, 4, "x")
+    assert rs.pixel[1, 2] == 6 * w + 9 and rs.pixel[0, 0] == 1 * w + 2 and (rs.pixel >= 0).sum() == 2
+    n = np.zeros((h, w, 3), np.float32)
+    n[..., 2] = 1
+    fr = Frame(np.zeros((h, w, 3), np.float32), GBuffer(normal=n, depth=np.ones((h, w), np.float32)), reshade=rs)
+    assert np.isfinite(fr.reshade.color).all() and fr.stats.get("reshade") == 1
+    with pytest.raises(FrameFormatError, match="block 1"):
+        reshade_from_planes(planes, 1, "x")

@@ -59,3 +59,17 @@ def test_render_argument_errors(tmp_path):
     assert r.exit_code != 0 and "WxH" in r.output
     r = run(cli, ["render", "cornell", "--reference-spp", "4"])
     assert r.exit_code != 0 and "together" in r.output
+
+
+def test_render_writes_re_shaded_samples_at_1_spp_only(tmp_path, cl_device):
+    """1-spp frames carry the tracer's re-shaded samples (reshade.R/G/B, read back as Frame.reshade); more
+    samples per pixel cannot be re-shaded (one sample per block is traced again), so those frames have none."""
+    from denoiser.io import read_frame
+
+    for spp, carries in ((1, True), (2, False)):
+        out = tmp_path / f"spp{spp}"
+        r = CliRunner().invoke(cli, ["render", "fence", "--frames", "2", "--size", "24x16", "--spp", str(spp),
+                                     "-o", str(out / "frame_####.exr"), "--quiet"])
+        assert r.exit_code == 0, r.output
+        fr = read_frame(out / "frame_0002.exr")
+        assert (fr.reshade is not None) == carries

@@ -75,12 +75,14 @@ def reshade_from_planes(planes, block: int, source: str = "") -> Reshade:
     a smaller block: set antilag_block to it; ReshadeBlockError) or a sample is finite in some channels only."""
     r, g, b = (np.asarray(p, np.float32) for p in planes)
     h, w = r.shape
-    finite = [np.isfinite(p) for p in (r, g, b)]
-    has = finite[0] | finite[1] | finite[2]
-    if not np.array_equal(has, finite[0] & finite[1] & finite[2]):
-        y, x = np.argwhere(has & ~(finite[0] & finite[1] & finite[2]))[0]
+    if not 2 <= int(block) <= 16:
+        raise FrameFormatError(f"{source}: reshade: block {block}, expected 2..16 (the denoiser's antilag_block)")
+    given = [~np.isnan(p) for p in (r, g, b)]  # NaN: no sample (an infinite one is sanitized by Frame)
+    has = given[0] | given[1] | given[2]
+    if not np.array_equal(has, given[0] & given[1] & given[2]):
+        y, x = np.argwhere(has & ~(given[0] & given[1] & given[2]))[0]
         raise FrameFormatError(f"{source}: reshade: pixel ({x}, {y}) has a sample in some of "
-                               f"{', '.join(RESHADE_CHANNELS)} only (expected all three finite, or all NaN)")
+                               f"{', '.join(RESHADE_CHANNELS)} only (expected all three set, or all NaN)")
     gh, gw = -(-h // block), -(-w // block)
     ys, xs = np.nonzero(has)
     gy, gx = ys // block, xs // block

@@ -311,7 +311,7 @@ def _read_layers(job: DenoiseJob, index: int, paths: dict[str, Path], log_key: s
         key = log_key if layer is None else f"{log_key}-{layer}"
         if channels is not None:
             out[layer] = read_frame(paths["frame"], index=index, mapping=job.mapping_for(layer), log_key=key,
-                                    channels=channels)
+                                    channels=channels, reshade_block=job.reshade_block)
         else:
             out[layer] = _read_item(index, paths, job.mapping_for(layer), key, job.max_decoded_bytes,
                                     job.reshade_block)

@@ -54,7 +54,7 @@ def render_sequence(scene: str, frames: Iterable[int], output: str, *, spp: int 
 
     written: list[Path] = []
     for f in tqdm(frames, desc=f"render {scene}", unit="frame", disable=not progress):
-        frame = pt.render(f, spp=spp, reshade_block=RESHADE_BLOCK)
+        frame = pt.render(f, spp=spp, reshade_block=RESHADE_BLOCK if spp == 1 else 0)  # (1 spp only)
         p = frame_path(output, f)
         write_canonical(p, frame, half=half)
         written.append(p)
