@@ -169,6 +169,33 @@ def test_noise_correlation_ignores_edges_and_needs_noise():
     assert noise_correlation(noise_residual(a, nrm, depth), noise_residual(a, nrm, depth)) > 0.99
 
 
+def test_a_nearly_converged_frames_repeating_detail_is_not_taken_for_repeated_noise():
+    """A high-spp render keeps a small residual that is the image's own fine detail (wires, texture
+    aliasing), the same in the next frame: below SEED_MIN_NOISE there is no verdict; real 1-spp noise of
+    a dim scene (0.007) is still measured."""
+    from denoiser.io.checks import SEED_MIN_NOISE
+
+    _, nrm, depth, _, _ = _analytic()
+    rng = np.random.default_rng(3)
+    base = np.full((H, W, 3), 0.3, np.float32)
+    detail = rng.normal(0.0, 1.0, (H, W, 1)).astype(np.float32)
+
+    def frame(amplitude, noise_seed):
+        noise = np.random.default_rng(noise_seed).normal(0.0, 1.0, (H, W, 1)).astype(np.float32)
+        return np.clip(base + amplitude * (detail + 0.3 * noise), 0, None)
+
+    def med(c):
+        r, m = noise_residual(c, nrm, depth)
+        return float(np.median(np.abs(r[m])))
+
+    fine_a, fine_b = frame(0.0075, 1), frame(0.0075, 2)  # a 256-spp reference's fine detail
+    assert 2e-3 < med(fine_a) < SEED_MIN_NOISE
+    assert noise_correlation(noise_residual(fine_a, nrm, depth), noise_residual(fine_b, nrm, depth)) is None
+    dim_a = frame(0.025, 1)  # a dim 1-spp frame (median ~0.007) repeated: measured, and the same noise
+    assert med(dim_a) > SEED_MIN_NOISE
+    assert noise_correlation(noise_residual(dim_a, nrm, depth), noise_residual(dim_a, nrm, depth)) > 0.99
+
+
 def test_depth_zero_and_1e10_on_misses_are_misses_not_bad_values(tmp_path):
     _, _, depth, miss, _ = _analytic()
     for name, kind in (("dd.exr", "Denoising Depth"), ("d.exr", "Depth")):

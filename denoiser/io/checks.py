@@ -42,10 +42,13 @@ SEED_CORRELATION = 0.5
 SEED_MIN_PIXELS = 64
 """Fewest flat pixels (in both frames) the noise correlation is measured on; fewer: no verdict."""
 
-SEED_MIN_NOISE = 2e-3
+SEED_MIN_NOISE = 4e-3
 """Smallest median absolute residual (of luminance tonemapped to [0, 1)) over the flat pixels taken as
 noise: a converged or already denoised render has none to compare, and the sparse edges it has (hard
-shadows, texture) do not move the median. Real 1-spp Cycles frames measure 0.009 to 0.14."""
+shadows, texture) do not move the median. Real 1-spp Cycles frames measure 0.007 (blender-small's dim
+light-sweep) to 0.14; its 256-spp references 0.0009-0.0022, and at 2e-3 the references of pan-thin
+(thin wires: an aliasing residual that repeats from frame to frame, correlation 0.50-0.55 with an
+animated seed) were taken for repeated noise."""
 
 SEED_WINDOW = 256
 """The noise check looks at the central window of at most this many pixels a side (65k pixels are
