@@ -84,7 +84,13 @@ class DenoiserSettings:
     antilag_block: int = _f(4, 2, 16, "Block size (pixels per side) of the temporal gradient: its means of this "
                             "frame's and the reprojected history's luminance are compared per block.")
     antilag_noise_k: float = _f(2.0, 0.0, 100.0, "A block's change is ignored up to this many standard errors of "
-                                "its current mean (what 1-spp noise alone would give).")
+                                "its current mean (what 1-spp noise alone would give). Lower scores better under "
+                                "a moving light (1: blender-small's light-sweep +0.34 dB, the other five scenes "
+                                "within 0.02) but lets noise through on a still scene: at 1 its RMSE is 1.20x "
+                                "the gradient-off one (tests/test_antilag.py allows 1.15x), at 1.5-1.75 its "
+                                "brightness moves 5.1-6.0% (allowed 5%). Lowering it only where the relighting "
+                                "gate is open (k scaled by the gate or its square) still moved that brightness "
+                                "5.1-5.4%.")
     antilag_gain: float = _f(1.0, 0.0, 100.0, "lambda = clamp(gain * excess / max(C, H), 0, 1): the blend factor "
                              "goes toward 1 by lambda, the history length shrinks by (1 - lambda).")
     antilag_relight: bool = field(default=True, metadata={"doc": "Relight the history by the temporal gradient "
