@@ -100,6 +100,14 @@ def reshade_from_planes(planes, block: int, source: str = "") -> Reshade:
     return Reshade(int(block), pixel, color)
 
 
+def reshade_of(ch, block: int | None, source: str = "") -> Reshade | None:
+    """The re-shaded samples in channels `ch` (:data:`RESHADE_CHANNELS`), per `block` block; None where the
+    file has none or `block` is None (not read). Raises as :func:`reshade_from_planes`."""
+    if block is None or not all(c in ch for c in RESHADE_CHANNELS):
+        return None
+    return reshade_from_planes([ch[c] for c in RESHADE_CHANNELS], block, source)
+
+
 def to_half(a: np.ndarray) -> tuple[np.ndarray, int]:
     """`a` as float16, clamped to ±HALF_MAX with NaN set to 0, and how many values that changed.
 
@@ -279,10 +287,7 @@ def frame_from_channels(ch: dict[str, np.ndarray], index: int = 0, source: str =
     g = GBuffer(normal=get("normal", True), depth=get("depth", True), albedo=get("albedo", False),
                 position=get("position", False), object_id=get("object_id", False),
                 motion=get("motion", False), emission=get("emission", False))
-    reshade = None
-    if reshade_block is not None and all(c in ch for c in RESHADE_CHANNELS):
-        reshade = reshade_from_planes([ch[c] for c in RESHADE_CHANNELS], reshade_block, source)
-    return Frame(color, g, index=index, reshade=reshade)
+    return Frame(color, g, index=index, reshade=reshade_of(ch, reshade_block, source))
 
 
 def read_canonical(path, index: int = 0, reshade_block: int | None = RESHADE_BLOCK) -> Frame:

@@ -486,13 +486,14 @@ def extract(ch: Mapping[str, np.ndarray], fields: Mapping[str, tuple[ChannelRef,
     return out
 
 
-def assemble(arrays: Mapping[str, np.ndarray | None], index: int = 0, source: str = "") -> Frame:
-    """A validated `Frame` from field arrays; FrameFormatError naming `source` if they do not fit."""
+def assemble(arrays: Mapping[str, np.ndarray | None], index: int = 0, source: str = "", reshade=None) -> Frame:
+    """A validated `Frame` from field arrays (and re-shaded samples, `Reshade` or None); FrameFormatError
+    naming `source` if they do not fit."""
     try:
         g = GBuffer(normal=arrays.get("normal"), depth=arrays.get("depth"), albedo=arrays.get("albedo"),
                     position=arrays.get("position"), object_id=arrays.get("object_id"),
                     motion=arrays.get("motion"), emission=arrays.get("emission"))
-        return Frame(arrays.get("color"), g, index=int(index))
+        return Frame(arrays.get("color"), g, index=int(index), reshade=reshade)
     except ValueError as exc:
         raise FrameFormatError(f"{source}: {exc}") from exc
 

@@ -21,13 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from denoiser.frame import Frame
-from denoiser.io.canonical import (
-    RESHADE_BLOCK,
-    RESHADE_CHANNELS,
-    FrameFormatError,
-    ReshadeBlockError,
-    reshade_from_planes,
-)
+from denoiser.io.canonical import RESHADE_BLOCK, FrameFormatError, ReshadeBlockError, reshade_of
 from denoiser.io.checks import run_checks
 from denoiser.io.exr import describe_source, read_exr
 from denoiser.io.header import MAX_DECODED_BYTES
@@ -77,10 +71,10 @@ def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None,
     arrays = _extract(ch, plan)
     _rebuild(arrays, plan)
     run_checks(plan, arrays, name, index, log_key, single_layer=_single_layer(ch))
-    frame = assemble(arrays, index, name)
-    if reshade_block is not None and plan.layout == "canonical" and all(c in ch for c in RESHADE_CHANNELS):
+    reshade = None
+    if plan.layout == "canonical":
         try:
-            return _with_reshade(frame, [ch[c] for c in RESHADE_CHANNELS], reshade_block, name)
+            reshade = reshade_of(ch, reshade_block, name)
         except ReshadeBlockError as exc:  # usable at another antilag_block: denoise without them, say so once
             key = log_key or name
             with _told_lock:
@@ -88,7 +82,7 @@ def read_frame(src, index: int = 0, mapping=None, *, log_key: str | None = None,
                 _told_reshade.add(key)
             if first:
                 log.warning("%s; denoising without them", exc)
-    return frame
+    return assemble(arrays, index, name, reshade=reshade)
 
 
 _told_reshade: set[str] = set()
@@ -101,18 +95,6 @@ def reshade_block_for(settings=None) -> int | None:
     if settings is None:
         return RESHADE_BLOCK
     return int(settings.antilag_block) if settings.antilag and settings.antilag_reshade else None
-
-
-def _with_reshade(frame: Frame, planes, block: int, source: str) -> Frame:
-    """`frame` with the re-shaded samples of `planes` (validated; their radiance sanitized by `Frame`)."""
-    if planes[0].shape != (frame.height, frame.width):
-        raise FrameFormatError(f"{source}: reshade: planes {planes[0].shape[1]}x{planes[0].shape[0]}, the frame "
-                               f"{frame.width}x{frame.height}")
-    reshade = reshade_from_planes(planes, block, source)
-    try:
-        return Frame(frame.color, frame.gbuffer, index=frame.index, reshade=reshade, stats=frame.stats)
-    except ValueError as exc:
-        raise FrameFormatError(f"{source}: {exc}") from exc
 
 
 def _extract(ch, plan: Plan) -> dict:

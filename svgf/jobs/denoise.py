@@ -246,8 +246,7 @@ def plan_denoise(inputs: Mapping[str, str], output: str, frames: str | None = No
     job = DenoiseJob(items, outs if not layer_outputs else layer_outputs[names[0]], previews, tuple(aovs), half,
                      compression, mapping, parse_index_list(reset_at, "reset_at"), skipped, max_decoded_bytes,
                      mode, targets, colour_key or "frame", layer_outputs, layer_previews, notes, look,
-                     image_format)
-    job.reshade_block = reshade_block
+                     image_format, reshade_block)
     all_inputs = [p for _, paths in items for p in paths.values()]
     check_output_dirs(job.files(), output)
     check_outputs(job.files(), all_inputs, force)
