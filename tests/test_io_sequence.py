@@ -296,3 +296,26 @@ def test_half_outputs_are_converted_by_the_denoiser_and_equal_the_hosts_conversi
         assert not job.half_colour()
         run_denoise(job, Recording, warmup=False)
         assert asked == [False] * 3
+
+
+def test_a_unit_leaves_the_part_files_of_frames_it_does_not_write(tmp_path):
+    """A cluster unit denoises warm-up frames it does not write: the .part another unit is writing for them
+    stays (removing it failed that unit's rename); leftovers of its own frames are removed."""
+    from denoiser.io.canonical import part_path
+
+    _seq(tmp_path, range(1, 5))
+    job = plan_denoise({"frame": str(tmp_path / "frame_####.exr")}, str(tmp_path / "o"), half=False)
+    other, own = part_path(job.outputs[1]), part_path(job.outputs[3])  # frames 2 (another unit's) and 4
+    for p in (other, own):
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"in progress")
+
+    class Slow(_Stub):
+        def denoise(self, frame):
+            if frame.index == 4:
+                own.write_bytes(b"left over")  # as if an earlier attempt had died mid-write
+            return super().denoise(frame)
+
+    run_denoise(job, Slow, write_only={3, 4})
+    assert other.read_bytes() == b"in progress" and not own.exists()
+    assert (tmp_path / "o" / "frame_0004.exr").is_file() and not (tmp_path / "o" / "frame_0002.exr").exists()

@@ -163,13 +163,12 @@ class DenoiseJob:
             return self.mapping
         return {**mapping_for_layer(parse_mapping(self.mapping), layer, self.layer_names()), "layer": (layer,)}
 
-    def files(self) -> list[Path]:
-        """Every file the job writes."""
-        out = list(self.outputs)
-        for d in (self.layer_outputs or {}, self.layer_previews or {}):
-            for paths in d.values():
-                out.extend(paths)
-        out.extend(self.previews or [])
+    def files(self, positions: Iterable[int] | None = None) -> list[Path]:
+        """Every file the job writes; with `positions`, those of the frames at these positions of `items`."""
+        keep = None if positions is None else set(positions)
+        lists = [self.outputs, *(self.layer_outputs or {}).values(), *(self.layer_previews or {}).values(),
+                 self.previews or []]
+        out = [p for paths in lists for k, p in enumerate(paths) if keep is None or k in keep]
         return list(dict.fromkeys(out))
 
 
@@ -576,7 +575,10 @@ def run_denoise(job: DenoiseJob, make_denoiser: Callable[[int, int], object], pr
         for th in writers:
             th.join()
         summ.wait_write_s += time.perf_counter() - t
-        for p in job.files():  # complete outputs were renamed: any .part is a leftover
+        # complete outputs were renamed: any .part of this run's is a leftover (only this run's: a cluster
+        # unit that denoises warm-up frames must not remove the .part another unit is writing for them)
+        mine = None if write_only is None else [k for k, (i, _) in enumerate(job.items) if i in write_only]
+        for p in job.files(mine):
             remove_part(p)
         if bar is not None:
             bar.close()
