@@ -127,7 +127,7 @@ VARIANCE_PARAMS = ParamStruct("VarianceParams", _image([
     ("min_history", f32, "frames of history below which the estimate is spatial (variance_min_history)"),
     ("radius", i32, "spatial window radius (DenoiserSettings.variance_radius)"),
     ("sigma_depth", f32, "DenoiserSettings.sigma_depth"),
-    ("sigma_luminance", f32, "DenoiserSettings.sigma_luminance"),
+    ("sigma_luminance_young", f32, "the spatial estimate's luminance stop (DenoiserSettings.sigma_luminance_young)"),
     ("eps_depth", f32, "DenoiserSettings.eps_depth"),
 ]))
 ENERGY_PARAMS = ParamStruct("EnergyParams", _image([
@@ -139,7 +139,9 @@ ENERGY_PARAMS = ParamStruct("EnergyParams", _image([
 ATROUS_PARAMS = ParamStruct("AtrousParams", _image([
     ("step", i32, "tap spacing of this iteration (1, 2, 4, ...)"),
     ("sigma_depth", f32, "DenoiserSettings.sigma_depth"),
-    ("sigma_luminance", f32, "DenoiserSettings.sigma_luminance"),
+    ("sigma_luminance", f32, "sigma_l where the history holds min_history frames (DenoiserSettings.sigma_luminance)"),
+    ("sigma_luminance_young", f32, "sigma_l at younger histories (DenoiserSettings.sigma_luminance_young)"),
+    ("min_history", f32, "history length from which the variance is temporal (variance_min_history)"),
     ("eps_depth", f32, "DenoiserSettings.eps_depth"),
     ("eps_luminance", f32, "DenoiserSettings.eps_luminance"),
 ]))
@@ -178,8 +180,8 @@ ALBEDO = KernelSpec("albedo.cl", "albedo_accumulate",
                        "prev_albedo", "prev_moments"), ALBEDO_PARAMS)
 VARIANCE = KernelSpec("variance.cl", "estimate_variance",
                         ("color", "moments", "depth", "normal", "out_color", "out_var"), VARIANCE_PARAMS)
-ATROUS = KernelSpec("atrous.cl", "atrous", ("color", "variance", "depth", "normal", "out_color", "out_var"),
-                    ATROUS_PARAMS)
+ATROUS = KernelSpec("atrous.cl", "atrous",
+                    ("color", "variance", "moments", "depth", "normal", "out_color", "out_var"), ATROUS_PARAMS)
 KERNELS = (PACK, PACK_HISTORY, PACK_IDS, TO_HALF, ALBEDO, SUBTRACT_EMISSION, DEMODULATE, REMODULATE, OUTLIER,
            GRADIENT, RESHADE, TEMPORAL, VARIANCE, ATROUS, ENERGY)
 """The SVGF pipeline's kernels (built by every `Passes`)."""

@@ -202,10 +202,12 @@ class Passes:
         self._check_sigma_normal(s)
         self._launch(params.VARIANCE, self.grid_v, locals(), W=self.W, H=self.H,
                      min_history=s.variance_min_history, radius=s.variance_radius, sigma_depth=s.sigma_depth,
-                     sigma_luminance=s.sigma_luminance, eps_depth=s.eps_depth)
+                     sigma_luminance_young=s.sigma_luminance_young, eps_depth=s.eps_depth)
 
     # -- step 6 --------------------------------------------------------------------------------------
-    def atrous(self, color, variance, depth, normal, out_color, out_var, step: int, s: DenoiserSettings):
+    def atrous(self, color, variance, moments, depth, normal, out_color, out_var, step: int, s: DenoiserSettings):
+        """`moments`: the accumulated moments, read for their history lengths (which sigma_l a pixel gets)."""
         self._check_sigma_normal(s)
         self._launch(params.ATROUS, self.grid_v, locals(), W=self.W, H=self.H, step=step, sigma_depth=s.sigma_depth,
-                     sigma_luminance=s.sigma_luminance, eps_depth=s.eps_depth, eps_luminance=s.eps_luminance)
+                     sigma_luminance=s.sigma_luminance, sigma_luminance_young=s.sigma_luminance_young,
+                     min_history=s.variance_min_history, eps_depth=s.eps_depth, eps_luminance=s.eps_luminance)

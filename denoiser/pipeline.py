@@ -339,7 +339,7 @@ class Denoiser:
         for it in range(s.effective_iterations):
             cout = f.integ if f.integ is not cin else f.other
             vout = b.variance[0] if vin is b.variance[1] else b.variance[1]
-            p.atrous(cin, vin, b.depth[cur], b.normal[cur], cout, vout, 1 << it, s)
+            p.atrous(cin, vin, b.moments[cur], b.depth[cur], b.normal[cur], cout, vout, 1 << it, s)
             if it == tap and s.temporal:
                 p.pack_history(cout, b.history)
             cin, vin = cout, vout

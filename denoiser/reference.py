@@ -455,7 +455,7 @@ def estimate_variance(color, moments, depth, normal, s: DenoiserSettings):
                 nn, _ = shifted(normal, dx, dy)
                 mm, _ = shifted(moments, dx, dy)
                 w, npos = _edge_weight(depth, z, gx, gy, dx, dy, normal, nn, lc, luminance(c),
-                                       F(1) / F(s.sigma_luminance), s)
+                                       F(1) / F(s.sigma_luminance_young), s)
                 w = np.where(inside & hit_mask(z) & npos, w, F(0))
                 sw = sw + w
                 s1 = s1 + w * mm[..., 0]
@@ -484,12 +484,14 @@ def gaussian3x3_variance(var, depth):
     return (gv / np.maximum(gw, FLT_MIN)).astype(F)
 
 
-def atrous(color, var, depth, normal, step: int, s: DenoiserSettings):
-    """One à-trous iteration; returns (colour, variance)."""
+def atrous(color, var, length, depth, normal, step: int, s: DenoiserSettings):
+    """One à-trous iteration; returns (colour, variance). `length`: the history lengths (H,W), as stored
+    (half): sigma_luminance where >= variance_min_history, else sigma_luminance_young."""
     hit = hit_mask(depth)
     gx, gy = depth_gradient(depth)
     lc = luminance(color)
-    inv_phi_l = F(1) / (F(s.sigma_luminance) * np.sqrt(np.maximum(gaussian3x3_variance(var, depth), F(0)))
+    sigma_l = np.where(length < F(s.variance_min_history), F(s.sigma_luminance_young), F(s.sigma_luminance))
+    inv_phi_l = F(1) / (sigma_l * np.sqrt(np.maximum(gaussian3x3_variance(var, depth), F(0)))
                         + F(s.eps_luminance))
     sw, sv = np.zeros(depth.shape, F), np.zeros(depth.shape, F)
     sc = np.zeros(color.shape, F)
@@ -694,7 +696,7 @@ class ReferenceDenoiser:
             before = energy_sums(integ, depth, mom[..., 2], eb, s.variance_min_history) if eb > 0 else None
             c, v = estimate_variance(integ, mom, depth, normal, s)
             for it in range(s.effective_iterations):
-                c, v = atrous(c, v, depth, normal, 1 << it, s)
+                c, v = atrous(c, v, mom[..., 2], depth, normal, 1 << it, s)
                 if it == tap:
                     new_hist = c
             final, final_var = c, v

@@ -179,7 +179,20 @@ class DenoiserSettings:
                            "thin geometry cut the filter off there; on blender-small 64 gained 0.08-0.14 dB "
                            "(mirrors, light-sweep, pan-thin) with equal or lower flicker and the tracer's scenes "
                            "within 0.01 dB; 32 gained pan-thin 0.3 dB but lost mirrors 0.03 and cornell-moving 0.05.")
-    sigma_luminance: float = _f(4.0, 0.01, 1000.0, "sigma_l of w_l = |dl| / (sigma_l sqrt(g3x3(Var)) + eps_luminance).")
+    sigma_luminance: float = _f(2.5, 0.01, 1000.0, "sigma_l of w_l = |dl| / (sigma_l sqrt(g3x3(Var)) + eps_luminance) "
+                                "at pixels whose variance is the temporal one (a history of at least "
+                                "variance_min_history frames). Below Schied et al.'s 4: that variance is the spread of "
+                                "the single samples, not of their accumulated mean, so 4 let 1-spp noise through the "
+                                "luminance stop. On bench-quick and blender-small 2.5 gained 0.10-0.38 dB on five "
+                                "scenes (fence, light-sweep most) and pan-thin lost 0.07; 2 gained up to 0.53 but "
+                                "leaked a moving box's edge two pixels out (29% of the step; the edge test's bound "
+                                "is 25%) and darkened heavy-tailed noise past what the energy correction's limit "
+                                "takes back.")
+    sigma_luminance_young: float = _f(4.0, 0.01, 1000.0, "sigma_l at pixels with a younger history (their variance is "
+                                      "the boosted spatial estimate), and the spatial estimate's own luminance stop "
+                                      "(|dl| / sigma_l, no variance). 2.5 there too left the strip a moving box "
+                                      "uncovered this frame too bright beside the box (two pixels out, 30% of the way "
+                                      "up the step; the edge test's bound is 25%).")
     eps_depth: float = _f(1e-3, 1e-9, 10.0, "Guard of the depth weight's denominator (depth units).")
     eps_luminance: float = _f(1e-10, 1e-12, 1.0, "Guard of the luminance weight's denominator.")
     energy_block: int = _f(8, 0, 64, "Block size (pixels per side) of the energy correction after à-trous "

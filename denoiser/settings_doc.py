@@ -81,6 +81,7 @@ GROUPS: dict[str, str] = {
     "sigma_depth": "atrous",
     "sigma_normal": "atrous",
     "sigma_luminance": "atrous",
+    "sigma_luminance_young": "atrous",
     "eps_depth": "atrous",
     "eps_luminance": "atrous",
     "energy_block": "atrous",

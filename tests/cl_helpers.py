@@ -67,6 +67,10 @@ class Harness:
         return self.buf(np.concatenate([p[:2].astype(np.float32).view(np.uint8).ravel(),
                                         p[2].astype(np.float16).view(np.uint8).ravel()]))
 
+    def lengths(self, length):
+        """A moments buffer holding only the history lengths (H,W) (à-trous reads no more of it)."""
+        return self.moments(np.stack([np.zeros_like(length), np.zeros_like(length), length], -1))
+
     def read_moments(self, buf):
         """The moments buffer as (H,W,3) float32 (the length widened from half)."""
         n = self.W * self.H

@@ -73,8 +73,12 @@ def test_settings_flags_reach_the_denoiser(seq, tmp_path):
     a, b = tmp_path / "a.exr", tmp_path / "b.exr"
     src = seq / "in" / "frame_0001.exr"
     assert run("denoise", src, "-o", a, "--reference", "--float", "-q")[0] == 0
-    assert run("denoise", src, "-o", b, "--reference", "--float", "-q", "--sigma-luminance", "0.05")[0] == 0
-    assert not np.array_equal(read_color(a), read_color(b))
+    assert run("denoise", src, "-o", b, "--reference", "--float", "-q", "--sigma-luminance-young", "0.05")[0] == 0
+    assert not np.array_equal(read_color(a), read_color(b))  # a first frame: every history is young
+    pat, outs = seq / "in" / "frame_####.exr", [tmp_path / "d_####.exr", tmp_path / "e_####.exr"]
+    for out, extra in zip(outs, ([], ["--sigma-luminance", "0.05"]), strict=True):
+        assert run("denoise", pat, "-o", out, "--reference", "--float", "-q", "--frames", "1-3", *extra)[0] == 0
+    assert not np.array_equal(read_color(tmp_path / "d_0003.exr"), read_color(tmp_path / "e_0003.exr"))
     code, text = run("denoise", src, "-o", tmp_path / "c.exr", "--reference", "--alpha", "5")
     assert code != 0 and "alpha" in text and "outside its range" in text
 

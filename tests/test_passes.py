@@ -376,11 +376,44 @@ def test_atrous(case, step):
     s = DenoiserSettings()
     color = heavy_tailed(rng, (h, w, 3), 0.3)
     var = (rng.random((h, w)) * 2).astype(F)
+    length = rng.integers(0, 8, (h, w)).astype(F)  # both sigma_l: young (< variance_min_history) and temporal
     oc, ov = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=4 * w * h)
-    hx.passes.atrous(hx.planes(color), hx.buf(var), hx.buf(depth), hx.half_planes(normal), oc, ov, step, s)
-    want_c, want_v = ref.atrous(color, var, depth, normal, step, s)
+    hx.passes.atrous(hx.planes(color), hx.buf(var), hx.lengths(length), hx.buf(depth), hx.half_planes(normal), oc, ov,
+                     step, s)
+    want_c, want_v = ref.atrous(color, var, length, depth, normal, step, s)
     close(hx.read(oc, 3), want_c)
     close(hx.read(ov, 1), want_v)
+
+
+@pytest.mark.parametrize("min_history", [2, 5])
+def test_atrous_takes_the_young_sigma_below_min_history(case, min_history):
+    """sigma_luminance where a pixel's history holds variance_min_history frames (its variance is the temporal
+    one), sigma_luminance_young where it is shorter (the boosted spatial estimate): on both implementations, a
+    mixed frame equals, pixel by pixel, the uniform runs with either sigma, and the two sigmas differ."""
+    hx, rng, depth, normal, *_ = case
+    h, w = hx.H, hx.W
+    s = DenoiserSettings(variance_min_history=min_history, sigma_luminance=1.5, sigma_luminance_young=6.0)
+    color = heavy_tailed(rng, (h, w, 3), 0.3)
+    var = (rng.random((h, w)) * 2).astype(F)
+    length = rng.integers(0, 2 * min_history, (h, w)).astype(F)
+    young = length < min_history
+
+    def both(lengths, settings):
+        oc, ov = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=4 * w * h)
+        hx.passes.atrous(hx.planes(color), hx.buf(var), hx.lengths(lengths), hx.buf(depth), hx.half_planes(normal),
+                         oc, ov, 2, settings)
+        return hx.read(oc, 3), ref.atrous(color, var, lengths, depth, normal, 2, settings)[0]
+
+    mixed = both(length, s)
+    old = both(np.full((h, w), F(min_history)), s)
+    new = both(np.zeros((h, w), F), s)
+    same_young = both(np.full((h, w), F(min_history)), s.replace(sigma_luminance=s.sigma_luminance_young))
+    for got, want_old, want_new, want_young in zip(mixed, old, new, same_young, strict=True):
+        np.testing.assert_array_equal(got[~young], want_old[~young])
+        np.testing.assert_array_equal(got[young], want_new[young])
+        np.testing.assert_array_equal(want_new, want_young)  # young: exactly sigma_luminance_young
+    if h * w >= 64:  # the two sigmas give different pictures (a pixel with neighbours to weigh)
+        assert np.abs(old[1] - new[1])[np.isfinite(depth)].max() > 1e-3
 
 
 @pytest.mark.parametrize("block,max_ratio,min_history", [(8, 1.25, 4), (3, 4.0, 4), (1, 1.5, 1), (64, 1.25, 2)])
@@ -471,9 +504,11 @@ def test_atrous_every_normal_exponent(cl_device, sigma_normal):
     color = heavy_tailed(rng, (h, w, 3), 0.3)
     var = (rng.random((h, w)) * 2).astype(F)
     normal = ref.to_half(normal)
+    length = rng.integers(0, 8, (h, w)).astype(F)
     oc, ov = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=4 * w * h)
-    hx.passes.atrous(hx.planes(color), hx.buf(var), hx.buf(depth), hx.half_planes(normal), oc, ov, 1, s)
-    want_c, want_v = ref.atrous(color, var, depth, normal, 1, s)
+    hx.passes.atrous(hx.planes(color), hx.buf(var), hx.lengths(length), hx.buf(depth), hx.half_planes(normal), oc, ov,
+                     1, s)
+    want_c, want_v = ref.atrous(color, var, length, depth, normal, 1, s)
     close(hx.read(oc, 3), want_c)
     close(hx.read(ov, 1), want_v)
 
@@ -494,9 +529,11 @@ def test_atrous_structured_edge_and_sky(cl_device):
     var = np.full((h, w), 4.0, F)
     s = DenoiserSettings()
     oc, ov = hx.buf(nbytes=12 * w * h), hx.buf(nbytes=4 * w * h)
-    hx.passes.atrous(hx.planes(color), hx.buf(var), hx.buf(depth), hx.half_planes(ref.to_half(normal)), oc, ov, 2, s)
+    length = np.full((h, w), 8.0, F)
+    hx.passes.atrous(hx.planes(color), hx.buf(var), hx.lengths(length), hx.buf(depth),
+                     hx.half_planes(ref.to_half(normal)), oc, ov, 2, s)
     got = hx.read(oc, 3)
-    close(got, ref.atrous(color, var, depth, ref.to_half(normal), 2, s)[0])
+    close(got, ref.atrous(color, var, length, depth, ref.to_half(normal), 2, s)[0])
     np.testing.assert_allclose(got[3:, : w // 2], 1.0, rtol=1e-5)
     np.testing.assert_allclose(got[3:, w // 2:], 5.0, rtol=1e-5)
     np.testing.assert_array_equal(got[:3], color[:3])
@@ -506,7 +543,7 @@ def test_sigma_normal_is_a_build_constant(cl_device):
     hx = Harness(cl_device, 8, 4)
     built = DenoiserSettings().sigma_normal
     with pytest.raises(ValueError, match=f"sigma_normal: these kernels were built for {built}"):
-        hx.passes.atrous(None, None, None, None, None, None, 1, DenoiserSettings(sigma_normal=2 * built))
+        hx.passes.atrous(None, None, None, None, None, None, None, 1, DenoiserSettings(sigma_normal=2 * built))
 
 
 def test_reference_pow_int_and_exp2_cut():

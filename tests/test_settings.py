@@ -36,6 +36,7 @@ CHANGES = {
     "sigma_depth": (0.01, {}),
     "sigma_normal": (1, {}),
     "sigma_luminance": (0.5, {}),
+    "sigma_luminance_young": (0.5, {}),
     "eps_depth": (5.0, {}),
     "eps_luminance": (0.5, {}),
     "energy_block": (0, {}),

@@ -2,7 +2,9 @@
  * each weighted by
  *     w = h(dx) h(dy) * exp(-|dz| / (sigma_z |grad z . dp| + eps_z)
  *                           -|dl| / (sigma_l sqrt(g3x3(Var)) + eps_l)) * max(0, n . n')^sigma_n
- * (sigma_n is the integer build constant SIGMA_NORMAL: repeated squaring, see edge_weight). Colour is the weighted
+ * (sigma_n is the integer build constant SIGMA_NORMAL: repeated squaring, see edge_weight; sigma_l is
+ * sigma_luminance, or sigma_luminance_young where the history, read from the moments' length plane, is
+ * shorter than min_history). Colour is the weighted
  * mean; variance is filtered with squared weights. g3x3(Var) is the 3x3 Gaussian
  * (1/4, 1/2, 1/4 separable) of the variance around the centre, renormalised over valid pixels.
  * Misses pass through and are never used as taps. Vectorised: VW adjacent pixels per work-item. */
@@ -67,9 +69,9 @@ inline void atrous_taps(const __global float *color, const __global float *varia
     *sb_ = sb;
 }
 
-__kernel void atrous(const __global float *color, const __global float *variance, const __global float *depth,
-                     const __global half *normal, __global float *out_color, __global float *out_var,
-                     const AtrousParams p)
+__kernel void atrous(const __global float *color, const __global float *variance, const __global float *moments,
+                     const __global float *depth, const __global half *normal, __global float *out_color,
+                     __global float *out_var, const AtrousParams p)
 {
     const int W = p.W, H = p.H, step = p.step;
     const float sigma_depth = p.sigma_depth, eps_depth = p.eps_depth;
@@ -107,7 +109,11 @@ __kernel void atrous(const __global float *color, const __global float *variance
             gw += k;
         }
     }
-    const floatV inv_phi_l = 1.0f / (p.sigma_luminance * sqrt(fmax(gv / fmax(gw, FLT_MIN), 0.0f)) + p.eps_luminance);
+    /* sigma_l: sigma_luminance where the variance is the temporal one, sigma_luminance_young where it is
+     * the spatial estimate (a history shorter than min_history) */
+    const floatV len = load_row_half(LEN_PLANE(moments, n), x0, y, W);
+    const floatV sigma_l = select((floatV)(p.sigma_luminance), (floatV)(p.sigma_luminance_young), len < p.min_history);
+    const floatV inv_phi_l = 1.0f / (sigma_l * sqrt(fmax(gv / fmax(gw, FLT_MIN), 0.0f)) + p.eps_luminance);
 
     floatV sw = 0.0f, sv = 0.0f, sr = 0.0f, sg = 0.0f, sb = 0.0f;
     /* work-items whose whole 5x5 footprint lies inside the row need no per-load bounds checks */

@@ -28,7 +28,7 @@ __kernel void estimate_variance(const __global float *color, const __global floa
         const floatV ncy = load_row_half(normal + n, x0, y, W);
         const floatV ncz = load_row_half(normal + 2 * n, x0, y, W);
         const floatV lc = luminance_v(r, g, b);
-        const float inv_sigma_l = 1.0f / p.sigma_luminance;
+        const float inv_sigma_l = 1.0f / p.sigma_luminance_young;
         floatV gx, gy;
         depth_gradient_v(depth, x0, y, W, H, zc, &gx, &gy);
         floatV sw = 0.0f, s1 = 0.0f, s2 = 0.0f, sr = 0.0f, sg = 0.0f, sb = 0.0f;
