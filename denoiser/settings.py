@@ -184,7 +184,7 @@ class DenoiserSettings:
                                 "variance_min_history frames). Below Schied et al.'s 4: that variance is the spread of "
                                 "the single samples, not of their accumulated mean, so 4 let 1-spp noise through the "
                                 "luminance stop. On bench-quick and blender-small 2.5 gained 0.10-0.38 dB on five "
-                                "scenes (fence, light-sweep most) and pan-thin lost 0.07; 2 gained up to 0.53 but "
+                                "scenes (fence, light-sweep most) and pan-thin lost 0.08; 2 gained up to 0.52 but "
                                 "leaked a moving box's edge two pixels out (29% of the step; the edge test's bound "
                                 "is 25%) and darkened heavy-tailed noise past what the energy correction's limit "
                                 "takes back.")

@@ -140,7 +140,9 @@ def test_relighting_does_not_drift_on_a_static_scene(impl):
     One seed's worst frame judges badly: it ranged over 3-8% between seeds with either sigma (seed 3 alone,
     this test's earlier form, gave 3.8% and 4.9% with 4). The fixed strength's cost there is low-frequency
     noise (RMSE 1.48x the gradient's alone, 1.44x with sigma_luminance 4); the adaptive gate stays mostly
-    shut on a still scene and keeps it nearer (1.22x, 1.20x with 4), clearly below the fixed strength's."""
+    shut on a still scene and keeps it nearer (1.22x, 1.20x with 4), clearly below the fixed strength's.
+    Against the earlier form: no frame of any seed may move by 10% (the worst measured, seed 2's, 8%), and
+    the adaptive RMSE bound is 1.3x instead of 1.2x, which the old defaults' four-seed mean (1.20x) sat on."""
     base = DenoiserSettings(clamp_history=False)
     variants = {"off": base.replace(antilag_relight=False), "adaptive": base,
                 "fixed": base.replace(antilag_relight_adaptive=False, antilag_relight_strength=0.5)}
@@ -157,7 +159,7 @@ def test_relighting_does_not_drift_on_a_static_scene(impl):
     for k, d in shifts.items():
         d = np.asarray(d)
         mean, rms = float(d.mean()), float(np.sqrt(np.mean(d * d)))
-        assert abs(mean) < 0.025 and rms < 0.035, (k, mean, rms)
+        assert abs(mean) < 0.025 and rms < 0.035 and np.abs(d).max() < 0.1, (k, mean, rms, np.abs(d).max())
     e = {k: float(np.mean(v)) for k, v in errs.items()}
     assert e["fixed"] < 1.6 * e["off"], e
     assert e["adaptive"] < 1.3 * e["off"] and e["adaptive"] < 0.85 * e["fixed"], e
