@@ -112,6 +112,9 @@ def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
     if d.antilag_relight and d.antilag_relight_adaptive:  # the gate's own row: the fixed strength before it
         out.append(("svgf, relighting without its gate (strength 0.5)",
                     d.replace(antilag_relight_adaptive=False, antilag_relight_strength=0.5)))
+    if d.sigma_luminance != d.sigma_luminance_young:  # the luminance stop's split by history age: one sigma for all
+        out.append((f"svgf, sigma_luminance {d.sigma_luminance_young:g} everywhere",
+                    d.replace(sigma_luminance=d.sigma_luminance_young)))
     other_iter = 4 if d.atrous_iterations != 4 else 5
     out.append((f"svgf, {other_iter} iterations", d.replace(atrous_iterations=other_iter)))
     for tap in (-1, 0, 1):
