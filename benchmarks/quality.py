@@ -115,6 +115,11 @@ def methods(oidn: bool = True) -> list[tuple[str, DenoiserSettings | str]]:
     if d.sigma_luminance != d.sigma_luminance_young:  # the luminance stop's split by history age: one sigma for all
         out.append((f"svgf, sigma_luminance {d.sigma_luminance_young:g} everywhere",
                     d.replace(sigma_luminance=d.sigma_luminance_young)))
+    if d.clamp_history and d.clamp_history_sigma > 0:  # the clamp box's floor at the history's own sigma: without
+        out.append(("svgf, clamp without the history's sigma", d.replace(clamp_history_sigma=0.0)))
+        if d.clamp_k != 1.5:  # and the box before it (clamp_k 1.5 alone)
+            out.append(("svgf, the former clamp (k 1.5, no history sigma)",
+                        d.replace(clamp_k=1.5, clamp_history_sigma=0.0)))
     other_iter = 4 if d.atrous_iterations != 4 else 5
     out.append((f"svgf, {other_iter} iterations", d.replace(atrous_iterations=other_iter)))
     for tap in (-1, 0, 1):

@@ -87,6 +87,10 @@ TEMPORAL_PARAMS = ParamStruct("TemporalParams", _image([
     ("clamp_gated", i32, "1: clamp only as far as lambda (0 without the gradient) (DenoiserSettings.clamp_gated)"),
     ("block", i32, "the gradient's block size in pixels (DenoiserSettings.antilag_block)"),
     ("has_relight", i32, "1: scale the history by the gradient's ratio plane (DenoiserSettings.antilag_relight)"),
+    ("history_sigma", f32, "the box's half-widths are at least this times the history's sigma, 0: no "
+                           "(DenoiserSettings.clamp_history_sigma)"),
+    ("history_min", f32, "from this history length on (interpolated lengths from history_min - 0.5) "
+                         "(DenoiserSettings.clamp_history_min)"),
 ]))
 GRADIENT_PARAMS = ParamStruct("GradientParams", _image([
     ("has_motion", i32, "0: zero motion, the motion buffer is not read"),

@@ -266,10 +266,18 @@ def ycocg_box(img, depth, r: int, k: float):
     return mu - d, mu + d, mu
 
 
-def clamp_history(hcol, illum, depth, acc, s: DenoiserSettings):
+def clamp_history(hcol, illum, depth, acc, s: DenoiserSettings, hist_sigma=None, hist_len=None):
     """Step 4's optional clamp: the history colour into mu +- k sigma (YCoCg) of the current
-    (2r+1)^2 neighbourhood of hits, except where that window is black (it says nothing)."""
+    (2r+1)^2 neighbourhood of hits, except where that window is black (it says nothing). With
+    clamp_history_sigma > 0, each channel's half-width is at least that times `hist_sigma` (the
+    reprojected history's luminance sigma) where `hist_len` (its interpolated length) is at least
+    clamp_history_min - 0.5, about the box's centre."""
     lo, hi, mu = ycocg_box(illum, depth, s.clamp_radius, s.clamp_k)
+    if s.clamp_history_sigma > 0 and hist_sigma is not None:
+        c, d = F(0.5) * (lo + hi), F(0.5) * (hi - lo)
+        d = np.maximum(d, (F(s.clamp_history_sigma) * hist_sigma)[..., None])
+        use = (hist_len >= F(s.clamp_history_min) - F(0.5))[..., None]
+        lo, hi = np.where(use, c - d, lo).astype(F), np.where(use, c + d, hi).astype(F)
     lit = acc & (mu[..., 0] > 0)
     return np.where(lit[..., None], _rgb(np.clip(_ycocg(hcol), lo, hi)), hcol)
 
@@ -392,7 +400,8 @@ def temporal_accumulate(illum, motion, depth, normal, ids, prev_depth, prev_norm
     hlen = hl * inv
     lam = antilag_at(antilag[0], h, w, b) if antilag is not None else np.zeros((h, w), F)
     if s.clamp_history and acc.any():
-        clamped = clamp_history(hcol, illum, depth, acc, s)
+        sigma = np.sqrt(np.maximum(hm2 - hm1 * hm1, F(0))).astype(F)
+        clamped = clamp_history(hcol, illum, depth, acc, s, sigma, hlen)
         hcol = (hcol + lam[..., None] * (clamped - hcol)).astype(F) if s.clamp_gated else clamped
     a = np.maximum(F(s.alpha), F(1) / (hlen + F(1)))
     am = np.maximum(F(s.alpha_moments), F(1) / (hlen + F(1)))

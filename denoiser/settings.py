@@ -154,7 +154,24 @@ class DenoiserSettings:
     clamp_gated: bool = field(default=False, metadata={"doc": "Clamp the history only as far as the temporal "
                               "gradient's lambda says the signal changed (no clamp without it): the 3x3 box of a "
                               "1-spp frame is darker than its mean, so an always-on clamp darkens static scenes."})
-    clamp_k: float = _f(1.5, 0.0, 100.0, "History is clamped to mu +- k sigma of the current window (YCoCg).")
+    clamp_k: float = _f(0.75, 0.0, 100.0, "History is clamped to mu +- k sigma of the current window (YCoCg). "
+                        "0.75 rather than 1.5, together with clamp_history_sigma: a tighter box follows a moving "
+                        "shadow and a thin object's edge sooner, and the history's own sigma keeps it from "
+                        "darkening still pixels (both together, against 1.5 alone, on bench-quick and blender-small: "
+                        "light-sweep +1.05 dB, mirrors +0.44, pan-thin +0.40, cornell-moving +0.11, room +0.01, "
+                        "fence -0.02; 0.75 alone lost 0.1-0.3 dB on the tracer's three scenes).")
+    clamp_history_sigma: float = _f(0.5, 0.0, 100.0, "Each of the clamp box's half-widths (Y, Co, Cg) is at least "
+                                    "this times the reprojected history's own standard deviation, sqrt(m2 - m1^2) of "
+                                    "its luminance moments (the spread of the single samples it accumulated), where "
+                                    "that history holds at least clamp_history_min frames; 0 = the window's spread "
+                                    "only. A 1-spp window of mostly dark samples has a small spread and pulls a "
+                                    "correct history down; the history's spread does not shrink with it. 0.35-1.0 "
+                                    "measured within 0.1 dB of 0.5 on five scenes (light-sweep: 0.5 best); widening "
+                                    "the luma alone gave cornell-moving 0.12 dB less.")
+    clamp_history_min: int = _f(4, 1, 255, "History length (frames) from which clamp_history_sigma applies (an "
+                                "interpolated length from this - 0.5 on): a younger history's moments are too few "
+                                "samples to give a spread (2: fence -0.11 dB; 8: cornell-moving and room -0.1, their "
+                                "histories seldom get that long).")
 
     # --- variance -------------------------------------------------------------------------------
     variance_min_history: int = _f(2, 1, 255, "Below this history length the variance is estimated spatially "

@@ -74,6 +74,8 @@ GROUPS: dict[str, str] = {
     "clamp_gated": "clamping",
     "clamp_radius": "clamping",
     "clamp_k": "clamping",
+    "clamp_history_sigma": "clamping",
+    "clamp_history_min": "clamping",
     "variance_min_history": "variance",
     "variance_radius": "variance",
     "atrous_iterations": "atrous",

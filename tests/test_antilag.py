@@ -83,10 +83,12 @@ def test_the_energy_correction_keeps_a_static_scene_at_its_accumulated_level(imp
 
 def test_the_gated_clamp_does_not_darken_a_static_scene(impl):
     """Unbiased history: with clamp_gated a static scene converges to its mean brightness; the always-on
-    clamp toward each frame's 3x3 1-spp neighbourhood (darker than its mean at 1 spp) settles darker."""
+    clamp toward each frame's 3x3 1-spp neighbourhood (darker than its mean at 1 spp) settles darker. The
+    box alone, without the history's sigma as its floor (which takes most of that darkening back: the
+    test below)."""
     seq = light_switch(gain=1.0)
-    gated = run(impl, DenoiserSettings(clamp_gated=True), seq)
-    always = run(impl, DenoiserSettings(clamp_gated=False), seq)
+    gated = run(impl, DenoiserSettings(clamp_gated=True, clamp_history_sigma=0.0), seq)
+    always = run(impl, DenoiserSettings(clamp_gated=False, clamp_history_sigma=0.0), seq)
     assert abs(brightness(gated, seq, N - 1) - 1) < 0.06
     assert brightness(gated, seq, N - 1) > brightness(always, seq, N - 1) + 0.1
 
@@ -97,6 +99,20 @@ def test_the_gated_clamp_still_follows_a_light_change(impl):
     none = run(impl, DenoiserSettings(clamp_history=False, antilag=False), seq)
     t = SWITCH + 2
     assert abs(1 - brightness(gated, seq, t)) < 0.8 * abs(1 - brightness(none, seq, t))
+
+
+def test_the_historys_own_sigma_keeps_the_clamp_from_darkening_a_static_scene(impl):
+    """clamp_history_sigma: each of the box's half-widths is at least that times the history's own sigma, so a
+    window of this heavy-tailed scene's dark samples no longer pulls a converged history down. Measured on
+    both implementations (last frame): the defaults 0.92, the same clamp_k without it 0.61, the former
+    default (clamp_k 1.5, no history sigma) 0.70, no clamp 1.02."""
+    seq = light_switch(gain=1.0)
+    t = N - 1
+    new = brightness(run(impl, DenoiserSettings(), seq), seq, t)
+    tight = brightness(run(impl, DenoiserSettings(clamp_history_sigma=0.0), seq), seq, t)
+    former = brightness(run(impl, DenoiserSettings(clamp_k=1.5, clamp_history_sigma=0.0), seq), seq, t)
+    assert new > 0.85, new
+    assert new > tight + 0.2 and new > former + 0.1, (new, tight, former)
 
 
 def light_ramp(rate: float = 1.1, seed: int = 3):

@@ -42,13 +42,21 @@ def rmse(a, b, mask):
     return float(np.sqrt(np.mean((a[mask] - b[mask]) ** 2)))
 
 
+# the history clamp of the albedo mechanism's own measurements: k = 1.5 without the history's sigma (the
+# default then). The defaults' clamp (its box widened to the history's own sigma) takes this scene's ideal, the
+# true albedo, from RMSE 0.161 to 0.117 on the box but the mirror's only from 0.179 to 0.159: the accumulated
+# albedo it falls back to still changes from frame to frame, which no clamp takes out. The defaults are checked at
+# the end: no worse on the mirror than that clamp, far from the speckled result, the mirror's brightness kept.
+FORMER_CLAMP = DenoiserSettings(clamp_k=1.5, clamp_history_sigma=0.0)
+
+
 def test_an_unstable_albedo_is_not_divided_by(impl):
     seq = mirror_sequence()
-    on = run(impl, DenoiserSettings(), seq)
-    off = run(impl, DenoiserSettings(albedo_accumulate=False), seq)
+    on = run(impl, FORMER_CLAMP, seq)
+    off = run(impl, FORMER_CLAMP.replace(albedo_accumulate=False), seq)
     # the same frames with the box's true, stable albedo: what the denoiser does at its best here
-    ideal = run(impl, DenoiserSettings(), [(synthetic.scene(W, H, t, seed=3, firefly_rate=0)[0], None, None)
-                                           for t in range(N)])
+    ideal = run(impl, FORMER_CLAMP, [(synthetic.scene(W, H, t, seed=3, firefly_rate=0)[0], None, None)
+                                     for t in range(N)])
     _, clean, box = seq[-1]
     rest = ~box & np.isfinite(seq[-1][0].gbuffer.depth)
     best = rmse(ideal[-1], clean, box)
@@ -58,6 +66,14 @@ def test_an_unstable_albedo_is_not_divided_by(impl):
     assert abs(on[-1][box].mean() / ideal[-1][box].mean() - 1) < 0.05
     # where the albedo is stable (floor, wall) the result is as good as before
     assert rmse(on[-1], clean, rest) <= 1.05 * rmse(off[-1], clean, rest) + 1e-4
+    # with the defaults: the mirror no worse than with that clamp, and far from the speckled one
+    on_d = run(impl, DenoiserSettings(), seq)
+    off_d = run(impl, DenoiserSettings(albedo_accumulate=False), seq)
+    assert rmse(on_d[-1], clean, box) <= rmse(on[-1], clean, box)
+    assert rmse(on_d[-1], clean, box) < 0.5 * rmse(off_d[-1], clean, box)
+    ideal_d = run(impl, DenoiserSettings(), [(synthetic.scene(W, H, t, seed=3, firefly_rate=0)[0], None, None)
+                                             for t in range(N)])
+    assert abs(on_d[-1][box].mean() / ideal_d[-1][box].mean() - 1) < 0.05
 
 
 def test_a_stable_albedo_is_demodulated_as_before(impl):

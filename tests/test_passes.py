@@ -174,9 +174,10 @@ def test_outlier_removal_clamps_a_firefly_without_zeroing(cl_device):
 @pytest.mark.parametrize("settings", [
     DenoiserSettings(),
     DenoiserSettings(clamp_history=True, clamp_radius=2, clamp_k=1.0),
+    DenoiserSettings(clamp_k=0.25, clamp_history_sigma=1.0, clamp_history_min=8),
     DenoiserSettings(alpha=0.05, alpha_moments=0.5, history_cap=4, reproj_normal_cos=0.5,
                      reproj_depth_tolerance=20.0, reproj_min_weight=0.5),
-], ids=["default", "clamp", "tuned"])
+], ids=["default", "clamp", "history-sigma", "tuned"])
 @pytest.mark.parametrize("with_ids", [True, False])
 @pytest.mark.parametrize("motion_kind", ["random", "smooth"])
 def test_temporal_accumulate(case, settings, with_ids, motion_kind):

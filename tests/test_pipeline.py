@@ -304,7 +304,9 @@ def test_other_vector_widths_match_numpy(cl_device, vw):
     assert dev.vector_width == vw
     w, h = 37, 21
     seq = synthetic.sequence(w, h, 4, speed=1.5, seed=4)
-    for s in (DenoiserSettings(clamp_history=True), DenoiserSettings(feedback_tap=0, outlier_radius=1)):
+    # (clamp_history_min 2: the clamp box's floor at the history's sigma within these 4 frames)
+    for s in (DenoiserSettings(clamp_history=True), DenoiserSettings(feedback_tap=0, outlier_radius=1),
+              DenoiserSettings(clamp_history_min=2, clamp_history_sigma=1.0)):
         a, b = Denoiser(w, h, s, device=dev), ReferenceDenoiser(w, h, s)
         for f, _ in seq:
             x, y = a.denoise(f), b.denoise(f)

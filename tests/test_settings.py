@@ -29,6 +29,8 @@ CHANGES = {
     "outlier_k": (1.0, {}),
     "clamp_radius": (3, {"clamp_history": True}),
     "clamp_k": (0.2, {"clamp_history": True}),
+    "clamp_history_sigma": (0.0, {}),
+    "clamp_history_min": (1, {}),
     "variance_min_history": (1, {}),
     "variance_radius": (1, {}),
     "atrous_iterations": (2, {}),

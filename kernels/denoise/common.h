@@ -543,6 +543,29 @@ INLINE ClampBox clamp_box_lane(const ClampBoxV b, int k)
     return out;
 }
 
+/* Each channel's half-width of the box raised to at least `s` (the history's own spread,
+ * clamp_history_sigma times its luminance sigma) in the lanes of `use` (histories of at least
+ * clamp_history_min frames); the box keeps its centre. One pixel's: widen_box. */
+INLINE ClampBoxV widen_box_v(ClampBoxV b, floatV s, intV use)
+{
+    for (int k = 0; k < 3; ++k) {
+        const floatV c = 0.5f * (b.lo[k] + b.hi[k]), d = fmax(0.5f * (b.hi[k] - b.lo[k]), s);
+        b.lo[k] = select(b.lo[k], c - d, use);
+        b.hi[k] = select(b.hi[k], c + d, use);
+    }
+    return b;
+}
+
+INLINE ClampBox widen_box(ClampBox b, float s, int use)
+{
+    if (use) {
+        const float3 c = 0.5f * (b.lo + b.hi), d = fmax(0.5f * (b.hi - b.lo), (float3)(s));
+        b.lo = c - d;
+        b.hi = c + d;
+    }
+    return b;
+}
+
 /* One pixel's RGB as YCoCg (the scalar form of ycocg_y / ycocg_co / ycocg_cg). */
 INLINE float3 ycocg3(float3 v)
 {

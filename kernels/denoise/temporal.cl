@@ -18,7 +18,10 @@
  * colour is first clamped (with clamp_gated: only as far as lambda says the signal changed, so a static
  * scene is not pulled toward its noisy 1-spp neighbourhood, which is darker than its mean) to mu +- k sigma (YCoCg) of
  * the current (2r+1)^2 neighbourhood, except where that neighbourhood is black (mean luma 0: 1-spp windows often are),
- * which says nothing.
+ * which says nothing. Where the history holds at least history_min frames (an interpolated length of at least
+ * history_min - 0.5: a bilinear mix of integer lengths must not hang on its rounding), each of the box's half-widths is
+ * at least history_sigma times the history's own sigma, sqrt(m2 - m1^2) of its (relit) luminance moments: a window of
+ * mostly dark samples has a small spread of its own, and the box would pull a correct history down with it.
  *
  * Buffers (planar, n = W*H per plane): illum 3 planes; motion interleaved (x, y) per pixel;
  * prev_color the colour history (pack_history's format, read by load_history); prev_moments / moments:
@@ -90,8 +93,12 @@ INLINE void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
             const float rl =
                 p.has_relight ? block_lerp(antilag + relight_plane(W, H, p.block), x, y, W, H, p.block) : 1.0f;
             float3 hc = h.c * inv * rl;
-            if (p.clamp_history)
-                hc = p.clamp_gated ? hc + lam * (clamp_to_box(hc, box) - hc) : clamp_to_box(hc, box);
+            const float hm1 = h.m1 * inv * rl, hm2 = h.m2 * inv * rl * rl;
+            if (p.clamp_history) {
+                const ClampBox bx = widen_box(box, p.history_sigma * sqrt(fmax(hm2 - hm1 * hm1, 0.0f)),
+                                              p.history_sigma > 0.0f && h.len * inv >= p.history_min - 0.5f);
+                hc = p.clamp_gated ? hc + lam * (clamp_to_box(hc, bx) - hc) : clamp_to_box(hc, bx);
+            }
             const float hl = h.len * inv;
             float a = fmax(p.alpha, 1.0f / (hl + 1.0f));
             float am = fmax(p.alpha_moments, 1.0f / (hl + 1.0f));
@@ -102,7 +109,6 @@ INLINE void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
                 keep = hl * (1.0f - lam);
             }
             col = hc + a * (cur - hc);
-            const float hm1 = h.m1 * inv * rl, hm2 = h.m2 * inv * rl * rl;
             m1 = hm1 + am * (l - hm1);
             m2 = hm2 + am * (l * l - hm2);
             len = fmin(keep + 1.0f, p.cap);
@@ -174,9 +180,13 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
         rv = VLOAD(rel);
     }
     floatV pr = hr * inv * rv, pg = hg * inv * rv, pb = hb * inv * rv;
+    const floatV m1 = h1 * inv * rv, m2 = h2 * inv * rv * rv;
     if (p.clamp_history) {
         floatV qr = pr, qg = pg, qb = pb;
-        clamp_to_box_v(&qr, &qg, &qb, box);
+        clamp_to_box_v(&qr, &qg, &qb,
+                       p.history_sigma > 0.0f ? widen_box_v(box, p.history_sigma * sqrt(fmax(m2 - m1 * m1, 0.0f)),
+                                                            hl * inv >= p.history_min - 0.5f)
+                                              : box);
         if (p.clamp_gated) {
             qr = pr + lv * (qr - pr);
             qg = pg + lv * (qg - pg);
@@ -195,7 +205,6 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
         am += lv * (1.0f - am);
         keep = plen * (1.0f - lv);
     }
-    const floatV m1 = h1 * inv * rv, m2 = h2 * inv * rv * rv;
     store_row3(out_color, n, x0, y, W, select(cr, pr + a * (cr - pr), acc), select(cg, pg + a * (cg - pg), acc),
                select(cb, pb + a * (cb - pb), acc));
     store_row(moments, x0, y, W, select(l, m1 + am * (l - m1), acc));
