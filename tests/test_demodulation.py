@@ -44,7 +44,7 @@ def rmse(a, b, mask):
 
 # the history clamp of the albedo mechanism's own measurements: k = 1.5 without the history's sigma (the
 # default then). The defaults' clamp (its box widened to the history's own sigma) takes this scene's ideal, the
-# true albedo, from RMSE 0.161 to 0.117 on the box but the mirror's only from 0.179 to 0.159: the accumulated
+# true albedo, from RMSE 0.161 to 0.119 on the box but the mirror's only from 0.179 to 0.162: the accumulated
 # albedo it falls back to still changes from frame to frame, which no clamp takes out. The defaults are checked at
 # the end: no worse on the mirror than that clamp, far from the speckled result, the mirror's brightness kept.
 FORMER_CLAMP = DenoiserSettings(clamp_k=1.5, clamp_history_sigma=0.0)
