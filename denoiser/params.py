@@ -89,8 +89,8 @@ TEMPORAL_PARAMS = ParamStruct("TemporalParams", _image([
     ("has_relight", i32, "1: scale the history by the gradient's ratio plane (DenoiserSettings.antilag_relight)"),
     ("history_sigma", f32, "the box's half-widths are at least this times the history's sigma, 0: no "
                            "(DenoiserSettings.clamp_history_sigma)"),
-    ("history_min", f32, "from this history length on (interpolated lengths from history_min - 0.5) "
-                         "(DenoiserSettings.clamp_history_min)"),
+    ("history_min", f32, "from this interpolated history length on: DenoiserSettings.clamp_history_min - 0.5, "
+                         "so that a bilinear mix of integer lengths does not hang on its rounding"),
 ]))
 GRADIENT_PARAMS = ParamStruct("GradientParams", _image([
     ("has_motion", i32, "0: zero motion, the motion buffer is not read"),

@@ -190,7 +190,7 @@ class Passes:
                      normal_cos=s.reproj_normal_cos, min_weight=s.reproj_min_weight, clamp_history=s.clamp_history,
                      clamp_radius=s.clamp_radius, clamp_k=s.clamp_k, has_antilag=antilag is not None,
                      clamp_gated=s.clamp_gated, history_sigma=s.clamp_history_sigma,
-                     history_min=s.clamp_history_min, block=s.antilag_block,
+                     history_min=s.clamp_history_min - 0.5, block=s.antilag_block,
                      has_relight=antilag is not None and s.antilag_relight)
 
     # -- step 5 --------------------------------------------------------------------------------------

@@ -18,10 +18,11 @@
  * colour is first clamped (with clamp_gated: only as far as lambda says the signal changed, so a static
  * scene is not pulled toward its noisy 1-spp neighbourhood, which is darker than its mean) to mu +- k sigma (YCoCg) of
  * the current (2r+1)^2 neighbourhood, except where that neighbourhood is black (mean luma 0: 1-spp windows often are),
- * which says nothing. Where the history holds at least history_min frames (an interpolated length of at least
- * history_min - 0.5: a bilinear mix of integer lengths must not hang on its rounding), each of the box's half-widths is
- * at least history_sigma times the history's own sigma, sqrt(m2 - m1^2) of its (relit) luminance moments: a window of
- * mostly dark samples has a small spread of its own, and the box would pull a correct history down with it.
+ * which says nothing. Where the history holds at least clamp_history_min frames (an interpolated length of at least
+ * history_min = clamp_history_min - 0.5: a bilinear mix of integer lengths must not hang on its rounding), each of the
+ * box's half-widths is at least history_sigma times the history's own sigma, sqrt(m2 - m1^2) of its (relit) luminance
+ * moments: a window of mostly dark samples has a small spread of its own, and the box would pull a correct history down
+ * with it.
  *
  * Buffers (planar, n = W*H per plane): illum 3 planes; motion interleaved (x, y) per pixel;
  * prev_color the colour history (pack_history's format, read by load_history); prev_moments / moments:
@@ -96,7 +97,7 @@ INLINE void temporal_pixel(const int x, const int y, const ClampBox box, TEMPORA
             const float hm1 = h.m1 * inv * rl, hm2 = h.m2 * inv * rl * rl;
             if (p.clamp_history) {
                 const ClampBox bx = widen_box(box, p.history_sigma * sqrt(fmax(hm2 - hm1 * hm1, 0.0f)),
-                                              p.history_sigma > 0.0f && h.len * inv >= p.history_min - 0.5f);
+                                              p.history_sigma > 0.0f && h.len * inv >= p.history_min);
                 hc = p.clamp_gated ? hc + lam * (clamp_to_box(hc, bx) - hc) : clamp_to_box(hc, bx);
             }
             const float hl = h.len * inv;
@@ -185,7 +186,7 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
         floatV qr = pr, qg = pg, qb = pb;
         clamp_to_box_v(&qr, &qg, &qb,
                        p.history_sigma > 0.0f ? widen_box_v(box, p.history_sigma * sqrt(fmax(m2 - m1 * m1, 0.0f)),
-                                                            hl * inv >= p.history_min - 0.5f)
+                                                            hl * inv >= p.history_min)
                                               : box);
         if (p.clamp_gated) {
             qr = pr + lv * (qr - pr);
