@@ -6,8 +6,10 @@ Selection is explicit and predictable:
    device index as listed by ``svgf devices``) or a case-insensitive substring of
    ``"<platform name> <device name>"``;
 2. else the first GPU;
-3. else the best CPU platform: the highest PoCL version (Debian's PoCL 3.1 beats the pip wheel's
-   3.0, measured ~2x on the same kernel), then the most compute units.
+3. else the best CPU platform: the highest PoCL version, then the most compute units. PoCL 3.1
+   (Debian's) inlines its built-in library into every kernel; 3.0 (the pip wheel's) inlines none of
+   it, and kernels/denoise/builtins.h writes the built-ins the kernels use per tap inline so that
+   both run the same code (docs/design.md §6.2). 3.1 stays first: the fewer calls left, the better.
 
 The chosen device is logged at INFO level and reported by :meth:`Device.describe`.
 

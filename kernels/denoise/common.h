@@ -24,6 +24,8 @@
 #define CAT_(a, b) a##b
 #define CAT(a, b) CAT_(a, b)
 
+#include "builtins.h"
+
 /* INLINE: the helpers here and in the kernels are always inlined when VW > 1 (CPUs). PoCL's LLVM kept
  * some as calls, and a call passes its vector arguments through the stack: row_tap_weight copied its
  * 448-byte RowSurface (seven 16-wide vectors) once per footprint tap; inlined, the back-projection
@@ -53,13 +55,13 @@ typedef int intV;
 #else
 #define AS_INTV CAT(as_int, VW)
 #define AS_FLOATV CAT(as_float, VW)
-#define CONVERT_INTV CAT(convert_int, VW)
-#define CONVERT_FLOATV CAT(convert_float, VW)
+#define CONVERT_INTV(x) SVGF_CONVERT(x, int)
+#define CONVERT_FLOATV(x) SVGF_CONVERT(x, float)
 typedef CAT(float, VW) floatV;
 typedef CAT(int, VW) intV;
-#define VLOAD(p) CAT(vload, VW)(0, (p))
-#define VSTORE(v, p) CAT(vstore, VW)((v), 0, (p))
-#define VLOAD_HALF(p) CAT(vload_half, VW)(0, (p))
+#define VLOAD(p) SVGF_VLOAD(p)
+#define VSTORE(v, p) SVGF_VSTORE(v, p)
+#define VLOAD_HALF(p) SVGF_VLOAD_HALF(p)
 #define ANY(m) any(m)
 #define ALL(m) all(m)
 #define LANE0(v) ((v).s0)
@@ -192,8 +194,8 @@ LOAD_ROW_AS(load_row_int, int, intV, int, VLOAD, LOAD_SCALAR)
 #define VLOAD_USHORT_AS_FLOAT(q) ((float)*(q))
 #define VLOAD_UCHAR_AS_INT(q) ((int)*(q))
 #else
-#define CONVERT_USHORTV CAT(convert_ushort, VW)
-#define CONVERT_UCHARV CAT(convert_uchar, VW)
+#define CONVERT_USHORTV(x) SVGF_CONVERT(x, ushort)
+#define CONVERT_UCHARV(x) SVGF_CONVERT(x, uchar)
 #define VLOAD_USHORT_AS_INT(q) CONVERT_INTV(VLOAD(q))
 #define VLOAD_USHORT_AS_FLOAT(q) CONVERT_FLOATV(VLOAD(q))
 #define VLOAD_UCHAR_AS_INT(q) CONVERT_INTV(VLOAD(q))
@@ -258,8 +260,9 @@ INLINE void load_row3(const __global float *p, int n, int x, int y, int W, float
 }
 
 /* Interleaved RGB (the host's (H,W,3) layout) <-> VW-wide planar vectors, for the `count` (<= VW)
- * whole pixels at p. A full group with VW = 16 is six two-source shuffles (the index vectors only say
- * which float goes where); a partial group (the image's last) and other widths go through private
+ * whole pixels at p. A full group with VW = 16 is six two-source shuffles (the indices only say which
+ * float goes where; clang's __builtin_shufflevector rather than shuffle2, which PoCL 3.0 left a
+ * library call, see builtins.h); a partial group (the image's last) and other widths go through private
  * arrays, repeating the last pixel on load and writing only `count` pixels on store. */
 INLINE void load_rgb(const __global float *p, int count, floatV *r, floatV *g, floatV *b)
 {
@@ -271,12 +274,15 @@ INLINE void load_rgb(const __global float *p, int count, floatV *r, floatV *g, f
 #if VW == 16
     if (count == VW) {
         const floatV A = VLOAD(p), B = VLOAD(p + 16), C = VLOAD(p + 32);
-        *r = shuffle2(shuffle2(A, B, (uint16)(0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 0, 0, 0, 0, 0)), C,
-                      (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 17, 20, 23, 26, 29));
-        *g = shuffle2(shuffle2(A, B, (uint16)(1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, 0, 0, 0, 0, 0)), C,
-                      (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 18, 21, 24, 27, 30));
-        *b = shuffle2(shuffle2(A, B, (uint16)(2, 5, 8, 11, 14, 17, 20, 23, 26, 29, 0, 0, 0, 0, 0, 0)), C,
-                      (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 16, 19, 22, 25, 28, 31));
+        *r = __builtin_shufflevector(
+            __builtin_shufflevector(A, B, 0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 0, 0, 0, 0, 0), C, 0, 1, 2, 3, 4, 5,
+            6, 7, 8, 9, 10, 17, 20, 23, 26, 29);
+        *g = __builtin_shufflevector(
+            __builtin_shufflevector(A, B, 1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, 0, 0, 0, 0, 0), C, 0, 1, 2, 3, 4, 5,
+            6, 7, 8, 9, 10, 18, 21, 24, 27, 30);
+        *b = __builtin_shufflevector(
+            __builtin_shufflevector(A, B, 2, 5, 8, 11, 14, 17, 20, 23, 26, 29, 0, 0, 0, 0, 0, 0), C, 0, 1, 2, 3, 4, 5,
+            6, 7, 8, 9, 16, 19, 22, 25, 28, 31);
         return;
     }
 #endif
@@ -302,14 +308,17 @@ INLINE void store_rgb(__global float *p, int count, floatV r, floatV g, floatV b
 #else
 #if VW == 16
     if (count == VW) {
-        VSTORE(shuffle2(shuffle2(r, g, (uint16)(0, 16, 0, 1, 17, 0, 2, 18, 0, 3, 19, 0, 4, 20, 0, 5)), b,
-                        (uint16)(0, 1, 16, 3, 4, 17, 6, 7, 18, 9, 10, 19, 12, 13, 20, 15)),
-               p);
-        VSTORE(shuffle2(shuffle2(r, g, (uint16)(21, 0, 6, 22, 0, 7, 23, 0, 8, 24, 0, 9, 25, 0, 10, 26)), b,
-                        (uint16)(0, 21, 2, 3, 22, 5, 6, 23, 8, 9, 24, 11, 12, 25, 14, 15)),
+        VSTORE(
+            __builtin_shufflevector(__builtin_shufflevector(r, g, 0, 16, 0, 1, 17, 0, 2, 18, 0, 3, 19, 0, 4, 20, 0, 5),
+                                    b, 0, 1, 16, 3, 4, 17, 6, 7, 18, 9, 10, 19, 12, 13, 20, 15),
+            p);
+        VSTORE(__builtin_shufflevector(
+                   __builtin_shufflevector(r, g, 21, 0, 6, 22, 0, 7, 23, 0, 8, 24, 0, 9, 25, 0, 10, 26), b, 0, 21, 2, 3,
+                   22, 5, 6, 23, 8, 9, 24, 11, 12, 25, 14, 15),
                p + 16);
-        VSTORE(shuffle2(shuffle2(r, g, (uint16)(0, 11, 27, 0, 12, 28, 0, 13, 29, 0, 14, 30, 0, 15, 31, 0)), b,
-                        (uint16)(26, 1, 2, 27, 4, 5, 28, 7, 8, 29, 10, 11, 30, 13, 14, 31)),
+        VSTORE(__builtin_shufflevector(
+                   __builtin_shufflevector(r, g, 0, 11, 27, 0, 12, 28, 0, 13, 29, 0, 14, 30, 0, 15, 31, 0), b, 26, 1, 2,
+                   27, 4, 5, 28, 7, 8, 29, 10, 11, 30, 13, 14, 31),
                p + 32);
         return;
     }
@@ -329,7 +338,7 @@ INLINE void store_rgb(__global float *p, int count, floatV r, floatV g, floatV b
 #if VW == 1
 #define VSTORE_HALF(v, p) vstore_half((v), 0, (p))
 #else
-#define VSTORE_HALF(v, p) CAT(vstore_half, VW)((v), 0, (p))
+#define VSTORE_HALF(v, p) SVGF_VSTORE_HALF(v, p)
 #endif
 
 /* Store the lanes of v that fall inside the row (as float, as half). */
