@@ -5,7 +5,9 @@ The values are chosen where a plausible re-implementation goes wrong: NaN in eit
 fmax/fmin/clamp, masks that are non-zero but have no sign bit (select on vectors tests the sign bit,
 on scalars any non-zero), -0 and NaN for fabs, halfway cases and overflow of the half conversion,
 half subnormals, negative values for the round-toward-zero float-to-int conversion, exponents near
-the ends of ldexp's range, and unaligned vector loads and stores. Expected values come from numpy.
+the ends of ldexp's range, and unaligned vector loads and stores. Expected values come from numpy;
+they are also what PoCL's own built-ins return (checked by building this test's kernels without
+builtins.h), ties of +0 and -0 included (fmax, fmin, max and min return y).
 """
 
 from __future__ import annotations
@@ -40,28 +42,56 @@ __kernel void ops(__global const float *a, __global const float *b, __global con
     SVGF_VSTORE(max(av, bv), out + 11 * n + i);
     SVGF_VSTORE(min(av, bv), out + 12 * n + i);
     for (int k = 0; k < VW; ++k) {
-        out[13 * n + i + k] = fmax(a[i + k], b[i + k]);
-        out[14 * n + i + k] = select(a[i + k], b[i + k], m[i + k]);
-        out[15 * n + i + k] = clamp(a[i + k], lo, hi);
+        const int j = i + k;
+        out[13 * n + j] = fmax(a[j], b[j]);
+        out[14 * n + j] = select(a[j], b[j], m[j]);
+        out[15 * n + j] = clamp(a[j], lo, hi);
+        out[16 * n + j] = floor(a[j]);
+        out[17 * n + j] = sqrt(fabs(a[j]));
+        out[18 * n + j] = copysign(b[j], a[j]);
+        out[19 * n + j] = fmin(a[j], b[j]);
+    }
+    /* float3 forms (the per-pixel paths and the stabiliser), one triple per lane group of three */
+    for (int k = 0; k + 3 <= VW; k += 3) {
+        const int j = i + k;
+        const float3 x = (float3)(a[j], a[j + 1], a[j + 2]), y = (float3)(b[j], b[j + 1], b[j + 2]);
+        const float3 r = fmax(x, y), q = fmin(x, y), c = clamp(x, (float3)(lo), (float3)(hi)), t = sqrt(fabs(x));
+        for (int c3 = 0; c3 < 3; ++c3) {
+            out[20 * n + j + c3] = c3 == 0 ? r.x : c3 == 1 ? r.y : r.z;
+            out[21 * n + j + c3] = c3 == 0 ? q.x : c3 == 1 ? q.y : q.z;
+            out[22 * n + j + c3] = c3 == 0 ? c.x : c3 == 1 ? c.y : c.z;
+            out[23 * n + j + c3] = c3 == 0 ? t.x : c3 == 1 ? t.y : t.z;
+        }
+    }
+    for (int k = 0; k < VW; ++k) {
+        const int j = i + k;
+        out[24 * n + j] = ldexp((float3)(b[j]), e[j]).y;
+        out[25 * n + j] = dot((float3)(a[j], b[j], a[j]), (float3)(b[j], a[j], s));
     }
     SVGF_VSTORE(select(SVGF_VLOAD(m + i), (iv)(7), mv), iout + 0 * n + i);
     SVGF_VSTORE(SVGF_CONVERT(av, int), iout + 1 * n + i);
     SVGF_VSTORE(max(mv, 3), iout + 2 * n + i);
     SVGF_VSTORE(clamp(mv, -5, 5), iout + 3 * n + i);
+    SVGF_VSTORE(min(mv, 2), iout + 5 * n + i);
     iout[4 * n + i] = any(mv);
     iout[4 * n + i + 1] = all(mv);
 }
 
 /* unaligned: one float and one half past an aligned start */
 __kernel void moves(__global const float *a, __global float *out, __global const half *h, __global float *hf,
-                    __global const float *f, __global half *fh, __global float *hs)
+                    __global const float *f, __global half *fh, __global float *hs, __global half *fh1,
+                    __global float *out4)
 {
     const int i = get_global_id(0) * VW;
     SVGF_VSTORE(SVGF_VLOAD(a + i + 1), out + i + 1);
     SVGF_VSTORE(SVGF_VLOAD_HALF(h + i + 1), hf + i + 1);
     SVGF_VSTORE_HALF(SVGF_VLOAD(f + i + 1), fh + i + 1);
-    for (int k = 0; k < VW; ++k)
-        hs[i + 1 + k] = vload_half(i + 1 + k, h); /* the scalar conversion */
+    for (int k = 0; k < VW; ++k) {
+        hs[i + 1 + k] = vload_half(i + 1 + k, h); /* the scalar conversions */
+        vstore_half(f[i + 1 + k], i + 1 + k, fh1);
+    }
+    /* float4 loads and stores at an element offset (the stabiliser's history) */
+    vstore4(vload4(get_global_id(0), a + 1), get_global_id(0), out4 + 1);
 }
 """
 
@@ -108,6 +138,9 @@ def _inputs(n, rng):
     b[special.size: 2 * special.size] = special  # NaN etc. in the second operand too
     b[2 * special.size: 3 * special.size] = special[::-1]
     a[2 * special.size: 3 * special.size] = special
+    k = 3 * special.size  # ties of opposite zeros: fmax/fmin give y (as PoCL's built-ins, C's and numpy's)
+    a[k: k + 6] = [0.0, -0.0, -0.0, 0.0, 2.0, -3.0]
+    b[k: k + 6] = [-0.0, 0.0, -0.0, 0.0, 2.0, -3.0]
     m = rng.choice(np.array([0, 1, -1, 7, -(2 ** 31), 2 ** 31 - 1, 2 ** 30], np.int64), n).astype(np.int32)
     return a, b, m
 
@@ -130,8 +163,8 @@ def test_builtin_replacements_match_numpy(platform_row, vw):
     e[1], e[3] = -252, 252
     mf = cl.mem_flags
     buf = lambda x: cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=x)  # noqa: E731
-    out = np.zeros(16 * n, np.float32)
-    iout = np.zeros(5 * n, np.int32)
+    out = np.zeros(26 * n, np.float32)
+    iout = np.zeros(6 * n, np.int32)
     ob, iob = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes), cl.Buffer(ctx, mf.WRITE_ONLY, iout.nbytes)
     bl = np.where(np.arange(n) % 2 == 0, b, b_l).astype(np.float32)  # even lanes: random b, odd: ldexp inputs
     s, lo, hi = np.float32(0.25), np.float32(-2.0), np.float32(3.0)
@@ -139,13 +172,16 @@ def test_builtin_replacements_match_numpy(platform_row, vw):
     cl.enqueue_copy(q, out, ob)
     cl.enqueue_copy(q, iout, iob)
     q.finish()
-    o = out.reshape(16, n)
+    o = out.reshape(26, n)
     bb = bl
 
-    def same(got, want, what):
-        want = np.asarray(want, np.float32)
-        ok = (got == want) | (np.isnan(got) & np.isnan(want))
-        assert ok.all(), f"{what} (VW {vw}): lanes {np.flatnonzero(~ok)[:6]}: a={a[~ok][:3]} b={bb[~ok][:3]} " \
+    def same(got, want, what, lanes=None):
+        """got == want lane by lane (NaN == NaN, -0 != +0), over `lanes` (a mask; None: all)."""
+        lanes = np.ones(n, bool) if lanes is None else lanes
+        got, want = got[lanes], np.asarray(want, np.float32)[lanes]
+        ok = ((got == want) & (np.signbit(got) == np.signbit(want))) | (np.isnan(got) & np.isnan(want))
+        bad = np.flatnonzero(lanes)[~ok]
+        assert ok.all(), f"{what} (VW {vw}): lanes {bad[:6]}: a={a[bad][:3]} b={bb[bad][:3]} " \
                          f"got {got[~ok][:3]}, want {want[~ok][:3]}"
 
     with np.errstate(invalid="ignore", over="ignore"):
@@ -160,19 +196,37 @@ def test_builtin_replacements_match_numpy(platform_row, vw):
         same(o[7], np.floor(a), "floor")
         same(o[8], np.rint(a), "rint (halfway to even)")
         odd = np.arange(n) % 2 == 1
-        same(o[9][odd], np.ldexp(bb.astype(np.float64), e).astype(np.float32)[odd], "ldexp")
-        same(o[10], (a.astype(np.float64) * bb + s).astype(np.float32), "mad")
+        same(o[9], np.ldexp(bb.astype(np.float64), e).astype(np.float32), "ldexp", odd)
+        # mad: fused (one rounding; builtins.h, where the target has FMA) or the product rounded first
+        # (PoCL's built-in); OpenCL allows either
+        fused = (a.astype(np.float64) * bb + s).astype(np.float32)
+        same(o[10], np.where(o[10] == fused, fused, a * bb + s), "mad")
         fin = np.isfinite(a) & np.isfinite(bb)
-        same(o[11][fin], np.where(a < bb, bb, a)[fin], "max")
-        same(o[12][fin], np.where(bb < a, bb, a)[fin], "min")
+        same(o[11], np.where(a > bb, a, bb), "max", fin)
+        same(o[12], np.where(a < bb, a, bb), "min", fin)
         same(o[13], np.fmax(a, bb), "fmax(s, s)")
         same(o[14], np.where(m != 0, bb, a), "select(s, s, c): any non-zero c")
         same(o[15], np.fmin(np.fmax(a, lo), hi), "clamp(s, lo, hi)")
-    io = iout.reshape(5, n)
+        same(o[16], np.floor(a), "floor(s)")
+        same(o[17], np.sqrt(np.abs(a)), "sqrt(s)")
+        same(o[18], np.copysign(bb, a), "copysign(s, s)")
+        same(o[19], np.fmin(a, bb), "fmin(s, s)")
+        trip = (np.arange(n) % vw) < (vw // 3) * 3  # lanes covered by whole float3 triples
+        same(o[20], np.fmax(a, bb), "fmax(float3, float3)", trip)
+        same(o[21], np.fmin(a, bb), "fmin(float3, float3)", trip)
+        same(o[22], np.fmin(np.fmax(a, lo), hi), "clamp(float3, float3, float3)", trip)
+        same(o[23], np.sqrt(np.abs(a)), "sqrt(float3)", trip)
+        odd = np.arange(n) % 2 == 1
+        same(o[24], np.ldexp(bb.astype(np.float64), e).astype(np.float32), "ldexp(float3, int)", odd)
+        dots = a * bb + bb * a + a * s
+        fin3 = np.isfinite(dots) & (np.abs(dots) > 1e-30)
+        assert np.allclose(o[25][fin3], dots[fin3], rtol=1e-6), "dot(float3, float3)"
+    io = iout.reshape(6, n)
     assert (io[0] == np.where(m < 0, 7, m)).all(), "select on int vectors"
     fa = np.isfinite(a) & (np.abs(a) < 2 ** 31)
     assert (io[1][fa] == np.trunc(a[fa]).astype(np.int32)).all(), "convert float -> int rounds toward zero"
     assert (io[2] == np.maximum(m, 3)).all() and (io[3] == np.clip(m, -5, 5)).all(), "int max / clamp"
+    assert (io[5] == np.minimum(m, 2)).all(), "int min(vector, scalar)"
     groups = m.reshape(-1, vw) < 0
     assert (io[4].reshape(-1, vw)[:, 0] == groups.any(1)).all(), "any: the sign bits' OR"
     assert (io[4].reshape(-1, vw)[:, 1] == groups.all(1)).all(), "all: the sign bits' AND"
@@ -196,11 +250,12 @@ def test_unaligned_loads_and_half_conversions_match_numpy(platform_row, vw):
     f[1:9] = [1 + 2.0 ** -11, 1 + 3 * 2.0 ** -11, 65519.0, 65520.0, 2.0 ** -25, 3 * 2.0 ** -26, -2.0 ** -25, 1e6]
     mf = cl.mem_flags
     buf = lambda x: cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=x)  # noqa: E731
-    out, hf, hs = np.zeros(n, np.float32), np.zeros(n, np.float32), np.zeros(n, np.float32)
-    fh = np.zeros(n, np.float16)
-    ob, hfb, fhb, hsb = (cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=x) for x in (out, hf, fh, hs))
-    prog.moves(q, (groups,), None, buf(a), ob, buf(h), hfb, buf(f), fhb, hsb)
-    for x, b_ in ((out, ob), (hf, hfb), (fh, fhb), (hs, hsb)):
+    out, hf, hs, out4 = (np.zeros(n, np.float32) for _ in range(4))
+    fh, fh1 = np.zeros(n, np.float16), np.zeros(n, np.float16)
+    bufs = [cl.Buffer(ctx, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=x) for x in (out, hf, fh, hs, fh1, out4)]
+    ob, hfb, fhb, hsb, fh1b, o4b = bufs
+    prog.moves(q, (groups,), None, buf(a), ob, buf(h), hfb, buf(f), fhb, hsb, fh1b, o4b)
+    for x, b_ in zip((out, hf, fh, hs, fh1, out4), bufs, strict=True):
         cl.enqueue_copy(q, x, b_)
     q.finish()
     used = slice(1, groups * vw + 1)
@@ -212,6 +267,10 @@ def test_unaligned_loads_and_half_conversions_match_numpy(platform_row, vw):
     assert np.array_equal(hs[used], want), f"half -> float, one value: {np.flatnonzero(hs[used] != want)[:5]}"
     with np.errstate(over="ignore"):
         want_h = f[used].astype(np.float16)
+    got1, want1 = fh1[used].view(np.uint16), want_h.view(np.uint16)
+    assert (got1 == want1).all(), f"float -> half, one value: {f[used][got1 != want1][:4]}"
+    u4 = slice(1, 4 * groups + 1)
+    assert (out4[u4] == a[u4]).all() and out4[0] == 0 and (out4[4 * groups + 1:] == 0).all(), "vload4 / vstore4"
     got, exp = fh[used].view(np.uint16), want_h.view(np.uint16)
     assert (got == exp).all(), f"float -> half (round to nearest even): values {f[used][got != exp][:4]}, " \
                                f"got {fh[used][got != exp][:4]}, want {want_h[got != exp][:4]}"

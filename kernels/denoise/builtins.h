@@ -15,28 +15,43 @@
  * Each replacement has the built-in's semantics for the values the kernels pass (OpenCL C 1.2 §6.12):
  *   select(a, b, c)   vectors: b where c's sign bit is set, else a (the vector ?: is defined as this);
  *                     scalars: c != 0 ? b : a
- *   fmax/fmin(x, y)   the non-NaN operand when exactly one is NaN
- *   max/min(x, y)     y if x < y (max) or y < x (min), else x
+ *   fmax/fmin(x, y)   x if x > y (fmax) or x < y (fmin), else y: the non-NaN operand when exactly
+ *                     one is NaN, and y on ties (fmax(+0, -0) is -0), as PoCL's built-ins and C's fmax
+ *   max/min(x, y)     x if x > y (max) or x < y (min), else y (floats: as PoCL's, which are its fmax
+ *                     and fmin; NaN is undefined for them)
  *   clamp(x, lo, hi)  fmin(fmax(x, lo), hi) for floats, min(max(x, lo), hi) for integers
  *   fabs(x)           x with its sign bit cleared
- *   mad(a, b, c)      a * b + c (the compiler may fuse it, as -cl-mad-enable allows the built-in)
- *   vloadN / vstoreN  unaligned N-wide loads and stores (element alignment)
- *   vload_halfN / vstore_halfN  F16C conversions (vcvtph2ps, vcvtps2ph with round-to-nearest-even,
- *                     the built-in's rounding) where the target has F16C, else the built-ins
- *   convert_*N        C conversions (__builtin_convertvector): float to int rounds toward zero, int to
- *                     float to nearest, integer narrowing truncates, i.e. the built-ins without _sat
- *   ldexp(x, e)       x * 2^e for |e| <= 252
- *   any, all          the OR / AND of the lanes' sign bits
+ *   mad(a, b, c)      a * b + c, which the compiler fuses into one FMA where the target has it (the
+ *                     built-in may be either; PoCL's rounds the product first)
+ *   vload4 / vstore4  unaligned 4-wide loads and stores at an element offset (element alignment);
+ *                     common.h's VLOAD / VSTORE (VW wide) use the same element-aligned moves
+ *   copysign(x, y)    x's magnitude with y's sign bit
+ *   vload_half / vstore_half and common.h's VW-wide VLOAD_HALF / VSTORE_HALF: F16C conversions
+ *                     (vcvtph2ps, vcvtps2ph with round-to-nearest-even, the built-in's rounding) with
+ *                     VW 8 or 16 where the target has F16C, else the built-ins
+ *   common.h's CONVERT_*V  C conversions (__builtin_convertvector), as convert_*N without _sat: float
+ *                     to int rounds toward zero, int to float to nearest, int to ushort/uchar truncates;
+ *                     float to ushort/uchar is undefined out of range, as the built-in is (the kernels
+ *                     convert values already clamped to the type's range)
+ *   ldexp(x, e)       x * 2^e for |e| <= 252, as two power-of-two products: exact while x 2^(e/2)
+ *                     is a normal float (the colour history: x >= 2^-16, |e| <= 128)
+ *   any, all          the OR / AND of the lanes' sign bits (VW 8 and 16)
  *   dot(a, b)         the sum of the lanes' products, in lane order
- *   sqrt, floor, rint vsqrtps, vroundps (toward -infinity; to nearest even) where the target has AVX
- *                     (scalars: __builtin_sqrtf, __builtin_floorf, __builtin_rintf), else the built-ins
+ *   sqrt, floor, rint vsqrtps, vroundps (toward -infinity; to nearest even) with VW 8 or 16 where the
+ *                     target has AVX (scalars: __builtin_sqrtf, __builtin_floorf, __builtin_rintf),
+ *                     else the built-ins
  * The rest stay built-ins: they run once per pixel, not per tap.
  * With VW 1 (GPUs, and SVGF_VECTOR_WIDTH=1 on a CPU) nothing here is defined. */
 #ifndef SVGF_BUILTINS_H
 #define SVGF_BUILTINS_H
 
 #if VW > 1
+#if VW != 4 && VW != 8 && VW != 16
+#error "VW must be 1, 4, 8 or 16"
+#endif
 
+/* Note: CAT-style pasting expands its arguments first, so CAT(vload_half, VW) after the #define of
+ * vload_half below would paste svgf_vload_half_i16; name the built-ins of the fallbacks directly. */
 #define SVGF_CAT_(a, b) a##b
 #define SVGF_CAT(a, b) SVGF_CAT_(a, b)
 #define SVGF_V(T) SVGF_CAT(T, VW)
@@ -48,8 +63,8 @@
     SVGF_FN VT svgf_select(VT a, VT b, IT c) { return c ? b : a; }                                    \
     SVGF_FN VT svgf_fmax(VT x, VT y) { return (x > y) || (y != y) ? x : y; }                          \
     SVGF_FN VT svgf_fmin(VT x, VT y) { return (x < y) || (y != y) ? x : y; }                          \
-    SVGF_FN VT svgf_max(VT x, VT y) { return x < y ? y : x; }                                         \
-    SVGF_FN VT svgf_min(VT x, VT y) { return y < x ? y : x; }                                         \
+    SVGF_FN VT svgf_max(VT x, VT y) { return x > y ? x : y; }                                         \
+    SVGF_FN VT svgf_min(VT x, VT y) { return x < y ? x : y; }                                         \
     SVGF_FN VT svgf_clamp(VT x, VT lo, VT hi) { return svgf_fmin(svgf_fmax(x, lo), hi); }             \
     SVGF_FN VT svgf_fabs(VT x) { return __builtin_astype(__builtin_astype(x, IT) & 0x7fffffff, VT); } \
     SVGF_FN VT svgf_mad(VT a, VT b, VT c) { return a * b + c; }
@@ -236,6 +251,19 @@ SVGF_UNALIGNED(uchar)
     SVGF_LOADSTORE(uchar, AS)
 SVGF_LOADSTORE_ALL(__global)
 SVGF_LOADSTORE_ALL(__private)
+typedef float4 svgf_u_float4 __attribute__((aligned(sizeof(float))));
+SVGF_FN float4 svgf_vload4(size_t i, const __global float *p) { return *(const __global svgf_u_float4 *)(p + 4 * i); }
+SVGF_FN void svgf_vstore4(float4 v, size_t i, __global float *p) { *(__global svgf_u_float4 *)(p + 4 * i) = v; }
+#undef vload4
+#define vload4 svgf_vload4
+#undef vstore4
+#define vstore4 svgf_vstore4
+SVGF_FN float svgf_copysign(float x, float y)
+{
+    return as_float((as_int(x) & 0x7fffffff) | (as_int(y) & (int)0x80000000));
+}
+#undef copysign
+#define copysign svgf_copysign
 #define SVGF_VLOAD(p) svgf_vload(p)
 #define SVGF_VSTORE(v, p) svgf_vstore((v), (p))
 
