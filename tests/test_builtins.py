@@ -6,8 +6,8 @@ fmax/fmin/clamp, masks that are non-zero but have no sign bit (select on vectors
 on scalars any non-zero), -0 and NaN for fabs, halfway cases and overflow of the half conversion,
 half subnormals, negative values for the round-toward-zero float-to-int conversion, exponents near
 the ends of ldexp's range, and unaligned vector loads and stores. Expected values come from numpy;
-they are also what PoCL's own built-ins return (checked by building this test's kernels without
-builtins.h), ties of +0 and -0 included (fmax, fmin, max and min return y).
+each check also runs on the runtime's own built-ins (the same kernels without builtins.h), so they are
+the built-ins' behaviour, ties of +0 and -0 included (fmax, fmin, max and min return y).
 """
 
 from __future__ import annotations
@@ -118,13 +118,26 @@ def platform_row(request):
     return request.param
 
 
-def _build(row, vw):
+RUNTIME = r"""
+#define SVGF_CAT_(a, b) a##b
+#define SVGF_CAT(a, b) SVGF_CAT_(a, b)
+#define SVGF_V(T) SVGF_CAT(T, VW)
+#define SVGF_VLOAD(p) SVGF_CAT(vload, VW)(0, (p))
+#define SVGF_VSTORE(v, p) SVGF_CAT(vstore, VW)((v), 0, (p))
+#define SVGF_VLOAD_HALF(p) SVGF_CAT(vload_half, VW)(0, (p))
+#define SVGF_VSTORE_HALF(v, p) SVGF_CAT(vstore_half, VW)((v), 0, (p))
+#define SVGF_CONVERT(x, T) SVGF_CAT(convert_, SVGF_V(T))(x)
+"""
+"""The test kernels' macros mapped to the runtime's own built-ins instead of builtins.h."""
+
+
+def _build(row, vw, runtime: bool = False):
     import pyopencl as cl
 
     from denoiser.device import Device
 
     dev = Device(row, vector_width=vw)
-    src = kernels.source("builtins.h") + SRC
+    src = (RUNTIME if runtime else kernels.source("builtins.h")) + SRC
     prog = cl.Program(dev.context, src).build(options=[f"-DVW={vw}", "-cl-mad-enable"])
     return dev, prog
 
@@ -145,11 +158,14 @@ def _inputs(n, rng):
     return a, b, m
 
 
+@pytest.mark.parametrize("runtime", [False, True], ids=["builtins.h", "runtime"])
 @pytest.mark.parametrize("vw", [4, 8, 16])
-def test_builtin_replacements_match_numpy(platform_row, vw):
+def test_builtin_replacements_match_numpy(platform_row, vw, runtime):
+    """builtins.h's replacements, and (runtime) the OpenCL runtime's own built-ins on the same checks:
+    the expectations are the built-ins' behaviour, not only this header's."""
     import pyopencl as cl
 
-    dev, prog = _build(platform_row, vw)
+    dev, prog = _build(platform_row, vw, runtime)
     ctx, q = dev.context, dev.queue
     rng = np.random.default_rng(7)
     n = 4 * 64
@@ -232,11 +248,12 @@ def test_builtin_replacements_match_numpy(platform_row, vw):
     assert (io[4].reshape(-1, vw)[:, 1] == groups.all(1)).all(), "all: the sign bits' AND"
 
 
+@pytest.mark.parametrize("runtime", [False, True], ids=["builtins.h", "runtime"])
 @pytest.mark.parametrize("vw", [4, 8, 16])
-def test_unaligned_loads_and_half_conversions_match_numpy(platform_row, vw):
+def test_unaligned_loads_and_half_conversions_match_numpy(platform_row, vw, runtime):
     import pyopencl as cl
 
-    dev, prog = _build(platform_row, vw)
+    dev, prog = _build(platform_row, vw, runtime)
     ctx, q = dev.context, dev.queue
     rng = np.random.default_rng(3)
     groups = 32
