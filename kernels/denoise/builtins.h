@@ -147,23 +147,8 @@ SVGF_FN float3 svgf_ldexp(float3 x, int e) { return svgf_ldexp(x, (int3)(e)); }
 #undef ldexp
 #define ldexp svgf_ldexp
 
-/* any, all: OR / AND of the lanes' sign bits */
-#if VW == 16
-SVGF_FN int svgf_any(int16 m)
-{
-    const int8 a = m.lo | m.hi;
-    const int4 b = a.lo | a.hi;
-    const int2 c = b.lo | b.hi;
-    return (c.x | c.y) < 0;
-}
-SVGF_FN int svgf_all(int16 m)
-{
-    const int8 a = m.lo & m.hi;
-    const int4 b = a.lo & a.hi;
-    const int2 c = b.lo & b.hi;
-    return (c.x & c.y) < 0;
-}
-#elif VW == 8
+/* any, all: OR / AND of the lanes' sign bits, halving the vector */
+#if VW == 8 || VW == 16
 SVGF_FN int svgf_any(int8 m)
 {
     const int4 b = m.lo | m.hi;
@@ -176,6 +161,10 @@ SVGF_FN int svgf_all(int8 m)
     const int2 c = b.lo & b.hi;
     return (c.x & c.y) < 0;
 }
+#endif
+#if VW == 16
+SVGF_FN int svgf_any(int16 m) { return svgf_any(m.lo | m.hi); }
+SVGF_FN int svgf_all(int16 m) { return svgf_all(m.lo & m.hi); }
 #endif
 #if VW == 8 || VW == 16
 #undef any
