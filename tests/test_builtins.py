@@ -155,6 +155,9 @@ def _inputs(n, rng):
     a[k: k + 6] = [0.0, -0.0, -0.0, 0.0, 2.0, -3.0]
     b[k: k + 6] = [-0.0, 0.0, -0.0, 0.0, 2.0, -3.0]
     m = rng.choice(np.array([0, 1, -1, 7, -(2 ** 31), 2 ** 31 - 1, 2 ** 30], np.int64), n).astype(np.int32)
+    # whole groups (of up to 16 lanes) for any/all: non-zero without a sign bit; all negative; one negative
+    m[:16], m[16:32], m[32:48] = 1, -1, 2 ** 30
+    m[40] = -5
     return a, b, m
 
 
