@@ -173,9 +173,9 @@ SVGF_FN int svgf_all(int16 m) { return svgf_all(m.lo & m.hi); }
 #define all svgf_all
 #endif
 
-/* floor of a scalar, sqrt and floor of VW lanes (8 at a time with AVX: vsqrtps, vroundps) */
-SVGF_FN float svgf_floor(float x) { return __builtin_floorf(x); }
+/* sqrt, floor, rint: VW lanes 8 at a time with AVX (vsqrtps, vroundps); scalars through clang's built-ins */
 #if defined(__AVX__) && (VW == 8 || VW == 16)
+SVGF_FN float svgf_floor(float x) { return __builtin_floorf(x); }
 #define SVGF_ROUND_DOWN 0x9 /* vroundps immediate: toward -infinity, no inexact exception */
 #if VW == 8
 SVGF_FN float8 svgf_sqrt(float8 x) { return __builtin_ia32_sqrtps256(x); }
