@@ -389,6 +389,38 @@ INLINE float block_lerp(const __global float *g, int x, int y, int W, int H, int
     return top + fv * (bottom - top);
 }
 
+#if VW > 1
+/* block_lerp at the VW pixels from x0 of row y (lanes past the row's end take its last pixel), lane
+ * for lane the same arithmetic; the grid values come by a select per block column the lanes span
+ * (VW / B + 2 at most), not by VW scalar calls. */
+INLINE floatV block_lerp_row(const __global float *g, int x0, int y, int W, int H, int B)
+{
+    const int GW = (W + B - 1) / B, GH = (H + B - 1) / B;
+    const intV x = min(x0 + LANES, W - 1);
+    const floatV u = clamp((CONVERT_FLOATV(x) + 0.5f) / (float)B - 0.5f, 0.0f, (float)(GW - 1));
+    const float v = clamp(((float)y + 0.5f) / (float)B - 0.5f, 0.0f, (float)(GH - 1));
+    const intV u0 = CONVERT_INTV(u);
+    const int v0 = (int)v, v1 = min(v0 + 1, GH - 1);
+    const float fv = v - (float)v0;
+    /* lane 0's column is the smallest (u grows with x); the others are at most (VW - 1) / B + 1 further */
+    const int c0 = LANE0(u0), c1 = min(c0 + (VW - 1) / B + 2, GW - 1);
+    floatV e00 = 0.0f, e01 = 0.0f, e10 = 0.0f, e11 = 0.0f;
+    for (int c = c0; c <= c1; ++c) {
+        const int d = min(c + 1, GW - 1); /* block_lerp's u1 where u0 == c */
+        const intV m = u0 == c;
+        e00 = select(e00, (floatV)(g[v0 * GW + c]), m);
+        e01 = select(e01, (floatV)(g[v0 * GW + d]), m);
+        e10 = select(e10, (floatV)(g[v1 * GW + c]), m);
+        e11 = select(e11, (floatV)(g[v1 * GW + d]), m);
+    }
+    const floatV fu = u - CONVERT_FLOATV(u0);
+    const floatV top = e00 + fu * (e01 - e00), bottom = e10 + fu * (e11 - e10);
+    return top + fv * (bottom - top);
+}
+#else
+#define block_lerp_row block_lerp
+#endif
+
 /* Row kernels: work-item (g0, g1) owns the VW adjacent pixels from x0 = g0 * VW of row y = g1 (the
  * grid is rounded up to the work-group size, so some work-items own nothing); n = W * H per plane. */
 #define ROW_PIXELS(x0, y, n, W, H)                              \

@@ -168,18 +168,10 @@ __kernel void temporal_accumulate(TEMPORAL_ARGS)
     const intV acc = hit & (sumw >= p.min_weight) & (sumw > 0.0f); /* min_weight may be 0 */
     const floatV inv = 1.0f / select((floatV)(1.0f), sumw, acc);
     floatV lv = 0.0f, rv = 1.0f;
-    if (p.has_antilag) {
-        float lam[VW];
-        for (int k = 0; k < VW; ++k)
-            lam[k] = block_lerp(antilag, min(x0 + k, W - 1), y, W, H, p.block);
-        lv = VLOAD(lam);
-    }
-    if (p.has_relight) {
-        float rel[VW];
-        for (int k = 0; k < VW; ++k)
-            rel[k] = block_lerp(antilag + relight_plane(W, H, p.block), min(x0 + k, W - 1), y, W, H, p.block);
-        rv = VLOAD(rel);
-    }
+    if (p.has_antilag)
+        lv = block_lerp_row(antilag, x0, y, W, H, p.block);
+    if (p.has_relight)
+        rv = block_lerp_row(antilag + relight_plane(W, H, p.block), x0, y, W, H, p.block);
     floatV pr = hr * inv * rv, pg = hg * inv * rv, pb = hb * inv * rv;
     const floatV m1 = h1 * inv * rv, m2 = h2 * inv * rv * rv;
     if (p.clamp_history) {
