@@ -391,8 +391,8 @@ INLINE float block_lerp(const __global float *g, int x, int y, int W, int H, int
 
 #if VW > 1
 /* block_lerp at the VW pixels from x0 of row y (lanes past the row's end take its last pixel), lane
- * for lane the same arithmetic; the grid values come by a select per block column the lanes span
- * (VW / B + 2 at most), not by VW scalar calls. */
+ * for lane the same arithmetic; the grid values come by a select per block column the lanes can span
+ * ((VW - 1) / B + 3 at most), not by VW scalar calls. */
 INLINE floatV block_lerp_row(const __global float *g, int x0, int y, int W, int H, int B)
 {
     const int GW = (W + B - 1) / B, GH = (H + B - 1) / B;
@@ -402,7 +402,8 @@ INLINE floatV block_lerp_row(const __global float *g, int x0, int y, int W, int 
     const intV u0 = CONVERT_INTV(u);
     const int v0 = (int)v, v1 = min(v0 + 1, GH - 1);
     const float fv = v - (float)v0;
-    /* lane 0's column is the smallest (u grows with x); the others are at most (VW - 1) / B + 1 further */
+    /* lane 0's column is the smallest (u grows with x); the others are at most (VW - 1) / B + 1 further
+     * (one more column is read, as energy_gain does, for safety) */
     const int c0 = LANE0(u0), c1 = min(c0 + (VW - 1) / B + 2, GW - 1);
     floatV e00 = 0.0f, e01 = 0.0f, e10 = 0.0f, e11 = 0.0f;
     for (int c = c0; c <= c1; ++c) {
