@@ -11,7 +11,7 @@ is the load-independent speed-up.
 The sizes are timed in `--rounds` interleaved rounds (each round: every size in turn, SVGF's frames
 then OIDN's), and each figure is the median over the rounds: a busy spell of the shared machine lands
 in one round of every size instead of in all of one size, which is what skewed the ms-per-megapixel
-spread of single runs (a 360p burst at 1.6x its usual time in one run of five).
+spread of single runs (360p at 1.4x and 1.7x its usual time in two single runs of six).
 
     python benchmarks/denoise_speed.py [--sizes 640x360,1280x720,1920x1080] [--frames 8] [--oidn-frames 2]
                                        [--rounds 3]
