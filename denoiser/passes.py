@@ -141,7 +141,9 @@ class Passes:
         history length plane of `moments`): finish False writes the luminance sum of planar `illum` into
         `blocks` (one float per block); finish True divides the stored sum by that of `illum`, limited to
         [1 / energy_max, energy_max] (1 where either sum is not positive), in place."""
-        self._launch(params.ENERGY, self.energy_grid(s), locals(), W=self.W, H=self.H, block=int(s.energy_block),
+        vw, b = self.device.vector_width, int(s.energy_block)
+        grid = (-(-self.W // vw), -(-self.H // b)) if vw > 1 and vw % b == 0 else self.energy_grid(s)
+        self._launch(params.ENERGY, grid, locals(), W=self.W, H=self.H, block=b,
                      min_history=s.variance_min_history, max_ratio=s.energy_max, finish=finish)
 
     # -- step 2 --------------------------------------------------------------------------------------

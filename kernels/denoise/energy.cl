@@ -16,17 +16,58 @@
  * remodulate.cl multiplies each hit's filtered illumination by the ratio, bilinear between block
  * centres (block_lerp): a low-frequency gain, so the filter's edges and detail are kept.
  * Buffers: illum 3 float planes (n = W*H); moments m1, m2 float planes then the length as a half plane;
- * blocks one float per block, row-major over ceil(W / block) x ceil(H / block). Grid: that many. */
+ * blocks one float per block, row-major over ceil(W / block) x ceil(H / block). Grid: that many, or,
+ * where block divides VW, ceil(W / VW) x ceil(H / block): a work-item then sums VW / block blocks at once,
+ * a row of VW pixels at a time. */
 #include "common.h"
+
+/* Block j's sum: stored (finish 0) or turned into the ratio (finish 1). */
+INLINE void finish_block(__global float *blocks, int j, float sum, const EnergyParams p)
+{
+    if (!p.finish) {
+        blocks[j] = sum;
+        return;
+    }
+    const float before = blocks[j];
+    blocks[j] = before > 0.0f && sum > 0.0f ? clamp(before / sum, 1.0f / p.max_ratio, p.max_ratio) : 1.0f;
+}
 
 __kernel void energy_blocks(const __global float *illum, const __global float *depth, const __global float *moments,
                             __global float *blocks, const EnergyParams p)
 {
     const int B = p.block, GW = (p.W + B - 1) / B, GH = (p.H + B - 1) / B, n = p.W * p.H;
+    const __global half *len = LEN_PLANE(moments, n);
+#if VW > 1
+    if (VW % B == 0) {
+        const int x0 = get_global_id(0) * VW, by = get_global_id(1);
+        if (x0 >= p.W || by >= GH)
+            return;
+        floatV acc = 0.0f;
+        for (int y = by * B; y < min(by * B + B, p.H); ++y) {
+            intV in_c;
+            floatV r, g, b;
+            load_row3(illum, n, x0, y, p.W, &r, &g, &b, &in_c);
+            const floatV z = load_row(depth, x0, y, p.W, &in_c);
+            const intV counted = in_c & (z < MISS_DEPTH) & (load_row_half(len, x0, y, p.W) >= p.min_history);
+            acc += select((floatV)(0.0f), luminance_v(r, g, b), counted);
+        }
+        float lanes[VW];
+        VSTORE(acc, lanes);
+        for (int k = 0; k < VW / B; ++k) {
+            const int bx = x0 / B + k;
+            if (bx >= GW)
+                break;
+            float sum = 0.0f;
+            for (int i = k * B; i < (k + 1) * B; ++i)
+                sum += lanes[i];
+            finish_block(blocks, by * GW + bx, sum, p);
+        }
+        return;
+    }
+#endif
     const int bx = get_global_id(0), by = get_global_id(1);
     if (bx >= GW || by >= GH)
         return;
-    const __global half *len = LEN_PLANE(moments, n);
     float sum = 0.0f;
     for (int y = by * B; y < min(by * B + B, p.H); ++y)
         for (int x = bx * B; x < min(bx * B + B, p.W); ++x) {
@@ -35,11 +76,5 @@ __kernel void energy_blocks(const __global float *illum, const __global float *d
                 continue;
             sum += luminance(illum[i], illum[n + i], illum[2 * n + i]);
         }
-    const int j = by * GW + bx;
-    if (!p.finish) {
-        blocks[j] = sum;
-        return;
-    }
-    const float before = blocks[j];
-    blocks[j] = before > 0.0f && sum > 0.0f ? clamp(before / sum, 1.0f / p.max_ratio, p.max_ratio) : 1.0f;
+    finish_block(blocks, by * GW + bx, sum, p);
 }
