@@ -6,8 +6,8 @@
  * filtered image drifts darker than the accumulated one it came from (by up to 10% on a scene lit
  * through thin geometry). Where the history is long, the accumulated illumination's block means are
  * clean, so they are the reference the filtered image is held to, per block of block x block pixels
- * (one work-item each), over the block's hits whose history length (LEN_PLANE of `moments`, this
- * frame's) is at least min_history:
+ * (the grid below says which work-item), over the block's hits whose history length (LEN_PLANE of
+ * `moments`, this frame's) is at least min_history:
  *   finish 0 (on the accumulated illumination, before à-trous overwrites it):
  *       blocks[j] = S_acc, the sum of the counted pixels' luminance;
  *   finish 1 (on the filtered illumination, after the last iteration):
