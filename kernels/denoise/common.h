@@ -403,7 +403,7 @@ INLINE floatV block_lerp_row(const __global float *g, int x0, int y, int W, int 
     const int v0 = (int)v, v1 = min(v0 + 1, GH - 1);
     const float fv = v - (float)v0;
     /* lane 0's column is the smallest (u grows with x); the others are at most (VW - 1) / B + 1 further
-     * (one more column is read, as energy_gain does, for safety) */
+     * (one more column is read, for safety) */
     const int c0 = LANE0(u0), c1 = min(c0 + (VW - 1) / B + 2, GW - 1);
     floatV e00 = 0.0f, e01 = 0.0f, e10 = 0.0f, e11 = 0.0f;
     for (int c = c0; c <= c1; ++c) {
