@@ -100,6 +100,11 @@ class ServerConfig:
     replay_frames: int = _env("SVGF_REPLAY_FRAMES", "Frames of each cluster session the front end keeps to "
                               "rebuild the history of an actor that Ray restarted (0: none; each frame costs "
                               "its decoded planes, up to 64 bytes a pixel).", 8)
+    heap_retain_mib: int = _env("SVGF_HEAP_RETAIN_MIB", "MiB of freed memory the server and its worker keep "
+                                "mapped for the next request (glibc only; blocks up to 32 MiB then come from the "
+                                "heap): without it every frame request faults a frame's worth of fresh pages in "
+                                "(about half of a raw request's HTTP time at 640x360). 0: glibc's defaults "
+                                "(svgf serve only).", 256)
     log_level: str = _env("SVGF_LOG_LEVEL", "uvicorn/log level.", "info")
 
     def __post_init__(self):
@@ -163,7 +168,7 @@ class ServerConfig:
 ENV = {f.name: f.metadata["env"] for f in fields(ServerConfig)}
 _INTS = tuple(f.name for f in fields(ServerConfig) if f.type == "int")
 _FLOATS = tuple(f.name for f in fields(ServerConfig) if f.type == "float")
-_ZERO_OK = ("port", "max_decoded_bytes", "replay_frames", "gpus_per_session")
+_ZERO_OK = ("port", "max_decoded_bytes", "replay_frames", "gpus_per_session", "heap_retain_mib")
 
 
 def _parse(f, raw: str):

@@ -5,6 +5,7 @@ keep-alive connections closed), ``max_connections`` (uvicorn's ``limit_concurren
 ``max_header_bytes`` (h11's largest incomplete event: 400 above) and ``header_timeout_s`` (a
 connection that does not complete a request's headers in time gets 408 and is closed; uvicorn has
 no such timer of its own). Body timeouts and sizes are the app's (`server.middleware`).
+``heap_retain_mib`` tunes malloc in the server and its worker (`server.heap`).
 
 SIGTERM/SIGINT drain: ``/readyz`` answers 503 ``draining`` at once and new sessions are refused,
 while requests in flight (frames waiting their turn included) go on being served until none is
@@ -20,6 +21,7 @@ import threading
 import time
 
 from server.config import ServerConfig
+from server.heap import retain_heap
 
 log = logging.getLogger("svgf.server")
 
@@ -119,6 +121,7 @@ def run(config: ServerConfig, access_log: bool = True, engine=None) -> None:
 
     if config.log_level.lower() in ("info", "debug", "trace"):
         logging.getLogger("svgf.server").setLevel(logging.INFO)  # start-up line, evictions, device errors
+    retain_heap(config.heap_retain_mib)  # before the first request's buffers (server.heap)
     own = engine is None
     if own and config.cluster:  # every session an actor on the cluster (server.cluster)
         from server.cluster import RayEngine
@@ -130,7 +133,8 @@ def run(config: ServerConfig, access_log: bool = True, engine=None) -> None:
     elif own and config.isolate:  # the device in a supervised worker process (a crash costs history, not the server)
         from server.worker import WorkerEngine
 
-        engine = WorkerEngine(config.device, threads=config.workers, deadline_s=config.frame_deadline_s)
+        engine = WorkerEngine(config.device, threads=config.workers, deadline_s=config.frame_deadline_s,
+                              heap_retain_mib=config.heap_retain_mib)
     elif own:
         engine = Engine.open(config.device)  # ValueError/RuntimeError naming the spec and the devices
     if config.host not in ("127.0.0.1", "localhost", "::1"):

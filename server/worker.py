@@ -42,6 +42,7 @@ import numpy as np
 from denoiser.errors import InvalidArgument
 from denoiser.settings import DenoiserSettings
 from server.engine import RemoteDeviceError, WorkerLost
+from server.heap import retain_heap
 
 log = logging.getLogger("svgf.server")
 
@@ -126,8 +127,9 @@ class SharedBlock:
 
 
 # --- the child process ------------------------------------------------------------------------------
-def _child_main(conn, spec: str | None, threads: int) -> None:
+def _child_main(conn, spec: str | None, threads: int, heap_retain_mib: int = 0) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the front end, which stops the child
+    retain_heap(heap_retain_mib)
     try:
         from denoiser.device import Device
 
@@ -227,11 +229,11 @@ class _Child:
 class _Worker:
     """One started child: its process, pipe, pending calls and reader thread."""
 
-    def __init__(self, spec: str | None, threads: int, start_timeout_s: float, on_exit):
+    def __init__(self, spec: str | None, threads: int, start_timeout_s: float, on_exit, heap_retain_mib: int = 0):
         ctx = mp.get_context("spawn")  # never fork a process that holds an OpenCL context
         self.conn, child_end = ctx.Pipe()
-        self.proc = ctx.Process(target=_child_main, args=(child_end, spec, threads), name="svgf-opencl-worker",
-                                daemon=True)
+        self.proc = ctx.Process(target=_child_main, args=(child_end, spec, threads, heap_retain_mib),
+                                name="svgf-opencl-worker", daemon=True)
         self.proc.start()
         child_end.close()
         self.pending: dict[int, Future] = {}
@@ -328,12 +330,13 @@ class WorkerEngine:
 
     `deadline_s`: longest a call may take (a frame, a session's allocation and warm-up) before the
     child is killed as stuck. `restart_delay_s`: pause before a restart after a crash (a device
-    that crashes at once again does not spin).
+    that crashes at once again does not spin). `heap_retain_mib`: the child's `server.heap.retain_heap`.
     """
 
     def __init__(self, spec: str | None = None, *, threads: int = 4, deadline_s: float = 60.0,
-                 start_timeout_s: float = 120.0, restart_delay_s: float = 0.5):
+                 start_timeout_s: float = 120.0, restart_delay_s: float = 0.5, heap_retain_mib: int = 0):
         self.spec, self.threads, self.deadline_s = spec, int(threads), float(deadline_s)
+        self.heap_retain_mib = int(heap_retain_mib)
         self.start_timeout_s, self.restart_delay_s = float(start_timeout_s), float(restart_delay_s)
         self._ids = itertools.count()
         self._lock = threading.Lock()
@@ -351,7 +354,7 @@ class WorkerEngine:
     # -- life cycle --------------------------------------------------------------------------------
     def _start(self) -> None:
         t0 = time.monotonic()
-        w = _Worker(self.spec, self.threads, self.start_timeout_s, self._exited)
+        w = _Worker(self.spec, self.threads, self.start_timeout_s, self._exited, self.heap_retain_mib)
         # a restart: the delay, a start like this one, the warm-up (kernels from PoCL's cache: about as long)
         w.retry_after_s = self.restart_delay_s + 2 * (time.monotonic() - t0)
         with self._lock:
