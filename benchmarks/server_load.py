@@ -16,13 +16,16 @@ and half raw answers (Accept: application/x-svgf-frame). Rows:
   (what the server does besides HTTP and the worker's shared memory);
 - ``http xN <codec>``: N sessions over HTTP, one request in flight each; latency is client-side,
   per frame (request sent to response read);
+- ``http x1 <codec> sock``: the same with a lean client instead of httpx (one keep-alive socket, the
+  request handed to the kernel in one call, the answer read into a reused buffer): what the service's
+  HTTP costs a C/C++ client, the httpx client's own parsing and copies left out;
 - ``http x1 <codec> qK``: one session keeping K requests in flight (a pipelining client: the server
   decodes frame i+1 while it denoises frame i, frames still processed in order).
 
 ``raw`` sends float32 planes and asks float32 answers (``--raw-dtype``/``--raw-answer``): nothing to
 convert, the most bytes; ``raw-half`` sends half planes (depth float32) and gets half answers.
 
-The 1-session rows (library, library+codec, http x1) run interleaved, `--rounds` bursts each, so that
+The 1-session rows (library, library+codec, http x1, http x1 sock) run interleaved, `--rounds` bursts each, so that
 on a shared machine each sees the same load and their ratios come from one run.
 
 ``vs lib`` is fps over the library's fps (goal at 640x360: 1 session >= 75% with EXR, >= 90% with raw).
@@ -39,12 +42,14 @@ import functools
 import json
 import os
 import platform
+import select
 import socket
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+import urllib.parse
 from pathlib import Path
 
 import numpy as np
@@ -130,6 +135,77 @@ class _Stream:
 
     def close(self):
         self.client.delete(f"/v1/sessions/{self.sid}")
+
+
+class _SocketStream(_Stream):
+    """`_Stream` with a lean client: one keep-alive socket, each request's head and body handed to the
+    kernel in one call, the answer read into a reused buffer and not decoded (what a C/C++ client's
+    HTTP costs; httpx spends ~10 CPU ms a 640x360 raw float32 frame in its own parsing and copies)."""
+
+    def __init__(self, client, w, h, bodies, codec, raw_half):
+        self.addr, self.sock = (client.base_url.host, client.base_url.port), None
+        self.buf = bytearray(1 << 16)
+        super().__init__(client, w, h, bodies, codec, raw_half)
+
+    def _connect(self) -> None:
+        """A connection to send on: a new one when there is none or the server closed it (its keep-alive
+        time passes while the other interleaved rows run)."""
+        if self.sock is not None and select.select([self.sock], [], [], 0)[0] and \
+                not self.sock.recv(1, socket.MSG_PEEK):
+            self.sock.close()
+            self.sock = None
+        if self.sock is None:
+            self.sock = socket.create_connection(self.addr, timeout=120)
+            self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+    def __call__(self, _i):
+        i = self.index
+        body = self.bodies[i % len(self.bodies)]
+        query = urllib.parse.urlencode({"frame_index": i, **self.query})
+        head = "".join([f"POST /v1/sessions/{self.sid}/frames?{query} HTTP/1.1\r\n",
+                        f"Host: {self.addr[0]}:{self.addr[1]}\r\n",
+                        *(f"{k}: {v}\r\n" for k, v in self.headers.items()),
+                        f"Content-Length: {len(body)}\r\n\r\n"]).encode()
+        self._connect()
+        sent = self.sock.sendmsg([head, body])  # may stop short: the rest by sendall
+        if sent < len(head):
+            self.sock.sendall(head[sent:])
+            sent = len(head)
+        self.sock.sendall(memoryview(body)[sent - len(head):])
+        status, headers = self._answer()
+        if status != 200:
+            raise SystemExit(f"http x1 (socket client): {status}")
+        self.index += 1
+        self.parts.append((float(headers["x-denoise-ms"]), float(headers["x-elapsed-ms"])))
+
+    def _recv(self, view) -> int:
+        n = self.sock.recv_into(view)
+        if n == 0:
+            raise SystemExit("http x1 (socket client): the server closed the connection")
+        return n
+
+    def _answer(self) -> tuple[int, dict]:
+        """Status and headers of one answer; its body read (Content-Length) into self.buf."""
+        have = 0
+        while (end := self.buf.find(b"\r\n\r\n", 0, have)) < 0:
+            if have == len(self.buf):
+                self.buf.extend(bytes(len(self.buf)))
+            have += self._recv(memoryview(self.buf)[have:])
+        lines = bytes(self.buf[:end]).decode("latin-1").split("\r\n")
+        headers = dict((k.strip().lower(), v.strip()) for k, _, v in (ln.partition(":") for ln in lines[1:]))
+        if "content-length" not in headers:
+            raise SystemExit(f"http x1 (socket client): an answer without Content-Length: {lines[0]}")
+        total = end + 4 + int(headers["content-length"])
+        if total > len(self.buf):
+            self.buf.extend(bytes(total - len(self.buf)))
+        while have < total:
+            have += self._recv(memoryview(self.buf)[have:total])
+        return int(lines[0].split()[1]), headers
+
+    def close(self):
+        if self.sock is not None:
+            self.sock.close()
+        super().close()
 
 
 class _Acc:
@@ -296,7 +372,7 @@ def main(argv=None) -> int:
     env = {**os.environ, "SVGF_DEVICE": dev.info.spec}
     log = tempfile.TemporaryFile(mode="w+")
     cmd = [sys.executable, "-m", "svgf", "serve", "--host", "127.0.0.1", "--port", str(port),
-           "--no-access-log", "--max-sessions", str(max(counts) + len(codecs) + 1), "--workers", str(args.workers),
+           "--no-access-log", "--max-sessions", str(max(counts) + 2 * len(codecs) + 1), "--workers", str(args.workers),
            "--log-level", "warning"]
     server = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
     try:
@@ -327,6 +403,8 @@ def main(argv=None) -> int:
         with httpx.Client(base_url=url, timeout=120) as client:
             for c in codecs:
                 modes[f"http x1 {c}"] = _Stream(client, w, h, bodies[c], c, raw_half)
+            for c in codecs:
+                modes[f"http x1 {c} sock"] = _SocketStream(client, w, h, bodies[c], c, raw_half)
             acc = {m: _Acc() for m in modes}
             for _ in range(args.rounds):
                 for m, fn in modes.items():
