@@ -5,10 +5,10 @@ Each frame request allocates and frees buffers of a frame's size (the body, its 
 decoded planes, the answer). glibc serves a block over its mmap threshold (128 KiB, raised on the
 fly only up to the largest block freed) with a fresh ``mmap`` and gives it back with ``munmap``,
 and it trims the top of the heap once more than twice that threshold is free: so each request of
-a 640x360 float frame (11 MiB) faulted its pages in again, one by one. On this project's 2-core
-test machine that was about two thirds of the server's extra CPU time over the library and half
-of a raw request's HTTP time (``benchmarks/server_load.py``: ``http x1 raw`` 34-39 ms of HTTP per
-frame without it, 15-21 ms with it).
+a 640x360 float frame (11 MiB) faulted its pages in again, one by one: ~5800 page faults (23 MiB)
+per request in the front end, measured on this project's 2-core test machine, where that was about
+half of a raw request's HTTP time (``benchmarks/server_load.py``: ``http x1 raw`` 30-39 ms of HTTP
+per frame without it, 15-21 ms with it, in three interleaved pairs of runs).
 
 `retain_heap` sets a fixed mmap threshold (blocks up to 32 MiB, glibc's largest, come from the
 heap) and a trim threshold of `mib` MiB (up to that much freed memory stays mapped for the next
