@@ -34,6 +34,14 @@ from denoiser.errors import BuildError, DeviceError, InvalidArgument, device_err
 
 log = logging.getLogger("svgf.device")
 
+BUILD_OPTIONS = ("-cl-mad-enable",)
+"""Options every program is built with besides its include folder, VW and defines (docs/design.md §6.1)."""
+
+DENOISE_BUILD_OPTIONS = ("-cl-no-signed-zeros",)
+"""Added for the denoiser's kernels (kernels/denoise/): none of them tells -0 from +0, and it made à-trous
+2-4% faster on both CPU PoCLs. Not for the tracer, where the sign of a zero ray-direction component picks
+the side of a slab test."""
+
 PROGRAM_CACHE_SIZE = 32
 """Built programs kept per device, least recently used evicted first. One denoiser configuration
 uses 7 (the filter programs once per sigma_normal value, a build constant), the tracer 1; each costs
@@ -227,7 +235,9 @@ class Device:
     def program(self, name: str, defines: dict[str, object] | None = None, prelude: str = ""):
         """The built program of kernel file `name` with ``-D`` `defines`, cached per device; `prelude`
         (generated declarations, e.g. the parameter structs of denoiser/params.py) goes before the source."""
-        opts = [f"-I{kernels.include_dir(name)}", f"-DVW={self.vector_width}", "-cl-mad-enable"]
+        folder = kernels.include_dir(name)
+        opts = [f"-I{folder}", f"-DVW={self.vector_width}", *BUILD_OPTIONS,
+                *(DENOISE_BUILD_OPTIONS if folder.name == "denoise" else ())]
         for k, v in sorted((defines or {}).items()):
             opts.append(f"-D{k}={v}")
         key = (name, tuple(opts), prelude)

@@ -134,11 +134,11 @@ RUNTIME = r"""
 def _build(row, vw, runtime: bool = False):
     import pyopencl as cl
 
-    from denoiser.device import Device
+    from denoiser.device import BUILD_OPTIONS, DENOISE_BUILD_OPTIONS, Device
 
     dev = Device(row, vector_width=vw)
     src = (RUNTIME if runtime else kernels.source("builtins.h")) + SRC
-    prog = cl.Program(dev.context, src).build(options=[f"-DVW={vw}", "-cl-mad-enable"])
+    prog = cl.Program(dev.context, src).build(options=[f"-DVW={vw}", *BUILD_OPTIONS, *DENOISE_BUILD_OPTIONS])
     return dev, prog
 
 
