@@ -51,6 +51,7 @@ def test_server_keeps_frame_buffers_between_requests():
                            headers={"Content-Type": rawframe.MEDIA_TYPE, "Accept": rawframe.MEDIA_TYPE})
                 assert r.status_code == 200, r.text
             per_frame[mib] = (_minflt(proc.pid) - f0) / 6
-    # glibc's defaults fault at least one body's worth of fresh pages in per request; retained: a few
-    assert per_frame[0] > pages, per_frame
-    assert per_frame[256] < per_frame[0] / 4, per_frame
+    # retained: a few faults per request at most. glibc's defaults (measured for the message only: how
+    # far its own threshold adapts varies from run to run) faulted 986-5876 a request here, a body being
+    # 2925 pages, so a retain_heap that changed nothing fails this.
+    assert per_frame[256] < pages / 20, per_frame
